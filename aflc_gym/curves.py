@@ -1,0 +1,403 @@
+"""Millard 2012 muscle curves as in OpenSim 4.6, exact and fast.
+
+Every curve is a chain of quintic Bezier "corners" built from a few named,
+physical parameters (Millard et al. 2013, appendix; OpenSim's
+``SmoothSegmentedFunctionFactory``), continued as straight lines beyond its
+end knots. All inputs and outputs are normalised: lengths by the optimal
+fiber length (fiber curves) or the tendon slack length (tendon curve),
+velocities by the maximum contraction velocity, forces by the maximum
+isometric force.
+
+Two evaluation paths:
+
+* ``curve.exact(x)``: the Bezier curve itself, float64, solving x(u) = x by
+  safeguarded Newton. Used to build tables and in tests; it matches OpenSim to
+  round-off.
+* ``curve(x)`` / ``curve.value_and_slope(x)``: a cubic Hermite table sampled
+  once from the exact curve on a uniform grid (exact value and slope at every
+  knot, so the interpolant is C1). One floor, one gather and one Horner per
+  element, in the dtype and on the device of ``x``, differentiable. Its
+  measured error against the exact curve is below 1e-7 (see
+  ``tests/test_curves.py``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+__all__ = [
+    "ActiveForceLengthCurve",
+    "ForceVelocityCurve",
+    "FiberForceLengthCurve",
+    "TendonForceLengthCurve",
+    "active_force_length",
+    "force_velocity",
+    "passive_force_length",
+    "tendon_force_length",
+]
+
+
+def _corner(x0, y0, dydx0, x1, y1, dydx1, curviness):
+    """Six control points of one quintic Bezier corner (OpenSim's
+    ``calcQuinticBezierCornerControlPoints``): P1 = P2 and P3 = P4 sit a
+    fraction ``c = 0.1 + 0.8 curviness`` of the way to where the two end
+    tangents meet."""
+    c = 0.1 + 0.8 * curviness
+    if abs(dydx0 - dydx1) > math.sqrt(2.220446049250313e-16):
+        xc = (y1 - y0 - x1 * dydx1 + x0 * dydx0) / (dydx0 - dydx1)
+    else:
+        xc = 0.5 * (x0 + x1)
+    yc = (xc - x1) * dydx1 + y1
+    p1 = (x0 + c * (xc - x0), y0 + c * (yc - y0))
+    p3 = (x1 + c * (xc - x1), y1 + c * (yc - y1))
+    return [(x0, y0), p1, p1, p3, p3, (x1, y1)]
+
+
+def _bernstein5(u: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Value and d/du of quintic Beziers; ``p`` has shape (..., 6)."""
+    v = 1.0 - u
+    basis = torch.stack(
+        [v**5, 5 * u * v**4, 10 * u**2 * v**3, 10 * u**3 * v**2, 5 * u**4 * v, u**5], dim=-1
+    )
+    dbasis = torch.stack(
+        [
+            -5 * v**4,
+            5 * v**4 - 20 * u * v**3,
+            20 * u * v**3 - 30 * u**2 * v**2,
+            30 * u**2 * v**2 - 20 * u**3 * v,
+            20 * u**3 * v - 5 * u**4,
+            5 * u**4,
+        ],
+        dim=-1,
+    )
+    return (basis * p).sum(-1), (dbasis * p).sum(-1)
+
+
+_TABLES: dict = {}
+
+
+class Curve:
+    """A smooth segmented curve: quintic Bezier corners, linear beyond the ends.
+
+    Subclasses are dataclasses of named parameters whose ``_corners()`` returns
+    the list of corners; everything else (exact evaluation, the fast table) is
+    shared here.
+    """
+
+    #: Largest error the Hermite table may have against the exact curve, in
+    #: value and in slope; the table is refined until it is met.
+    _table_value_tol = 1e-10
+    _table_slope_tol = 1e-7
+
+    def __post_init__(self):
+        self._validate()
+        pts = torch.tensor([_corner(*c) for c in self._corners()], dtype=torch.float64)
+        self._px = pts[..., 0]  # (segments, 6)
+        self._py = pts[..., 1]
+        self._x_knots = torch.cat([self._px[:, 0], self._px[-1:, 5]])
+
+    def _validate(self):
+        """Subclasses raise ValueError for parameters outside the valid range."""
+
+    @property
+    def x_range(self) -> tuple[float, float]:
+        """First and last knot: the curve is linear outside this interval."""
+        return float(self._x_knots[0]), float(self._x_knots[-1])
+
+    def exact(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """Value and slope of the Bezier curve itself, in float64."""
+        x = torch.as_tensor(x, dtype=torch.float64)
+        flat = x.reshape(-1)
+        seg = (torch.searchsorted(self._x_knots, flat, right=True) - 1).clamp(0, len(self._px) - 1)
+        px, py = self._px[seg], self._py[seg]
+        lo, hi = torch.zeros_like(flat), torch.ones_like(flat)
+        xin = flat.clamp(self._x_knots[0], self._x_knots[-1])
+        u = (xin - px[:, 0]) / (px[:, 5] - px[:, 0])
+        # x(u) is monotone on every segment: Newton, falling back to bisection
+        # whenever a step leaves the bracket; 60 rounds reach round-off.
+        for _ in range(60):
+            xu, dxu = _bernstein5(u, px)
+            err = xu - xin
+            lo = torch.where(err < 0, u, lo)
+            hi = torch.where(err > 0, u, hi)
+            step = u - err / dxu
+            new = torch.where((step > lo) & (step < hi), step, 0.5 * (lo + hi))
+            if bool(((new - u).abs() <= 1e-15).all()):
+                break
+            u = new
+        yu, dyu = _bernstein5(u, py)
+        _, dxu = _bernstein5(u, px)
+        slope = dyu / dxu
+        x0, x1 = self._x_knots[0], self._x_knots[-1]
+        y0, y1 = self._py[0, 0], self._py[-1, 5]
+        s0 = (self._py[0, 1] - self._py[0, 0]) / (self._px[0, 1] - self._px[0, 0])
+        s1 = (self._py[-1, 5] - self._py[-1, 4]) / (self._px[-1, 5] - self._px[-1, 4])
+        value = torch.where(flat < x0, y0 + s0 * (flat - x0), torch.where(flat > x1, y1 + s1 * (flat - x1), yu))
+        slope = torch.where(flat < x0, s0, torch.where(flat > x1, s1, slope))
+        return value.reshape(x.shape), slope.reshape(x.shape)
+
+    def _hermite(self, k: int) -> tuple[torch.Tensor, float]:
+        """Cubic Hermite coefficients (k, 4) in local t in [0, 1] on k intervals."""
+        x0, x1 = self.x_range
+        h = (x1 - x0) / k
+        y, s = self.exact(torch.linspace(x0, x1, k + 1, dtype=torch.float64))
+        m = s * h
+        coef = torch.stack(
+            [y[:-1], m[:-1], 3 * (y[1:] - y[:-1]) - 2 * m[:-1] - m[1:], 2 * (y[:-1] - y[1:]) + m[:-1] + m[1:]],
+            dim=-1,
+        )
+        return coef, h
+
+    def _build_table(self) -> tuple[torch.Tensor, float, float, bool]:
+        x0, x1 = self.x_range
+        k = 64
+        while True:
+            coef, h = self._hermite(k)
+            t = torch.tensor([0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875], dtype=torch.float64)
+            xs = (x0 + (torch.arange(k, dtype=torch.float64)[:, None] + t) * h).reshape(-1)
+            y, s = self.exact(xs)
+            tt = t.repeat(k)
+            c = coef.repeat_interleave(len(t), 0)
+            yv = c[:, 0] + tt * (c[:, 1] + tt * (c[:, 2] + tt * c[:, 3]))
+            sv = (c[:, 1] + tt * (2 * c[:, 2] + tt * 3 * c[:, 3])) / h
+            if ((yv - y).abs().max() < self._table_value_tol and (sv - s).abs().max() < self._table_slope_tol) or k >= 2**20:
+                break
+            k *= 2
+        y0, m0 = coef[0, 0], coef[0, 1]
+        y1 = coef[-1].sum()
+        m1 = coef[-1, 1] + 2 * coef[-1, 2] + 3 * coef[-1, 3]
+        # Two linear rows for the extrapolation, written in the same local t so
+        # one gather and one Horner serve every x: the left row is used with
+        # t = u + 1 (t = 1 at the first knot), the right row with t = u - k.
+        left = torch.stack([y0 - m0, m0, torch.zeros(()), torch.zeros(())]).double()[None]
+        right = torch.stack([y1, m1, torch.zeros(()), torch.zeros(())]).double()[None]
+        # A curve that is >= 0 everywhere (knots and both extrapolations) is
+        # clamped at 0: the Hermite cubic can dip ~1e-9 below a zero-curvature
+        # foot, and a force must not go negative.
+        nonnegative = bool(coef[:, 0].min() > -1e-12 and m0 < 1e-12 and m1 > -1e-12)
+        return torch.cat([left, coef, right]), x0, 1.0 / h, nonnegative
+
+    def _table(self, device, dtype) -> tuple[torch.Tensor, float, float, bool]:
+        # Keyed by the parameters, so equal curves share one table.
+        base = (type(self), dataclasses.astuple(self))
+        if base not in _TABLES:
+            _TABLES[base] = self._build_table()
+        key = base + (torch.device(device), dtype)
+        if key not in _TABLES:
+            table, x0, inv_h, nonneg = _TABLES[base]
+            _TABLES[key] = (table.to(device=device, dtype=dtype), x0, inv_h, nonneg)
+        return _TABLES[key]
+
+    def value_and_slope(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fast value and slope (d value / d x) from the Hermite table."""
+        table, x0, inv_h, nonnegative = self._table(x.device, x.dtype)
+        u = (x - x0) * inv_h
+        k = table.shape[0] - 2
+        row = u.detach().floor().clamp(-1, k) + 1
+        t = u - (row - 1)
+        c = table[row.long()]
+        c0, c1, c2, c3 = c.unbind(-1)
+        value = c0 + t * (c1 + t * (c2 + t * c3))
+        slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
+        if nonnegative:
+            value = value.clamp_min(0.0)
+        return value, slope
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """Fast value at ``x`` (tensor in, same-shape tensor out)."""
+        return self.value_and_slope(x)[0]
+
+    def __repr__(self):
+        args = ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in fields(self))
+        return f"{type(self).__name__}({args})"
+
+
+def _check(name, value, lo, hi, lo_open=True, hi_open=True):
+    ok_lo = value > lo if lo_open else value >= lo
+    ok_hi = value < hi if hi_open else value <= hi
+    if not (ok_lo and ok_hi and math.isfinite(value)):
+        lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
+        raise ValueError(f"{name} must be in {lb}{lo}, {hi}{rb}, got {value}")
+
+
+@dataclass(eq=False, repr=False)
+class ActiveForceLengthCurve(Curve):
+    """Active force-length f_L(l̃) of normalised fiber length l̃ = l_M/l_opt.
+
+    Five corners: ascending limb from the minimum active length, shallow
+    ascending limb, plateau rise to (1, 1), plateau fall, descending limb to
+    the maximum active length. Never drops below ``minimum_value``.
+    """
+
+    min_active_norm_fiber_length: float = 0.4441
+    transition_norm_fiber_length: float = 0.73
+    max_active_norm_fiber_length: float = 1.8123
+    shallow_ascending_slope: float = 0.8616
+    minimum_value: float = 0.1
+
+    def _validate(self):
+        _check("min_active_norm_fiber_length", self.min_active_norm_fiber_length, 0, self.transition_norm_fiber_length)
+        _check("transition_norm_fiber_length", self.transition_norm_fiber_length, self.min_active_norm_fiber_length, 1)
+        _check("max_active_norm_fiber_length", self.max_active_norm_fiber_length, 1, math.inf)
+        _check("shallow_ascending_slope", self.shallow_ascending_slope, 0, math.inf, lo_open=False)
+        _check("minimum_value", self.minimum_value, 0, 1, lo_open=False)
+
+    def _corners(self):
+        x0, x1, x3 = (
+            self.min_active_norm_fiber_length,
+            self.transition_norm_fiber_length,
+            self.max_active_norm_fiber_length,
+        )
+        x2, dydx, ylow, c = 1.0, self.shallow_ascending_slope, self.minimum_value, 1.0
+        dx = 0.05 * x2
+        xs = x2 - dx
+        y0, y1 = 0.0, 1 - dydx * (xs - x1)
+        dydx01 = 1.25 * (y1 - y0) / (x1 - x0)
+        x01, y01 = x0 + 0.5 * (x1 - x0), y0 + 0.5 * (y1 - y0)
+        x1s, y1s = x1 + 0.5 * (xs - x1), y1 + 0.5 * (1 - y1)
+        y2, y3 = 1.0, 0.0
+        x23, y23 = (x2 + dx) + 0.5 * (x3 - (x2 + dx)), y2 + 0.5 * (y3 - y2)
+        dydx23 = (y3 - y2) / ((x3 - dx) - (x2 + dx))
+        return [
+            (x0, ylow, 0.0, x01, y01, dydx01, c),
+            (x01, y01, dydx01, x1s, y1s, dydx, c),
+            (x1s, y1s, dydx, x2, y2, 0.0, c),
+            (x2, y2, 0.0, x23, y23, dydx23, c),
+            (x23, y23, dydx23, x3, ylow, 0.0, c),
+        ]
+
+
+@dataclass(eq=False, repr=False)
+class ForceVelocityCurve(Curve):
+    """Force-velocity multiplier f_V(ṽ) of normalised fiber velocity
+    ṽ = v_M/(v_max l_opt), negative when shortening; f_V(0) = 1.
+
+    For the undamped equilibrium model both slopes at ±v_max must be > 0 so
+    that f_V is strictly increasing (OpenSim requires the same).
+    """
+
+    concentric_slope_at_vmax: float = 0.0
+    concentric_slope_near_vmax: float = 0.25
+    isometric_slope: float = 5.0
+    eccentric_slope_at_vmax: float = 0.0
+    eccentric_slope_near_vmax: float = 0.15
+    max_eccentric_velocity_force_multiplier: float = 1.4
+    concentric_curviness: float = 0.6
+    eccentric_curviness: float = 0.9
+
+    def _validate(self):
+        _check("concentric_slope_at_vmax", self.concentric_slope_at_vmax, 0, 1, lo_open=False)
+        _check("concentric_slope_near_vmax", self.concentric_slope_near_vmax, 0, 1)
+        fmax = self.max_eccentric_velocity_force_multiplier
+        _check("max_eccentric_velocity_force_multiplier", fmax, 1, math.inf)
+        _check("isometric_slope", self.isometric_slope, 1, math.inf)
+        _check("eccentric_slope_at_vmax", self.eccentric_slope_at_vmax, 0, fmax - 1, lo_open=False)
+        _check("eccentric_slope_near_vmax", self.eccentric_slope_near_vmax, 0, fmax - 1)
+        _check("concentric_curviness", self.concentric_curviness, 0, 1, False, False)
+        _check("eccentric_curviness", self.eccentric_curviness, 0, 1, False, False)
+
+    def _corners(self):
+        dc, dnc, diso = self.concentric_slope_at_vmax, self.concentric_slope_near_vmax, self.isometric_slope
+        de, dne, fmax = self.eccentric_slope_at_vmax, self.eccentric_slope_near_vmax, self.max_eccentric_velocity_force_multiplier
+        cc, ce = self.concentric_curviness, self.eccentric_curviness
+        xc, yc, xnc = -1.0, 0.0, -0.9
+        ync = yc + 0.5 * dnc * (xnc - xc) + 0.5 * dc * (xnc - xc)
+        xe, ye, xne = 1.0, fmax, 0.9
+        yne = ye + 0.5 * dne * (xne - xe) + 0.5 * de * (xne - xe)
+        return [
+            (xc, yc, dc, xnc, ync, dnc, cc),
+            (xnc, ync, dnc, 0.0, 1.0, diso, cc),
+            (0.0, 1.0, diso, xne, yne, dne, ce),
+            (xne, yne, dne, xe, ye, de, ce),
+        ]
+
+
+@dataclass(eq=False, repr=False)
+class FiberForceLengthCurve(Curve):
+    """Passive fiber force f_PE(l̃) of normalised fiber length; zero below
+    1 + strain_at_zero_force."""
+
+
+    strain_at_zero_force: float = 0.0
+    strain_at_one_norm_force: float = 0.7
+    stiffness_at_low_force: float = 0.2
+    stiffness_at_one_norm_force: float = 2.0 / 0.7
+    curviness: float = 0.75
+
+    def _validate(self):
+        e0, e1 = self.strain_at_zero_force, self.strain_at_one_norm_force
+        _check("strain_at_one_norm_force", e1, e0, math.inf)
+        _check("stiffness_at_one_norm_force", self.stiffness_at_one_norm_force, 1 / (e1 - e0), math.inf)
+        _check("stiffness_at_low_force", self.stiffness_at_low_force, 0, 1 / (e1 - e0))
+        _check("curviness", self.curviness, 0, 1, False, False)
+
+    def _corners(self):
+        x0, x1 = 1 + self.strain_at_zero_force, 1 + self.strain_at_one_norm_force
+        klow, kiso, c = self.stiffness_at_low_force, self.stiffness_at_one_norm_force, self.curviness
+        dx = min(0.1 * (1.0 / kiso), 0.1 * (x1 - x0))
+        xlow = x0 + dx
+        xfoot = x0 + 0.5 * (xlow - x0)
+        ylow = klow * (xlow - xfoot)
+        return [(x0, 0.0, 0.0, xlow, ylow, klow, c), (xlow, ylow, klow, x1, 1.0, kiso, c)]
+
+
+@dataclass(eq=False, repr=False)
+class TendonForceLengthCurve(Curve):
+    """Tendon force f_T(l̃_T) of normalised tendon length l̃_T = l_T/l_s; zero
+    when slack, a curved toe up to ``norm_force_at_toe_end``, then linear."""
+
+
+    strain_at_one_norm_force: float = 0.049
+    stiffness_at_one_norm_force: float = 1.375 / 0.049
+    norm_force_at_toe_end: float = 2.0 / 3.0
+    curviness: float = 0.5
+
+    def _validate(self):
+        e = self.strain_at_one_norm_force
+        _check("strain_at_one_norm_force", e, 0, math.inf)
+        _check("stiffness_at_one_norm_force", self.stiffness_at_one_norm_force, 1 / e, math.inf)
+        _check("norm_force_at_toe_end", self.norm_force_at_toe_end, 0, 1)
+        _check("curviness", self.curviness, 0, 1, False, False)
+
+    def _corners(self):
+        e, kiso, ftoe, c = self.strain_at_one_norm_force, self.stiffness_at_one_norm_force, self.norm_force_at_toe_end, self.curviness
+        xiso = 1.0 + e
+        xtoe = (ftoe - 1) / kiso + xiso
+        xfoot = 1.0 + (xtoe - 1.0) / 10.0
+        ytoe_mid = 0.5 * ftoe
+        xtoe_mid = (ytoe_mid - 1.0) / kiso + xiso
+        dtoe_mid = ytoe_mid / (xtoe_mid - xfoot)
+        xctrl = xfoot + 0.5 * (xtoe_mid - xfoot)
+        yctrl = dtoe_mid * (xctrl - xfoot)
+        return [(1.0, 0.0, 0.0, xctrl, yctrl, dtoe_mid, c), (xctrl, yctrl, dtoe_mid, xtoe, ftoe, kiso, c)]
+
+
+_DEFAULTS = {
+    "active": ActiveForceLengthCurve(),
+    "velocity": ForceVelocityCurve(),
+    "passive": FiberForceLengthCurve(),
+    "tendon": TendonForceLengthCurve(),
+}
+
+
+def active_force_length(x: torch.Tensor) -> torch.Tensor:
+    """Default OpenSim 4.6 active force-length at normalised fiber length."""
+    return _DEFAULTS["active"](torch.as_tensor(x))
+
+
+def force_velocity(v: torch.Tensor) -> torch.Tensor:
+    """Default OpenSim 4.6 force-velocity at normalised fiber velocity."""
+    return _DEFAULTS["velocity"](torch.as_tensor(v))
+
+
+def passive_force_length(x: torch.Tensor) -> torch.Tensor:
+    """Default OpenSim 4.6 passive fiber force at normalised fiber length."""
+    return _DEFAULTS["passive"](torch.as_tensor(x))
+
+
+def tendon_force_length(x: torch.Tensor) -> torch.Tensor:
+    """Default OpenSim 4.6 tendon force at normalised tendon length."""
+    return _DEFAULTS["tendon"](torch.as_tensor(x))

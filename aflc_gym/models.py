@@ -1,0 +1,371 @@
+"""Musculotendon models as pure tensor functions over (state, muscle, inputs).
+
+Every model is a row of :data:`MODELS`: a tendon kind (a key of the step
+table), a fiber damping β, a coupling (how activation couples to the active
+force-length curve: the only thing the AFLC models change), and the rule by
+which OpenSim 4.6 adapts the curves to that variant. Tensors are batched over
+a leading muscle dimension N (or are scalars) and follow the dtype and device
+of the inputs.
+
+Normalised quantities: l̃ = l_M / l_opt, ṽ = v_M / (v_max l_opt),
+l̃_T = l_T / l_s, forces over f_o (Millard et al. 2013).
+
+The elastic-tendon step is implicit: BDF2 on fiber length, solved by a few
+batched Newton iterations on the equilibrium residual
+
+    R(l̃) = (a f_L(φ(l̃, a)) f_V(ṽ) + f_PE(l̃) + β ṽ) cos α − f_T(l̃_T),
+    ṽ = (3 l̃ − 4 l̃ₙ + l̃ₙ₋₁) / (2 dt v_max).
+
+It is L-stable, so the stiff relaxed-and-stretched case (eigenvalue ~
+tendon stiffness × v_max / β, thousands per second) needs no sub-stepping,
+and the same residual with β = 0 is the undamped equilibrium model (no
+inverse force-velocity curve is needed: f_V is strictly increasing there).
+``benchmarks/integrator_accuracy.py`` measures the choice against OpenSim.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import torch
+
+from .params import MuscleParams
+
+__all__ = [
+    "MODELS",
+    "Model",
+    "Coupling",
+    "MuscleState",
+    "MuscleTensors",
+    "StepOutput",
+    "muscle_tensors",
+    "static_equilibrium",
+    "muscle_step",
+    "activation_step",
+]
+
+Tensor = torch.Tensor
+
+#: Newton iterations per implicit step, from a linear predictor. Measured on
+#: random ±4 mm trials against OpenSim (benchmarks/integrator_accuracy.py): 2
+#: iterations leave a fiber-tendon force imbalance of ~3e-5 f_o and the same
+#: 0.001-0.003 % f_o RMS error as 3 or 4; 1 iteration gives ~0.01 %.
+NEWTON_ITERATIONS = 2
+
+
+# --------------------------------------------------------------------------
+# Couplings: norm_fiber_length, activation -> (length read on f_L, its slope)
+# --------------------------------------------------------------------------
+
+
+def _no_coupling(norm_fiber_length: Tensor, activation: Tensor, active_curve) -> tuple[Tensor, Tensor]:
+    return norm_fiber_length, torch.ones_like(norm_fiber_length)
+
+
+def _optimal_length_coupling(norm_fiber_length, activation, active_curve, gamma):
+    """AFLC 1 (Lloyd & Besier 2003): l_opt(a) = l_opt (1 + γ (1 − a)); f_L is
+    read at l_M / l_opt(a), so the whole curve moves right as a falls."""
+    scale = 1.0 + gamma * (1.0 - activation)
+    return norm_fiber_length / scale, 1.0 / scale
+
+
+def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_shift_ratio):
+    """AFLC 2: the active force-length curve reshaped for the activation.
+
+    Its optimum moves as in AFLC 1, to 1 + γ (1 − a); its active slack length
+    (the minimum active length l̃₀) moves by the smaller amount
+    κ γ (1 − a), κ = ``slack_shift_ratio`` in [0, 1] (Huijing 1998: both shift
+    to longer lengths at low rates, the slack length less); the maximum active
+    length l̃₃ stays. Each limb is stretched affinely between its moved end
+    points, which for a Bezier curve is the same as redrawing it through the
+    moved points (Bezier curves are affine invariant), so the transition point
+    keeps its place relative to slack and optimum. Evaluated as a map of
+    l̃ onto the reference curve: a few elementwise operations, no redraw.
+    """
+    x0, x3 = active_curve.min_active_norm_fiber_length, active_curve.max_active_norm_fiber_length
+    shift = gamma * (1.0 - activation)
+    optimum = 1.0 + shift
+    slack = x0 + slack_shift_ratio * shift
+    ascending = (1.0 - x0) / (optimum - slack)
+    descending = (x3 - 1.0) / (x3 - optimum)
+    slope = torch.where(norm_fiber_length < optimum, ascending, descending)
+    return 1.0 + (norm_fiber_length - optimum) * slope, slope
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """How activation couples to force-length.
+
+    ``fn(norm_fiber_length, activation, active_curve, **coefficients)`` gives
+    the normalised length at which the reference active force-length curve is
+    read, and its derivative with respect to ``norm_fiber_length``.
+    ``coefficients`` maps each keyword to (default, valid range, meaning).
+    """
+
+    fn: Callable
+    coefficients: dict
+
+
+NO_COUPLING = Coupling(_no_coupling, {})
+AFLC1_COUPLING = Coupling(
+    _optimal_length_coupling,
+    {"gamma": (0.15, (0.0, 1.0), "optimal fiber length shift per unit of (1 - a)")},
+)
+AFLC2_COUPLING = Coupling(
+    _curve_coupling,
+    {
+        "gamma": (0.15, (0.0, 0.8), "optimal fiber length shift per unit of (1 - a)"),
+        "slack_shift_ratio": (0.5, (0.0, 1.0), "active slack length shift as a fraction of the optimum's"),
+    },
+)
+
+
+# --------------------------------------------------------------------------
+# Curves in use: OpenSim 4.6 adapts the curves to the model variant
+# --------------------------------------------------------------------------
+
+
+def _damped_curves(p: MuscleParams) -> MuscleParams:
+    """OpenSim 4.6, damped or rigid-tendon variant: f_L falls to 0 at its ends
+    and f_V is flat beyond ±v_max."""
+    fv = dataclasses.replace(p.force_velocity, concentric_slope_at_vmax=0.0, eccentric_slope_at_vmax=0.0)
+    return p.replace(active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.0), force_velocity=fv)
+
+
+def _classic_curves(p: MuscleParams) -> MuscleParams:
+    """OpenSim 4.6, undamped elastic variant ("classic Hill model"): f_L never
+    below 0.1 and f_V strictly increasing (end slopes half the near-v_max
+    slopes), so the equilibrium equation has a unique fiber velocity."""
+    fv = p.force_velocity
+    fv = dataclasses.replace(
+        fv,
+        concentric_slope_at_vmax=0.5 * fv.concentric_slope_near_vmax,
+        eccentric_slope_at_vmax=0.5 * fv.eccentric_slope_near_vmax,
+    )
+    return p.replace(active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.1), force_velocity=fv)
+
+
+@dataclass(frozen=True)
+class Model:
+    """One musculotendon model: a row of :data:`MODELS`."""
+
+    name: str
+    tendon: str  # key of _STEPS
+    fiber_damping: float  # β, dimensionless
+    coupling: Coupling
+    curves_in_use: Callable[[MuscleParams], MuscleParams]
+    description: str
+
+
+MODELS: dict[str, Model] = {
+    m.name: m
+    for m in [
+        Model("millard", "elastic", 0.1, NO_COUPLING, _damped_curves,
+              "Millard 2012 damped equilibrium model, β = 0.1 (the paper's common Hill-type model)"),
+        Model("millard-equilibrium", "elastic", 0.0, NO_COUPLING, _classic_curves,
+              "Millard 2012 equilibrium model, undamped; activation ≥ minimum_activation"),
+        Model("millard-rigid", "rigid", 0.0, NO_COUPLING, _damped_curves,
+              "Millard 2012 rigid-tendon model"),
+        Model("aflc1", "elastic", 0.1, AFLC1_COUPLING, _damped_curves,
+              "AFLC 1: damped Millard with optimal fiber length coupled to activation"),
+        Model("aflc2", "elastic", 0.1, AFLC2_COUPLING, _damped_curves,
+              "AFLC 2: damped Millard with the active force-length curve reshaped per activation"),
+    ]
+}
+
+
+def get_model(name: str) -> Model:
+    if not isinstance(name, str) or name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; valid models are {', '.join(MODELS)}")
+    return MODELS[name]
+
+
+# --------------------------------------------------------------------------
+# Tensors of one batch of muscles
+# --------------------------------------------------------------------------
+
+
+class MuscleTensors(NamedTuple):
+    """A batch's parameters as tensors, with what the step derives from them."""
+
+    max_isometric_force: Tensor  # N
+    optimal_fiber_length: Tensor  # m
+    tendon_slack_length: Tensor  # m
+    sin_pennation_at_optimal: Tensor  # 1: fiber width h / l_opt
+    max_contraction_velocity: Tensor  # l_opt/s
+    min_norm_fiber_length: Tensor  # 1
+    activation_time_constant: Tensor  # s
+    deactivation_time_constant: Tensor  # s
+    minimum_activation: Tensor  # 1
+    curves: MuscleParams  # the curves in use (numeric fields unused)
+
+
+def muscle_tensors(params: MuscleParams, model: Model, dtype, device) -> MuscleTensors:
+    """Convert ``params`` to tensors of ``dtype`` on ``device`` for ``model``."""
+    t = {n: torch.as_tensor(getattr(params, n), dtype=dtype, device=device) for n in params.numeric_fields()}
+    sin_opt = torch.sin(t["pennation_angle"])
+    curves = model.curves_in_use(params)
+    # OpenSim: the fiber may not be shorter than the active curve's minimum
+    # active length, nor so short that pennation exceeds its maximum.
+    min_len = torch.clamp_min(sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length)
+    return MuscleTensors(
+        t["max_isometric_force"], t["optimal_fiber_length"], t["tendon_slack_length"], sin_opt,
+        t["max_contraction_velocity"], min_len, t["activation_time_constant"], t["deactivation_time_constant"],
+        t["minimum_activation"], curves,
+    )
+
+
+class MuscleState(NamedTuple):
+    """State between steps (SI units)."""
+
+    fiber_length: Tensor  # m, at the current time
+    fiber_length_step: Tensor  # m, change of fiber length over the last step (BDF2 history)
+
+
+class StepOutput(NamedTuple):
+    force: Tensor  # tendon force, N
+    fiber_length: Tensor  # m
+    fiber_velocity: Tensor  # m/s, positive lengthening
+    pennation_angle: Tensor  # rad
+    tendon_length: Tensor  # m
+
+
+def _geometry(norm_len: Tensor, sin_opt: Tensor) -> tuple[Tensor, Tensor]:
+    """cos α and d cos α / d l̃ for the fixed-width pennation model."""
+    s = sin_opt / norm_len
+    cos = torch.sqrt(1.0 - s * s)
+    return cos, s * s / (norm_len * cos)
+
+
+def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model, coeffs):
+    """Normalised fiber force and its partial derivatives in l̃ and ṽ."""
+    c = m.curves
+    x, dx = model.coupling.fn(norm_len, activation, c.active_force_length, **coeffs)
+    fl, dfl = c.active_force_length.value_and_slope(x)
+    fv, dfv = c.force_velocity.value_and_slope(norm_vel)
+    fpe, dfpe = c.passive_force_length.value_and_slope(norm_len)
+    beta = model.fiber_damping
+    force = activation * fl * fv + fpe + beta * norm_vel
+    return force, activation * dfl * dx * fv + dfpe, activation * fl * dfv + beta
+
+
+def _tendon(norm_len, mt_length, m: MuscleTensors, cos):
+    """Normalised tendon length, force and d f_T / d l̃."""
+    lopt, ls = m.optimal_fiber_length, m.tendon_slack_length
+    tendon_length = mt_length - lopt * norm_len * cos
+    ft, dft = m.curves.tendon_force_length.value_and_slope(tendon_length / ls)
+    return tendon_length, ft, -dft * (lopt / ls) / cos
+
+
+def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> MuscleState:
+    """Fiber length at rest (ṽ = 0) where fiber and tendon forces balance, as
+    OpenSim's ``equilibrateMuscles`` for a musculotendon at rest."""
+    lopt, ls, sin_opt = m.optimal_fiber_length, m.tendon_slack_length, m.sin_pennation_at_optimal
+    lo = m.min_norm_fiber_length * torch.ones_like(mt_length)
+    if model.tendon == "rigid":
+        norm = _rigid_norm_length(mt_length, m)
+        return MuscleState(norm * lopt, torch.zeros_like(norm))
+    # Tendon exactly slack: the residual is >= 0 there.
+    hi = torch.sqrt(((mt_length - ls) / lopt).clamp_min(0.0) ** 2 + sin_opt**2).clamp_min(lo)
+    zero = torch.zeros_like(mt_length)
+
+    def residual(norm):
+        cos, dcos = _geometry(norm, sin_opt)
+        fm, dfm_dl, _ = _fiber_force(norm, zero, activation, m, model, coeffs)
+        _, ft, dft = _tendon(norm, mt_length, m, cos)
+        return fm * cos - ft, dfm_dl * cos + fm * dcos - dft
+
+    r_lo, _ = residual(lo)
+    norm = hi.clone()
+    a, b = lo.clone(), hi.clone()
+    # Safeguarded Newton on a bracket: robust from any start, 50 rounds reach
+    # round-off in float64.
+    for _ in range(50):
+        r, dr = residual(norm)
+        a = torch.where(r < 0, norm, a)
+        b = torch.where(r >= 0, norm, b)
+        step = norm - r / dr
+        norm = torch.where((step > a) & (step < b) & torch.isfinite(step), step, 0.5 * (a + b))
+    norm = torch.where(r_lo >= 0, lo, norm)
+    return MuscleState(norm * lopt, torch.zeros_like(norm))
+
+
+def _rigid_norm_length(mt_length, m: MuscleTensors):
+    along = (mt_length - m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
+    return torch.sqrt(along * along + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
+
+
+def _elastic_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
+    lopt, sin_opt = m.optimal_fiber_length, m.sin_pennation_at_optimal
+    ln = state.fiber_length / lopt
+    # Newton runs on the increment d = l̃ - l̃ₙ, not on l̃: BDF2's velocity is
+    # then (3 d - dₙ) / (2 dt v_max), formed from small numbers at full
+    # relative precision instead of a difference of three nearly equal
+    # lengths (which costs ~1e-4 f_o in float32).
+    last = state.fiber_length_step / lopt
+    vscale = 1.0 / (2.0 * dt * m.max_contraction_velocity)
+    dv_dl = 3.0 * vscale
+    low = m.min_norm_fiber_length - ln
+    d = last.clamp_min(low)
+    for _ in range(NEWTON_ITERATIONS):
+        norm = ln + d
+        cos, dcos = _geometry(norm, sin_opt)
+        fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - last) * vscale, activation, m, model, coeffs)
+        _, ft, dft = _tendon(norm, mt_length, m, cos)
+        r = fm * cos - ft
+        dr = (dfm_dl + dfm_dv * dv_dl) * cos + fm * dcos - dft
+        d = (d - r / dr).clamp_min(low)
+    norm = ln + d
+    cos, _ = _geometry(norm, sin_opt)
+    tendon_length, ft, _ = _tendon(norm, mt_length, m, cos)
+    velocity = (3.0 * d - last) * (vscale * m.max_contraction_velocity * lopt)
+    out = StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, torch.asin(sin_opt / norm), tendon_length)
+    return MuscleState(norm * lopt, d * lopt), out
+
+
+def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
+    lopt = m.optimal_fiber_length
+    norm = _rigid_norm_length(mt_length, m)
+    cos, _ = _geometry(norm, m.sin_pennation_at_optimal)
+    at_min = norm <= m.min_norm_fiber_length
+    velocity = mt_velocity * cos
+    # At the minimum length the fiber may not shorten further.
+    velocity = torch.where(at_min, velocity.clamp_min(0.0), velocity)
+    fm, _, _ = _fiber_force(norm, velocity / (m.max_contraction_velocity * lopt), activation, m, model, coeffs)
+    force = (fm * cos).clamp_min(0.0) * m.max_isometric_force
+    out = StepOutput(force, norm * lopt, velocity, torch.asin(m.sin_pennation_at_optimal / norm), m.tendon_slack_length * torch.ones_like(norm))
+    return MuscleState(norm * lopt, norm * lopt - state.fiber_length), out
+
+
+_STEPS = {"elastic": _elastic_step, "rigid": _rigid_step}
+
+
+def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
+                m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
+    """Advance one batch of muscles by ``dt`` seconds.
+
+    ``mt_length`` (m), ``mt_velocity`` (m/s) and ``activation`` (in
+    [minimum_activation, 1]) are the inputs at the end of the step.
+    """
+    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+
+
+def activation_step(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors) -> Tensor:
+    """OpenSim 4.6 Millard activation dynamics over one step of ``dt`` s.
+
+    ``excitation`` is its mean over the step. u and a are clamped to
+    [a_min, 1]; τ = τ_act (0.5 + 1.5 a) while u > a, τ_deact / (0.5 + 1.5 a)
+    otherwise; da/dt = (u − a)/τ. Solved exactly for τ frozen at the
+    midpoint activation (one predictor with τ at the start): stable at any
+    dt, within 0.002 of OpenSim's activation on step excitations at 1 kHz.
+    """
+    u = torch.maximum(excitation.clamp(max=1.0), m.minimum_activation)
+    a = torch.maximum(activation.clamp(max=1.0), m.minimum_activation)
+
+    def tau(act):
+        k = 0.5 + 1.5 * act
+        return torch.where(u > a, m.activation_time_constant * k, m.deactivation_time_constant / k)
+
+    predicted = u + (a - u) * torch.exp(-dt / tau(a))
+    return u + (a - u) * torch.exp(-dt / tau(0.5 * (a + predicted)))

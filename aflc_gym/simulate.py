@@ -1,0 +1,187 @@
+"""``simulate``: integrate a batch of muscles over a prescribed trial."""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from .models import activation_step, get_model, muscle_step, muscle_tensors, static_equilibrium
+from .params import MuscleParams
+
+__all__ = ["simulate", "Trajectory", "BACKENDS", "coupling_coefficients"]
+
+
+class Trajectory(NamedTuple):
+    """A simulated trial; every field has the shape of the inputs' (T,) or (T, N)."""
+
+    time: torch.Tensor  # s
+    force: torch.Tensor  # tendon force, N
+    fiber_length: torch.Tensor  # m
+    fiber_velocity: torch.Tensor  # m/s, positive lengthening
+    activation: torch.Tensor  # 1
+    pennation_angle: torch.Tensor  # rad
+    tendon_length: torch.Tensor  # m
+
+
+def _compiled(fn):
+    cache = {}
+
+    def call(*args):
+        if "fn" not in cache:
+            cache["fn"] = torch.compile(fn, fullgraph=True, dynamic=False)
+        return cache["fn"](*args)
+
+    return call
+
+
+#: Step-function backends. "compile" fuses each step into one kernel with
+#: torch.compile (the first call compiles, which takes seconds).
+BACKENDS = {"eager": muscle_step, "compile": _compiled(muscle_step)}
+
+
+def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        t = x
+    else:
+        try:
+            arr = np.asarray(x)
+        except Exception as e:  # noqa: BLE001 - report what the user passed
+            raise TypeError(f"{name} must be an array or tensor, got {type(x).__name__}") from e
+        if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
+            raise TypeError(f"{name} must be numeric, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
+    if not t.is_floating_point():
+        t = t.to(torch.float64 if like is None else like.dtype)
+    if like is not None:
+        t = t.to(dtype=like.dtype, device=like.device)
+    if t.dim() not in (1, 2):
+        raise ValueError(f"{name} must have shape (T,) or (T, N), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t.detach()).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return t
+
+
+def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **coefficients) -> dict:
+    """Validated coupling coefficients for ``model_name``, defaults filled in."""
+    spec = get_model(model_name).coupling.coefficients
+    unknown = set(coefficients) - set(spec)
+    if unknown:
+        valid = ", ".join(spec) if spec else "none"
+        raise TypeError(f"model {model_name!r} takes no coefficient {', '.join(sorted(unknown))}; its coefficients: {valid}")
+    out = {}
+    for name, (default, (lo, hi), meaning) in spec.items():
+        value = coefficients.get(name, default)
+        t = torch.as_tensor(value, dtype=dtype, device=device)
+        if t.dim() > 1 or (t.dim() == 1 and batch is not None and t.shape[0] not in (1, batch)):
+            raise ValueError(f"{name} must be a float or a tensor of shape (N,), got shape {tuple(t.shape)}")
+        v = t.detach()
+        if not bool((torch.isfinite(v) & (v >= lo) & (v <= hi)).all()):
+            raise ValueError(f"{name} ({meaning}) must be in [{lo}, {hi}], got {value}")
+        out[name] = t
+    return out
+
+
+def simulate(
+    model: str,
+    lmt,
+    activation=None,
+    excitation=None,
+    *,
+    dt: float,
+    params: MuscleParams | None = None,
+    backend: str = "eager",
+    **coupling,
+) -> Trajectory:
+    """Simulate a batch of musculotendon units driven by a prescribed MT length.
+
+    Args:
+        model: a key of :data:`aflc_gym.MODELS`.
+        lmt: musculotendon length, m, shape (T,) or (T, N), sampled every ``dt``.
+        activation: activation in [0, 1], (T,) or (T, N); or
+        excitation: excitation in [0, 1], (T,) or (T, N), turned into activation
+            by OpenSim 4.6's Millard activation dynamics, starting at steady
+            state (a(0) = u(0)). Give exactly one of the two. Both are clamped
+            below at ``params.minimum_activation``, as in OpenSim.
+        dt: sample interval, s.
+        params: the muscles (default :meth:`MuscleParams.cat_soleus`); fields of
+            shape (N,) make a batch of different muscles.
+        backend: a key of :data:`BACKENDS`.
+        **coupling: the model's coupling coefficients (``gamma`` for aflc1;
+            ``gamma`` and ``slack_shift_ratio`` for aflc2), floats or (N,) tensors.
+
+    Returns a :class:`Trajectory` of tensors. Tensors follow the dtype and device
+    of the tensor inputs (float64 on CPU for numpy input); gradients flow from
+    every output to ``lmt``, the activation, the parameters and the coefficients.
+    The first sample is the static equilibrium at ``lmt[0]`` (the trial is
+    assumed to start at rest). Lengths and activation are taken piecewise
+    constant over each sample for the rigid tendon's velocity (from
+    ``torch.gradient`` of ``lmt``) and at the end of each step otherwise.
+    """
+    mdl = get_model(model)
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends are {', '.join(BACKENDS)}")
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    if (activation is None) == (excitation is None):
+        raise ValueError("give exactly one of activation= or excitation=")
+    params = MuscleParams.cat_soleus() if params is None else params
+    if not isinstance(params, MuscleParams):
+        raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
+
+    drive_name = "activation" if activation is not None else "excitation"
+    drive = activation if activation is not None else excitation
+    like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
+    lmt = _as_tensor("lmt", lmt, like if like is not None else None)
+    drive = _as_tensor(drive_name, drive, lmt)
+    if bool((lmt.detach() <= 0).any()):
+        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    if bool(((drive.detach() < 0) | (drive.detach() > 1)).any()):
+        raise ValueError(f"{drive_name} must be in [0, 1]")
+    if drive.shape[0] != lmt.shape[0]:
+        raise ValueError(f"lmt has {lmt.shape[0]} samples but {drive_name} has {drive.shape[0]}")
+
+    sizes = {t.shape[1] for t in (lmt, drive) if t.dim() == 2}
+    pn = params.batch_size()
+    if pn is not None:
+        sizes.add(pn)
+    sizes.discard(1)
+    if len(sizes) > 1:
+        raise ValueError(
+            f"batch sizes do not match: lmt {tuple(lmt.shape)}, {drive_name} {tuple(drive.shape)}, params N={pn}"
+        )
+    batch = sizes.pop() if sizes else None
+    coeffs = coupling_coefficients(model, batch, lmt.dtype, lmt.device, **coupling)
+    for c in coeffs.values():
+        if c.dim() == 1 and c.shape[0] > 1:
+            batch = c.shape[0] if batch is None else batch
+    shape = (lmt.shape[0],) if batch is None else (lmt.shape[0], batch)
+    lmt, drive = lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1), drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1)
+
+    m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)
+    steps = shape[0]
+    if drive_name == "excitation":
+        acts = [torch.maximum(drive[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(lmt[0])]
+        for t in range(1, steps):
+            # OpenSim interpolates the excitation linearly between samples.
+            acts.append(activation_step(acts[-1], 0.5 * (drive[t - 1] + drive[t]), dt, m))
+        act = torch.stack(acts)
+    else:
+        act = torch.maximum(drive, m.minimum_activation)
+
+    vmt = torch.gradient(lmt, spacing=dt, dim=0)[0] if steps > 1 else torch.zeros_like(lmt)
+    step = BACKENDS[backend]
+    vmt[0] = 0.0  # the trial starts at rest
+    # From static equilibrium, a step at the same length has zero velocity and
+    # zero residual, so sample 0 is the equilibrium itself.
+    state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
+    outs = []
+    for t in range(steps):
+        state, out = step(state, lmt[t], vmt[t], act[t], dt, m, mdl, coeffs)
+        outs.append(out)
+    stacked = [torch.stack(x) for x in zip(*outs)]
+    force, fiber_length, fiber_velocity, pennation, tendon_length = (x.reshape(shape) for x in stacked)
+    time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
+    return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
+

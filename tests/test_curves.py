@@ -1,0 +1,92 @@
+"""Curves against OpenSim 4.6: exact path to 1e-9, fast path to 1e-6 (float64) / 1e-5 (float32)."""
+import numpy as np
+import pytest
+import torch
+
+from aflc_gym import curves as C
+from aflc_gym.oracle import opensim_curves
+from aflc_gym.params import MuscleParams
+
+NON_DEFAULT = MuscleParams(
+    1.0, 0.1, 0.2,
+    active_force_length=C.ActiveForceLengthCurve(0.5, 0.75, 1.7, 0.7, 0.05),
+    force_velocity=C.ForceVelocityCurve(0.1, 0.2, 4.0, 0.05, 0.1, 1.6, 0.4, 0.7),
+    passive_force_length=C.FiberForceLengthCurve(0.05, 0.6, 0.3, 3.0, 0.6),
+    tendon_force_length=C.TendonForceLengthCurve(0.04, 35.0, 0.6, 0.4),
+)
+DEFAULT = MuscleParams(1.0, 0.1, 0.2)
+FIELDS = ["active_force_length", "force_velocity", "passive_force_length", "tendon_force_length"]
+
+
+def cases():
+    out = []
+    for label, p in [("default", DEFAULT), ("non-default", NON_DEFAULT)]:
+        for i, name in enumerate(FIELDS):
+            out.append(pytest.param(p, i, name, id=f"{name}-{label}"))
+    return out
+
+
+def domain(curve):
+    x0, x1 = curve.x_range
+    pad = 0.3 * (x1 - x0)  # beyond both end knots: the linear extrapolation
+    return np.linspace(x0 - pad, x1 + pad, 4001)
+
+
+@pytest.mark.parametrize("params,index,name", cases())
+def test_exact_path_matches_opensim(params, index, name):
+    mine, ref = getattr(params, name), opensim_curves(params)[index]
+    x = domain(mine)
+    value, slope = mine.exact(torch.tensor(x))
+    ref_value = np.array([ref.calcValue(float(v)) for v in x])
+    ref_slope = np.array([ref.calcDerivative(float(v), 1) for v in x])
+    np.testing.assert_allclose(value.numpy(), ref_value, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(slope.numpy(), ref_slope, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("params,index,name", cases())
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 1e-5)])
+def test_fast_path_matches_exact(params, index, name, dtype, tol):
+    curve = getattr(params, name)
+    x = torch.tensor(domain(curve), dtype=dtype)
+    # Compare at the same (rounded) inputs: the float32 table is judged on its
+    # own error, not on the rounding of x.
+    value, slope = curve.exact(x.double())
+    fast_value, fast_slope = curve.value_and_slope(x)
+    assert fast_value.dtype == dtype
+    assert (fast_value.double() - value).abs().max() < tol
+    assert (fast_slope.double() - slope).abs().max() < tol
+
+
+def test_module_functions_are_the_defaults():
+    x = torch.linspace(0.3, 2.0, 7).reshape(7, 1)
+    assert C.active_force_length(x).shape == (7, 1)
+    assert torch.allclose(C.active_force_length(x), C.ActiveForceLengthCurve()(x))
+    assert torch.allclose(C.force_velocity(x - 1), C.ForceVelocityCurve()(x - 1))
+    assert torch.allclose(C.passive_force_length(x), C.FiberForceLengthCurve()(x))
+    assert torch.allclose(C.tendon_force_length(x), C.TendonForceLengthCurve()(x))
+    assert C.active_force_length(torch.tensor(1.0)).item() == pytest.approx(1.0, abs=1e-9)
+    assert C.force_velocity(torch.tensor(0.0)).item() == pytest.approx(1.0, abs=1e-9)
+
+
+def test_fast_path_is_differentiable():
+    x = torch.linspace(0.5, 1.7, 50, dtype=torch.float64, requires_grad=True)
+    curve = C.ActiveForceLengthCurve()
+    value, slope = curve.value_and_slope(x)
+    (grad,) = torch.autograd.grad(value.sum(), x)
+    assert torch.allclose(grad, slope, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda: C.ActiveForceLengthCurve(min_active_norm_fiber_length=0.9), "min_active_norm_fiber_length"),
+        (lambda: C.ActiveForceLengthCurve(max_active_norm_fiber_length=0.9), "max_active_norm_fiber_length"),
+        (lambda: C.ForceVelocityCurve(max_eccentric_velocity_force_multiplier=0.9), "max_eccentric"),
+        (lambda: C.FiberForceLengthCurve(curviness=1.5), "curviness"),
+        (lambda: C.TendonForceLengthCurve(stiffness_at_one_norm_force=10.0), "stiffness_at_one_norm_force"),
+        (lambda: C.TendonForceLengthCurve(strain_at_one_norm_force=float("nan")), "strain_at_one_norm_force"),
+    ],
+)
+def test_invalid_curve_parameters_are_refused(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()

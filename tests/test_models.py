@@ -1,0 +1,165 @@
+"""Trajectories against OpenSim 4.6, AFLC coupling properties, batching, dtypes, gradients."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import aflc_gym
+from aflc_gym.models import MODELS, NEWTON_ITERATIONS, _elastic_step, get_model, muscle_tensors, static_equilibrium
+from aflc_gym.oracle import opensim_trial
+from conftest import DT, soleus_reference_length
+
+
+@pytest.mark.parametrize("model", ["millard", "millard-equilibrium", "millard-rigid"])
+def test_trajectories_match_opensim(model, soleus, random_trials):
+    lmt, act = random_trials
+    ours = aflc_gym.simulate(model, lmt, act, dt=DT, params=soleus)  # all trials in one batch
+    fo = soleus.max_isometric_force
+    for i in range(lmt.shape[1]):
+        ref = opensim_trial(model, lmt[:, i], act[:, i], dt=DT, params=soleus)
+        rms = np.sqrt(np.mean((ours.force[:, i].numpy() - ref["force"]) ** 2)) / fo
+        assert rms < 0.002, f"{model} trial {i}: RMS error {100 * rms:.3f} % of f_o"
+        np.testing.assert_allclose(ours.fiber_length[:, i].numpy(), ref["fiber_length"], atol=2e-5)
+
+
+def test_activation_dynamics_match_opensim(soleus):
+    t = np.arange(1001) * DT
+    lmt = np.full_like(t, soleus_reference_length(soleus))
+    u = np.where((t > 0.1) & (t < 0.4), 0.9, 0.05) + np.where(t > 0.6, 0.4 * np.sin(2 * np.pi * 3 * t) ** 2, 0)
+    ours = aflc_gym.simulate("millard", lmt, excitation=u, dt=DT, params=soleus)
+    ref = opensim_trial("millard", lmt, excitation=u, dt=DT, params=soleus)
+    assert np.abs(ours.activation.numpy() - ref["activation"]).max() < 0.005
+    rms = np.sqrt(np.mean((ours.force.numpy() - ref["force"]) ** 2)) / soleus.max_isometric_force
+    assert rms < 0.002
+
+
+def test_newton_converges(soleus, random_trials):
+    """After NEWTON_ITERATIONS the fiber-tendon force imbalance is below 1e-4 f_o."""
+    lmt, act = (torch.tensor(x) for x in random_trials)
+    for name in ["millard", "millard-equilibrium", "aflc1", "aflc2"]:
+        model = get_model(name)
+        m = muscle_tensors(soleus, model, torch.float64, "cpu")
+        coeffs = aflc_gym.simulate.__globals__["coupling_coefficients"](name, 4, torch.float64, "cpu")
+        state = static_equilibrium(lmt[0], act[0], m, model, coeffs)
+        worst = 0.0
+        for t in range(1, lmt.shape[0]):
+            state, out = _elastic_step(state, lmt[t], None, act[t], DT, m, model, coeffs)
+            # Residual at the accepted fiber length, in units of f_o.
+            lt = out.fiber_length / m.optimal_fiber_length
+            cos = torch.cos(out.pennation_angle)
+            v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
+            x, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
+            fm = act[t] * m.curves.active_force_length(x) * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
+            worst = max(worst, float((fm * cos - out.force / m.max_isometric_force).abs().max()))
+        assert worst < 1e-4, f"{name}: residual {worst:.2e} f_o after {NEWTON_ITERATIONS} iterations"
+
+
+@pytest.mark.parametrize("model,coeffs", [("aflc1", {"gamma": 0.0}), ("aflc2", {"gamma": 0.0, "slack_shift_ratio": 0.7})])
+def test_aflc_with_zero_coupling_is_millard(model, coeffs, soleus, random_trials):
+    lmt, act = random_trials
+    ref = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus)
+    got = aflc_gym.simulate(model, lmt, act, dt=DT, params=soleus, **coeffs)
+    assert torch.equal(ref.force, got.force)
+
+
+def _coupled_active_curve(model, a, x, **coeffs):
+    m = get_model(model)
+    curve = m.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    coeffs = {k: torch.tensor(v, dtype=torch.float64) for k, v in coeffs.items()}
+    xr, _ = m.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
+    return curve(xr), curve
+
+
+@pytest.mark.parametrize("model", ["aflc1", "aflc2"])
+@pytest.mark.parametrize("a", [0.05, 0.3, 0.7])
+def test_aflc_curves_peak_at_shifted_optimum(model, a):
+    gamma = 0.15
+    x = torch.linspace(0.3, 2.0, 170001, dtype=torch.float64)
+    f, _ = _coupled_active_curve(model, a, x, gamma=gamma, **({"slack_shift_ratio": 0.5} if model == "aflc2" else {}))
+    assert x[f.argmax()].item() == pytest.approx(1 + gamma * (1 - a), abs=2e-4)
+    assert f.max().item() == pytest.approx(1.0, abs=1e-9)
+
+
+def test_aflc2_keeps_max_length_and_moves_slack_less():
+    gamma, ratio, a = 0.2, 0.5, 0.2
+    x = torch.linspace(0.3, 2.0, 170001, dtype=torch.float64)
+    f, curve = _coupled_active_curve("aflc2", a, x, gamma=gamma, slack_shift_ratio=ratio)
+    f1, _ = _coupled_active_curve("aflc2", 1.0, x, gamma=gamma, slack_shift_ratio=ratio)
+    active = x[f > 1e-12]
+    active_full = x[f1 > 1e-12]
+    # Maximum active length fixed; slack length moves by ratio × the optimum's shift.
+    assert active[-1].item() == pytest.approx(active_full[-1].item(), abs=1e-4)
+    slack_shift = active[0].item() - active_full[0].item()
+    optimum_shift = x[f.argmax()].item() - x[f1.argmax()].item()
+    assert slack_shift == pytest.approx(ratio * gamma * (1 - a), abs=2e-4)
+    assert 0 < slack_shift < optimum_shift
+    # AFLC 1 at the same activation moves the maximum length instead.
+    g, _ = _coupled_active_curve("aflc1", a, x, gamma=gamma)
+    assert x[g > 1e-12][-1].item() > active[-1].item() + 0.1
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+def test_batch_of_different_muscles_equals_single_calls(model):
+    rng = np.random.default_rng(5)
+    n = 3
+    params = aflc_gym.MuscleParams(
+        max_isometric_force=torch.tensor([10.0, 22.0, 300.0], dtype=torch.float64),
+        optimal_fiber_length=torch.tensor([0.03, 0.038, 0.1], dtype=torch.float64),
+        tendon_slack_length=torch.tensor([0.02, 0.027, 0.25], dtype=torch.float64),
+        pennation_angle=torch.tensor([0.0, 0.12, 0.4], dtype=torch.float64),
+        max_contraction_velocity=torch.tensor([10.0, 4.65, 8.0], dtype=torch.float64),
+    )
+    from aflc_gym.trials import random_trial
+
+    cols = [random_trial(rng, 301, DT, float(params.optimal_fiber_length[i] * math.cos(params.pennation_angle[i]) + 1.03 * params.tendon_slack_length[i]), 0.003) for i in range(n)]
+    lmt, act = np.stack([c[0] for c in cols], 1), np.stack([c[1] for c in cols], 1)
+    coeffs = {"gamma": torch.tensor([0.1, 0.15, 0.3], dtype=torch.float64)} if model.startswith("aflc") else {}
+    if model == "millard-equilibrium":
+        act = np.maximum(act, 0.05)
+    batch = aflc_gym.simulate(model, lmt, act, dt=DT, params=params, **coeffs)
+    for i in range(n):
+        one = params.replace(**{f: getattr(params, f)[i].item() for f in ["max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "pennation_angle", "max_contraction_velocity"]})
+        single = aflc_gym.simulate(model, lmt[:, i], act[:, i], dt=DT, params=one, **{k: v[i].item() for k, v in coeffs.items()})
+        torch.testing.assert_close(batch.force[:, i], single.force, rtol=1e-12, atol=1e-10)
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+def test_float32_agrees_with_float64(model, soleus, random_trials):
+    lmt, act = (torch.tensor(x) for x in random_trials)
+    f64 = aflc_gym.simulate(model, lmt, act, dt=DT, params=soleus)
+    f32 = aflc_gym.simulate(model, lmt.float(), act.float(), dt=DT, params=soleus)
+    assert f32.force.dtype == torch.float32
+    err = (f32.force.double() - f64.force).abs().max().item() / soleus.max_isometric_force
+    assert err < 1e-4, f"float32 differs by {err:.2e} f_o"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("model", list(MODELS))
+def test_cuda_agrees_with_cpu(model, soleus, random_trials):
+    lmt, act = (torch.tensor(x) for x in random_trials)
+    cpu = aflc_gym.simulate(model, lmt, act, dt=DT, params=soleus)
+    gpu = aflc_gym.simulate(model, lmt.cuda(), act.cuda(), dt=DT, params=soleus)
+    assert gpu.force.is_cuda
+    torch.testing.assert_close(gpu.force.cpu(), cpu.force, rtol=1e-9, atol=1e-9)
+
+
+def test_gradients_reach_parameters_coefficients_and_inputs(soleus, random_trials):
+    lmt = torch.tensor(random_trials[0][:200, 0], requires_grad=True)
+    act = torch.tensor(random_trials[1][:200, 0], requires_grad=True)
+    lopt = torch.tensor([0.038], dtype=torch.float64, requires_grad=True)
+    fo = torch.tensor([22.0], dtype=torch.float64, requires_grad=True)
+    gamma = torch.tensor(0.15, dtype=torch.float64, requires_grad=True)
+    params = soleus.replace(optimal_fiber_length=lopt, max_isometric_force=fo)
+    out = aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=params, gamma=gamma)
+    out.force.sum().backward()
+    for name, t in [("lmt", lmt), ("activation", act), ("optimal_fiber_length", lopt), ("max_isometric_force", fo), ("gamma", gamma)]:
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0, name
+    # The gradient in gamma agrees with a central finite difference.
+    def total(g):
+        with torch.no_grad():
+            return aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=g).force.sum().item()
+    fd = (total(0.15 + 1e-6) - total(0.15 - 1e-6)) / 2e-6
+    gamma.grad = None
+    aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=gamma).force.sum().backward()
+    assert gamma.grad.item() == pytest.approx(fd, rel=1e-4)
