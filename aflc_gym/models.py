@@ -43,6 +43,7 @@ __all__ = [
     "static_equilibrium",
     "muscle_step",
     "activation_step",
+    "pennation_and_tendon_length",
 ]
 
 Tensor = torch.Tensor
@@ -224,11 +225,12 @@ class MuscleState(NamedTuple):
 
 
 class StepOutput(NamedTuple):
+    """What a step reports; pennation and tendon length follow from these
+    (:func:`pennation_and_tendon_length`), outside the hot loop."""
+
     force: Tensor  # tendon force, N
     fiber_length: Tensor  # m
     fiber_velocity: Tensor  # m/s, positive lengthening
-    pennation_angle: Tensor  # rad
-    tendon_length: Tensor  # m
 
 
 def _geometry(norm_len: Tensor, sin_opt: Tensor) -> tuple[Tensor, Tensor]:
@@ -318,10 +320,9 @@ def _elastic_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m:
         d = (d - r / dr).clamp_min(low)
     norm = ln + d
     cos, _ = _geometry(norm, sin_opt)
-    tendon_length, ft, _ = _tendon(norm, mt_length, m, cos)
+    _, ft, _ = _tendon(norm, mt_length, m, cos)
     velocity = (3.0 * d - last) * (vscale * m.max_contraction_velocity * lopt)
-    out = StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, torch.asin(sin_opt / norm), tendon_length)
-    return MuscleState(norm * lopt, d * lopt), out
+    return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity)
 
 
 def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
@@ -334,8 +335,16 @@ def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: M
     velocity = torch.where(at_min, velocity.clamp_min(0.0), velocity)
     fm, _, _ = _fiber_force(norm, velocity / (m.max_contraction_velocity * lopt), activation, m, model, coeffs)
     force = (fm * cos).clamp_min(0.0) * m.max_isometric_force
-    out = StepOutput(force, norm * lopt, velocity, torch.asin(m.sin_pennation_at_optimal / norm), m.tendon_slack_length * torch.ones_like(norm))
-    return MuscleState(norm * lopt, norm * lopt - state.fiber_length), out
+    return MuscleState(norm * lopt, norm * lopt - state.fiber_length), StepOutput(force, norm * lopt, velocity)
+
+
+def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: MuscleTensors) -> tuple[Tensor, Tensor]:
+    """Pennation angle (rad) and tendon length (m) of a fiber length (m).
+
+    For the rigid tendon this is l_s, or less (a slack tendon) when the fiber
+    is held at its minimum length."""
+    sin = m.sin_pennation_at_optimal * m.optimal_fiber_length / fiber_length
+    return torch.asin(sin), mt_length - fiber_length * torch.sqrt(1.0 - sin * sin)
 
 
 _STEPS = {"elastic": _elastic_step, "rigid": _rigid_step}

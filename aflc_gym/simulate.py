@@ -7,7 +7,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .models import activation_step, get_model, muscle_step, muscle_tensors, static_equilibrium
+from .models import activation_step, pennation_and_tendon_length, get_model, muscle_step, muscle_tensors, static_equilibrium
 from .params import MuscleParams
 
 __all__ = ["simulate", "Trajectory", "BACKENDS", "coupling_coefficients"]
@@ -180,8 +180,11 @@ def simulate(
     for t in range(steps):
         state, out = step(state, lmt[t], vmt[t], act[t], dt, m, mdl, coeffs)
         outs.append(out)
-    stacked = [torch.stack(x) for x in zip(*outs)]
-    force, fiber_length, fiber_velocity, pennation, tendon_length = (x.reshape(shape) for x in stacked)
+    force, fiber_length, fiber_velocity = (torch.stack(x) for x in zip(*outs))
+    pennation, tendon_length = pennation_and_tendon_length(fiber_length, lmt, m)
+    force, fiber_length, fiber_velocity, pennation, tendon_length = (
+        x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)
+    )
     time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
 

@@ -47,7 +47,7 @@ def test_newton_converges(soleus, random_trials):
             state, out = _elastic_step(state, lmt[t], None, act[t], DT, m, model, coeffs)
             # Residual at the accepted fiber length, in units of f_o.
             lt = out.fiber_length / m.optimal_fiber_length
-            cos = torch.cos(out.pennation_angle)
+            cos = torch.sqrt(1 - (m.sin_pennation_at_optimal / lt) ** 2)
             v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
             x, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
             fm = act[t] * m.curves.active_force_length(x) * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
