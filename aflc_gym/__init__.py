@@ -1,8 +1,22 @@
-"""aflc-gym: batched PyTorch musculotendon models (Millard 2012, AFLC 1, AFLC 2)."""
+"""aflc-gym: batched PyTorch musculotendon models (Millard 2012, AFLC 1, AFLC 2)
+behind a Gymnasium force-tracking environment."""
+import gymnasium as _gym
+
 from . import curves
 from .models import MODELS
 from .params import MuscleParams
 from .simulate import BACKENDS, Trajectory, simulate
+from .envs import ForceTrackingEnv, ForceTrackingVectorEnv, Plant, make_sb3_vec_env
 
-__all__ = ["curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "BACKENDS"]
+__all__ = [
+    "curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "BACKENDS",
+    "ForceTrackingEnv", "ForceTrackingVectorEnv", "Plant", "make_sb3_vec_env",
+]
 __version__ = "0.1.0"
+
+if "aflc_gym/ForceTracking-v0" not in _gym.registry:
+    _gym.register(
+        id="aflc_gym/ForceTracking-v0",
+        entry_point="aflc_gym.envs:ForceTrackingEnv",
+        vector_entry_point="aflc_gym.envs:ForceTrackingVectorEnv",
+    )

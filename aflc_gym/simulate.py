@@ -30,6 +30,9 @@ def _compiled(fn):
 
     def call(*args):
         if "fn" not in cache:
+            # Each model, batch shape, dtype and device is one specialisation
+            # of the same step; the default limit of 8 is too few for a sweep.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
             cache["fn"] = torch.compile(fn, fullgraph=True, dynamic=False)
         return cache["fn"](*args)
 

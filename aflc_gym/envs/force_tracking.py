@@ -1,0 +1,189 @@
+"""Gymnasium shells over :mod:`aflc_gym.envs.task`: one env, a batched vector env, an SB3 adapter.
+
+Constructor keywords (both envs; units in brackets):
+
+- ``model``: "aflc1" (default), "millard" or "aflc2": the nominal muscle model.
+- ``params``: a single-muscle :class:`~aflc_gym.MuscleParams` (default cat soleus).
+- ``coefficients``: coupling coefficients of ``model``, e.g. ``{"gamma": 0.2}``.
+- ``control_dt`` [s]: 0.01. The agent acts at 100 Hz.
+- ``physics_dt`` [s]: 0.001. Muscle and activation steps per control step:
+  control_dt / physics_dt (10), the benchmark's 1 kHz sampling.
+- ``episode_steps``: 200 control steps (2 s), then ``truncated``.
+- ``preview_steps``: 5: future target samples in the observation (50 ms).
+- ``targets``: subset of ("step", "ramp", "sine", "smooth"); each episode draws one.
+- ``displacement_mm`` [mm]: 0 (MT held still); 1 or 8 move it like the benchmark.
+- ``length_change_hz`` [Hz]: 4: upper band edge of the random length changes.
+- ``effort_weight``: 0.01: weight of u² in the reward.
+- ``randomize``: 0: relative spread (uniform ±) of f_o, l_opt, l_s and v_max
+  per episode; ``randomize_coefficients``: the same for the coupling coefficients.
+- ``plant``: an :class:`~aflc_gym.envs.task.Plant` to produce the force
+  instead of the nominal model (sim-to-real gap studies).
+- ``backend``: "eager" or "compile" for the physics step.
+
+Actions outside [0, 1] are clipped; a NaN action raises ``ValueError`` and
+leaves the state as it was.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import gymnasium as gym
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from . import task
+from .task import TaskConfig
+
+_OUTPUTS = {"numpy": lambda t: t.detach().cpu().numpy(), "torch": lambda t: t}
+
+
+def _spaces(cfg: TaskConfig):
+    obs = gym.spaces.Box(-np.inf, np.inf, (cfg.observation_size,), np.float32)
+    act = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+    return obs, act
+
+
+def _actions(action, n: int, device) -> torch.Tensor:
+    """(n,) excitations from an (n, 1) or (n,) array or tensor, checked and clipped."""
+    a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
+    if a.shape not in ((n, 1), (n,)):
+        raise ValueError(f"action must have shape ({n}, 1), got {tuple(a.shape)}")
+    a = a.to(device=device, dtype=torch.float32).reshape(n)
+    if bool(torch.isnan(a).any()):
+        raise ValueError("action contains NaN; the environment state was left unchanged")
+    return a.clamp(0.0, 1.0)
+
+
+class ForceTrackingVectorEnv(VectorEnv):
+    """N force-tracking environments stepped as batched tensor operations.
+
+    Autoreset: ``SAME_STEP``. When an episode ends, ``step`` returns the first
+    observation of the next episode, with the last one in
+    ``infos["final_obs"]`` (an (N, obs) array, valid where ``infos["_final_obs"]``).
+    ``output="torch"`` returns tensors on ``device`` instead of numpy arrays.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, device: str | torch.device = "cpu", output: str = "numpy", **task_kwargs):
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if output not in _OUTPUTS:
+            raise ValueError(f"output must be one of {', '.join(_OUTPUTS)}, got {output!r}")
+        try:
+            self.config = TaskConfig(**task_kwargs)
+        except TypeError as e:
+            raise TypeError(f"ForceTracking: {e}") from None
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self._out = _OUTPUTS[output]
+        self.single_observation_space, self.single_action_space = _spaces(self.config)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._gen = torch.Generator().manual_seed(int(np.random.SeedSequence().generate_state(1)[0]))
+        self.state: task.TaskState | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            if not isinstance(seed, int):
+                raise TypeError(f"seed must be an int (one seed for the whole batch), got {type(seed).__name__}")
+            self._gen.manual_seed(seed)
+            self.action_space.seed(seed)
+        fresh = task.reset(self.config, self._gen, self.num_envs, self.device)
+        mask = None if options is None else options.get("reset_mask")
+        if mask is not None and self.state is not None:
+            mask = torch.as_tensor(np.asarray(mask, dtype=bool) if not isinstance(mask, torch.Tensor) else mask, device=self.device)
+            fresh = task.merge(mask, fresh, self.state)
+        self.state = fresh
+        return self._out(task.observe(self.config, self.state)), {}
+
+    def step(self, actions):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = _actions(actions, self.num_envs, self.device)
+        state, reward, truncated = task.step(self.config, self.state, a)
+        obs = task.observe(self.config, state)
+        infos = {}
+        if bool(truncated.any()):
+            infos = {"final_obs": self._out(obs), "_final_obs": self._out(truncated)}
+            state = task.merge(truncated, task.reset(self.config, self._gen, self.num_envs, self.device), state)
+            obs = task.observe(self.config, state)
+        self.state = state
+        terminated = torch.zeros_like(truncated)
+        return self._out(obs), self._out(reward.float()), self._out(terminated), self._out(truncated), infos
+
+
+class ForceTrackingEnv(gym.Env):
+    """One force-tracking environment (the batched task with N = 1).
+
+    ``render_mode="rgb_array"`` renders target and produced force and the
+    activation over the episode so far.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **task_kwargs):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._vec = ForceTrackingVectorEnv(1, **task_kwargs)
+        self.config = self._vec.config
+        self.observation_space = self._vec.single_observation_space
+        self.action_space = self._vec.single_action_space
+        self._history: list[tuple[float, float, float, float]] = []
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.action_space.seed(seed)
+        obs, _ = self._vec.reset(seed=seed)
+        self._history = [self._record()]
+        return obs[0], {}
+
+    def _record(self):
+        s = self._vec.state
+        i = int(s.step[0])
+        return (i * self.config.control_dt, float(s.target[0, i]), float(s.force[0]), float(s.activation[0]))
+
+    def step(self, action):
+        if self._vec.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = _actions(action, 1, self._vec.device) if np.ndim(action) == 1 else None
+        if a is None:
+            raise ValueError(f"action must have shape (1,), got {np.shape(action)}")
+        state, reward, truncated = task.step(self.config, self._vec.state, a)
+        self._vec.state = state
+        self._history.append(self._record())
+        obs = task.observe(self.config, state)[0].numpy()
+        return obs, float(reward[0]), False, bool(truncated[0]), {}
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        t, target, force, act = (np.array(x) for x in zip(*self._history))
+        fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6, 4), sharex=True, dpi=80, height_ratios=[3, 1])
+        ax.plot(t, target, "k--", label="target")
+        ax.plot(t, force, "C0", label="force")
+        ax.set_ylabel("tendon force (N)")
+        ax.legend(loc="upper right")
+        ax2.plot(t, act, "C1")
+        ax2.set_ylabel("activation")
+        ax2.set_ylim(0, 1)
+        ax2.set_xlabel("time (s)")
+        ax2.set_xlim(0, self.config.episode_steps * self.config.control_dt)
+        fig.tight_layout()
+        fig.canvas.draw()
+        image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        plt.close(fig)
+        return image
+
+
+def make_sb3_vec_env(num_envs: int, **kwargs):
+    """A stable-baselines3 ``VecEnv`` backed by one :class:`ForceTrackingVectorEnv`."""
+    from .sb3 import SB3VecEnv
+
+    return SB3VecEnv(ForceTrackingVectorEnv(num_envs, output="numpy", **kwargs))
