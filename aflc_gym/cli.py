@@ -5,6 +5,7 @@ import sys
 
 _COMMANDS = {
     "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
+    "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
 }
 
 

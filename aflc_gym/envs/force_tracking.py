@@ -74,6 +74,7 @@ class ForceTrackingVectorEnv(VectorEnv):
         except TypeError as e:
             raise TypeError(f"ForceTracking: {e}") from None
         self.num_envs = num_envs
+        self.render_mode = None
         self.device = torch.device(device)
         self._out = _OUTPUTS[output]
         self.single_observation_space, self.single_action_space = _spaces(self.config)
@@ -147,9 +148,9 @@ class ForceTrackingEnv(gym.Env):
     def step(self, action):
         if self._vec.state is None:
             raise RuntimeError("call reset() before step()")
-        a = _actions(action, 1, self._vec.device) if np.ndim(action) == 1 else None
-        if a is None:
-            raise ValueError(f"action must have shape (1,), got {np.shape(action)}")
+        if tuple(np.shape(action)) != (1,):
+            raise ValueError(f"action must have shape (1,), got {tuple(np.shape(action))}")
+        a = _actions(action, 1, self._vec.device)
         state, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
         self._history.append(self._record())

@@ -44,7 +44,8 @@ class SB3VecEnv(VecEnv):
         pass
 
     def get_attr(self, attr_name, indices=None):
-        return [getattr(self.env.config, attr_name)] * len(self._get_indices(indices))
+        source = self.env if hasattr(self.env, attr_name) else self.env.config
+        return [getattr(source, attr_name)] * len(self._get_indices(indices))
 
     def set_attr(self, attr_name, value, indices=None):
         raise AttributeError("the batched environment shares one configuration; build a new env to change it")

@@ -1,0 +1,73 @@
+"""Throughput of the force-tracking environments: env-steps per second.
+
+``aflc-gym env-speed`` times, in one run and with the default physics
+sub-stepping (10 muscle steps per control step): the native batched vector
+env (numpy and torch outputs, eager and compiled physics),
+``gymnasium.vector.SyncVectorEnv`` of the single env, and the SB3 adapter.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, make_sb3_vec_env
+
+
+def _rate(make, n, steps, repeats, torch_actions=False):
+    env = make(n)
+    env.reset(seed=0) if not hasattr(env, "step_async") else env.reset()
+    action = torch.full((n, 1), 0.4) if torch_actions else np.full((n, 1), 0.4, np.float32)
+    env.step(action)  # warm-up (compilation for the compiled backend)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            env.step(action)
+        times.append(time.perf_counter() - start)
+    return n * steps / statistics.median(times)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="aflc-gym env-speed", description=__doc__)
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 16384])
+    ap.add_argument("--steps", type=int, default=20, help="control steps per timing")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--sync-max", type=int, default=64,
+                    help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step")
+    args = ap.parse_args(argv)
+
+    variants = {
+        "native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n), False),
+        "native vector env, torch": (lambda n: ForceTrackingVectorEnv(n, output="torch"), True),
+        "native vector env, numpy, compiled physics": (lambda n: ForceTrackingVectorEnv(n, backend="compile"), False),
+        "SyncVectorEnv of ForceTrackingEnv": (lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n), False),
+        "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
+    }
+    rates = {}
+    jobs = [(name, n) for name in variants for n in args.sizes if not (name.startswith("Sync") and n > args.sync_max)]
+    for name, n in tqdm(jobs, desc="env speed", unit="config"):
+        make, torch_actions = variants[name]
+        rates[(name, n)] = _rate(make, n, args.steps, args.repeats, torch_actions)
+
+    print(f"\nenv-steps per second (control step 10 ms, 10 physics steps each), median of {args.repeats} x "
+          f"{args.steps} steps (torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
+    print("| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
+    print("|---|" + "---|" * len(args.sizes))
+    for name in variants:
+        cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    n = max(args.sizes)
+    sync = max(v for (name, _), v in rates.items() if name.startswith("Sync"))
+    for name in ("native vector env, numpy", "native vector env, numpy, compiled physics"):
+        print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
+    print(f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
+
+
+if __name__ == "__main__":
+    main()

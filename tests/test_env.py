@@ -1,0 +1,201 @@
+"""The force-tracking environments: checkers, spaces, batching, seeding, autoreset, bad input, learning."""
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import aflc_gym
+from aflc_gym.envs import Plant
+
+SHORT = dict(episode_steps=6)
+
+
+def rollout(env, seed, steps, action=0.4):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(steps):
+        obs = env.step(np.full(env.action_space.shape, action, np.float32))[0]
+        out.append(obs)
+    return np.array(out)
+
+
+def test_checkers_pass():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded Box and [0, 1] actions are warned about, by design
+        check_env(gym.make("aflc_gym/ForceTracking-v0", render_mode="rgb_array").unwrapped)
+        sb3_check_env(aflc_gym.ForceTrackingEnv())
+
+
+def test_vector_env_spaces_and_batching():
+    env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    assert env.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (4, env.unwrapped.config.observation_size) and obs.dtype == np.float32
+    assert obs in env.observation_space and env.action_space.shape == (4, 1)
+    obs, reward, term, trunc, _ = env.step(np.full((4, 1), 0.5, np.float32))
+    assert obs in env.observation_space
+    assert reward.shape == term.shape == trunc.shape == (4,)
+    # Environments are independent: changing env 0's action leaves the others alone.
+    a = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    b = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    a.reset(seed=9), b.reset(seed=9)
+    oa = a.step(np.array([[0.1], [0.5], [0.5], [0.5]], np.float32))[0]
+    ob = b.step(np.array([[0.9], [0.5], [0.5], [0.5]], np.float32))[0]
+    assert not np.allclose(oa[0], ob[0])
+    np.testing.assert_array_equal(oa[1:], ob[1:])
+
+
+def test_seeding():
+    env = aflc_gym.ForceTrackingVectorEnv(8, displacement_mm=8.0)
+    r1, r2, r3 = rollout(env, 1, 20), rollout(env, 1, 20), rollout(env, 2, 20)
+    np.testing.assert_array_equal(r1, r2)
+    assert not np.allclose(r1[:, :, 1], r3[:, :, 1])  # targets differ
+    assert not np.allclose(r1[:, :, -3], r3[:, :, -3])  # MT length perturbations differ
+    # Within one batch, environments draw different episodes.
+    assert len({round(float(x), 6) for x in r1[0, :, 1]}) == 8
+
+
+def test_single_env_equals_vector_env_of_one():
+    single = gym.make("aflc_gym/ForceTracking-v0", displacement_mm=1.0)
+    vec = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=1, vectorization_mode="vector_entry_point", displacement_mm=1.0)
+    rs = rollout(single, 11, 30)
+    rv = rollout(vec, 11, 30)[:, 0]
+    np.testing.assert_array_equal(rs, rv)
+
+
+def test_same_step_autoreset():
+    env = aflc_gym.ForceTrackingVectorEnv(3, **SHORT)
+    env.reset(seed=5)
+    act = np.full((3, 1), 0.3, np.float32)
+    for i in range(5):
+        obs, _, term, trunc, info = env.step(act)
+        assert not trunc.any() and "final_obs" not in info
+    last_state = env.state
+    obs, _, term, trunc, info = env.step(act)
+    assert trunc.all() and not term.any()
+    assert info["_final_obs"].all()
+    # The final observation belongs to the finished episode, the returned one to the next.
+    final_target = last_state.target[:, 6].numpy() / env.config.params.max_isometric_force
+    np.testing.assert_allclose(info["final_obs"][:, 1], final_target, rtol=1e-6)
+    assert (env.state.step == 0).all()
+    assert not np.allclose(obs[:, 1], info["final_obs"][:, 1])
+    np.testing.assert_allclose(obs[:, -1], 0.0)  # a new episode starts with no previous action
+
+
+def test_partial_reset_with_mask():
+    env = aflc_gym.ForceTrackingVectorEnv(4)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(np.full((4, 1), 0.5, np.float32))
+    before = env.state.target.clone()
+    env.reset(options={"reset_mask": np.array([True, False, False, True])})
+    assert env.state.step.tolist() == [0, 3, 3, 0]
+    assert torch.equal(env.state.target[1:3], before[1:3])
+    assert not torch.equal(env.state.target[0], before[0])
+
+
+def test_bad_actions():
+    env = aflc_gym.ForceTrackingVectorEnv(2)
+    env.reset(seed=0)
+    before = env.state
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([[0.5], [np.nan]], np.float32))
+    assert env.state is before
+    with pytest.raises(ValueError, match=r"shape \(2, 1\)"):
+        env.step(np.zeros((3, 1), np.float32))
+    single = aflc_gym.ForceTrackingEnv()
+    single.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(1,\)"):
+        single.step(np.zeros((2,), np.float32))
+    # Out-of-range actions are clipped to [0, 1].
+    a, b = aflc_gym.ForceTrackingVectorEnv(2), aflc_gym.ForceTrackingVectorEnv(2)
+    a.reset(seed=1), b.reset(seed=1)
+    np.testing.assert_array_equal(a.step(np.array([[2.0], [-1.0]], np.float32))[0], b.step(np.array([[1.0], [0.0]], np.float32))[0])
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(model="hill"), "model"),
+        (dict(model="millard-rigid"), "model must be one of millard, aflc1, aflc2"),
+        (dict(control_dt=0.0105), "control_dt .* whole multiple of physics_dt"),
+        (dict(physics_dt=-1.0), "physics_dt"),
+        (dict(episode_steps=0), "episode_steps"),
+        (dict(preview_steps=-1), "preview_steps"),
+        (dict(targets=("square",)), "targets"),
+        (dict(displacement_mm=-1.0), "displacement_mm"),
+        (dict(randomize=0.9), "randomize"),
+        (dict(backend="jax"), "backend"),
+        (dict(coefficients={"gamma": 5.0}), "gamma"),
+    ],
+)
+def test_invalid_constructor_arguments_name_the_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        aflc_gym.ForceTrackingVectorEnv(2, **kwargs)
+
+
+def test_constructor_type_errors():
+    with pytest.raises(ValueError, match="num_envs"):
+        aflc_gym.ForceTrackingVectorEnv(0)
+    with pytest.raises(ValueError, match="output"):
+        aflc_gym.ForceTrackingVectorEnv(2, output="jax")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'gamma'"):
+        aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
+
+
+def test_torch_output():
+    env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu")
+    obs, _ = env.reset(seed=0)
+    assert isinstance(obs, torch.Tensor) and obs.dtype == torch.float32 and obs.shape == (3, 10)
+    obs, reward, _, trunc, _ = env.step(torch.full((3, 1), 0.5))
+    assert isinstance(reward, torch.Tensor) and trunc.dtype == torch.bool
+
+
+def test_render_rgb_array():
+    env = aflc_gym.ForceTrackingEnv(render_mode="rgb_array", **SHORT)
+    env.reset(seed=0)
+    env.step(np.array([0.7], np.float32))
+    image = env.render()
+    assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
+    assert image.std() > 0
+
+
+def test_plant_and_domain_randomisation():
+    nominal = aflc_gym.ForceTrackingVectorEnv(2)
+    other = aflc_gym.ForceTrackingVectorEnv(2, plant=Plant("millard", aflc_gym.MuscleParams.cat_soleus(max_isometric_force=30.0)))
+    rn, ro = rollout(nominal, 4, 10), rollout(other, 4, 10)
+    np.testing.assert_array_equal(rn[:, :, 1], ro[:, :, 1])  # same targets
+    assert not np.allclose(rn[:, :, 0], ro[:, :, 0])  # different force
+    rand = aflc_gym.ForceTrackingVectorEnv(64, randomize=0.2, randomize_coefficients=0.5)
+    rand.reset(seed=0)
+    m, coeffs = rand.state.plant
+    assert m.max_isometric_force.shape == (64,) and m.max_isometric_force.std() > 0
+    assert coeffs["gamma"].shape == (64,) and coeffs["gamma"].std() > 0
+
+
+def _mean_error(policy, seed=123, n=64):
+    env = aflc_gym.ForceTrackingVectorEnv(n)
+    obs, _ = env.reset(seed=seed)
+    errors = []
+    for _ in range(env.config.episode_steps):
+        obs, _, _, _, info = env.step(policy(obs))
+        last = info.get("final_obs", obs)
+        errors.append(np.abs(last[:, 0] - last[:, 1]))
+    return float(np.mean(errors))
+
+
+def test_short_ppo_run_learns():
+    from stable_baselines3 import PPO
+
+    torch.manual_seed(0)
+    model = PPO("MlpPolicy", aflc_gym.make_sb3_vec_env(64), n_steps=32, batch_size=512, n_epochs=5,
+                learning_rate=1e-3, seed=0, device="cpu")
+    model.learn(8192)
+    zero = _mean_error(lambda o: np.zeros((len(o), 1), np.float32))
+    learned = _mean_error(lambda o: model.predict(o, deterministic=True)[0])
+    assert learned < 0.7 * zero, f"PPO error {learned:.3f} f_o vs zero stimulation {zero:.3f} f_o"
