@@ -5,7 +5,7 @@ import gymnasium as _gym
 from . import curves
 from .models import MODELS
 from .params import MuscleParams
-from .simulate import BACKENDS, Trajectory, simulate
+from .simulation import BACKENDS, Trajectory, simulate
 from .envs import ForceTrackingEnv, ForceTrackingVectorEnv, Plant, make_sb3_vec_env
 
 __all__ = [

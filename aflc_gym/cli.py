@@ -4,6 +4,8 @@ from __future__ import annotations
 import sys
 
 _COMMANDS = {
+    "benchmark": ("aflc_gym.benchmark.cli:benchmark_main", "the paper's RMSE, run-time and gamma tables and figures"),
+    "generate-data": ("aflc_gym.benchmark.cli:generate_main", "regenerate the synthetic benchmark data set"),
     "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
     "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
 }
@@ -18,8 +20,9 @@ def main(argv=None):
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     import importlib
 
-    module = importlib.import_module(_COMMANDS[argv[0]][0])
-    return module.main(argv[1:])
+    target = _COMMANDS[argv[0]][0]
+    module, _, func = target.partition(":")
+    return getattr(importlib.import_module(module), func or "main")(argv[1:])
 
 
 if __name__ == "__main__":

@@ -56,19 +56,22 @@ NEWTON_ITERATIONS = 2
 
 
 # --------------------------------------------------------------------------
-# Couplings: norm_fiber_length, activation -> (length read on f_L, its slope)
+# Couplings: (l̃, activation) -> activation × active force-length, and d/dl̃
 # --------------------------------------------------------------------------
 
 
 def _no_coupling(norm_fiber_length: Tensor, activation: Tensor, active_curve) -> tuple[Tensor, Tensor]:
-    return norm_fiber_length, torch.ones_like(norm_fiber_length)
+    """Millard: linear scaling, a f_L(l̃)."""
+    fl, dfl = active_curve.value_and_slope(norm_fiber_length)
+    return activation * fl, activation * dfl
 
 
 def _optimal_length_coupling(norm_fiber_length, activation, active_curve, gamma):
     """AFLC 1 (Lloyd & Besier 2003): l_opt(a) = l_opt (1 + γ (1 − a)); f_L is
     read at l_M / l_opt(a), so the whole curve moves right as a falls."""
     scale = 1.0 + gamma * (1.0 - activation)
-    return norm_fiber_length / scale, 1.0 / scale
+    fl, dfl = active_curve.value_and_slope(norm_fiber_length / scale)
+    return activation * fl, activation * dfl / scale
 
 
 def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_shift_ratio):
@@ -91,7 +94,25 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     ascending = (1.0 - x0) / (optimum - slack)
     descending = (x3 - 1.0) / (x3 - optimum)
     slope = torch.where(norm_fiber_length < optimum, ascending, descending)
-    return 1.0 + (norm_fiber_length - optimum) * slope, slope
+    fl, dfl = active_curve.value_and_slope(1.0 + (norm_fiber_length - optimum) * slope)
+    return activation * fl, activation * dfl * slope
+
+
+def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta):
+    """Hatze (1977) as written by Rockenfeller et al. (2015): the active state
+    q = (q₀ + (ρ γ)^ν) / (1 + (ρ γ)^ν), ρ = c η (k − 1) / (k − l̃) · l̃, of the
+    free calcium γ (the ``activation`` input, in [0, 1]). Calcium sensitivity
+    rises with fiber length, so at low γ the force-length optimum moves to
+    longer lengths while tetanic force (q → 1) is unchanged."""
+    fl, dfl = active_curve.value_and_slope(norm_fiber_length)
+    length = norm_fiber_length.clamp(max=k - 0.05)  # ρ is singular at l̃ = k
+    rho = c_eta * (k - 1.0) * length / (k - length)
+    drho = c_eta * (k - 1.0) * k / (k - length) ** 2
+    x = (rho * calcium) ** nu
+    q = (q0 + x) / (1.0 + x)
+    dq = (1.0 - q0) * nu * x / (rho * (1.0 + x) ** 2) * drho
+    dq = torch.where(norm_fiber_length < k - 0.05, dq, torch.zeros_like(dq))
+    return q * fl, dq * fl + q * dfl
 
 
 @dataclass(frozen=True)
@@ -99,9 +120,9 @@ class Coupling:
     """How activation couples to force-length.
 
     ``fn(norm_fiber_length, activation, active_curve, **coefficients)`` gives
-    the normalised length at which the reference active force-length curve is
-    read, and its derivative with respect to ``norm_fiber_length``.
-    ``coefficients`` maps each keyword to (default, valid range, meaning).
+    the active force-length term a·f_L as the model couples it, and its
+    derivative with respect to ``norm_fiber_length``. ``coefficients`` maps
+    each keyword to (default, valid range, meaning).
     """
 
     fn: Callable
@@ -118,6 +139,17 @@ AFLC2_COUPLING = Coupling(
     {
         "gamma": (0.15, (0.0, 0.8), "optimal fiber length shift per unit of (1 - a)"),
         "slack_shift_ratio": (0.5, (0.0, 1.0), "active slack length shift as a fraction of the optimum's"),
+    },
+)
+# Rockenfeller et al. (2015), Table 1: q0 = 0.005, nu = 3, k = 2.9,
+# c = 1.37e-4 mol/l, eta = 5.27e4 l/mol (c * eta = 7.22).
+CALCIUM_COUPLING = Coupling(
+    _calcium_coupling,
+    {
+        "q0": (0.005, (0.0, 0.1), "resting active state"),
+        "nu": (3.0, (1.0, 5.0), "Hill exponent of calcium binding"),
+        "k": (2.9, (2.0, 5.0), "length dependence of calcium sensitivity"),
+        "c_eta": (1.37e-4 * 5.27e4, (0.1, 100.0), "c * eta: maximal calcium sensitivity"),
     },
 )
 
@@ -172,6 +204,9 @@ MODELS: dict[str, Model] = {
               "AFLC 1: damped Millard with optimal fiber length coupled to activation"),
         Model("aflc2", "elastic", 0.1, AFLC2_COUPLING, _damped_curves,
               "AFLC 2: damped Millard with the active force-length curve reshaped per activation"),
+        Model("hatze", "elastic", 0.1, CALCIUM_COUPLING, _damped_curves,
+              "damped Millard dynamics with Hatze's length-dependent calcium sensitivity; "
+              "its activation input is the free calcium concentration (the benchmark's virtual soleus)"),
     ]
 }
 
@@ -243,13 +278,12 @@ def _geometry(norm_len: Tensor, sin_opt: Tensor) -> tuple[Tensor, Tensor]:
 def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model, coeffs):
     """Normalised fiber force and its partial derivatives in l̃ and ṽ."""
     c = m.curves
-    x, dx = model.coupling.fn(norm_len, activation, c.active_force_length, **coeffs)
-    fl, dfl = c.active_force_length.value_and_slope(x)
+    active, dactive = model.coupling.fn(norm_len, activation, c.active_force_length, **coeffs)
     fv, dfv = c.force_velocity.value_and_slope(norm_vel)
     fpe, dfpe = c.passive_force_length.value_and_slope(norm_len)
     beta = model.fiber_damping
-    force = activation * fl * fv + fpe + beta * norm_vel
-    return force, activation * dfl * dx * fv + dfpe, activation * fl * dfv + beta
+    force = active * fv + fpe + beta * norm_vel
+    return force, dactive * fv + dfpe, active * dfv + beta
 
 
 def _tendon(norm_len, mt_length, m: MuscleTensors, cos):

@@ -115,6 +115,14 @@ class MuscleParams:
         kw.update(overrides)
         return cls(**kw)
 
+    def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
+        """MT length (m) with the fiber at l_opt and the tendon at
+        ``tendon_stretch`` × l_s: near the length of maximal active force,
+        where the benchmark trials and the environment's MT length sit."""
+        if self.batch_size() is not None:
+            raise ValueError("reference_mt_length needs a single muscle (float fields)")
+        return float(self.optimal_fiber_length) * math.cos(float(self.pennation_angle)) + tendon_stretch * float(self.tendon_slack_length)
+
     def numeric_fields(self) -> list[str]:
         return list(_RANGES)
 

@@ -16,15 +16,14 @@ from tqdm import tqdm
 
 from .models import MODELS
 from .params import MuscleParams
-from .simulate import simulate
+from .simulation import simulate
 from .trials import random_trial
 
 DT = 1e-3
 
 
 def _trial(steps: int, seed: int = 0):
-    p = MuscleParams.cat_soleus()
-    reference = p.optimal_fiber_length * np.cos(p.pennation_angle) + 1.03 * p.tendon_slack_length
+    reference = MuscleParams.cat_soleus().reference_mt_length()
     return random_trial(np.random.default_rng(seed), steps, DT, reference, 0.004)
 
 

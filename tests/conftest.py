@@ -1,16 +1,9 @@
-import math
-
 import numpy as np
 import pytest
 
 import aflc_gym
 
 DT = 1e-3
-
-
-def soleus_reference_length(params, stretch=1.03):
-    """MT length with the fiber at l_opt and the tendon at ``stretch`` × l_s."""
-    return params.optimal_fiber_length * math.cos(params.pennation_angle) + stretch * params.tendon_slack_length
 
 
 @pytest.fixture(scope="session")
@@ -24,5 +17,5 @@ def random_trials(soleus):
     from aflc_gym.trials import random_trial
 
     rng = np.random.default_rng(2026)
-    trials = [random_trial(rng, 1001, DT, soleus_reference_length(soleus), 0.004) for _ in range(4)]
+    trials = [random_trial(rng, 1001, DT, soleus.reference_mt_length(), 0.004) for _ in range(4)]
     return np.stack([t[0] for t in trials], 1), np.stack([t[1] for t in trials], 1)

@@ -8,7 +8,8 @@ import torch
 import aflc_gym
 from aflc_gym.models import MODELS, NEWTON_ITERATIONS, _elastic_step, get_model, muscle_tensors, static_equilibrium
 from aflc_gym.oracle import opensim_trial
-from conftest import DT, soleus_reference_length
+from aflc_gym.simulation import coupling_coefficients
+from conftest import DT
 
 
 @pytest.mark.parametrize("model", ["millard", "millard-equilibrium", "millard-rigid"])
@@ -25,7 +26,7 @@ def test_trajectories_match_opensim(model, soleus, random_trials):
 
 def test_activation_dynamics_match_opensim(soleus):
     t = np.arange(1001) * DT
-    lmt = np.full_like(t, soleus_reference_length(soleus))
+    lmt = np.full_like(t, soleus.reference_mt_length())
     u = np.where((t > 0.1) & (t < 0.4), 0.9, 0.05) + np.where(t > 0.6, 0.4 * np.sin(2 * np.pi * 3 * t) ** 2, 0)
     ours = aflc_gym.simulate("millard", lmt, excitation=u, dt=DT, params=soleus)
     ref = opensim_trial("millard", lmt, excitation=u, dt=DT, params=soleus)
@@ -40,7 +41,7 @@ def test_newton_converges(soleus, random_trials):
     for name in ["millard", "millard-equilibrium", "aflc1", "aflc2"]:
         model = get_model(name)
         m = muscle_tensors(soleus, model, torch.float64, "cpu")
-        coeffs = aflc_gym.simulate.__globals__["coupling_coefficients"](name, 4, torch.float64, "cpu")
+        coeffs = coupling_coefficients(name, 4, torch.float64, "cpu")
         state = static_equilibrium(lmt[0], act[0], m, model, coeffs)
         worst = 0.0
         for t in range(1, lmt.shape[0]):
@@ -49,8 +50,8 @@ def test_newton_converges(soleus, random_trials):
             lt = out.fiber_length / m.optimal_fiber_length
             cos = torch.sqrt(1 - (m.sin_pennation_at_optimal / lt) ** 2)
             v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
-            x, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
-            fm = act[t] * m.curves.active_force_length(x) * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
+            active, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
+            fm = active * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
             worst = max(worst, float((fm * cos - out.force / m.max_isometric_force).abs().max()))
         assert worst < 1e-4, f"{name}: residual {worst:.2e} f_o after {NEWTON_ITERATIONS} iterations"
 
@@ -67,8 +68,8 @@ def _coupled_active_curve(model, a, x, **coeffs):
     m = get_model(model)
     curve = m.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
     coeffs = {k: torch.tensor(v, dtype=torch.float64) for k, v in coeffs.items()}
-    xr, _ = m.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
-    return curve(xr), curve
+    active, _ = m.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
+    return active / a, curve
 
 
 @pytest.mark.parametrize("model", ["aflc1", "aflc2"])
@@ -163,3 +164,25 @@ def test_gradients_reach_parameters_coefficients_and_inputs(soleus, random_trial
     gamma.grad = None
     aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=gamma).force.sum().backward()
     assert gamma.grad.item() == pytest.approx(fd, rel=1e-4)
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+def test_coupling_slopes_match_autograd(model):
+    """Newton's Jacobian uses each coupling's analytic d(a f_L)/d l̃."""
+    mdl = get_model(model)
+    curve = mdl.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
+    x = torch.linspace(0.5, 1.75, 301, dtype=torch.float64, requires_grad=True)
+    for a in (0.05, 0.4, 1.0):
+        value, slope = mdl.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        torch.testing.assert_close(slope, grad, atol=1e-9, rtol=1e-9)
+
+
+def test_hatze_coupling_moves_the_optimum_right_at_low_calcium():
+    mdl = get_model("hatze")
+    curve = mdl.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    coeffs = coupling_coefficients("hatze", None, torch.float64, "cpu")
+    x = torch.linspace(0.5, 1.75, 12501, dtype=torch.float64)
+    peaks = [x[mdl.coupling.fn(x, torch.tensor(g, dtype=torch.float64), curve, **coeffs)[0].argmax()].item() for g in (0.05, 0.15, 1.0)]
+    assert peaks[0] > peaks[1] > peaks[2] >= 1.0

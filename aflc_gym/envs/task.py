@@ -38,7 +38,7 @@ import torch
 
 from ..models import MuscleState, activation_step, get_model, muscle_step, muscle_tensors, static_equilibrium
 from ..params import MuscleParams
-from ..simulate import BACKENDS, coupling_coefficients
+from ..simulation import BACKENDS, coupling_coefficients
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -123,9 +123,8 @@ class TaskConfig:
 
     @property
     def reference_length(self) -> float:
-        """MT length with the fiber at l_opt and the tendon at 1.03 l_s, m."""
-        p = self.params
-        return p.optimal_fiber_length * math.cos(p.pennation_angle) + 1.03 * p.tendon_slack_length
+        """The MT length the episode moves around, m (:meth:`MuscleParams.reference_mt_length`)."""
+        return self.params.reference_mt_length()
 
 
 class TaskState(NamedTuple):
