@@ -6,6 +6,7 @@ import sys
 _COMMANDS = {
     "benchmark": ("aflc_gym.benchmark.cli:benchmark_main", "the paper's RMSE, run-time and gamma tables and figures"),
     "generate-data": ("aflc_gym.benchmark.cli:generate_main", "regenerate the synthetic benchmark data set"),
+    "accuracy": ("aflc_gym.accuracy", "error of the implicit step against OpenSim 4.6 by step size"),
     "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
     "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
 }

@@ -20,7 +20,7 @@ It is L-stable, so the stiff relaxed-and-stretched case (eigenvalue ~
 tendon stiffness × v_max / β, thousands per second) needs no sub-stepping,
 and the same residual with β = 0 is the undamped equilibrium model (no
 inverse force-velocity curve is needed: f_V is strictly increasing there).
-``benchmarks/integrator_accuracy.py`` measures the choice against OpenSim.
+``aflc-gym accuracy`` measures the choice against OpenSim.
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ __all__ = [
 Tensor = torch.Tensor
 
 #: Newton iterations per implicit step, from a linear predictor. Measured on
-#: random ±4 mm trials against OpenSim (benchmarks/integrator_accuracy.py): 2
+#: random ±4 mm trials against OpenSim (``aflc-gym accuracy``): 2
 #: iterations leave a fiber-tendon force imbalance of ~3e-5 f_o and the same
 #: 0.001-0.003 % f_o RMS error as 3 or 4; 1 iteration gives ~0.01 %.
 NEWTON_ITERATIONS = 2

@@ -20,6 +20,7 @@ _VARIANTS = {"millard": (0.1, False), "millard-equilibrium": (0.0, False), "mill
 def _osim():
     import opensim  # noqa: PLC0415 - optional dependency
 
+    opensim.Logger.setLevelString("warn")  # the Manager logs every integrate() call at info
     return opensim
 
 

@@ -186,3 +186,20 @@ def test_hatze_coupling_moves_the_optimum_right_at_low_calcium():
     x = torch.linspace(0.5, 1.75, 12501, dtype=torch.float64)
     peaks = [x[mdl.coupling.fn(x, torch.tensor(g, dtype=torch.float64), curve, **coeffs)[0].argmax()].item() for g in (0.05, 0.15, 1.0)]
     assert peaks[0] > peaks[1] > peaks[2] >= 1.0
+
+
+def test_stiff_relaxed_stretch_is_stable_at_large_steps(soleus):
+    """Relaxed (a = 0.01) and stretched to 1.45 l_opt: the fiber-length
+    eigenvalue is thousands per second, yet 1 ms and 10 ms steps neither ring
+    nor drift from a 0.1 ms reference."""
+    fine_dt, T = 1e-4, 0.6
+    t = np.arange(round(T / fine_dt) + 1) * fine_dt
+    stretch = soleus.optimal_fiber_length * 0.45 * np.cos(soleus.pennation_angle)
+    lmt = soleus.reference_mt_length() + stretch * np.clip(t / 0.2, 0, 1) ** 2 * (3 - 2 * np.clip(t / 0.2, 0, 1))
+    ref = aflc_gym.simulate("millard", lmt, np.full_like(t, 0.01), dt=fine_dt, params=soleus).force.numpy()
+    for dt in (1e-3, 1e-2):
+        k = round(dt / fine_dt)
+        f = aflc_gym.simulate("millard", lmt[::k], np.full(len(t[::k]), 0.01), dt=dt, params=soleus).force.numpy()
+        hold = f[t[::k] > 0.25]
+        assert np.all(np.diff(hold) <= 1e-9), f"dt={dt}: force rings after the stretch"
+        assert np.abs(f - ref[::k]).max() < 0.01 * soleus.max_isometric_force

@@ -11,7 +11,8 @@ Constructor keywords (both envs; units in brackets):
 - ``episode_steps``: 200 control steps (2 s), then ``truncated``.
 - ``preview_steps``: 5: future target samples in the observation (50 ms).
 - ``targets``: subset of ("step", "ramp", "sine", "smooth"); each episode draws one.
-- ``displacement_mm`` [mm]: 0 (MT held still); 1 or 8 move it like the benchmark.
+- ``displacement_mm`` [mm]: 0 (MT held still); 1 or 8 move it like the benchmark;
+  a tuple such as (0, 1, 8) lets each episode draw one.
 - ``length_change_hz`` [Hz]: 4: upper band edge of the random length changes.
 - ``effort_weight``: 0.01: weight of u² in the reward.
 - ``randomize``: 0: relative spread (uniform ±) of f_o, l_opt, l_s and v_max

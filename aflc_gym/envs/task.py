@@ -73,7 +73,7 @@ class TaskConfig:
     episode_steps: int = 200
     preview_steps: int = 5
     targets: tuple = TARGET_KINDS
-    displacement_mm: float = 0.0
+    displacement_mm: float | tuple = 0.0
     length_change_hz: float = 4.0
     effort_weight: float = 0.01
     randomize: float = 0.0
@@ -102,7 +102,11 @@ class TaskConfig:
         bad = [t for t in self.targets if t not in TARGET_KINDS]
         if not self.targets or bad:
             raise ValueError(f"targets must be a non-empty subset of {TARGET_KINDS}, got {self.targets!r}")
-        for name, hi in (("displacement_mm", 20.0), ("effort_weight", math.inf), ("randomize", 0.5),
+        displacements = self.displacement_mm if isinstance(self.displacement_mm, (tuple, list)) else (self.displacement_mm,)
+        if not displacements or not all(isinstance(d, (int, float)) and 0 <= d <= 20 for d in displacements):
+            raise ValueError(f"displacement_mm must be in [0, 20] mm, or a tuple of such values, got {self.displacement_mm!r}")
+        self.displacement_mm = tuple(float(d) for d in displacements) if isinstance(self.displacement_mm, (tuple, list)) else float(self.displacement_mm)
+        for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
                          ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not (0 <= v <= hi):
@@ -214,7 +218,9 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
     """N fresh episodes drawn from ``gen``."""
     t = torch.arange(cfg.episode_steps + cfg.preview_steps + 1, device=device, dtype=dtype) * cfg.control_dt
-    lmt_all = cfg.reference_length + cfg.displacement_mm * 1e-3 * _smooth(gen, n, t, cfg.length_change_hz, device, dtype)
+    choices = torch.tensor(cfg.displacement_mm if isinstance(cfg.displacement_mm, tuple) else (cfg.displacement_mm,), dtype=dtype)
+    displacement = choices[torch.randint(len(choices), (n,), generator=gen)].to(device)[:, None] * 1e-3
+    lmt_all = cfg.reference_length + displacement * _smooth(gen, n, t, cfg.length_change_hz, device, dtype)
     target = _profiles(gen, n, t, cfg, device, dtype) * _reachable_force(cfg, lmt_all)
     lmt = lmt_all[:, : cfg.episode_steps + 1]
     plant_m, plant_c = _plant(cfg, gen, n, device, dtype)

@@ -1,0 +1,63 @@
+"""Accuracy of the implicit step against OpenSim 4.6, by step size and Newton iterations.
+
+``aflc-gym accuracy`` runs random smooth trials (±4 mm, activation 0.02-1,
+1 s) through OpenSim's Millard2012EquilibriumMuscle (adaptive integrator,
+accuracy 1e-7, output every 1 ms) and through the batched core, and prints the
+RMS force error in % of f_o: the measurements behind the choice of BDF2 with
+``NEWTON_ITERATIONS`` Newton iterations at 1 kHz.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from . import models
+from .oracle import opensim_trial
+from .params import MuscleParams
+from .simulation import simulate
+from .trials import random_trial
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="aflc-gym accuracy", description=__doc__)
+    ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0])
+    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3])
+    args = ap.parse_args(argv)
+
+    p = MuscleParams.cat_soleus()
+    fo = p.max_isometric_force
+    rng = np.random.default_rng(2026)
+    fine = 1e-3
+    trials = [random_trial(rng, 1001, fine, p.reference_mt_length(), 0.004) for _ in range(args.trials)]
+    lmt = np.stack([t[0] for t in trials], 1)
+    act = np.stack([t[1] for t in trials], 1)
+
+    print(f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n")
+    print("| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |")
+    print("|---|---|" + "---|" * len(args.iterations))
+    default = models.NEWTON_ITERATIONS
+    try:
+        for name in ("millard", "millard-equilibrium", "millard-rigid"):
+            ref = np.stack([opensim_trial(name, lmt[:, i], act[:, i], dt=fine, params=p)["force"] for i in range(args.trials)], 1)
+            for step_ms in args.steps_ms:
+                stride = round(step_ms * 1e-3 / fine)
+                cells = []
+                for k in args.iterations:
+                    models.NEWTON_ITERATIONS = k
+                    with torch.no_grad():
+                        f = simulate(name, lmt[::stride], act[::stride], dt=step_ms * 1e-3, params=p).force.numpy()
+                    err = 100 * np.sqrt(np.mean((f - ref[::stride]) ** 2, axis=0)) / fo
+                    cells.append(f"{err.mean():.4f} ({err.max():.4f})")
+                    if name == "millard-rigid":  # no Newton solve: one column says it all
+                        cells += ["same"] * (len(args.iterations) - 1)
+                        break
+                print(f"| {name} | {step_ms:g} | " + " | ".join(cells) + " |")
+    finally:
+        models.NEWTON_ITERATIONS = default
+
+
+if __name__ == "__main__":
+    main()
