@@ -7,9 +7,9 @@ The suite: every target kind (step, ramp, sine, smooth), MT length held still
 or moved by 1 mm and 8 mm, on the default plant (the task's ``aflc1`` cat
 soleus) and on a different plant (``millard-variant``: the Millard model, no
 coupling, with a 10 % longer optimal fiber length, 20 % slower fibers and a
-softer tendon); ``--episodes`` episodes per seed, seeds from ``--seeds``
-(default: held out from training, whose seeds start at 0, and from the
-baselines' tuning seeds 1-3).
+softer tendon). Each condition runs ``--episodes`` episodes as one batched
+env per seed in ``--seeds`` (default 101 and 102: held out from training,
+seed 0, and from the baselines' tuning seeds 1-3), with compiled physics.
 
 Writes ``eval.csv`` (controller, plant, displacement_mm, rmse_percent: RMS
 of force − target in % of f_o; effort: mean squared excitation) and
@@ -38,8 +38,9 @@ from aflc_gym.envs.task import TARGET_KINDS  # noqa: E402
 import baselines  # noqa: E402
 
 CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "ppo"
-SEEDS = (101, 102, 103, 104)
+SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)
+BACKEND = "compile"
 PLANTS = {
     "default": None,
     "millard-variant": Plant("millard", aflc_gym.MuscleParams.cat_soleus(
@@ -68,7 +69,7 @@ class Learned:
 
 def rollout(controller, seed, episodes, **env_kwargs):
     """Force, target (N) and excitation, each (steps, episodes)."""
-    env = aflc_gym.ForceTrackingVectorEnv(episodes, **env_kwargs)
+    env = aflc_gym.ForceTrackingVectorEnv(episodes, backend=BACKEND, **env_kwargs)
     obs, _ = env.reset(seed=seed)
     controller.reset(episodes)
     fo = env.config.params.max_isometric_force
@@ -83,7 +84,7 @@ def rollout(controller, seed, episodes, **env_kwargs):
     return np.array(force), np.array(target), np.array(effort)
 
 
-def evaluate(controllers, seeds=SEEDS, episodes=8, out: Path = Path("results/eval"), plants=PLANTS,
+def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
              displacements=DISPLACEMENTS, targets=TARGET_KINDS):
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
@@ -150,7 +151,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", nargs="*", type=Path, default=[CHECKPOINT])
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    ap.add_argument("--episodes", type=int, default=8, help="episodes per seed and condition")
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition")
     ap.add_argument("--out", type=Path, default=Path("results/eval"))
     ap.add_argument("--no-baselines", action="store_true")
     args = ap.parse_args(argv)

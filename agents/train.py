@@ -39,7 +39,7 @@ from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 @dataclass
 class Args:
     algo: str = "ppo"  # "ppo" or "sac"
-    total_timesteps: int = 3_000_000
+    total_timesteps: int = 10_000_000
     num_envs: int = 256
     seed: int = 0
     device: str = "cpu"  # where the policy trains
@@ -64,7 +64,7 @@ class Args:
     gradient_steps: int = 8
     learning_starts: int = 10_000
     # run
-    checkpoint_every: int = 250_000
+    checkpoint_every: int = 1_000_000
     out: str = "runs/ppo"
     resume: bool = False
 
@@ -86,7 +86,9 @@ def parse(argv=None) -> Args:
 
 
 def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    """``write(tmp)`` then rename onto ``path``: a checkpoint is whole or absent.
+    The temporary name keeps the suffix, which SB3's savers insist on."""
+    tmp = path.with_name(".tmp-" + path.name)
     write(tmp)
     os.replace(tmp, path)
 
@@ -121,10 +123,10 @@ def new_model(args: Args, env):
 
 
 def save_checkpoint(model, env, out: Path) -> None:
-    _atomic(out / "model.zip", lambda p: model.save(p.with_suffix(".zip")) or os.replace(p.with_suffix(".zip"), p))
+    _atomic(out / "model.zip", model.save)
     _atomic(out / "vecnormalize.pkl", lambda p: p.write_bytes(pickle.dumps(env)))
     if isinstance(model, SAC):
-        _atomic(out / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p.with_suffix(".pkl")) or os.replace(p.with_suffix(".pkl"), p))
+        _atomic(out / "replay_buffer.pkl", model.save_replay_buffer)
 
 
 def load_checkpoint(args: Args, out: Path):

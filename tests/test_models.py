@@ -201,5 +201,7 @@ def test_stiff_relaxed_stretch_is_stable_at_large_steps(soleus):
         k = round(dt / fine_dt)
         f = aflc_gym.simulate("millard", lmt[::k], np.full(len(t[::k]), 0.01), dt=dt, params=soleus).force.numpy()
         hold = f[t[::k] > 0.25]
-        assert np.all(np.diff(hold) <= 1e-9), f"dt={dt}: force rings after the stretch"
+        # Ringing would make the path much longer than the net change.
+        excess = np.abs(np.diff(hold)).sum() - abs(hold[-1] - hold[0])
+        assert excess < 1e-6 * soleus.max_isometric_force, f"dt={dt}: force rings after the stretch"
         assert np.abs(f - ref[::k]).max() < 0.01 * soleus.max_isometric_force

@@ -48,4 +48,5 @@ def test_outputs_are_finite_and_forces_nonnegative(model, muscle, seed, dtype, g
     assert (out.force >= 0).all()
     lmin = float(params.active_force_length.min_active_norm_fiber_length) * lopt
     assert (out.fiber_length >= lmin * (1 - 1e-6)).all()
-    assert (out.pennation_angle <= params.maximum_pennation_angle + 1e-6).all()
+    # At the minimum length pennation is at its maximum, where asin's slope is 10.
+    assert (out.pennation_angle <= params.maximum_pennation_angle + 100 * torch.finfo(dtype).eps).all()
