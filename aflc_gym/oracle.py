@@ -7,6 +7,8 @@ of a ``PrescribedController`` through a ``PiecewiseLinearFunction``.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .params import MuscleParams
@@ -50,8 +52,6 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
     ``fiber_velocity`` (m/s), ``activation`` and the wall time ``seconds`` of
     the integration alone.
     """
-    import time
-
     osim = _osim()
     damping, rigid = _VARIANTS[model]
     params = MuscleParams.cat_soleus() if params is None else params

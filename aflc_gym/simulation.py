@@ -111,16 +111,17 @@ def simulate(
         params: the muscles (default :meth:`MuscleParams.cat_soleus`); fields of
             shape (N,) make a batch of different muscles.
         backend: a key of :data:`BACKENDS`.
-        **coupling: the model's coupling coefficients (``gamma`` for aflc1;
-            ``gamma`` and ``slack_shift_ratio`` for aflc2), floats or (N,) tensors.
+        **coupling: the model's coupling coefficients, floats or (N,) tensors:
+            ``gamma`` for aflc1; ``gamma`` and ``slack_shift_ratio`` for aflc2;
+            defaults and ranges in ``MODELS[model].coupling.coefficients``.
 
     Returns a :class:`Trajectory` of tensors. Tensors follow the dtype and device
     of the tensor inputs (float64 on CPU for numpy input); gradients flow from
     every output to ``lmt``, the activation, the parameters and the coefficients.
     The first sample is the static equilibrium at ``lmt[0]`` (the trial is
-    assumed to start at rest). Lengths and activation are taken piecewise
-    constant over each sample for the rigid tendon's velocity (from
-    ``torch.gradient`` of ``lmt``) and at the end of each step otherwise.
+    assumed to start at rest). Each step is implicit: it reads ``lmt`` and the
+    activation at its end. The rigid tendon takes the MT velocity from
+    ``torch.gradient`` of ``lmt``.
     """
     mdl = get_model(model)
     if backend not in BACKENDS:
@@ -136,7 +137,7 @@ def simulate(
     drive_name = "activation" if activation is not None else "excitation"
     drive = activation if activation is not None else excitation
     like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
-    lmt = _as_tensor("lmt", lmt, like if like is not None else None)
+    lmt = _as_tensor("lmt", lmt, like)
     drive = _as_tensor(drive_name, drive, lmt)
     if bool((lmt.detach() <= 0).any()):
         raise ValueError("lmt must be positive (musculotendon length in metres)")

@@ -79,7 +79,6 @@ def main(argv=None):
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
     args = ap.parse_args(argv)
 
-    torch.set_num_threads(torch.get_num_threads())
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
 

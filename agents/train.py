@@ -142,7 +142,6 @@ def load_checkpoint(args: Args, out: Path):
 
 def main(argv=None) -> Path:
     args = parse(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.resume:
