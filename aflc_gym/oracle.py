@@ -22,7 +22,10 @@ _VARIANTS = {"millard": (0.1, False), "millard-equilibrium": (0.0, False), "mill
 def _osim():
     import opensim  # noqa: PLC0415 - optional dependency
 
-    opensim.Logger.setLevelString("warn")  # the Manager logs every integrate() call at info
+    # The Manager logs every integrate() call at info, to the console and to
+    # an opensim.log in the working directory; keep warnings, on the console.
+    opensim.Logger.setLevelString("warn")
+    opensim.Logger.removeFileSink()
     return opensim
 
 
