@@ -63,6 +63,14 @@ def main(argv=None):
         cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
         print(f"| {name} | " + " | ".join(cells) + " |")
     n = max(args.sizes)
+    env = ForceTrackingVectorEnv(n)
+    env.reset(seed=0)
+    start = time.perf_counter()
+    env.reset(seed=1)
+    reset_s = time.perf_counter() - start
+    print(f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
+          f"An episode is 200 steps, so it adds {100 * reset_s / (200 * n / rates[('native vector env, numpy', n)]):.1f} % "
+          f"to eager stepping.")
     sync = max(v for (name, _), v in rates.items() if name.startswith("Sync"))
     for name in ("native vector env, numpy", "native vector env, numpy, compiled physics"):
         print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")

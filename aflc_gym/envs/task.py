@@ -80,6 +80,7 @@ class TaskConfig:
     randomize_coefficients: float = 0.0
     plant: Plant | None = None
     backend: str = "eager"
+    _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         get_model(self.model)
@@ -145,14 +146,32 @@ class TaskState(NamedTuple):
 
 
 def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
-    """Force (N) of the nominal muscle at full activation, at rest, at ``lmt``."""
-    model = get_model(cfg.model)
-    m = muscle_tensors(cfg.params, model, lmt.dtype, lmt.device)
-    coeffs = coupling_coefficients(cfg.model, None, lmt.dtype, lmt.device, **cfg.coefficients)
-    flat = lmt.reshape(-1)
-    state = static_equilibrium(flat, torch.ones_like(flat), m, model, coeffs)
-    _, out = muscle_step(state, flat, torch.zeros_like(flat), torch.ones_like(flat), cfg.physics_dt, m, model, coeffs)
-    return out.force.reshape(lmt.shape)
+    """Force (N) of the nominal muscle at full activation, at rest, at ``lmt``.
+
+    It depends on the MT length alone, so it is solved once per config on a
+    grid spanning every length an episode can reach (static equilibrium,
+    float64) and interpolated linearly; the grid spacing is 0.05 mm, so the
+    interpolation error is far below the target profiles' resolution.
+    """
+    if cfg._reachable is None:
+        model = get_model(cfg.model)
+        m = muscle_tensors(cfg.params, model, torch.float64, "cpu")
+        coeffs = coupling_coefficients(cfg.model, None, torch.float64, "cpu", **cfg.coefficients)
+        d = max(cfg.displacement_mm) if isinstance(cfg.displacement_mm, tuple) else cfg.displacement_mm
+        span = 1e-3 * d + 1e-3
+        grid = torch.linspace(cfg.reference_length - span, cfg.reference_length + span, max(3, round(2 * span / 5e-5) + 1),
+                              dtype=torch.float64)
+        ones = torch.ones_like(grid)
+        state = static_equilibrium(grid, ones, m, model, coeffs)
+        _, out = muscle_step(state, grid, torch.zeros_like(grid), ones, cfg.physics_dt, m, model, coeffs)
+        cfg._reachable = (float(grid[0]), float(grid[1] - grid[0]), out.force)
+    start, step, force = cfg._reachable
+    force = force.to(device=lmt.device, dtype=lmt.dtype)
+    u = ((lmt - start) / step).clamp(0, len(force) - 1)
+    i = u.floor().clamp(max=len(force) - 2)
+    w = u - i
+    i = i.long()
+    return force[i] * (1 - w) + force[i + 1] * w
 
 
 def _uniform(gen, n, lo, hi, device, dtype):
