@@ -121,19 +121,28 @@ class FeedforwardPI(PID):
         return self._feedback(obs[:, TARGET] - obs[:, FORCE], ff)
 
 
+def rollout(controller, seed, episodes, **env_kwargs):
+    """One episode in each of ``episodes`` batched envs: force and target (N)
+    and the excitation, each of shape (steps, episodes)."""
+    env = aflc_gym.ForceTrackingVectorEnv(episodes, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    controller.reset(episodes)
+    fo = env.config.params.max_isometric_force
+    force, target, effort = [], [], []
+    for _ in range(env.config.episode_steps):
+        action = controller(obs)
+        obs, _, _, _, info = env.step(action)
+        last = info.get("final_obs", obs)
+        force.append(last[:, FORCE] * fo)
+        target.append(last[:, TARGET] * fo)
+        effort.append(np.clip(np.asarray(action, dtype=float).reshape(-1), 0, 1))
+    return np.array(force), np.array(target), np.array(effort)
+
+
 def mean_error(controller, env_kwargs, seeds, n_per_seed):
     """Mean |force − target| / f_o per environment over one episode per seed."""
-    errors = []
-    for seed in seeds:
-        env = aflc_gym.ForceTrackingVectorEnv(n_per_seed, **env_kwargs)
-        obs, _ = env.reset(seed=seed)
-        controller.reset(n_per_seed)
-        total = np.zeros(n_per_seed)
-        for _ in range(env.config.episode_steps):
-            obs, _, _, _, info = env.step(controller(obs))
-            last = info.get("final_obs", obs)
-            total += np.abs(last[:, FORCE] - last[:, TARGET])
-        errors.append(total / env.config.episode_steps)
+    fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
+    errors = [np.abs(f - t).mean(0) / fo for f, t, _ in (rollout(controller, s, n_per_seed, **env_kwargs) for s in seeds)]
     return np.mean(errors, axis=0)
 
 

@@ -67,23 +67,6 @@ class Learned:
         return self.model.predict(self.norm.normalize_obs(obs), deterministic=True)[0]
 
 
-def rollout(controller, seed, episodes, **env_kwargs):
-    """Force, target (N) and excitation, each (steps, episodes)."""
-    env = aflc_gym.ForceTrackingVectorEnv(episodes, backend=BACKEND, **env_kwargs)
-    obs, _ = env.reset(seed=seed)
-    controller.reset(episodes)
-    fo = env.config.params.max_isometric_force
-    force, target, effort = [], [], []
-    for _ in range(env.config.episode_steps):
-        action = controller(obs)
-        obs, _, _, _, info = env.step(action)
-        last = info.get("final_obs", obs)
-        force.append(last[:, 0] * fo)
-        target.append(last[:, 1] * fo)
-        effort.append(np.clip(np.asarray(action, dtype=float).reshape(-1), 0, 1))
-    return np.array(force), np.array(target), np.array(effort)
-
-
 def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
              displacements=DISPLACEMENTS, targets=TARGET_KINDS):
     out.mkdir(parents=True, exist_ok=True)
@@ -95,7 +78,8 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                 sq, eff = [], []
                 for kind in targets:
                     for seed in seeds:
-                        f, t, u = rollout(c, seed, episodes, targets=(kind,), displacement_mm=d, plant=plant)
+                        f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d, plant=plant,
+                                                    backend=BACKEND)
                         sq.append(((f - t) ** 2).mean())
                         eff.append((u**2).mean())
                         if plant_name == "default" and seed == seeds[0]:

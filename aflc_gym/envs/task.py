@@ -127,6 +127,11 @@ class TaskConfig:
         return 5 + self.preview_steps
 
     @property
+    def plant_spec(self) -> Plant:
+        """The plant that produces the force: ``plant``, or the task's own model."""
+        return self.plant or Plant(self.model, self.params, self.coefficients)
+
+    @property
     def reference_length(self) -> float:
         """The MT length the episode moves around, m (:meth:`MuscleParams.reference_mt_length`)."""
         return self.params.reference_mt_length()
@@ -216,7 +221,7 @@ def _profiles(gen, n, t, cfg: TaskConfig, device, dtype):
 
 def _plant(cfg: TaskConfig, gen, n, device, dtype):
     """The plant's tensors; with randomisation, each environment its own muscle."""
-    plant = cfg.plant or Plant(cfg.model, cfg.params, cfg.coefficients)
+    plant = cfg.plant_spec
     params, coeffs = plant.params, dict(plant.coefficients)
     if cfg.randomize > 0:
         spread = lambda: 1.0 + cfg.randomize * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
@@ -244,7 +249,7 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     lmt = lmt_all[:, : cfg.episode_steps + 1]
     plant_m, plant_c = _plant(cfg, gen, n, device, dtype)
     a0 = plant_m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
-    model = get_model((cfg.plant or Plant(cfg.model, cfg.params)).model)
+    model = get_model(cfg.plant_spec.model)
     muscle = static_equilibrium(lmt[:, 0], a0, plant_m, model, plant_c)
     _, out = muscle_step(muscle, lmt[:, 0], torch.zeros_like(a0), a0, cfg.physics_dt, plant_m, model, plant_c)
     zeros = torch.zeros(n, device=device, dtype=dtype)
@@ -280,7 +285,7 @@ def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState
     Returns the new state, the reward (N,) and ``truncated`` (N,) bool.
     """
     m, coeffs = s.plant
-    model = get_model((cfg.plant or Plant(cfg.model, cfg.params)).model)
+    model = get_model(cfg.plant_spec.model)
     physics = BACKENDS[cfg.backend]
     k = cfg.substeps
     i = s.step
