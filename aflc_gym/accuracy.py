@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from . import models
+from . import oracle
 from .oracle import opensim_trial
 from .params import MuscleParams
 from .simulation import simulate
@@ -21,11 +22,21 @@ from .trials import random_trial
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym accuracy", description=__doc__)
-    ap.add_argument("--trials", type=int, default=4)
-    ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0])
-    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3])
+    ap = argparse.ArgumentParser(prog="aflc-gym accuracy", description=__doc__,
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--trials", type=int, default=4, help="number of random 1 s trials (one OpenSim run each, per model)")
+    ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0],
+                    help="step sizes of the batched core, ms (each a whole multiple of OpenSim's 1 ms output)")
+    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3], help="Newton iterations per step to compare")
     args = ap.parse_args(argv)
+    if args.trials < 1:
+        ap.error(f"--trials must be at least 1, got {args.trials}")
+    if any(k < 1 for k in args.iterations):
+        ap.error("--iterations must be positive")
+    if any(s <= 0 or abs(s - round(s)) > 1e-9 for s in args.steps_ms):
+        ap.error(f"--steps-ms must be positive whole milliseconds, got {args.steps_ms}")
+    if not oracle.available():
+        raise SystemExit(f"error: aflc-gym accuracy compares against OpenSim. {oracle.MISSING}")
 
     p = MuscleParams.cat_soleus()
     fo = p.max_isometric_force

@@ -1,7 +1,10 @@
 """The ``aflc-gym`` command: one subcommand per job."""
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
+from pathlib import Path
 
 _COMMANDS = {
     "benchmark": ("aflc_gym.benchmark.cli:benchmark_main", "the paper's RMSE, run-time and gamma tables and figures"),
@@ -12,13 +15,40 @@ _COMMANDS = {
 }
 
 
+def writable_dir(path, flag: str = "--out") -> Path:
+    """Create ``path`` and check that a file can be written in it, before any
+    work starts; a clear ``SystemExit`` otherwise."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SystemExit(f"error: {flag} {path} is not a writable folder: {e.strerror or e}") from None
+    return path
+
+
+def _usage() -> str:
+    lines = ["usage: aflc-gym COMMAND [options]   (aflc-gym COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:16s}{help_}" for name, (_, help_) in _COMMANDS.items()]
+    lines += ["", "options:", "  -h, --help      this message", "  --version       the installed version"]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in _COMMANDS:
-        print("usage: aflc-gym COMMAND [options]\n\ncommands:")
-        for name, (_, help_) in _COMMANDS.items():
-            print(f"  {name:16s}{help_}")
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        from . import __version__
+
+        print(f"aflc-gym {__version__}")
+        return 0
+    if argv[0] not in _COMMANDS:
+        print(f"aflc-gym: unknown command {argv[0]!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
     import importlib
 
     target = _COMMANDS[argv[0]][0]

@@ -58,22 +58,18 @@ def _corner(x0, y0, dydx0, x1, y1, dydx1, curviness):
 
 def _bernstein5(u: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Value and d/du of quintic Beziers; ``p`` has shape (..., 6)."""
+    # Powers by products: Tensor.pow with a float exponent is ~10x slower,
+    # and this runs on every table sample.
     v = 1.0 - u
-    basis = torch.stack(
-        [v**5, 5 * u * v**4, 10 * u**2 * v**3, 10 * u**3 * v**2, 5 * u**4 * v, u**5], dim=-1
-    )
-    dbasis = torch.stack(
-        [
-            -5 * v**4,
-            5 * v**4 - 20 * u * v**3,
-            20 * u * v**3 - 30 * u**2 * v**2,
-            30 * u**2 * v**2 - 20 * u**3 * v,
-            20 * u**3 * v - 5 * u**4,
-            5 * u**4,
-        ],
-        dim=-1,
-    )
-    return (basis * p).sum(-1), (dbasis * p).sum(-1)
+    u2, v2 = u * u, v * v
+    u3, v3 = u2 * u, v2 * v
+    u4, v4 = u3 * u, v3 * v
+    p0, p1, p2, p3, p4, p5 = p.unbind(-1)
+    value = (v4 * v) * p0 + 5 * u * v4 * p1 + 10 * u2 * v3 * p2 + 10 * u3 * v2 * p3 + 5 * u4 * v * p4 + (u4 * u) * p5
+    # d/du of a quintic Bezier: 5 × the quartic Bezier of the differences.
+    d0, d1, d2, d3, d4 = p1 - p0, p2 - p1, p3 - p2, p4 - p3, p5 - p4
+    slope = 5 * (v4 * d0 + 4 * u * v3 * d1 + 6 * u2 * v2 * d2 + 4 * u3 * v * d3 + u4 * d4)
+    return value, slope
 
 
 _TABLES: dict = {}
@@ -108,27 +104,48 @@ class Curve:
         """First and last knot: the curve is linear outside this interval."""
         return float(self._x_knots[0]), float(self._x_knots[-1])
 
+    #: Samples of u per segment for the starting guess of the x(u) = x solve.
+    _U_SAMPLES = 64
+
+    def _x_of_u_samples(self) -> torch.Tensor:
+        """x(u) at u = i / _U_SAMPLES on every segment, end to end: one globally
+        increasing sequence (each segment is monotone and they share ends)."""
+        if not hasattr(self, "_xs"):
+            u = torch.linspace(0.0, 1.0, self._U_SAMPLES + 1, dtype=torch.float64)
+            xs, _ = _bernstein5(u[None, :], self._px[:, None, :])
+            self._xs = torch.cat([xs[:, :-1].reshape(-1), xs[-1:, -1]])
+        return self._xs
+
     def exact(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         """Value and slope of the Bezier curve itself, in float64."""
         x = torch.as_tensor(x, dtype=torch.float64)
         flat = x.reshape(-1)
-        seg = (torch.searchsorted(self._x_knots, flat, right=True) - 1).clamp(0, len(self._px) - 1)
-        px, py = self._px[seg], self._py[seg]
-        lo, hi = torch.zeros_like(flat), torch.ones_like(flat)
         xin = flat.clamp(self._x_knots[0], self._x_knots[-1])
-        u = (xin - px[:, 0]) / (px[:, 5] - px[:, 0])
+        # Bracket each x between two samples of x(u) and start Newton from the
+        # linear interpolant: a few rounds then reach round-off, instead of
+        # dozens from the segment's midpoint.
+        xs, k = self._x_of_u_samples(), self._U_SAMPLES
+        j = (torch.searchsorted(xs, xin, right=True) - 1).clamp(0, len(xs) - 2)
+        seg = torch.div(j, k, rounding_mode="floor")
+        px, py = self._px[seg], self._py[seg]
+        i = (j - seg * k).double()
+        x0s, x1s = xs[j], xs[j + 1]
+        lo, hi = i / k, (i + 1) / k
+        u = (i + ((xin - x0s) / (x1s - x0s)).clamp(0, 1)) / k
         # x(u) is monotone on every segment: Newton, falling back to bisection
-        # whenever a step leaves the bracket; 60 rounds reach round-off.
+        # whenever a step leaves the bracket, until x(u) = x to a few ulps (u
+        # itself may then still cycle at round-off where dx/du is small).
+        tol = 4 * torch.finfo(torch.float64).eps * (1.0 + xin.abs())
         for _ in range(60):
             xu, dxu = _bernstein5(u, px)
             err = xu - xin
+            if bool((err.abs() <= tol).all()):
+                break
             lo = torch.where(err < 0, u, lo)
             hi = torch.where(err > 0, u, hi)
             step = u - err / dxu
-            new = torch.where((step > lo) & (step < hi), step, 0.5 * (lo + hi))
-            if bool(((new - u).abs() <= 1e-15).all()):
-                break
-            u = new
+            # Inclusive bounds: a converged step may land on a bracket end.
+            u = torch.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
         yu, dyu = _bernstein5(u, py)
         _, dxu = _bernstein5(u, px)
         slope = dyu / dxu
@@ -164,9 +181,13 @@ class Curve:
             c = coef.repeat_interleave(len(t), 0)
             yv = c[:, 0] + tt * (c[:, 1] + tt * (c[:, 2] + tt * c[:, 3]))
             sv = (c[:, 1] + tt * (2 * c[:, 2] + tt * 3 * c[:, 3])) / h
-            if ((yv - y).abs().max() < self._table_value_tol and (sv - s).abs().max() < self._table_slope_tol) or k >= 2**20:
+            ev, es = float((yv - y).abs().max()), float((sv - s).abs().max())
+            if (ev < self._table_value_tol and es < self._table_slope_tol) or k >= 2**20:
                 break
-            k *= 2
+            # Cubic Hermite errors fall as h^4 (value) and h^3 (slope): jump to
+            # the power of two they predict instead of doubling through each.
+            need = max(k * (ev / self._table_value_tol) ** 0.25, k * (es / self._table_slope_tol) ** (1 / 3))
+            k = min(2**20, max(2 * k, 2 ** math.ceil(math.log2(need))))
         y0, m0 = coef[0, 0], coef[0, 1]
         y1 = coef[-1].sum()
         m1 = coef[-1, 1] + 2 * coef[-1, 2] + 3 * coef[-1, 3]
@@ -184,6 +205,9 @@ class Curve:
     def _table(self, device, dtype) -> tuple[torch.Tensor, float, float, bool]:
         key = (device, dtype)
         if key not in self._resolved:
+            if dtype not in (torch.float32, torch.float64):
+                raise TypeError(f"{type(self).__name__}: input dtype {dtype} is not supported; "
+                                f"curves are evaluated in float32 or float64 (convert with .float() or .double())")
             self._resolved[key] = self._shared_table(device, dtype)
         return self._resolved[key]
 

@@ -13,14 +13,28 @@ import numpy as np
 
 from .params import MuscleParams
 
-__all__ = ["opensim_trial", "opensim_curves"]
+__all__ = ["opensim_trial", "opensim_curves", "available", "MISSING"]
+
+MISSING = "OpenSim 4.6 is not installed; install it with: pip install 'aflc-gym[oracle]' (or pip install opensim==4.6)"
+
+
+def available() -> bool:
+    """Whether the optional ``opensim`` package can be imported."""
+    try:
+        import opensim  # noqa: F401, PLC0415 - optional dependency
+    except ImportError:
+        return False
+    return True
 
 # model name -> (fiber damping, ignore tendon compliance)
 _VARIANTS = {"millard": (0.1, False), "millard-equilibrium": (0.0, False), "millard-rigid": (0.0, True)}
 
 
 def _osim():
-    import opensim  # noqa: PLC0415 - optional dependency
+    try:
+        import opensim  # noqa: PLC0415 - optional dependency
+    except ImportError:
+        raise ModuleNotFoundError(MISSING) from None
 
     # The Manager logs every integrate() call at info, to the console and to
     # an opensim.log in the working directory; keep warnings, on the console.

@@ -2,9 +2,13 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
 
+import numpy as np
 import torch
 
 from .curves import ActiveForceLengthCurve, FiberForceLengthCurve, ForceVelocityCurve, TendonForceLengthCurve
@@ -68,6 +72,15 @@ class MuscleParams:
     def __post_init__(self):
         for name, (lo, hi, lo_open, hi_open, unit) in _RANGES.items():
             value = getattr(self, name)
+            # NumPy users pass np.float64 scalars and arrays: take them as floats and tensors.
+            if isinstance(value, np.ndarray):
+                if value.dtype == object or not np.issubdtype(value.dtype, np.number):
+                    raise TypeError(f"{name} must be numeric, got a NumPy array of dtype {value.dtype}")
+                value = float(value) if value.ndim == 0 else torch.as_tensor(value, dtype=torch.float64)
+                setattr(self, name, value)
+            elif isinstance(value, (np.floating, np.integer)):
+                value = float(value)
+                setattr(self, name, value)
             if isinstance(value, torch.Tensor):
                 if value.dim() > 1:
                     raise ValueError(f"{name} must be a float or a tensor of shape (N,), got shape {tuple(value.shape)}")
@@ -75,20 +88,20 @@ class MuscleParams:
             elif isinstance(value, (int, float)) and not isinstance(value, bool):
                 v = torch.tensor(float(value), dtype=torch.float64)
             else:
-                raise TypeError(f"{name} must be a float or a torch.Tensor, got {type(value).__name__}")
+                raise TypeError(f"{name} must be a number, a NumPy array or a torch.Tensor, got {value!r}")
             ok = torch.isfinite(v) & ((v > lo) if lo_open else (v >= lo)) & ((v < hi) if hi_open else (v <= hi))
             if not bool(ok.all()):
                 bad = v[~ok].reshape(-1)[0].item()
                 lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
                 raise ValueError(f"{name} must be in {lb}{lo:g}, {hi:g}{rb} {unit}, got {bad:g}")
-        if not bool((torch.as_tensor(self.pennation_angle) < torch.as_tensor(self.maximum_pennation_angle)).all()):
-            raise ValueError("pennation_angle must be smaller than maximum_pennation_angle")
-        for name, cls in [
-            ("active_force_length", ActiveForceLengthCurve),
-            ("force_velocity", ForceVelocityCurve),
-            ("passive_force_length", FiberForceLengthCurve),
-            ("tendon_force_length", TendonForceLengthCurve),
-        ]:
+        alpha = torch.as_tensor(self.pennation_angle, dtype=torch.float64).detach()
+        alpha_max = torch.as_tensor(self.maximum_pennation_angle, dtype=torch.float64).detach()
+        bad = ~(alpha < alpha_max)
+        if bool(bad.any()):
+            a, b = torch.broadcast_tensors(alpha, alpha_max)
+            a, b = a[bad].reshape(-1)[0].item(), b[bad].reshape(-1)[0].item()
+            raise ValueError(f"pennation_angle ({a:g} rad) must be smaller than maximum_pennation_angle ({b:g} rad)")
+        for name, cls in self._CURVES.items():
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"{name} must be a {cls.__name__}")
 
@@ -135,3 +148,64 @@ class MuscleParams:
         if len(sizes) > 1:
             raise ValueError(f"MuscleParams fields have different batch sizes {sorted(sizes)}")
         return sizes.pop() if sizes else None
+
+    # ------------------------------------------------------------------
+    # JSON: numeric fields in SI units (lists for batched fields), each curve
+    # as its named OpenSim parameters.
+    # ------------------------------------------------------------------
+
+    _CURVES: ClassVar[dict] = {
+        "active_force_length": ActiveForceLengthCurve,
+        "force_velocity": ForceVelocityCurve,
+        "passive_force_length": FiberForceLengthCurve,
+        "tendon_force_length": TendonForceLengthCurve,
+    }
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict: numeric fields (SI units; lists for (N,) tensors),
+        ``units``, and each curve's parameters by name."""
+        out: dict = {"units": {n: r[4] for n, r in _RANGES.items()}}
+        for n in _RANGES:
+            v = getattr(self, n)
+            out[n] = v.detach().cpu().double().tolist() if isinstance(v, torch.Tensor) else float(v)
+        for n in self._CURVES:
+            out[n] = dataclasses.asdict(getattr(self, n))
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "MuscleParams") -> "MuscleParams":
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
+        known = set(_RANGES) | set(cls._CURVES) | {"units"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(sorted(known - {'units'}))}")
+        kw = {}
+        for n in _RANGES:
+            if n in d:
+                kw[n] = torch.tensor(d[n], dtype=torch.float64) if isinstance(d[n], list) else d[n]
+        for n, curve in cls._CURVES.items():
+            if n in d:
+                try:
+                    kw[n] = curve(**d[n])
+                except (TypeError, ValueError) as e:
+                    raise ValueError(f"{source}: {n}: {e}") from None
+        try:
+            return cls(**kw)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def save(self, path) -> None:
+        """Write :meth:`to_dict` as JSON to ``path``."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path) -> "MuscleParams":
+        """Read parameters written by :meth:`save` (or by hand, SI units)."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: {e.msg}") from None
+        return cls.from_dict(d, source=str(path))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch
 from .models import activation_step, pennation_and_tendon_length, get_model, muscle_step, muscle_tensors, static_equilibrium
 from .params import MuscleParams
 
-__all__ = ["simulate", "Trajectory", "BACKENDS", "coupling_coefficients"]
+__all__ = ["simulate", "Trajectory", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
 
 
 class Trajectory(NamedTuple):
@@ -57,13 +58,37 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
         t = torch.as_tensor(arr)
     if not t.is_floating_point():
         t = t.to(torch.float64 if like is None else like.dtype)
+    check_dtype(name, t.dtype)
     if like is not None:
         t = t.to(dtype=like.dtype, device=like.device)
     if t.dim() not in (1, 2):
         raise ValueError(f"{name} must have shape (T,) or (T, N), got {tuple(t.shape)}")
+    if t.shape[0] == 0:
+        raise ValueError(f"{name} has no samples: a trial needs T >= 1 (shape {tuple(t.shape)})")
     if not bool(torch.isfinite(t.detach()).all()):
         raise ValueError(f"{name} contains NaN or inf")
     return t
+
+
+def check_dtype(name: str, dtype: torch.dtype) -> None:
+    """Refuse dtypes too coarse for the core: float16 resolves a 6 cm MT length
+    only to ~30 µm (about 0.04 f_o of tendon force) and bfloat16 to ~0.2 mm,
+    and their curve-table indices overflow."""
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{name} has dtype {dtype}; the muscle models run in float32 or float64 "
+                        f"(convert with .float() or .double())")
+
+
+def as_seconds(name: str, x) -> float:
+    """A positive time step in seconds from a Python, NumPy or 0-dim tensor number."""
+    if isinstance(x, torch.Tensor) and x.dim() == 0:
+        x = x.item()
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (numbers.Real, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a positive number of seconds, got {x!r}")
+    x = float(x)
+    if not math.isfinite(x) or x <= 0:
+        raise ValueError(f"{name} must be a positive number of seconds, got {x!r}")
+    return x
 
 
 def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **coefficients) -> dict:
@@ -76,7 +101,12 @@ def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **c
     out = {}
     for name, (default, (lo, hi), meaning) in spec.items():
         value = coefficients.get(name, default)
-        t = torch.as_tensor(value, dtype=dtype, device=device)
+        if isinstance(value, (str, bytes, bool)) or not isinstance(value, (numbers.Real, np.ndarray, np.generic, torch.Tensor, list, tuple)):
+            raise TypeError(f"{name} must be a number or a tensor of shape (N,), got {value!r}")
+        try:
+            t = torch.as_tensor(value, dtype=dtype, device=device)
+        except (TypeError, ValueError) as e:
+            raise TypeError(f"{name} must be a number or a tensor of shape (N,), got {value!r}") from e
         if t.dim() > 1 or (t.dim() == 1 and batch is not None and t.shape[0] not in (1, batch)):
             raise ValueError(f"{name} must be a float or a tensor of shape (N,), got shape {tuple(t.shape)}")
         v = t.detach()
@@ -126,8 +156,7 @@ def simulate(
     mdl = get_model(model)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends are {', '.join(BACKENDS)}")
-    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    dt = as_seconds("dt", dt)
     if (activation is None) == (excitation is None):
         raise ValueError("give exactly one of activation= or excitation=")
     params = MuscleParams.cat_soleus() if params is None else params
@@ -157,10 +186,12 @@ def simulate(
         )
     batch = sizes.pop() if sizes else None
     coeffs = coupling_coefficients(model, batch, lmt.dtype, lmt.device, **coupling)
+    batched = lmt.dim() == 2 or drive.dim() == 2 or pn is not None or any(c.dim() == 1 for c in coeffs.values())
     for c in coeffs.values():
         if c.dim() == 1 and c.shape[0] > 1:
             batch = c.shape[0] if batch is None else batch
-    shape = (lmt.shape[0],) if batch is None else (lmt.shape[0], batch)
+    # A batch of one stays a batch: (T, 1) in, (T, 1) out.
+    shape = (lmt.shape[0], batch or 1) if batched else (lmt.shape[0],)
     lmt, drive = lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1), drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1)
 
     m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)

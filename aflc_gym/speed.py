@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from . import oracle
 from .models import MODELS
 from .params import MuscleParams
 from .simulation import simulate
@@ -70,14 +71,21 @@ def opensim_speed(steps: int):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym speed", description=__doc__)
-    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536])
+    ap = argparse.ArgumentParser(prog="aflc-gym speed", description=__doc__,
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time")
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536], help="batch sizes N (muscles per call)")
     ap.add_argument("--steps", type=int, default=500, help="time steps per call (dt = 1 ms)")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--backends", nargs="+", default=["eager", "compile"], choices=["eager", "compile"])
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls per configuration; the median is reported")
+    ap.add_argument("--backends", nargs="+", default=["eager", "compile"], choices=["eager", "compile"],
+                    help="step backends (compile: torch.compile, compiles on first use)")
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
     args = ap.parse_args(argv)
+    if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1:
+        ap.error("--sizes, --steps and --repeats must be positive")
+    if not args.no_opensim and not oracle.available():
+        print(f"{oracle.MISSING}\nSkipping the OpenSim comparison (as with --no-opensim).")
+        args.no_opensim = True
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)

@@ -21,6 +21,7 @@ lead 2), printed in the README.
 """
 from __future__ import annotations
 
+import argparse
 import itertools
 import sys
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -156,16 +158,25 @@ def tune(make, grid: dict, env_kwargs, episodes=16):
     return dict(zip(grid, points[best])), float(err[best])
 
 
-def main():
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=16, help="episodes per grid point and training seed (default: 16)")
+    ap.add_argument("--displacements", nargs="+", type=float, default=[0.0, 1.0, 8.0],
+                    help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be positive")
     torch.set_num_threads(2)
-    env_kwargs = {"displacement_mm": (0.0, 1.0, 8.0)}
+    env_kwargs = {"displacement_mm": tuple(args.displacements)}
     print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs)
-    level, err = tune(lambda level: Constant(level), {"level": np.round(np.arange(0.05, 0.8, 0.05), 2)}, env_kwargs)
-    print(f"constant: {level}  mean error {err:.4f} f_o")
-    gains, err = tune(PID, {"kp": [1, 2, 4, 8, 16, 32], "ki": [40, 80, 160, 320, 640, 1280], "kd": [0.0, 0.01, 0.03, 0.1]}, env_kwargs)
-    print(f"pid: {gains}  mean error {err:.4f} f_o")
-    gains, err = tune(FeedforwardPI, {"kp": [2, 4, 8, 16, 32], "ki": [0, 20, 80, 320, 1280], "lead": [1, 2, 3]}, env_kwargs)
-    print(f"feedforward-pi: {gains}  mean error {err:.4f} f_o")
+    grids = [
+        ("constant", lambda level: Constant(level), {"level": np.round(np.arange(0.05, 0.8, 0.05), 2)}),
+        ("pid", PID, {"kp": [1, 2, 4, 8, 16, 32], "ki": [40, 80, 160, 320, 640, 1280], "kd": [0.0, 0.01, 0.03, 0.1]}),
+        ("feedforward-pi", FeedforwardPI, {"kp": [2, 4, 8, 16, 32], "ki": [0, 20, 80, 320, 1280], "lead": [1, 2, 3]}),
+    ]
+    for name, make, grid in tqdm(grids, desc="tuning", unit="controller"):
+        gains, err = tune(make, grid, env_kwargs, args.episodes)
+        tqdm.write(f"{name}: {gains}  mean error {err:.4f} f_o")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -33,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import aflc_gym  # noqa: E402
 from aflc_gym.curves import TendonForceLengthCurve  # noqa: E402
 from aflc_gym.envs import Plant  # noqa: E402
+from aflc_gym.cli import writable_dir  # noqa: E402
 from aflc_gym.envs.task import TARGET_KINDS  # noqa: E402
 
 import baselines  # noqa: E402
@@ -68,32 +70,37 @@ class Learned:
 
 
 def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
-             displacements=DISPLACEMENTS, targets=TARGET_KINDS):
+             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND):
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
     rows, examples = [], {}
+    runs = len(controllers) * len(plants) * len(displacements) * len(targets) * len(seeds)
+    bar = tqdm(total=runs, desc="evaluate", unit="rollout")
     for c in controllers:
         for plant_name, plant in plants.items():
             for d in displacements:
                 sq, eff = [], []
                 for kind in targets:
                     for seed in seeds:
+                        bar.set_postfix_str(f"{c.name}, {plant_name}, {d:g} mm, {kind}, seed {seed}")
                         f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d, plant=plant,
-                                                    backend=BACKEND)
+                                                    backend=backend)
+                        bar.update()
                         sq.append(((f - t) ** 2).mean())
                         eff.append((u**2).mean())
-                        if plant_name == "default" and seed == seeds[0]:
+                        if plant_name == next(iter(plants)) and seed == seeds[0]:
                             examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", f[:, 0], t[:, 0]))
                 rows.append((c.name, plant_name, d, 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
+    bar.close()
     with open(out / "eval.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["controller", "plant", "displacement_mm", "rmse_percent", "effort"])
         w.writerows((c, p, f"{d:g}", f"{r:.3f}", f"{e:.4f}") for c, p, d, r, e in rows)
-    _plots(examples, out)
+    _plots(examples, out, next(iter(plants)), seeds[0])
     return rows
 
 
-def _plots(examples, out: Path):
+def _plots(examples, out: Path, plant: str, seed: int):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,7 +119,7 @@ def _plots(examples, out: Path):
             ax.set_ylabel("force (N)")
         for ax in axes[-1]:
             ax.set_xlabel("time (s)")
-        fig.suptitle(f"{name}: target vs produced force (default plant, seed {SEEDS[0]}, first episode)")
+        fig.suptitle(f"{name}: target vs produced force ({plant} plant, seed {seed}, first episode)")
         fig.tight_layout()
         fig.savefig(out / f"episodes_{name}.png", dpi=80)
         plt.close(fig)
@@ -133,17 +140,31 @@ def table(rows) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", nargs="*", type=Path, default=[CHECKPOINT])
-    ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition")
-    ap.add_argument("--out", type=Path, default=Path("results/eval"))
-    ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--checkpoint", nargs="*", type=Path, default=[CHECKPOINT],
+                    help="run folders of trained policies (default: the shipped PPO checkpoint); none: baselines only")
+    ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
+    ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=list(PLANTS), help="plants (default: all)")
+    ap.add_argument("--displacements", nargs="+", type=float, default=list(DISPLACEMENTS),
+                    help="MT length displacements, mm (default: 0 1 8)")
+    ap.add_argument("--targets", nargs="+", choices=TARGET_KINDS, default=list(TARGET_KINDS),
+                    help="target kinds (default: all)")
+    ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default=BACKEND,
+                    help=f"physics backend (default: {BACKEND}; compiling takes ~20 s per plant, eager is faster for small runs)")
+    ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
+    ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
     args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be positive")
+    if not args.checkpoint and args.no_baselines:
+        ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
+    writable_dir(args.out)
     torch.set_num_threads(2)
     controllers = [Learned(p) for p in args.checkpoint]
     if not args.no_baselines:
         controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
-    rows = evaluate(controllers, tuple(args.seeds), args.episodes, args.out)
+    rows = evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
+                    tuple(args.displacements), tuple(args.targets), args.backend)
     print("\nforce-tracking RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")
     print(table(rows))
     print(f"\nwrote eval.csv and episodes_*.png to {args.out}")

@@ -4,13 +4,16 @@
     python agents/train.py --algo sac --out runs/sac
     python agents/train.py --out runs/ppo --resume   # continue an interrupted run
 
-Every hyperparameter is a field of ``Args`` and a flag of the same name.
-Observations are normalised by a running ``VecNormalize``; every
-``checkpoint_every`` steps the model (weights, optimiser, step count), the
-normaliser and, for SAC, the replay buffer are written atomically (temporary
-file, then rename) under ``--out``. ``--resume`` reloads all of them and
-continues to ``total_timesteps``. Logs: TensorBoard and CSV under
-``OUT/logs``.
+Every hyperparameter is a field of ``Args`` and a flag of the same name
+(``--help`` lists them with their defaults). Observations are normalised by
+a running ``VecNormalize`` over a ``VecMonitor`` (episode return and length
+in the logs). Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
+model (weights, optimiser, step count), the normaliser and, for SAC, the
+replay buffer are written atomically (temporary file, then rename) under
+``--out``; the checkpoint before it is kept in ``OUT/previous``.
+``--resume`` continues the run in ``--out`` with the arguments recorded in
+its ``args.json`` (only ``--total_timesteps`` may change) and appends to its
+logs. Logs: TensorBoard and ``progress.csv`` under ``OUT/logs``.
 """
 from __future__ import annotations
 
@@ -19,9 +22,12 @@ import dataclasses
 import json
 import os
 import pickle
+import shutil
+import signal
 import sys
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -30,85 +36,132 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import aflc_gym  # noqa: E402
+from aflc_gym.envs import TaskConfig  # noqa: E402
 from stable_baselines3 import PPO, SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-from stable_baselines3.common.logger import configure  # noqa: E402
-from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format  # noqa: E402
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize  # noqa: E402
+
+
+def arg(default, help: str):  # noqa: A002 - argparse's word
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass
 class Args:
-    algo: str = "ppo"  # "ppo" or "sac"
-    total_timesteps: int = 10_000_000
-    num_envs: int = 256
-    seed: int = 0
-    device: str = "cpu"  # where the policy trains
-    env_device: str = "cpu"  # where the muscles are simulated
-    physics_backend: str = "compile"  # "eager" or "compile" (compiles once, ~20 s)
-    model: str = "aflc1"  # the task's muscle model
-    displacements_mm: tuple = (0.0, 1.0, 8.0)  # each episode draws one
-    learning_rate: float = 3e-4
-    gamma: float = 0.98  # discount; 0.98 at 100 Hz looks ~0.5 s ahead
-    net_arch: tuple = (128, 128)
+    algo: str = arg("ppo", "ppo or sac")
+    total_timesteps: int = arg(10_000_000, "environment steps to train for, in total (on --resume: the new total)")
+    num_envs: int = arg(256, "batched environments")
+    seed: int = arg(0, "seed of the policy and of the environments")
+    device: str = arg("cpu", "torch device the policy trains on")
+    env_device: str = arg("cpu", "torch device the muscles are simulated on")
+    physics_backend: str = arg("compile", "eager or compile (compiles once, ~20 s)")
+    model: str = arg("aflc1", "the task's muscle model: millard, aflc1 or aflc2")
+    displacements_mm: tuple = arg((0.0, 1.0, 8.0), "MT length displacements, mm; each episode draws one")
+    learning_rate: float = arg(3e-4, "Adam learning rate")
+    gamma: float = arg(0.98, "discount; 0.98 at 100 Hz looks ~0.5 s ahead")
+    net_arch: tuple = arg((128, 128), "hidden layer sizes of policy and value networks")
     # PPO
-    n_steps: int = 64  # rollout length per environment
-    batch_size: int = 4096
-    n_epochs: int = 5
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
+    n_steps: int = arg(64, "PPO: rollout length per environment")
+    batch_size: int = arg(4096, "PPO: minibatch size")
+    n_epochs: int = arg(5, "PPO: epochs per rollout")
+    gae_lambda: float = arg(0.95, "PPO: GAE lambda")
+    clip_range: float = arg(0.2, "PPO: clip range")
+    ent_coef: float = arg(0.0, "PPO: entropy coefficient")
     # SAC
-    buffer_size: int = 300_000
-    sac_batch_size: int = 1024
-    train_freq: int = 1
-    gradient_steps: int = 8
-    learning_starts: int = 10_000
+    buffer_size: int = arg(300_000, "SAC: replay buffer size, transitions")
+    sac_batch_size: int = arg(1024, "SAC: minibatch size")
+    train_freq: int = arg(1, "SAC: environment steps (of all envs) between updates")
+    gradient_steps: int = arg(8, "SAC: gradient steps per update")
+    learning_starts: int = arg(10_000, "SAC: steps before the first update")
     # run
-    checkpoint_every: int = 1_000_000
-    out: str = "runs/ppo"
-    resume: bool = False
+    checkpoint_every: int = arg(1_000_000, "environment steps between checkpoints")
+    out: str = arg("runs/ppo", "run folder: checkpoints, args.json, logs")
+    resume: bool = arg(False, "continue the run in --out from its checkpoint and args.json")
+
+
+#: Flags that --resume takes from the command line rather than from args.json.
+RESUMABLE = {"total_timesteps", "out", "resume"}
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        shown = " ".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+        help_ = f"{f.metadata['help']} (default: {shown})"
+        # SUPPRESS: only flags actually given appear, so --resume can tell them apart.
+        if f.type == "bool":
+            ap.add_argument(f"--{f.name}", action="store_true", default=argparse.SUPPRESS, help=help_)
+        elif f.type == "tuple":
+            ap.add_argument(f"--{f.name}", nargs="+", type=float if f.name.endswith("_mm") else int,
+                            default=argparse.SUPPRESS, help=help_)
+        else:
+            ap.add_argument(f"--{f.name}", type={"int": int, "float": float, "str": str}[f.type],
+                            default=argparse.SUPPRESS, help=help_)
+    return ap
+
+
+def _check_device(name: str, value: str) -> str | None:
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError):
+        return f"--{name} {value!r} is not a torch device (e.g. cpu, cuda, cuda:1)"
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return f"--{name} {value}: CUDA is not available in this torch build or on this machine"
+    return None
 
 
 def parse(argv=None) -> Args:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        if f.type == "bool":
-            ap.add_argument(f"--{f.name}", action="store_true")
-        elif f.type == "tuple":
-            ap.add_argument(f"--{f.name}", nargs="+", type=float if f.name.endswith("_mm") else int, default=f.default)
-        else:
-            ap.add_argument(f"--{f.name}", type={"int": int, "float": float, "str": str}[f.type], default=f.default)
-    ns = ap.parse_args(argv)
-    args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in vars(ns).items()})
+    """Arguments from the command line, or with ``--resume`` from the run's
+    ``args.json``; every value is checked before anything is written."""
+    ap = _parser()
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(ap.parse_args(argv)).items()}
+    if given.get("resume"):
+        out = Path(given.get("out", Args.out))
+        recorded = out / "args.json"
+        if not recorded.is_file():
+            ap.error(f"--resume: {recorded} not found; is {out} a run folder?")
+        saved = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(recorded.read_text()).items()}
+        conflicts = [f"--{k} {given[k]!r} (the run has {saved.get(k)!r})" for k in given
+                     if k not in RESUMABLE and given[k] != saved.get(k)]
+        if conflicts:
+            ap.error("--resume continues the run with its recorded arguments; these flags conflict: " + "; ".join(conflicts)
+                     + ". Start a new run with another --out to change them.")
+        known = {f.name for f in dataclasses.fields(Args)}
+        args = Args(**{**{k: v for k, v in saved.items() if k in known}, **given})
+    else:
+        args = Args(**given)
+    problems = [p for p in (_check_device("device", args.device), _check_device("env_device", args.env_device)) if p]
     if args.algo not in ("ppo", "sac"):
-        ap.error("--algo must be ppo or sac")
+        problems.append(f"--algo must be ppo or sac, got {args.algo!r}")
+    for name in ("total_timesteps", "num_envs", "checkpoint_every"):
+        if getattr(args, name) < 1:
+            problems.append(f"--{name} must be positive, got {getattr(args, name)}")
+    try:
+        TaskConfig(model=args.model, displacement_mm=args.displacements_mm, backend=args.physics_backend)
+    except (TypeError, ValueError) as e:
+        problems.append(f"the task refuses these arguments: {e} (--model, --displacements_mm, --physics_backend)")
+    if problems:
+        ap.error("; ".join(problems))
     return args
 
 
 def _atomic(path: Path, write) -> None:
-    """``write(tmp)`` then rename onto ``path``: a checkpoint is whole or absent.
+    """``write(tmp)`` then rename onto ``path``: a file is whole or absent.
     The temporary name keeps the suffix, which SB3's savers insist on."""
     tmp = path.with_name(".tmp-" + path.name)
     write(tmp)
     os.replace(tmp, path)
 
 
-class Progress(BaseCallback):
-    def __init__(self, bar):
-        super().__init__()
-        self.bar = bar
-
-    def _on_step(self) -> bool:
-        self.bar.n = self.model.num_timesteps
-        self.bar.refresh() if self.n_calls % 20 == 0 else None
-        return True
+CHECKPOINT_FILES = ("model.zip", "vecnormalize.pkl", "replay_buffer.pkl")
 
 
 def make_env(args: Args, training: bool = True):
-    venv = aflc_gym.make_sb3_vec_env(args.num_envs, model=args.model, displacement_mm=args.displacements_mm,
-                                     backend=args.physics_backend)
+    venv = aflc_gym.make_sb3_vec_env(args.num_envs, device=args.env_device, model=args.model,
+                                     displacement_mm=args.displacements_mm, backend=args.physics_backend)
     venv.seed(args.seed)
-    return VecNormalize(venv, training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
+    return VecNormalize(VecMonitor(venv), training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
 
 
 def new_model(args: Args, env):
@@ -123,6 +176,14 @@ def new_model(args: Args, env):
 
 
 def save_checkpoint(model, env, out: Path) -> None:
+    """Write the checkpoint; the one it replaces moves to ``out/previous``."""
+    previous = out / "previous"
+    if (out / "model.zip").exists():
+        previous.mkdir(exist_ok=True)
+        for name in CHECKPOINT_FILES:
+            if (out / name).exists():
+                shutil.copy2(out / name, previous / (".tmp-" + name))
+                os.replace(previous / (".tmp-" + name), previous / name)
     _atomic(out / "model.zip", model.save)
     _atomic(out / "vecnormalize.pkl", lambda p: p.write_bytes(pickle.dumps(env)))
     if isinstance(model, SAC):
@@ -130,39 +191,120 @@ def save_checkpoint(model, env, out: Path) -> None:
 
 
 def load_checkpoint(args: Args, out: Path):
+    """The model and normalised env of the checkpoint in ``out``; a broken or
+    missing file is named, with the checkpoint to resume from instead."""
     env = make_env(args)
-    saved = pickle.loads((out / "vecnormalize.pkl").read_bytes())
-    env.obs_rms, env.ret_rms = saved.obs_rms, saved.ret_rms
     cls = PPO if args.algo == "ppo" else SAC
-    model = cls.load(out / "model.zip", env=env, device=args.device)
+
+    def broken(name, error):
+        alt = out / "previous"
+        hint = (f"The checkpoint before it is in {alt}: copy its files into {out} to resume from there."
+                if (alt / "model.zip").exists() else f"No earlier checkpoint is kept; start a new run (without --resume).")
+        return SystemExit(f"error: cannot resume from {out / name}: {type(error).__name__}: {error}. {hint}")
+
+    try:
+        saved = pickle.loads((out / "vecnormalize.pkl").read_bytes())
+        env.obs_rms, env.ret_rms = saved.obs_rms, saved.ret_rms
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means the file is broken
+        raise broken("vecnormalize.pkl", e) from None
+    try:
+        model = cls.load(out / "model.zip", env=env, device=args.device)
+    except Exception as e:  # noqa: BLE001
+        raise broken("model.zip", e) from None
     if args.algo == "sac":
-        model.load_replay_buffer(out / "replay_buffer.pkl")
+        try:
+            model.load_replay_buffer(out / "replay_buffer.pkl")
+        except Exception as e:  # noqa: BLE001
+            raise broken("replay_buffer.pkl", e) from None
     return model, env
+
+
+class ResumableCSV(CSVOutputFormat):
+    """SB3's ``progress.csv``, continued on resume: an existing file keeps its
+    header and rows, and PPO's ``time/iterations`` counts from the run's
+    start (SB3 restarts it at 1 in every ``learn`` call)."""
+
+    def __init__(self, filename: Path, rollout_size: int | None):
+        exists = filename.exists() and filename.stat().st_size > 0
+        self.file = open(filename, "r+" if exists else "w+")  # noqa: SIM115 - closed by Logger.close
+        header = self.file.readline().strip() if exists else ""
+        self.keys = header.split(",") if header else []
+        self.file.seek(0, os.SEEK_END)
+        self.separator, self.quotechar = ",", '"'
+        self.rollout_size = rollout_size
+
+    def write(self, key_values, key_excluded, step=0):
+        if self.rollout_size and "time/iterations" in key_values:
+            key_values = {**key_values, "time/iterations": key_values["time/total_timesteps"] // self.rollout_size}
+        super().write(key_values, key_excluded, step)
+
+
+class Training(BaseCallback):
+    """Progress bar, periodic checkpoints, and a clean stop on Ctrl-C."""
+
+    def __init__(self, bar, env, out: Path, every: int):
+        super().__init__()
+        self.bar, self.env, self.out, self.every = bar, env, out, every
+        self.stop = False
+
+    def _on_training_start(self) -> None:
+        self.next_save = (self.model.num_timesteps // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        if self.n_calls % 20 == 0:
+            self.bar.n = self.model.num_timesteps
+            self.bar.refresh()
+        if self.model.num_timesteps >= self.next_save:
+            save_checkpoint(self.model, self.env, self.out)
+            self.next_save += self.every
+        return not self.stop
 
 
 def main(argv=None) -> Path:
     args = parse(argv)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.resume:
-        if not (out / "model.zip").exists():
-            raise SystemExit(f"--resume: no checkpoint in {out}")
         model, env = load_checkpoint(args, out)
     else:
+        if (out / "model.zip").exists():
+            raise SystemExit(f"error: {out} already holds a run; continue it with --resume, or choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
         env = make_env(args)
         model = new_model(args, env)
         _atomic(out / "args.json", lambda p: p.write_text(json.dumps(dataclasses.asdict(args), indent=2)))
-    model.set_logger(configure(str(out / "logs"), ["csv", "tensorboard"]))
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    rollout = args.n_steps * args.num_envs if args.algo == "ppo" else None
+    model.set_logger(Logger(str(logs), [ResumableCSV(logs / "progress.csv", rollout), make_output_format("tensorboard", str(logs))]))
 
     start, t0 = model.num_timesteps, time.perf_counter()
     with tqdm(total=args.total_timesteps, initial=start, desc=f"{args.algo} training", unit="step") as bar:
-        while model.num_timesteps < args.total_timesteps:
-            chunk = min(args.checkpoint_every, args.total_timesteps - model.num_timesteps)
-            model.learn(chunk, reset_num_timesteps=False, callback=Progress(bar))
-            save_checkpoint(model, env, out)
+        callback = Training(bar, env, out, args.checkpoint_every)
+
+        def interrupt(signum, frame):
+            if callback.stop:  # a second Ctrl-C: stop at once
+                raise KeyboardInterrupt
+            callback.stop = True
+            tqdm.write("interrupted: stopping after this step and saving a checkpoint (Ctrl-C again to abort)")
+
+        # Signal handlers can only be set from the main thread (not, say, in a Ray worker thread).
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous_handler = signal.signal(signal.SIGINT, interrupt) if main_thread else None
+        try:
+            if model.num_timesteps < args.total_timesteps:
+                model.learn(args.total_timesteps - model.num_timesteps, reset_num_timesteps=False, callback=callback)
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGINT, previous_handler)
+        save_checkpoint(model, env, out)
+    model.logger.close()
     seconds = time.perf_counter() - t0
     _atomic(out / "train_time.json", lambda p: p.write_text(json.dumps(
         {"seconds": seconds, "timesteps": model.num_timesteps, "resumed_from": start, "threads": torch.get_num_threads()})))
+    if callback.stop:
+        print(f"stopped at step {model.num_timesteps}; checkpoint in {out}; continue with: "
+              f"python agents/train.py --out {out} --resume")
+        raise SystemExit(130)
     print(f"trained {model.num_timesteps - start} steps in {seconds:.0f} s; checkpoint in {out}")
     return out
 

@@ -1,5 +1,8 @@
 """agents/: baselines hold a constant target, evaluate.py on a tiny suite, train.py --resume."""
+import csv
+import dataclasses
 import json
+import signal
 import pickle
 import sys
 from pathlib import Path
@@ -65,7 +68,7 @@ def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     model = train.new_model(args, env)
     model.learn(128)
     train.save_checkpoint(model, env, tmp_path)
-    (tmp_path / "args.json").write_text(json.dumps({"algo": "ppo"}))
+    (tmp_path / "args.json").write_text(json.dumps(dataclasses.asdict(args)))
     # "Interrupt" here: a new process would start from the files alone.
     resumed, renv = train.load_checkpoint(args, tmp_path)
     assert resumed.num_timesteps == 128
@@ -81,3 +84,117 @@ def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     assert info["resumed_from"] == 128 and info["timesteps"] == 256
     after = pickle.loads((tmp_path / "vecnormalize.pkl").read_bytes())
     assert after.obs_rms.count > env.obs_rms.count
+
+
+TINY = ["--num_envs", "2", "--n_steps", "128", "--batch_size", "64", "--n_epochs", "1", "--physics_backend", "eager",
+        "--net_arch", "8", "--displacements_mm", "0"]
+
+
+def _progress(out):
+    with open(out / "logs" / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_resume_appends_logs_and_records_episodes(tmp_path):
+    out = ["--out", str(tmp_path)]
+    train.main(TINY + out + ["--total_timesteps", "512"])
+    first = _progress(tmp_path)
+    train.main(out + ["--total_timesteps", "1024", "--resume"])
+    rows = _progress(tmp_path)
+    assert rows[: len(first)] == first and len(rows) == 2 * len(first)
+    iterations = [int(r["time/iterations"]) for r in rows]
+    assert iterations == list(range(1, len(rows) + 1))
+    # Episodes are 200 steps: with 2 envs, 512 steps end two of them.
+    assert any(r.get("rollout/ep_rew_mean") for r in rows)
+    assert (tmp_path / "previous" / "model.zip").exists()
+
+
+def test_resume_refuses_conflicting_flags_and_new_runs_refuse_an_old_folder(tmp_path):
+    out = ["--out", str(tmp_path)]
+    train.main(TINY + out + ["--total_timesteps", "256"])
+    with pytest.raises(SystemExit):
+        train.parse(out + ["--resume", "--num_envs", "4"])
+    args = train.parse(out + ["--resume", "--num_envs", "2", "--total_timesteps", "512"])
+    assert args.num_envs == 2 and args.n_steps == 128 and args.total_timesteps == 512 and args.net_arch == (8,)
+    with pytest.raises(SystemExit, match="already holds a run"):
+        train.main(TINY + out + ["--total_timesteps", "256"])
+
+
+@pytest.mark.parametrize("flag,value", [("--env_device", "banana"), ("--device", "cuda:7"), ("--model", "hill"),
+                                        ("--physics_backend", "jax"), ("--algo", "dqn")])
+def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, flag, value, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        train.main(["--out", str(out), flag, value])
+    assert flag in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_env_device_reaches_the_env():
+    args = train.parse(TINY + ["--env_device", "cpu"])
+    env = train.make_env(args)
+    assert env.venv.venv.env.device == torch.device("cpu")
+
+
+def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path, monkeypatch):
+    real = train.Training._on_step
+
+    def interrupted(self):
+        if self.model.num_timesteps == 64:
+            signal.raise_signal(signal.SIGINT)
+        return real(self)
+
+    monkeypatch.setattr(train.Training, "_on_step", interrupted)
+    with pytest.raises(SystemExit) as info:
+        train.main(TINY + ["--out", str(tmp_path), "--total_timesteps", "100000"])
+    assert info.value.code == 130
+    stopped = json.loads((tmp_path / "train_time.json").read_text())["timesteps"]
+    assert 64 <= stopped < 1000
+    monkeypatch.setattr(train.Training, "_on_step", real)
+    model, _ = train.load_checkpoint(train.parse(["--out", str(tmp_path), "--resume"]), tmp_path)
+    assert model.num_timesteps == stopped
+
+
+@pytest.mark.parametrize("name", ["vecnormalize.pkl", "model.zip"])
+def test_broken_checkpoint_files_are_named(tmp_path, name):
+    out = ["--out", str(tmp_path)]
+    train.main(TINY + out + ["--total_timesteps", "256", "--checkpoint_every", "128"])
+    path = tmp_path / name
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(SystemExit, match=rf"cannot resume from .*{name}.*previous: copy its files"):
+        train.load_checkpoint(train.parse(out + ["--resume"]), tmp_path)
+    path.unlink()
+    (tmp_path / "previous" / name).unlink()
+    with pytest.raises(SystemExit, match=rf"cannot resume from .*{name}"):
+        train.load_checkpoint(train.parse(out + ["--resume"]), tmp_path)
+
+
+def test_every_training_flag_has_help_with_its_default(capsys):
+    with pytest.raises(SystemExit):
+        train.parse(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(train.Args):
+        assert f"--{f.name}" in text
+    assert text.count("(default:") == len(dataclasses.fields(train.Args))
+
+
+def test_baselines_help_does_not_start_the_grid_search(capsys):
+    with pytest.raises(SystemExit) as info:
+        baselines.main(["--help"])
+    assert info.value.code == 0 and "--episodes" in capsys.readouterr().out
+
+
+def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, capsys, monkeypatch):
+    import matplotlib.figure
+
+    titles = []
+    real = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1])
+    rows = evaluate.main(["--checkpoint", "--seeds", "5", "--episodes", "1", "--plants", "millard-variant",
+                          "--displacements", "1", "--targets", "sine", "--backend", "eager", "--out", str(tmp_path)])
+    assert {(p, d) for _, p, d, *_ in rows} == {("millard-variant", 1.0)}
+    assert len(rows) == 4  # the four baselines
+    err = capsys.readouterr().err
+    assert "evaluate" in err and "4/4" in err  # the progress bar
+    assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)

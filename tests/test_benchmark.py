@@ -72,7 +72,7 @@ def test_loader_rejects_missing_manifest_and_files(tmp_path):
         dataset.load(tmp_path)
     path = _copy_one(tmp_path)
     path.unlink()
-    with pytest.raises(dataset.DataError, match="listed in the manifest but not found"):
+    with pytest.raises(dataset.DataError, match=r"listed in the manifest \(trials\[0\].file\) but not found"):
         dataset.load(tmp_path)
 
 

@@ -72,7 +72,7 @@ def test_muscle_params_refuse_invalid_values(field, value, match):
 
 
 def test_muscle_params_type_and_shape_errors():
-    with pytest.raises(TypeError, match="max_isometric_force must be a float or a torch.Tensor"):
+    with pytest.raises(TypeError, match="max_isometric_force must be a number, a NumPy array or a torch.Tensor"):
         aflc_gym.MuscleParams("big", 0.1, 0.2)
     with pytest.raises(ValueError, match=r"shape \(N,\)"):
         aflc_gym.MuscleParams(torch.ones(2, 2), 0.1, 0.2)

@@ -16,6 +16,7 @@ Real recordings in this schema run through the same benchmark with
 from __future__ import annotations
 
 import csv
+import importlib.resources
 import json
 import math
 from dataclasses import dataclass
@@ -23,8 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..params import MuscleParams
+
 COLUMNS = ("time_s", "mt_length_m", "force_n", "stimulus")
 _FORMATS = ("{:.3f}", "{:.9f}", "{:.6f}", "{:d}")
+
+
+def shipped_data() -> Path:
+    """The folder of the shipped synthetic benchmark set (``data/`` of the
+    repository, installed as the package ``aflc_gym.data``)."""
+    return Path(str(importlib.resources.files("aflc_gym.data")))
 
 
 class DataError(ValueError):
@@ -116,20 +125,52 @@ def load(directory) -> tuple[dict, list[Recording]]:
         manifest = json.loads(mpath.read_text())
     except json.JSONDecodeError as e:
         raise DataError(f"{mpath}, line {e.lineno}, column {e.colno}: {e.msg}") from None
+    if not isinstance(manifest, dict):
+        raise DataError(f"{mpath}: expected a JSON object at the top level, got {type(manifest).__name__}")
     for key in ("synthetic", "trials"):
         if key not in manifest:
             raise DataError(f"{mpath}: missing key '{key}'")
+    if not isinstance(manifest["synthetic"], bool):
+        raise DataError(f"{mpath}: 'synthetic' must be true or false, got {manifest['synthetic']!r}")
+    if not isinstance(manifest["trials"], list) or not manifest["trials"]:
+        raise DataError(f"{mpath}: 'trials' must be a non-empty list of trial objects, got {type(manifest['trials']).__name__}")
+    muscle_params(manifest, mpath)
     recordings = []
     for k, entry in enumerate(manifest["trials"]):
+        where = f"{mpath}: trials[{k}]"
+        if not isinstance(entry, dict):
+            raise DataError(f"{where}: expected an object with file, displacement_mm, stimulation, rate_hz; got {entry!r}")
         for key in ("file", "displacement_mm", "stimulation", "rate_hz"):
             if key not in entry:
-                raise DataError(f"{mpath}: trial {k} has no '{key}'")
+                raise DataError(f"{where}: missing '{key}'")
+        numbers = {}
+        for key, lo in (("displacement_mm", 0.0), ("rate_hz", 0.0)):
+            value = entry[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < lo:
+                raise DataError(f"{where}.{key}: must be a non-negative number, got {value!r}")
+            numbers[key] = float(value)
         if entry["stimulation"] not in ("constant", "random"):
-            raise DataError(f"{mpath}: trial {k}: stimulation must be 'constant' or 'random', got {entry['stimulation']!r}")
+            raise DataError(f"{where}.stimulation: must be 'constant' or 'random', got {entry['stimulation']!r}")
+        if not isinstance(entry["file"], str) or not entry["file"]:
+            raise DataError(f"{where}.file: must be a file name, got {entry['file']!r}")
         path = directory / entry["file"]
         if not path.exists():
-            raise DataError(f"{path}: listed in the manifest but not found")
+            raise DataError(f"{path}: listed in the manifest (trials[{k}].file) but not found")
+        if not path.is_file():
+            raise DataError(f"{path}: listed in the manifest (trials[{k}].file) but is not a file")
         data = _read_csv(path)
-        recordings.append(Recording(Path(entry["file"]).stem, float(entry["displacement_mm"]), entry["stimulation"],
-                                    float(entry["rate_hz"]), *data.T))
+        recordings.append(Recording(Path(entry["file"]).stem, numbers["displacement_mm"], entry["stimulation"],
+                                    numbers["rate_hz"], *data.T))
     return manifest, recordings
+
+
+def muscle_params(manifest: dict, source="manifest.json") -> MuscleParams:
+    """The muscle the models use: the cat-soleus preset with the manifest's
+    ``muscle`` fields (SI units, :meth:`MuscleParams.to_dict` names) over it."""
+    muscle = manifest.get("muscle", {})
+    if not isinstance(muscle, dict):
+        raise DataError(f"{source}: 'muscle' must be an object of MuscleParams fields, got {muscle!r}")
+    try:
+        return MuscleParams.from_dict({**MuscleParams.cat_soleus().to_dict(), **muscle}, source=f"{source}: muscle")
+    except ValueError as e:
+        raise DataError(str(e)) from None

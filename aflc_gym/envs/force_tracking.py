@@ -21,10 +21,13 @@ Constructor keywords (both envs; units in brackets):
   instead of the nominal model (sim-to-real gap studies).
 - ``backend``: "eager" or "compile" for the physics step.
 
-Actions outside [0, 1] are clipped; a NaN action raises ``ValueError`` and
-leaves the state as it was.
+Actions outside [0, 1] are clipped; a NaN or infinite action raises
+``ValueError`` and leaves the state as it was. ``device`` is checked when the
+env is made (a CUDA device without CUDA raises ``ValueError`` there).
 """
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -33,6 +36,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import task
 from .task import TaskConfig
+
+if TYPE_CHECKING:
+    from .sb3 import SB3VecEnv
 
 _OUTPUTS = {"numpy": lambda t: t.detach().cpu().numpy(), "torch": lambda t: t}
 
@@ -49,9 +55,54 @@ def _actions(action, n: int, device) -> torch.Tensor:
     if a.shape not in ((n, 1), (n,)):
         raise ValueError(f"action must have shape ({n}, 1), got {tuple(a.shape)}")
     a = a.to(device=device, dtype=torch.float32).reshape(n)
-    if bool(torch.isnan(a).any()):
-        raise ValueError("action contains NaN; the environment state was left unchanged")
+    if not bool(torch.isfinite(a).all()):
+        raise ValueError("action contains NaN or inf; the environment state was left unchanged")
     return a.clamp(0.0, 1.0)
+
+
+def _device(device) -> torch.device:
+    """The env's torch device, checked now rather than at the first reset."""
+    try:
+        d = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device {device!r} is not a torch device (e.g. 'cpu', 'cuda', 'cuda:1')") from None
+    if d.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: CUDA is not available (torch {torch.__version__} "
+                         f"{'has no CUDA support' if torch.version.cuda is None else 'finds no GPU'})")
+    if d.type == "cuda" and d.index is not None and d.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) present")
+    return d
+
+
+def _render(history, cfg: TaskConfig) -> np.ndarray:
+    """An RGB frame of target, force and activation over the episode so far."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, target, force, act = (np.array(x) for x in zip(*history))
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6, 4), sharex=True, dpi=80, height_ratios=[3, 1])
+    ax.plot(t, target, "k--", label="target")
+    ax.plot(t, force, "C0", label="force")
+    ax.set_ylabel("tendon force (N)")
+    ax.legend(loc="upper right")
+    ax2.plot(t, act, "C1")
+    ax2.set_ylabel("activation")
+    ax2.set_ylim(0, 1)
+    ax2.set_xlabel("time (s)")
+    ax2.set_xlim(0, cfg.episode_steps * cfg.control_dt)
+    fig.tight_layout()
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return image
+
+
+def _record(cfg: TaskConfig, s: task.TaskState, i: int = 0):
+    """(time, target, force, activation) of environment ``i`` now."""
+    k = int(s.step[i])
+    return (k * cfg.control_dt, float(s.target[i, k]), float(s.force[i]), float(s.activation[i]))
 
 
 class ForceTrackingVectorEnv(VectorEnv):
@@ -63,20 +114,24 @@ class ForceTrackingVectorEnv(VectorEnv):
     ``output="torch"`` returns tensors on ``device`` instead of numpy arrays.
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, num_envs: int = 1, device: str | torch.device = "cpu", output: str = "numpy", **task_kwargs):
+    def __init__(self, num_envs: int = 1, device: str | torch.device = "cpu", output: str = "numpy",
+                 render_mode: str | None = None, **task_kwargs):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if output not in _OUTPUTS:
             raise ValueError(f"output must be one of {', '.join(_OUTPUTS)}, got {output!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         try:
             self.config = TaskConfig(**task_kwargs)
         except TypeError as e:
             raise TypeError(f"ForceTracking: {e}") from None
         self.num_envs = num_envs
-        self.render_mode = None
-        self.device = torch.device(device)
+        self.render_mode = render_mode
+        self.device = _device(device)
+        self._history: list = []
         self._out = _OUTPUTS[output]
         self.single_observation_space, self.single_action_space = _spaces(self.config)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
@@ -84,7 +139,7 @@ class ForceTrackingVectorEnv(VectorEnv):
         self._gen = torch.Generator().manual_seed(int(np.random.SeedSequence().generate_state(1)[0]))
         self.state: task.TaskState | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray | torch.Tensor, dict]:
         if seed is not None:
             if not isinstance(seed, int):
                 raise TypeError(f"seed must be an int (one seed for the whole batch), got {type(seed).__name__}")
@@ -96,22 +151,37 @@ class ForceTrackingVectorEnv(VectorEnv):
             mask = torch.as_tensor(np.asarray(mask, dtype=bool) if not isinstance(mask, torch.Tensor) else mask, device=self.device)
             fresh = task.merge(mask, fresh, self.state)
         self.state = fresh
+        if self.render_mode:
+            self._history = [_record(self.config, self.state)]
         return self._out(task.observe(self.config, self.state)), {}
 
-    def step(self, actions):
+    def step(self, actions) -> tuple:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         a = _actions(actions, self.num_envs, self.device)
         state, reward, truncated = task.step(self.config, self.state, a)
         obs = task.observe(self.config, state)
         infos = {}
+        if self.render_mode:
+            self._history.append(_record(self.config, state))
         if bool(truncated.any()):
             infos = {"final_obs": self._out(obs), "_final_obs": self._out(truncated)}
             state = task.merge(truncated, task.reset(self.config, self._gen, self.num_envs, self.device), state)
             obs = task.observe(self.config, state)
+            if self.render_mode and bool(truncated[0]):
+                self._history = [_record(self.config, state)]
         self.state = state
         terminated = torch.zeros_like(truncated)
         return self._out(obs), self._out(reward.float()), self._out(terminated), self._out(truncated), infos
+
+    def render(self) -> tuple[np.ndarray] | None:
+        """``rgb_array``: a frame of environment 0's episode so far (one
+        frame, not one per environment: a batch may hold thousands)."""
+        if self.render_mode != "rgb_array":
+            return None
+        if not self._history:
+            raise RuntimeError("call reset() before render()")
+        return (_render(self._history, self.config),)
 
 
 class ForceTrackingEnv(gym.Env):
@@ -133,58 +203,37 @@ class ForceTrackingEnv(gym.Env):
         self.action_space = self._vec.single_action_space
         self._history: list[tuple[float, float, float, float]] = []
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         if seed is not None:
             self.action_space.seed(seed)
         obs, _ = self._vec.reset(seed=seed)
-        self._history = [self._record()]
+        self._history = [_record(self.config, self._vec.state)]
         return obs[0], {}
 
-    def _record(self):
-        s = self._vec.state
-        i = int(s.step[0])
-        return (i * self.config.control_dt, float(s.target[0, i]), float(s.force[0]), float(s.activation[0]))
-
-    def step(self, action):
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._vec.state is None:
             raise RuntimeError("call reset() before step()")
+        if int(self._vec.state.step[0]) >= self.config.episode_steps:
+            raise RuntimeError(f"the episode ended (truncated after {self.config.episode_steps} steps); call reset()")
         if tuple(np.shape(action)) != (1,):
             raise ValueError(f"action must have shape (1,), got {tuple(np.shape(action))}")
         a = _actions(action, 1, self._vec.device)
         state, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
-        self._history.append(self._record())
+        self._history.append(_record(self.config, state))
         obs = task.observe(self.config, state)[0].numpy()
         return obs, float(reward[0]), False, bool(truncated[0]), {}
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        t, target, force, act = (np.array(x) for x in zip(*self._history))
-        fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6, 4), sharex=True, dpi=80, height_ratios=[3, 1])
-        ax.plot(t, target, "k--", label="target")
-        ax.plot(t, force, "C0", label="force")
-        ax.set_ylabel("tendon force (N)")
-        ax.legend(loc="upper right")
-        ax2.plot(t, act, "C1")
-        ax2.set_ylabel("activation")
-        ax2.set_ylim(0, 1)
-        ax2.set_xlabel("time (s)")
-        ax2.set_xlim(0, self.config.episode_steps * self.config.control_dt)
-        fig.tight_layout()
-        fig.canvas.draw()
-        image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        plt.close(fig)
-        return image
+        if not self._history:
+            raise RuntimeError("call reset() before render()")
+        return _render(self._history, self.config)
 
 
-def make_sb3_vec_env(num_envs: int, **kwargs):
+def make_sb3_vec_env(num_envs: int, **kwargs) -> "SB3VecEnv":
     """A stable-baselines3 ``VecEnv`` backed by one :class:`ForceTrackingVectorEnv`."""
     from .sb3 import SB3VecEnv
 

@@ -34,10 +34,11 @@ def _rate(make, n, steps, repeats, torch_actions=False):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym env-speed", description=__doc__)
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 16384])
+    ap = argparse.ArgumentParser(prog="aflc-gym env-speed", description=__doc__,
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 16384], help="numbers of environments")
     ap.add_argument("--steps", type=int, default=20, help="control steps per timing")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the median is reported")
     ap.add_argument("--sync-max", type=int, default=64,
                     help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step")
     args = ap.parse_args(argv)

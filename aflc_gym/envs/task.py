@@ -38,7 +38,7 @@ import torch
 
 from ..models import MuscleState, activation_step, get_model, muscle_step, muscle_tensors, static_equilibrium
 from ..params import MuscleParams
-from ..simulation import BACKENDS, coupling_coefficients
+from ..simulation import BACKENDS, as_seconds, coupling_coefficients
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -89,9 +89,7 @@ class TaskConfig:
         if not isinstance(self.params, MuscleParams) or self.params.batch_size() is not None:
             raise ValueError("params must be a single-muscle MuscleParams (floats, not tensors)")
         for name in ("control_dt", "physics_dt"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
+            setattr(self, name, as_seconds(name, getattr(self, name)))
         ratio = self.control_dt / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})")
@@ -99,7 +97,8 @@ class TaskConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < (1 if name == "episode_steps" else 0):
                 raise ValueError(f"{name} must be a {'positive' if name == 'episode_steps' else 'non-negative'} integer, got {v!r}")
-        self.targets = tuple(self.targets)
+        # A single kind given as a string is one kind, not its letters.
+        self.targets = (self.targets,) if isinstance(self.targets, str) else tuple(self.targets)
         bad = [t for t in self.targets if t not in TARGET_KINDS]
         if not self.targets or bad:
             raise ValueError(f"targets must be a non-empty subset of {TARGET_KINDS}, got {self.targets!r}")
@@ -110,8 +109,8 @@ class TaskConfig:
         for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
                          ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not (0 <= v <= hi):
-                raise ValueError(f"{name} must be in [0, {hi}], got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (0 <= v <= hi):
+                raise ValueError(f"{name} must be a finite number in [0, {hi}], got {v!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.plant is not None and not isinstance(self.plant, Plant):
