@@ -72,7 +72,7 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
 
 def check_dtype(name: str, dtype: torch.dtype) -> None:
     """Refuse dtypes too coarse for the core: float16 resolves a 6 cm MT length
-    only to ~30 µm (about 0.04 f_o of tendon force) and bfloat16 to ~0.2 mm,
+    only to ~30 µm (about 0.03 f_o of tendon force at 30 f_o per unit strain) and bfloat16 to ~0.2 mm,
     and their curve-table indices overflow."""
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"{name} has dtype {dtype}; the muscle models run in float32 or float64 "

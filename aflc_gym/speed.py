@@ -55,6 +55,16 @@ def core_speed(models, sizes, steps, repeats, backends, devices, dtype=torch.flo
     return rows
 
 
+def table_build_seconds() -> float:
+    """Seconds to build one model's four curve tables from scratch: what the
+    first ``simulate()`` of a process pays once."""
+    p = MODELS["millard"].curves_in_use(MuscleParams.cat_soleus())
+    start = time.perf_counter()
+    for curve in (p.active_force_length, p.force_velocity, p.passive_force_length, p.tendon_force_length):
+        curve._build_table()
+    return time.perf_counter() - start
+
+
 def opensim_speed(steps: int):
     """OpenSim's damped Millard muscle on the same trial: wall time at accuracy
     1e-7, and the RMS force deviation (N) of that run and of ours from an
@@ -88,6 +98,7 @@ def main(argv=None):
         args.no_opensim = True
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    build = statistics.median(table_build_seconds() for _ in range(args.repeats))
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
 
     print(f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
@@ -101,6 +112,8 @@ def main(argv=None):
     for (model, device, backend), rates in table.items():
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[n]:.3g}" for n in args.sizes) + " |")
 
+    print(f"\nstart-up: one model's four curve tables build in {build:.3f} s (median of {args.repeats}), "
+          f"paid once by the first simulate() of a process")
     if "aflc1" in args.models and "aflc2" in args.models:
         print()
         for device in devices:
