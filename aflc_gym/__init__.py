@@ -5,11 +5,11 @@ import gymnasium as _gym
 from . import curves
 from .models import MODELS
 from .params import MuscleParams
-from .simulation import BACKENDS, Trajectory, simulate
+from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, simulate
 from .envs import ForceTrackingEnv, ForceTrackingVectorEnv, Plant, make_sb3_vec_env
 
 __all__ = [
-    "curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "BACKENDS",
+    "curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS",
     "ForceTrackingEnv", "ForceTrackingVectorEnv", "Plant", "make_sb3_vec_env",
 ]
 __version__ = "0.1.0"

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, fields
 
 import torch
@@ -72,7 +73,18 @@ def _bernstein5(u: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return value, slope
 
 
-_TABLES: dict = {}
+#: Built tables, keyed by curve type and parameters (and device, dtype). Fits
+#: that vary a curve parameter make a new table per value, so the cache keeps
+#: only the most recent _TABLES_KEPT entries.
+_TABLES: OrderedDict = OrderedDict()
+_TABLES_KEPT = 64
+
+
+def _remember(key, value):
+    _TABLES[key] = value
+    while len(_TABLES) > _TABLES_KEPT:
+        _TABLES.popitem(last=False)
+    return value
 
 
 class Curve:
@@ -214,13 +226,11 @@ class Curve:
     def _shared_table(self, device, dtype):
         # Keyed by the parameters, so equal curves share one table.
         base = (type(self), dataclasses.astuple(self))
-        if base not in _TABLES:
-            _TABLES[base] = self._build_table()
         key = base + (torch.device(device), dtype)
-        if key not in _TABLES:
-            table, x0, inv_h, nonneg = _TABLES[base]
-            _TABLES[key] = (table.to(device=device, dtype=dtype), x0, inv_h, nonneg)
-        return _TABLES[key]
+        if key in _TABLES:
+            return _TABLES[key]
+        table, x0, inv_h, nonneg = _TABLES[base] if base in _TABLES else _remember(base, self._build_table())
+        return _remember(key, (table.to(device=device, dtype=dtype), x0, inv_h, nonneg))
 
     def value_and_slope(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Fast value and slope (d value / d x) from the Hermite table."""

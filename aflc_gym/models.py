@@ -41,6 +41,7 @@ __all__ = [
     "StepOutput",
     "muscle_tensors",
     "static_equilibrium",
+    "at_rest",
     "muscle_step",
     "activation_step",
     "pennation_and_tendon_length",
@@ -78,9 +79,11 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     """AFLC 2: the active force-length curve reshaped for the activation.
 
     Its optimum moves as in AFLC 1, to 1 + γ (1 − a); its active slack length
-    (the minimum active length l̃₀) moves by the smaller amount
-    κ γ (1 − a), κ = ``slack_shift_ratio`` in [0, 1] (Huijing 1998: both shift
-    to longer lengths at low rates, the slack length less); the maximum active
+    (the minimum active length l̃₀) moves by κ γ (1 − a), κ =
+    ``slack_shift_ratio`` in [0, 1.6] (Huijing 1998: both shift to longer
+    lengths at low rates, the slack length less, κ < 1; Rack & Westbury's
+    data suggest the foot may move more, κ > 1), and stays at least 0.05
+    below the optimum; the maximum active
     length l̃₃ stays. Each limb is stretched affinely between its moved end
     points, which for a Bezier curve is the same as redrawing it through the
     moved points (Bezier curves are affine invariant), so the transition point
@@ -90,7 +93,7 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     x0, x3 = active_curve.min_active_norm_fiber_length, active_curve.max_active_norm_fiber_length
     shift = gamma * (1.0 - activation)
     optimum = 1.0 + shift
-    slack = x0 + slack_shift_ratio * shift
+    slack = torch.minimum(x0 + slack_shift_ratio * shift, optimum - 0.05)
     ascending = (1.0 - x0) / (optimum - slack)
     descending = (x3 - 1.0) / (x3 - optimum)
     slope = torch.where(norm_fiber_length < optimum, ascending, descending)
@@ -130,15 +133,28 @@ class Coupling:
 
 
 NO_COUPLING = Coupling(_no_coupling, {})
+# Coefficient ranges. They bound what the formulas can mean, not what data
+# may ask for, so that a fit does not stop on a range:
+# - AFLC 1 gamma <= 3: the optimum then sits at up to 4 l_opt (at a = 0).
+#   Fibers are not measured that long (the default passive force is already
+#   ~1.9 f_o at 2 l_opt), so no data could show a larger shift.
+# - AFLC 2 gamma <= 0.8: this model keeps the maximum active length fixed
+#   (1.81 l_opt for the default curve), and the optimum 1 + gamma must stay
+#   below it.
+# - slack_shift_ratio <= 1.6: the active slack length may move more than the
+#   optimum (Rack & Westbury's data suggest so), as long as it stays below
+#   it: x0 + kappa s < 1 + s for shifts s up to 0.8 needs kappa < 1 + (1 - x0)
+#   / 0.8 = 1.69 for the default x0 = 0.4441. _curve_coupling also keeps the
+#   ascending limb at least 0.05 wide for curves with a larger x0.
 AFLC1_COUPLING = Coupling(
     _optimal_length_coupling,
-    {"gamma": (0.15, (0.0, 1.0), "optimal fiber length shift per unit of (1 - a)")},
+    {"gamma": (0.15, (0.0, 3.0), "optimal fiber length shift per unit of (1 - a)")},
 )
 AFLC2_COUPLING = Coupling(
     _curve_coupling,
     {
         "gamma": (0.15, (0.0, 0.8), "optimal fiber length shift per unit of (1 - a)"),
-        "slack_shift_ratio": (0.5, (0.0, 1.0), "active slack length shift as a fraction of the optimum's"),
+        "slack_shift_ratio": (0.5, (0.0, 1.6), "active slack length shift as a fraction of the optimum's"),
     },
 )
 # Rockenfeller et al. (2015), Table 1: q0 = 0.005, nu = 3, k = 2.9,
@@ -325,6 +341,16 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
         norm = torch.where((step > a) & (step < b) & torch.isfinite(step), step, 0.5 * (a + b))
     norm = torch.where(r_lo >= 0, lo, norm)
     return MuscleState(norm * lopt, torch.zeros_like(norm))
+
+
+def at_rest(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> tuple[MuscleState, StepOutput]:
+    """Static equilibrium and what a step reports there (tendon force, N).
+
+    From equilibrium, a step at the same MT length has zero velocity and zero
+    residual, so its output is the equilibrium's own force."""
+    state = static_equilibrium(mt_length, activation, m, model, coeffs)
+    _, out = muscle_step(state, mt_length, torch.zeros_like(mt_length), activation, 1e-3, m, model, coeffs)
+    return state, out
 
 
 def _rigid_norm_length(mt_length, m: MuscleTensors):

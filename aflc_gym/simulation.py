@@ -8,10 +8,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .models import activation_step, pennation_and_tendon_length, get_model, muscle_step, muscle_tensors, static_equilibrium
+from .models import activation_step, at_rest, get_model, muscle_step, muscle_tensors, pennation_and_tendon_length, static_equilibrium
 from .params import MuscleParams
 
-__all__ = ["simulate", "Trajectory", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
+__all__ = ["simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
 
 
 class Trajectory(NamedTuple):
@@ -22,6 +22,15 @@ class Trajectory(NamedTuple):
     fiber_length: torch.Tensor  # m
     fiber_velocity: torch.Tensor  # m/s, positive lengthening
     activation: torch.Tensor  # 1
+    pennation_angle: torch.Tensor  # rad
+    tendon_length: torch.Tensor  # m
+
+
+class Equilibrium(NamedTuple):
+    """A musculotendon at rest; every field has the broadcast shape of the inputs."""
+
+    force: torch.Tensor  # tendon force, N
+    fiber_length: torch.Tensor  # m
     pennation_angle: torch.Tensor  # rad
     tendon_length: torch.Tensor  # m
 
@@ -225,3 +234,52 @@ def simulate(
     time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
 
+
+def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = None, **coupling) -> Equilibrium:
+    """Static equilibrium (fiber velocity zero) of ``model`` at MT length
+    ``lmt`` (m) and ``activation`` (in [0, 1], clamped below at
+    ``minimum_activation``), elementwise.
+
+    ``lmt`` and ``activation`` may be numbers or arrays of any shapes that
+    broadcast; (N,) parameter fields and coefficients broadcast along the last
+    dimension. This is the isometric force-length relation of the model, the
+    first sample of every :func:`simulate` trial, and differentiable like it.
+    """
+    mdl = get_model(model)
+    params = MuscleParams.cat_soleus() if params is None else params
+    if not isinstance(params, MuscleParams):
+        raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
+    like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
+    tensors = []
+    for name, x in (("lmt", lmt), ("activation", activation)):
+        if isinstance(x, torch.Tensor):
+            t = x
+        else:
+            arr = np.asarray(x)
+            if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
+                raise TypeError(f"{name} must be numeric, got {x!r}")
+            t = torch.as_tensor(arr)
+        t = t.to(torch.float64 if like is None else like.dtype) if not t.is_floating_point() else t
+        if like is not None:
+            t = t.to(dtype=like.dtype, device=like.device)
+        check_dtype(name, t.dtype)
+        if not bool(torch.isfinite(t.detach()).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+        tensors.append(t)
+    L, A = tensors
+    if bool((L.detach() <= 0).any()):
+        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    if bool(((A.detach() < 0) | (A.detach() > 1)).any()):
+        raise ValueError("activation must be in [0, 1]")
+    coeffs = coupling_coefficients(model, params.batch_size(), L.dtype, L.device, **coupling)
+    pn = params.batch_size()
+    try:
+        shape = torch.broadcast_shapes(L.shape, A.shape, (pn,) if pn else (), *(c.shape for c in coeffs.values()))
+    except RuntimeError:
+        raise ValueError(f"shapes do not broadcast: lmt {tuple(L.shape)}, activation {tuple(A.shape)}, params N={pn}, "
+                         f"coefficients {[tuple(c.shape) for c in coeffs.values()]}") from None
+    L, A = L.expand(shape), A.expand(shape)
+    m = muscle_tensors(params, mdl, L.dtype, L.device)
+    _, out = at_rest(L, torch.maximum(A, m.minimum_activation), m, mdl, coeffs)
+    pennation, tendon_length = pennation_and_tendon_length(out.fiber_length, L, m)
+    return Equilibrium(out.force, out.fiber_length, pennation, tendon_length)

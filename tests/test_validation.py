@@ -46,7 +46,7 @@ def test_coupling_coefficients_are_checked():
         aflc_gym.simulate("millard", LMT, ACT, dt=1e-3, gamma=0.1)
     with pytest.raises(TypeError, match="its coefficients: gamma"):
         aflc_gym.simulate("aflc1", LMT, ACT, dt=1e-3, gama=0.1)
-    with pytest.raises(ValueError, match=r"gamma .* must be in \[0.0, 1.0\]"):
+    with pytest.raises(ValueError, match=r"gamma .* must be in \[0.0, 3.0\]"):
         aflc_gym.simulate("aflc1", LMT, ACT, dt=1e-3, gamma=-0.1)
     with pytest.raises(ValueError, match="slack_shift_ratio"):
         aflc_gym.simulate("aflc2", LMT, ACT, dt=1e-3, slack_shift_ratio=2.0)

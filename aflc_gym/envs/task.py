@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..models import MuscleState, activation_step, get_model, muscle_step, muscle_tensors, static_equilibrium
+from ..models import MuscleState, activation_step, at_rest, get_model, muscle_tensors
 from ..params import MuscleParams
 from ..simulation import BACKENDS, as_seconds, coupling_coefficients
 
@@ -166,8 +166,7 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
         grid = torch.linspace(cfg.reference_length - span, cfg.reference_length + span, max(3, round(2 * span / 5e-5) + 1),
                               dtype=torch.float64)
         ones = torch.ones_like(grid)
-        state = static_equilibrium(grid, ones, m, model, coeffs)
-        _, out = muscle_step(state, grid, torch.zeros_like(grid), ones, cfg.physics_dt, m, model, coeffs)
+        _, out = at_rest(grid, ones, m, model, coeffs)
         cfg._reachable = (float(grid[0]), float(grid[1] - grid[0]), out.force)
     start, step, force = cfg._reachable
     force = force.to(device=lmt.device, dtype=lmt.dtype)
@@ -249,8 +248,7 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     plant_m, plant_c = _plant(cfg, gen, n, device, dtype)
     a0 = plant_m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
     model = get_model(cfg.plant_spec.model)
-    muscle = static_equilibrium(lmt[:, 0], a0, plant_m, model, plant_c)
-    _, out = muscle_step(muscle, lmt[:, 0], torch.zeros_like(a0), a0, cfg.physics_dt, plant_m, model, plant_c)
+    muscle, out = at_rest(lmt[:, 0], a0, plant_m, model, plant_c)
     zeros = torch.zeros(n, device=device, dtype=dtype)
     return TaskState(muscle, a0, out.force, zeros, torch.zeros(n, dtype=torch.long, device=device), target, lmt, (plant_m, plant_c))
 

@@ -1,0 +1,495 @@
+"""Parameter identification: fit a model's quantities to measured forces.
+
+    result = aflc_gym.fit.fit("aflc1", trials, {"gamma": (0, 2), "activation": (0, 1),
+                                               "max_isometric_force": (5, 60)})
+
+A :class:`Trial` is one recording: MT length (m) and measured tendon force
+(N), sampled every ``dt`` seconds (a time series, run through
+:func:`aflc_gym.simulate`), or with ``dt=None`` a set of independent static
+samples (each an isometric equilibrium, :func:`aflc_gym.equilibrium`), plus
+its activation or excitation, a weight, and a group.
+
+Free quantities, each with bounds ``(lower, upper)`` or ``(lower, upper, start)``:
+
+- any numeric :class:`~aflc_gym.MuscleParams` field (``max_isometric_force``, ...);
+- any curve parameter as ``CURVE.PARAMETER`` with the curve field and
+  OpenSim's parameter name (``active_force_length.min_norm_active_fiber_length``,
+  ``tendon_force_length.strain_at_one_norm_force``; this package's own
+  spellings are accepted too);
+- the model's coupling coefficients (``gamma``, ``slack_shift_ratio``, ...);
+- ``activation``: one constant level per group of trials (a trial's
+  ``group``; trials without a group are a group each);
+- ``length_offset`` (m), added to every trial's MT length.
+
+The fit is a projected Levenberg-Marquardt on the weighted force residuals:
+the gradient of the cost comes from autograd through the simulation, the
+Gauss-Newton curvature JᵀJ and the standard errors from a Jacobian of
+central differences in which every restart and every perturbation run in one
+batched call. All restarts (the given start, then scrambled Sobol points inside
+the bounds) and all trials run batched. Curve parameters are baked into tables
+shared by a batch, so each distinct curve setting gets its own call, and
+their gradient comes from the Jacobian. Standard errors are
+sqrt(diag(s² (JᵀJ)⁻¹)) at the optimum, s² the weighted residual variance,
+for quantities not on a bound. A quantity within 1e-6 of its range of a
+bound is reported in ``on_bound``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .models import get_model
+from .params import MuscleParams
+from .simulation import as_seconds, equilibrium, simulate
+
+__all__ = ["Trial", "FitResult", "fit", "CURVE_ALIASES"]
+
+#: OpenSim's parameter names where this package spells them differently.
+CURVE_ALIASES = {
+    "min_norm_active_fiber_length": "min_active_norm_fiber_length",
+    "max_norm_active_fiber_length": "max_active_norm_fiber_length",
+}
+
+
+@dataclass
+class Trial:
+    """One recording.
+
+    mt_length: MT length, m, (T,).
+    force: measured tendon force, N, (T,).
+    activation: (T,) or a number, in [0, 1]; or ``excitation`` for a time
+        series; or neither when ``activation`` is a free quantity.
+    dt: sample interval, s; ``None`` for independent static samples.
+    weight: a number or (T,) of non-negative weights on the squared error.
+    group: trials with the same group share a fitted activation level.
+    name: for tables and messages.
+    """
+
+    mt_length: np.ndarray
+    force: np.ndarray
+    activation: np.ndarray | float | None = None
+    excitation: np.ndarray | None = None
+    dt: float | None = None
+    weight: np.ndarray | float = 1.0
+    group: object = None
+    name: str = ""
+
+    def __post_init__(self):
+        self.mt_length = np.asarray(self.mt_length, dtype=float).reshape(-1)
+        self.force = np.asarray(self.force, dtype=float).reshape(-1)
+        n = len(self.mt_length)
+        label = self.name or "trial"
+        if n == 0 or len(self.force) != n:
+            raise ValueError(f"{label}: mt_length ({n}) and force ({len(self.force)}) need the same, non-zero length")
+        if not (np.isfinite(self.mt_length).all() and np.isfinite(self.force).all()):
+            raise ValueError(f"{label}: mt_length and force must be finite")
+        if self.activation is not None and self.excitation is not None:
+            raise ValueError(f"{label}: give activation or excitation, not both")
+        for name in ("activation", "excitation"):
+            v = getattr(self, name)
+            if v is not None:
+                v = np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+                if not ((v >= 0) & (v <= 1)).all():
+                    raise ValueError(f"{label}: {name} must be in [0, 1]")
+                setattr(self, name, v)
+        if self.excitation is not None and self.dt is None:
+            raise ValueError(f"{label}: excitation needs a time series (dt); static samples take activation")
+        if self.dt is not None:
+            self.dt = as_seconds("dt", self.dt)
+        self.weight = np.broadcast_to(np.asarray(self.weight, dtype=float), (n,)).copy()
+        if not (np.isfinite(self.weight).all() and (self.weight >= 0).all()) or self.weight.sum() <= 0:
+            raise ValueError(f"{label}: weights must be finite, non-negative and not all zero")
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` found (the best restart)."""
+
+    values: dict  # quantity -> float, or {group: float} for "activation"
+    standard_errors: dict  # same layout; nan where on a bound or not identifiable
+    rmse: float  # N, over all samples with weight > 0, unweighted
+    rmse_per_trial: list  # N
+    on_bound: list  # quantities (or "activation[group]") that ended on a bound
+    predicted: list  # (T,) predicted force per trial, N
+    params: MuscleParams  # the fitted muscle
+    coefficients: dict  # the fitted coupling coefficients (floats)
+    cost_per_restart: np.ndarray  # 0.5 Σ w r² per restart at its end
+    iterations: int
+
+    def table(self) -> str:
+        """A markdown table of the values, their standard errors and bound flags."""
+        lines = ["| quantity | value | standard error | on bound |", "|---|---|---|---|"]
+        for name, value in self.values.items():
+            items = value.items() if isinstance(value, dict) else [(None, value)]
+            for g, v in items:
+                label = name if g is None else f"{name}[{g}]"
+                se = self.standard_errors[name] if g is None else self.standard_errors[name][g]
+                lines.append(f"| {label} | {v:.4g} | {se:.2g} | {'yes' if label in self.on_bound else ''} |")
+        return "\n".join(lines)
+
+
+@dataclass
+class _Slot:
+    quantity: str  # as given
+    kind: str  # "param", "curve", "coefficient", "activation", "offset"
+    key: object  # field name, (curve, parameter), coefficient name, group, None
+    lower: float
+    upper: float
+    start: float
+
+
+def _slots(model: str, free: dict, groups: list, params: MuscleParams) -> list[_Slot]:
+    spec = get_model(model).coupling.coefficients
+    numeric = set(params.numeric_fields())
+    out = []
+    for quantity, bound in free.items():
+        if not isinstance(bound, (tuple, list)) or len(bound) not in (2, 3):
+            raise ValueError(f"free[{quantity!r}] must be (lower, upper) or (lower, upper, start), got {bound!r}")
+        lo, hi = float(bound[0]), float(bound[1])
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"free[{quantity!r}]: need finite lower < upper, got {bound!r}")
+        start = float(bound[2]) if len(bound) == 3 else None
+        if start is not None and not lo <= start <= hi:
+            raise ValueError(f"free[{quantity!r}]: start {start} is outside [{lo}, {hi}]")
+        if quantity == "activation":
+            if not (0 <= lo and hi <= 1):
+                raise ValueError(f"free['activation']: bounds must lie in [0, 1], got {bound!r}")
+            out += [_Slot(quantity, "activation", g, lo, hi, start) for g in groups]
+            continue
+        if quantity == "length_offset":
+            kind, key = "offset", None
+        elif quantity in numeric:
+            kind, key = "param", quantity
+        elif quantity in spec:
+            kind, key = "coefficient", quantity
+        elif "." in quantity:
+            curve, _, name = quantity.partition(".")
+            name = CURVE_ALIASES.get(name, name)
+            target = getattr(params, curve, None)
+            if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+                raise ValueError(f"free[{quantity!r}]: no curve parameter {name!r} in {curve!r}")
+            kind, key = "curve", (curve, name)
+        else:
+            valid = sorted(numeric | set(spec) | {"activation", "length_offset"})
+            raise ValueError(f"unknown free quantity {quantity!r}; valid: {', '.join(valid)}, or CURVE.PARAMETER")
+        out.append(_Slot(quantity, kind, key, lo, hi, start))
+    return out
+
+
+class _Problem:
+    """The batched residual of R restarts: x (R, P) -> predicted forces (R, n)."""
+
+    def __init__(self, model, trials, slots, params, coefficients):
+        self.model, self.trials, self.slots, self.params = model, trials, slots, params
+        self.coefficients = dict(coefficients)
+        self.static = [k for k, t in enumerate(trials) if t.dt is None]
+        self.dynamic = [k for k, t in enumerate(trials) if t.dt is not None]
+        dts = {trials[k].dt for k in self.dynamic}
+        if len(dts) > 1:
+            raise ValueError(f"time-series trials must share one dt, got {sorted(dts)}")
+        self.dt = dts.pop() if dts else None
+        self.T = max((len(trials[k].mt_length) for k in self.dynamic), default=0)
+        free_act = any(s.kind == "activation" for s in slots)
+        for t in trials:
+            if free_act and (t.activation is not None or t.excitation is not None):
+                raise ValueError(f"{t.name or 'a trial'}: activation is a free quantity, so the trial must not give one")
+            if not free_act and t.activation is None and t.excitation is None:
+                raise ValueError(f"{t.name or 'a trial'}: give its activation (or excitation), or make 'activation' free")
+        self.measured = torch.tensor(np.concatenate([t.force for t in trials]))
+        self.weight = torch.tensor(np.concatenate([t.weight for t in trials]))
+        self.has_curves = any(s.kind == "curve" for s in slots)
+
+    def _columns(self, x, kind):
+        return {s.key: x[:, j] for j, s in enumerate(self.slots) if s.kind == kind}
+
+    def forces(self, x: torch.Tensor) -> torch.Tensor:
+        """Predicted forces (M, n) in trial order, for M independent rows of x.
+
+        Rows with the same curve parameters share one batched call (curves
+        are baked into tables shared by a batch)."""
+        curve_cols = [j for j, s in enumerate(self.slots) if s.kind == "curve"]
+        if not curve_cols:
+            return self._forces(x, self.params)
+        keys = [tuple(float(v) for v in row) for row in x.detach()[:, curve_cols]]
+        out = [None] * x.shape[0]
+        for key in dict.fromkeys(keys):
+            rows = [i for i, k in enumerate(keys) if k == key]
+            curves = {}
+            for j, v in zip(curve_cols, key):
+                curve, name = self.slots[j].key
+                curves.setdefault(curve, {})[name] = v
+            try:
+                p = self.params.replace(**{c: dataclasses.replace(getattr(self.params, c), **kw) for c, kw in curves.items()})
+            except ValueError:  # an invalid curve (e.g. a stiffness below 1/strain): no prediction
+                for i in rows:
+                    out[i] = torch.full_like(self.measured, math.nan)
+                continue
+            for i, f in zip(rows, self._forces(x[rows], p)):
+                out[i] = f
+        return torch.stack(out)
+
+    def _forces(self, x, base: MuscleParams):
+        R, K = x.shape[0], len(self.trials)
+        fields = {n: v.repeat_interleave(K) for n, v in self._columns(x, "param").items()}
+        params = base.replace(**fields) if fields else base
+        coeffs = {**self.coefficients, **{n: v.repeat_interleave(K) for n, v in self._columns(x, "coefficient").items()}}
+        acts = self._columns(x, "activation")
+        offset = self._columns(x, "offset").get(None)
+        out = [None] * K
+        for which, run in ((self.static, self._static), (self.dynamic, self._dynamic)):
+            if which:
+                for k, f in zip(which, run(which, x.shape[0], params, coeffs, acts, offset, K)):
+                    out[k] = f
+        return torch.cat(out, dim=1)
+
+    def _select(self, value, which, R, K):
+        """(R*K,)-batched tensors or floats, restricted to the trials ``which``."""
+        if not isinstance(value, torch.Tensor) or value.dim() == 0:
+            return value
+        index = torch.tensor([r * K + k for r in range(R) for k in which])
+        return value.index_select(0, index)
+
+    def _drive(self, k, acts, R, T):
+        t = self.trials[k]
+        if acts:
+            key = t.group if t.group is not None else ("trial", k)
+            return acts[key][None, :].expand(T, R), "activation"
+        name = "activation" if t.activation is not None else "excitation"
+        v = torch.tensor(getattr(t, name))
+        v = torch.cat([v, v[-1:].expand(T - len(v))]) if len(v) < T else v
+        return v[:, None].expand(T, R), name
+
+    def _batch(self, which, R, params, coeffs, K, T, pad):
+        p = params.replace(**{n: self._select(getattr(params, n), which, R, K) for n in params.numeric_fields()})
+        c = {n: self._select(v, which, R, K) for n, v in coeffs.items()}
+        lmt = []
+        for k in which:
+            v = torch.tensor(self.trials[k].mt_length)
+            lmt.append(torch.cat([v, v[-1:].expand(T - len(v))]) if pad and len(v) < T else v)
+        return p, c, lmt
+
+    def _static(self, which, R, params, coeffs, acts, offset, K):
+        # One equilibrium call: samples along dim 0, (restart, trial) along dim 1.
+        T = max(len(self.trials[k].mt_length) for k in which)
+        p, c, lmt = self._batch(which, R, params, coeffs, K, T, pad=True)
+        L = self._restart_major(lmt, R, T)
+        if offset is not None:
+            L = L + offset.repeat_interleave(len(which))[None, :]
+        A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
+        A = self._restart_major_cols(A, R, len(which))
+        f = equilibrium(self.model, L, A, params=p, **c).force
+        return self._split(f, which, R)
+
+    def _dynamic(self, which, R, params, coeffs, acts, offset, K):
+        T = self.T
+        p, c, lmt = self._batch(which, R, params, coeffs, K, T, pad=True)
+        L = self._restart_major(lmt, R, T)
+        if offset is not None:
+            L = L + offset.repeat_interleave(len(which))[None, :]
+        drives = [self._drive(k, acts, R, T) for k in which]
+        names = {n for _, n in drives}
+        if len(names) > 1:
+            raise ValueError("time-series trials must all give activation, or all excitation")
+        A = self._restart_major_cols(torch.cat([d for d, _ in drives], 1), R, len(which))
+        f = simulate(self.model, L, dt=self.dt, params=p, **{names.pop(): A}, **c).force
+        return self._split(f, which, R)
+
+    @staticmethod
+    def _restart_major(lmt, R, T):  # noqa: ARG004 - T documents the shape
+        """(T, R*K) with column r*K + k = trial k, from per-trial (T,) tensors."""
+        return torch.stack(lmt, 1).repeat(1, R)
+
+    @staticmethod
+    def _restart_major_cols(A, R, K):
+        """Columns ordered trial-major (k*R + r) -> restart-major (r*K + k)."""
+        return A.reshape(A.shape[0], K, R).transpose(1, 2).reshape(A.shape[0], R * K)
+
+    def _split(self, f, which, R):
+        K = len(which)
+        f = f.reshape(f.shape[0], R, K)
+        return [f[: len(self.trials[k].mt_length), :, j].T for j, k in enumerate(which)]
+
+    def residual(self, x):
+        return (self.forces(x) - self.measured) * self.weight.sqrt()
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """(R, n, P) d residual / d x by central differences: every restart and
+        every perturbation in one batched evaluation (forward-mode autograd
+        through the step's mixed dual/plain operations is ~100x slower here,
+        and reverse mode needs one backward pass per residual)."""
+        R, P = x.shape
+        lo = torch.tensor([s.lower for s in self.slots], dtype=x.dtype)
+        hi = torch.tensor([s.upper for s in self.slots], dtype=x.dtype)
+        # Curve tables are accurate to ~1e-10, so curve parameters take a
+        # larger step than quantities that enter the step exactly.
+        h = torch.tensor([1e-4 if s.kind == "curve" else 1e-6 for s in self.slots], dtype=x.dtype) * (hi - lo)
+        eye = torch.eye(P, dtype=x.dtype) * h
+        # One-sided at a bound: a quantity outside its range may not be valid.
+        up = torch.minimum(x[:, None, :] + eye, hi)
+        down = torch.maximum(x[:, None, :] - eye, lo)
+        with torch.no_grad():
+            r = self.residual(torch.cat([up, down], 1).reshape(R * 2 * P, P)).reshape(R, 2, P, -1)
+        width = (torch.diagonal(up, dim1=1, dim2=2) - torch.diagonal(down, dim1=1, dim2=2))  # (R, P)
+        return ((r[:, 0] - r[:, 1]) / width[:, :, None]).transpose(1, 2)
+
+    def gradient(self, x: torch.Tensor, J: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """(R, P) d cost / d x, cost = ½ Σ r²: by autograd through the
+        simulation, except for curve parameters (from the Jacobian)."""
+        from_jacobian = torch.einsum("rnp,rn->rp", J, r)
+        curve = torch.tensor([s.kind == "curve" for s in self.slots])
+        if bool(curve.all()):
+            return from_jacobian
+        x = x.detach().clone().requires_grad_()
+        residual = self.residual(x)
+        (g,) = torch.autograd.grad(0.5 * (residual * residual).sum(), x)
+        return torch.where(curve, from_jacobian, g)
+
+
+def _groups(trials) -> list:
+    seen = {}
+    for k, t in enumerate(trials):
+        seen.setdefault(t.group if t.group is not None else ("trial", k), None)
+    return list(seen)
+
+
+def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | None = None,
+        coefficients: dict | None = None, restarts: int = 16, seed: int = 0, max_iterations: int = 60,
+        tolerance: float = 1e-10, progress=None) -> FitResult:
+    """Fit ``free`` quantities of ``model`` to ``trials``; see the module docstring.
+
+    params: the muscle (default cat soleus); fixed fields keep their values.
+    coefficients: fixed coupling coefficients (free ones start from here, or mid-range).
+    restarts: starting points in one batch: the given start, then scrambled
+        Sobol points inside the bounds (``seed``).
+    progress: called with (iteration, best cost) after each iteration.
+    """
+    if not trials:
+        raise ValueError("fit needs at least one trial")
+    if not all(isinstance(t, Trial) for t in trials):
+        raise TypeError("trials must be aflc_gym.fit.Trial objects")
+    if not free:
+        raise ValueError("nothing to fit: free is empty")
+    if restarts < 1:
+        raise ValueError(f"restarts must be at least 1, got {restarts}")
+    params = MuscleParams.cat_soleus() if params is None else params
+    if params.batch_size() is not None:
+        raise ValueError("fit takes a single muscle (float fields); restarts make the batch")
+    coefficients = dict(coefficients or {})
+    groups = _groups(trials)
+    slots = _slots(model, free, groups, params)
+    problem = _Problem(model, trials, slots, params, {k: v for k, v in coefficients.items() if k not in free})
+
+    lo = torch.tensor([s.lower for s in slots], dtype=torch.float64)
+    hi = torch.tensor([s.upper for s in slots], dtype=torch.float64)
+    first = []
+    for s in slots:
+        if s.start is not None:
+            first.append(s.start)
+        elif s.kind == "param":
+            first.append(min(max(float(getattr(params, s.key)), s.lower), s.upper))
+        elif s.kind == "coefficient" and s.key in coefficients:
+            first.append(min(max(float(coefficients[s.key]), s.lower), s.upper))
+        elif s.kind == "curve":
+            first.append(min(max(float(getattr(getattr(params, s.key[0]), s.key[1])), s.lower), s.upper))
+        else:
+            first.append(0.5 * (s.lower + s.upper))
+    # Scrambled Sobol points cover the box more evenly than uniform draws.
+    x = torch.tensor([first], dtype=torch.float64)
+    if restarts > 1:
+        spread = torch.quasirandom.SobolEngine(len(slots), scramble=True, seed=seed).draw(restarts - 1, dtype=torch.float64)
+        x = torch.cat([x, lo + (hi - lo) * spread])
+    R, P = x.shape
+
+    with torch.no_grad():
+        r = problem.residual(x)
+    cost = torch.nan_to_num(0.5 * (r * r).sum(1), nan=math.inf)
+    if not bool(torch.isfinite(cost).any()):
+        raise ValueError("no starting point gives a valid model (invalid curve parameters?); narrow the bounds")
+    cost0 = cost.clone()
+    lam = torch.full((R,), 1e-3, dtype=torch.float64)
+    eps = 1e-6 * (hi - lo)
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        # Restarts without a valid prediction stay where they are.
+        valid = torch.isfinite(cost)[:, None]
+        J = torch.where(valid[..., None], problem.jacobian(x), 0.0)
+        g = torch.where(valid, problem.gradient(x, J, torch.where(valid, r, 0.0)), 0.0)
+        H = torch.einsum("rnp,rnq->rpq", J, J)
+        # Quantities on a bound whose gradient pushes outward stay there this step.
+        held = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
+        keep = (~held).double()
+        Hm = H * keep[:, :, None] * keep[:, None, :]
+        diag = torch.diagonal(Hm, dim1=1, dim2=2).clamp_min(1e-12 * torch.diagonal(H, dim1=1, dim2=2).amax(1, keepdim=True).clamp_min(1e-300))
+        A = Hm + torch.diag_embed(lam[:, None] * diag + (1 - keep))
+        step = torch.linalg.solve(A, -(g * keep)[..., None])[..., 0]
+        trial_x = torch.minimum(torch.maximum(x + step, lo), hi)
+        with torch.no_grad():
+            trial_r = problem.residual(trial_x)
+        trial_cost = torch.nan_to_num(0.5 * (trial_r * trial_r).sum(1), nan=math.inf)
+        better = trial_cost < cost
+        change = torch.where(better, (cost - trial_cost) / cost.clamp_min(1e-300), torch.zeros_like(cost))
+        x = torch.where(better[:, None], trial_x, x)
+        r = torch.where(better[:, None], trial_r, r)
+        cost = torch.where(better, trial_cost, cost)
+        lam = torch.where(better, (lam / 3).clamp_min(1e-12), (lam * 4).clamp_max(1e8))
+        if progress is not None:
+            progress(iterations, float(cost.min()))
+        # Done when every restart stalls: accepted steps gain almost nothing, and
+        # rejected ones only raise lambda (at its cap of 1e8 the step is ~0).
+        exact = cost <= 1e-24 * cost0  # noise-free data, fitted to round-off
+        if bool(((better & (change < tolerance)) | (~better & (lam >= 1e8)) | exact).all()):
+            break
+
+    best = int(torch.argmin(cost))
+    xb = x[best:best + 1]
+    J = problem.jacobian(xb)[0]
+    rb = r[best]
+    on = [(bool(xb[0, j] <= lo[j] + eps[j]) or bool(xb[0, j] >= hi[j] - eps[j])) for j in range(P)]
+    inner = [j for j in range(P) if not on[j]]
+    n_eff = int((problem.weight > 0).sum())
+    se = np.full(P, np.nan)
+    if inner and n_eff > len(inner):
+        Ji = J[:, inner]
+        s2 = float((rb * rb).sum()) / (n_eff - len(inner))
+        try:
+            cov = torch.linalg.inv(Ji.T @ Ji) * s2
+            se[inner] = torch.sqrt(torch.diagonal(cov).clamp_min(0)).numpy()
+        except RuntimeError:  # singular: not identifiable from these data
+            pass
+
+    values, errors, bound = {}, {}, []
+    for j, s in enumerate(slots):
+        v = float(xb[0, j])
+        if s.kind == "activation":
+            label = s.key[1] if isinstance(s.key, tuple) else s.key
+            values.setdefault("activation", {})[label] = v
+            errors.setdefault("activation", {})[label] = float(se[j])
+            if on[j]:
+                bound.append(f"activation[{label}]")
+        else:
+            values[s.quantity], errors[s.quantity] = v, float(se[j])
+            if on[j]:
+                bound.append(s.quantity)
+
+    with torch.no_grad():
+        pred = problem.forces(xb)[0].numpy()
+    splits = np.cumsum([len(t.force) for t in trials])[:-1]
+    predicted = np.split(pred, splits)
+    sq = [(p - t.force) ** 2 for p, t in zip(predicted, trials)]
+    mask = [t.weight > 0 for t in trials]
+    rmse = float(np.sqrt(np.concatenate([s[m] for s, m in zip(sq, mask)]).mean()))
+    per_trial = [float(np.sqrt(s[m].mean())) for s, m in zip(sq, mask)]
+
+    fitted_fields = {s.key: values[s.quantity] for s in slots if s.kind == "param"}
+    curves = {}
+    for s in slots:
+        if s.kind == "curve":
+            curves.setdefault(s.key[0], {})[s.key[1]] = values[s.quantity]
+    fitted = params.replace(**fitted_fields, **{c: dataclasses.replace(getattr(params, c), **kw) for c, kw in curves.items()})
+    coeffs = {**{k: float(v) for k, v in problem.coefficients.items()},
+              **{s.key: values[s.quantity] for s in slots if s.kind == "coefficient"}}
+    return FitResult(values, errors, rmse, per_trial, bound, predicted, fitted, coeffs, cost.numpy(), iterations)

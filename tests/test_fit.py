@@ -1,0 +1,161 @@
+"""Real-data loader, static equilibrium, and parameter identification (issue 8)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import aflc_gym
+from aflc_gym import fit as F
+from aflc_gym import realdata
+
+P = aflc_gym.MuscleParams.cat_soleus()
+L0 = P.reference_mt_length()
+
+
+# -- the digitized real data ------------------------------------------------------
+
+
+def test_every_shipped_real_file_loads_and_is_cited():
+    files = sorted(realdata.real_data_dir().glob("*.csv"))
+    assert len(files) == len(realdata.SOURCES) == 15
+    for path in files:
+        series = realdata.load_digitized(path)
+        assert path.stem in realdata.SOURCES
+        assert series and all(a.ndim == 2 and a.shape[1] == 2 and len(a) > 0 for a in series.values())
+    rw = realdata.load_digitized("RackWestbury1969_Figure8")
+    assert {"d03", "d05", "d10", "d35", "d60"} <= set(rw)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("1,2\n", r"line 1: data before the first 'x,NAME' header"),
+    ("x,a\n1,2\n1,two\n", r"line 3: '1,two' is not two numbers"),
+    ("x,a\n1,2,3\n", r"line 2: expected two comma-separated cells, got 3"),
+    ("x,a\n1,2\nx,a\n3,4\n", r"line 3: series 'a' appears twice"),
+    ("x,a\n1,nan\n", r"line 2: '1,nan' is not finite"),
+    ("x,a\n\nx,b\n1,2\n", r"series 'a' has no rows"),
+    ("", r"no series"),
+])
+def test_malformed_digitized_files_name_file_and_line(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(realdata.DigitizedDataError, match=match) as info:
+        realdata.load_digitized(path)
+    assert "bad.csv" in str(info.value)
+
+
+# -- static equilibrium ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("model", ["millard", "millard-rigid", "aflc1", "aflc2"])
+def test_equilibrium_is_the_first_sample_of_simulate(model):
+    lmt = L0 + np.array([-0.006, 0.0, 0.004])
+    act = np.array([0.2, 0.6, 1.0])
+    eq = aflc_gym.equilibrium(model, lmt, act)
+    sim = aflc_gym.simulate(model, np.tile(lmt, (3, 1)), np.tile(act, (3, 1)), dt=1e-3)
+    for name in ("force", "fiber_length", "pennation_angle", "tendon_length"):
+        torch.testing.assert_close(getattr(eq, name), getattr(sim, name)[0])
+
+
+def test_equilibrium_broadcasts_and_refuses_bad_input():
+    eq = aflc_gym.equilibrium("aflc1", L0 + np.linspace(-0.005, 0.005, 7)[:, None], np.array([0.1, 0.5, 1.0]),
+                              gamma=torch.tensor([0.0, 0.2, 0.4]))
+    assert eq.force.shape == (7, 3)
+    assert aflc_gym.equilibrium("millard", L0, 0.5).force.shape == ()
+    with pytest.raises(ValueError, match="activation must be in"):
+        aflc_gym.equilibrium("millard", L0, 1.5)
+    with pytest.raises(ValueError, match="do not broadcast"):
+        aflc_gym.equilibrium("millard", np.full(4, L0), np.full(3, 0.5))
+
+
+# -- fit ---------------------------------------------------------------------------
+
+
+def _static_trials(gamma=0.4, fo=30.0, levels=(0.2, 0.5, 0.9)):
+    lmt = np.linspace(L0 - 0.01, L0 + 0.012, 12)
+    truth = P.replace(max_isometric_force=fo)
+    return [F.Trial(lmt, aflc_gym.equilibrium("aflc1", lmt, a, params=truth, gamma=gamma).force.numpy(), group=f"g{i}",
+                    name=f"a={a}") for i, a in enumerate(levels)]
+
+
+def test_fit_recovers_gamma_force_and_activations_from_a_distant_start():
+    trials = _static_trials()
+    res = F.fit("aflc1", trials, {"gamma": (0, 3, 0.02), "activation": (0, 1, 0.8), "max_isometric_force": (5, 80, 10)})
+    # Noise-free data from the same model: recovered to 1e-6 relative.
+    assert res.values["gamma"] == pytest.approx(0.4, rel=1e-6)
+    assert res.values["max_isometric_force"] == pytest.approx(30.0, rel=1e-6)
+    assert [res.values["activation"][g] for g in ("g0", "g1", "g2")] == pytest.approx([0.2, 0.5, 0.9], rel=1e-6)
+    assert res.rmse < 1e-6 and res.on_bound == []
+    assert res.params.max_isometric_force == pytest.approx(30.0) and res.coefficients["gamma"] == pytest.approx(0.4)
+    assert "| gamma |" in res.table()
+
+
+def test_fit_standard_errors_follow_the_noise():
+    rng = np.random.default_rng(1)
+    trials = _static_trials()
+    for t in trials:
+        t.force = t.force + rng.normal(0, 0.05, len(t.force))
+    res = F.fit("aflc1", trials, {"gamma": (0, 3), "activation": (0, 1), "max_isometric_force": (5, 80)})
+    se = res.standard_errors["gamma"]
+    assert 0 < se < 0.2 and abs(res.values["gamma"] - 0.4) < 4 * se
+    assert res.rmse == pytest.approx(0.05, rel=0.4)
+
+
+def test_fit_reports_a_quantity_that_ends_on_a_bound():
+    trials = _static_trials(gamma=0.4)
+    res = F.fit("aflc1", trials, {"gamma": (0, 0.2), "activation": (0, 1), "max_isometric_force": (5, 80)}, restarts=4)
+    assert res.values["gamma"] == pytest.approx(0.2)
+    assert "gamma" in res.on_bound and np.isnan(res.standard_errors["gamma"])
+    assert "| gamma | 0.2 | nan | yes |" in res.table()
+
+
+def test_fit_gradient_and_jacobian_agree_with_finite_differences():
+    trials = _static_trials()
+    slots = F._slots("aflc1", {"gamma": (0, 3), "activation": (0, 1), "max_isometric_force": (5, 80)}, F._groups(trials), P)
+    problem = F._Problem("aflc1", trials, slots, P, {})
+    x = torch.tensor([[0.3, 0.25, 0.45, 0.8, 25.0], [0.5, 0.1, 0.6, 0.95, 35.0]], dtype=torch.float64)
+    J = problem.jacobian(x)
+    r = problem.residual(x).detach()
+    g = problem.gradient(x, J, r)
+    # A few independent large-step central differences of the cost.
+    cost = lambda z: 0.5 * (problem.residual(z) ** 2).sum(1)  # noqa: E731
+    for j, h in enumerate([1e-4, 1e-5, 1e-5, 1e-5, 1e-3]):
+        e = torch.zeros_like(x)
+        e[:, j] = h
+        fd = (cost(x + e) - cost(x - e)) / (2 * h)
+        torch.testing.assert_close(g[:, j], fd, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(torch.einsum("rnp,rn->rp", J, r), g, rtol=1e-5, atol=1e-6)
+
+
+def test_fit_time_series_with_an_offset_and_a_curve_parameter():
+    t = np.arange(81) * 1e-3
+    lmt = L0 + 0.006 * np.sin(2 * np.pi * 6 * t)
+    curved = P.replace(tendon_force_length=dataclasses.replace(P.tendon_force_length, strain_at_one_norm_force=0.06))
+    f = aflc_gym.simulate("millard", lmt + 0.002, np.full(len(t), 0.5), dt=1e-3, params=curved).force.numpy()
+    res = F.fit("millard", [F.Trial(lmt, f, activation=0.5, dt=1e-3)],
+                {"length_offset": (-0.005, 0.005, 0.0), "tendon_force_length.strain_at_one_norm_force": (0.04, 0.1, 0.049)},
+                restarts=1)
+    assert res.values["length_offset"] == pytest.approx(0.002, abs=1e-6)
+    assert res.values["tendon_force_length.strain_at_one_norm_force"] == pytest.approx(0.06, rel=1e-4)
+    assert res.params.tendon_force_length.strain_at_one_norm_force == pytest.approx(0.06, rel=1e-4)
+
+
+@pytest.mark.parametrize("free,match", [
+    ({"f_o": (1, 2)}, "unknown free quantity 'f_o'"),
+    ({"gamma": (2, 1)}, "need finite lower < upper"),
+    ({"gamma": (0, 1, 5)}, r"start 5.0 is outside \[0.0, 1.0\]"),
+    ({"activation": (0, 2)}, r"bounds must lie in \[0, 1\]"),
+    ({"active_force_length.banana": (0, 1)}, "no curve parameter 'banana'"),
+])
+def test_fit_refuses_bad_quantities(free, match):
+    with pytest.raises(ValueError, match=match):
+        F.fit("aflc1", _static_trials(), {**free, "activation": free.get("activation", (0, 1))})
+
+
+def test_trials_check_their_inputs():
+    with pytest.raises(ValueError, match="same, non-zero length"):
+        F.Trial(np.ones(3), np.ones(2))
+    with pytest.raises(ValueError, match="activation must be in"):
+        F.Trial(np.ones(3), np.ones(3), activation=2.0)
+    with pytest.raises(ValueError, match="must not give one"):
+        F.fit("millard", [F.Trial(np.full(3, L0), np.ones(3), activation=0.5)], {"activation": (0, 1)})
