@@ -12,6 +12,7 @@ _COMMANDS = {
     "accuracy": ("aflc_gym.accuracy", "error of the implicit step against OpenSim 4.6 by step size"),
     "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
     "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
+    "validate": ("aflc_gym.validate", "the models against real cat-soleus measurements (fits, tables, figures)"),
 }
 
 

@@ -66,6 +66,10 @@ class Trial:
     dt: sample interval, s; ``None`` for independent static samples.
     weight: a number or (T,) of non-negative weights on the squared error.
     group: trials with the same group share a fitted activation level.
+    active_only: the measured force is active tension, the total minus the
+        force of the unstimulated muscle at the same length (as force-length
+        experiments report it); the prediction is formed the same way, with
+        activation 0. Static trials only.
     name: for tables and messages.
     """
 
@@ -76,6 +80,7 @@ class Trial:
     dt: float | None = None
     weight: np.ndarray | float = 1.0
     group: object = None
+    active_only: bool = False
     name: str = ""
 
     def __post_init__(self):
@@ -100,6 +105,8 @@ class Trial:
             raise ValueError(f"{label}: excitation needs a time series (dt); static samples take activation")
         if self.dt is not None:
             self.dt = as_seconds("dt", self.dt)
+        if self.active_only and self.dt is not None:
+            raise ValueError(f"{label}: active_only applies to static samples (dt=None)")
         self.weight = np.broadcast_to(np.asarray(self.weight, dtype=float), (n,)).copy()
         if not (np.isfinite(self.weight).all() and (self.weight >= 0).all()) or self.weight.sum() <= 0:
             raise ValueError(f"{label}: weights must be finite, non-negative and not all zero")
@@ -282,6 +289,10 @@ class _Problem:
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
         f = equilibrium(self.model, L, A, params=p, **c).force
+        active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
+        if bool(active_only.any()):
+            rest = equilibrium(self.model, L, torch.zeros_like(A), params=p.replace(minimum_activation=0.0), **c).force
+            f = torch.where(active_only, f - rest, f)
         return self._split(f, which, R)
 
     def _dynamic(self, which, R, params, coeffs, acts, offset, K):
@@ -425,7 +436,8 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         Hm = H * keep[:, :, None] * keep[:, None, :]
         diag = torch.diagonal(Hm, dim1=1, dim2=2).clamp_min(1e-12 * torch.diagonal(H, dim1=1, dim2=2).amax(1, keepdim=True).clamp_min(1e-300))
         A = Hm + torch.diag_embed(lam[:, None] * diag + (1 - keep))
-        step = torch.linalg.solve(A, -(g * keep)[..., None])[..., 0]
+        # A restart with no valid prediction has a zero system: no step.
+        step = torch.nan_to_num(torch.linalg.solve(A, -(g * keep)[..., None])[..., 0], nan=0.0, posinf=0.0, neginf=0.0)
         trial_x = torch.minimum(torch.maximum(x + step, lo), hi)
         with torch.no_grad():
             trial_r = problem.residual(trial_x)

@@ -328,18 +328,30 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
         _, ft, dft = _tendon(norm, mt_length, m, cos)
         return fm * cos - ft, dfm_dl * cos + fm * dcos - dft
 
-    r_lo, _ = residual(lo)
-    norm = hi.clone()
-    a, b = lo.clone(), hi.clone()
     # Safeguarded Newton on a bracket: robust from any start, 50 rounds reach
-    # round-off in float64.
-    for _ in range(50):
-        r, dr = residual(norm)
-        a = torch.where(r < 0, norm, a)
-        b = torch.where(r >= 0, norm, b)
-        step = norm - r / dr
-        norm = torch.where((step > a) & (step < b) & torch.isfinite(step), step, 0.5 * (a + b))
-    norm = torch.where(r_lo >= 0, lo, norm)
+    # round-off in float64. It runs without autograd: differentiating through
+    # the rounds is costly, and a bisection branch's inf/NaN (0 · inf in the
+    # chain rule) poisons gradients even where the branch is not taken.
+    with torch.no_grad():
+        at_slack = residual(lo)[0] >= 0
+        norm = hi.clone()
+        a, b = lo.clone(), hi.clone()
+        for _ in range(50):
+            r, dr = residual(norm)
+            if bool(((r.abs() <= 1e-14) | at_slack).all()):  # normalised force: converged to round-off
+                break
+            a = torch.where(r < 0, norm, a)
+            b = torch.where(r >= 0, norm, b)
+            step = norm - r / dr
+            norm = torch.where((step > a) & (step < b) & torch.isfinite(step), step, 0.5 * (a + b))
+        norm = torch.where(at_slack, lo, norm)
+    # One Newton step with autograd from the solution: its value is the
+    # solution (r = 0 there) and its derivative the implicit-function one,
+    # dl/dθ = −(∂r/∂θ)/(∂r/∂l). At the minimum length the fiber length is fixed.
+    r, dr = residual(norm)
+    r = torch.where(at_slack, torch.zeros_like(r), r)
+    dr = torch.where(at_slack | (dr == 0), torch.ones_like(dr), dr)
+    norm = torch.where(at_slack, lo, norm - r / dr)
     return MuscleState(norm * lopt, torch.zeros_like(norm))
 
 

@@ -1,0 +1,52 @@
+"""aflc-gym validate: each experiment on a small case, the CSV schema, and the command line."""
+import csv
+
+import numpy as np
+import pytest
+
+from aflc_gym import validate
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_rack_westbury_on_two_models(tmp_path):
+    exp = validate.rack_westbury(tmp_path, models=[validate.RW_MODELS[0], validate.RW_MODELS[2]])
+    assert (tmp_path / "rack_westbury.png").is_file()
+    table = exp.tables[0]
+    assert "REAL data" in table and "| millard |" in table and "| aflc1 (fitted) |" in table
+    rmse = {m: r for e, m, q, _, r, _ in exp.rows if q == "rmse N, all"}
+    # Millard cannot move its optimum with rate; the coupled model must fit better.
+    assert rmse["aflc1 (fitted)"] < 0.6 * rmse["millard"]
+    peaks = [(m, q, meas, pred) for e, m, q, meas, pred, _ in exp.rows if q.startswith("peak length")]
+    assert len(peaks) == 2 * 5 and all(1.5 <= p <= 6.0 for *_, p in peaks)
+    points = [r for r in exp.rows if r[2].startswith("active tension")]
+    assert len(points) == 2 * 42 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
+
+
+def test_tetanic_refit_does_not_do_worse_than_the_preset(tmp_path):
+    exp = validate.tetanic(tmp_path)
+    rmse = {(m, q.split()[0]): r for e, m, q, _, r, _ in exp.rows if q.endswith(" rmse")}
+    for curve in ("active", "passive", "velocity"):
+        assert rmse[("fitted", curve)] <= rmse[("preset", curve)] + 1e-9
+    assert (tmp_path / "tetanic.png").is_file()
+
+
+def test_validate_command_writes_the_documented_csv(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(validate, "RW_MODELS", validate.RW_MODELS[:1])
+    monkeypatch.setitem(validate.FITS, "rack-westbury", 1)
+    validate.main(["--out", str(tmp_path), "--experiments", "rack-westbury"])
+    out = capsys.readouterr()
+    assert "REAL data" in out.out and "| millard |" in out.out
+    assert "validate" in out.err  # the progress bar
+    rows = _rows(tmp_path / "validate.csv")
+    assert list(rows[0]) == ["experiment", "model", "quantity", "measured", "predicted", "error"]
+    assert {r["experiment"] for r in rows} == {"rack-westbury"}
+
+
+def test_validate_refuses_an_unwritable_out(tmp_path):
+    (tmp_path / "f").write_text("")
+    with pytest.raises(SystemExit, match="not a writable folder"):
+        validate.main(["--out", str(tmp_path / "f" / "x")])
