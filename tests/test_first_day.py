@@ -110,16 +110,19 @@ def test_a_batch_of_one_from_any_input_keeps_its_shape():
     assert aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, gamma=torch.tensor([0.2])).force.shape == (50, 1)
 
 
-def test_pipeline_with_a_single_moving_trial():
+def test_pipeline_with_a_single_moving_trial_matches_the_batch():
     t = np.arange(201) * 1e-3
     recs = []
-    for d in (0.0, 8.0):
-        lmt = L0 + 1e-3 * d * np.sin(2 * np.pi * 2 * t)
-        force = aflc_gym.simulate("aflc1", lmt, np.full(len(t), 0.3), dt=1e-3, gamma=0.3).force.numpy()
-        recs.append(dataset.Recording(f"d{d}", d, "constant", 10.0, t, lmt, force, np.zeros(len(t))))
-    res = pipeline.run(recs, P)
-    assert len(res.rmse) == 1 * 3 * 2
-    assert all(np.isfinite(e) for *_, e, _ in res.rmse)
+    for rate in (10.0, 20.0):
+        for d in (0.0, 8.0):
+            lmt = L0 + 1e-3 * d * np.sin(2 * np.pi * 2 * t)
+            force = aflc_gym.simulate("aflc1", lmt, np.full(len(t), rate / 40), dt=1e-3, gamma=0.3).force.numpy()
+            recs.append(dataset.Recording(f"d{d}_{rate}", d, "constant", rate, t, lmt, force, np.zeros(len(t))))
+    both = {(r, m, src): e for _, _, r, m, src, e, _ in pipeline.run(recs, P).rmse}
+    one = {(r, m, src): e for _, _, r, m, src, e, _ in pipeline.run(recs[:2], P).rmse}
+    assert len(one) == 3 * 2
+    for key, e in one.items():
+        assert e == pytest.approx(both[key], rel=1e-9), key
 
 
 @pytest.mark.skipif(not oracle.available(), reason="needs opensim==4.6")
