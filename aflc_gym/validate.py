@@ -6,6 +6,10 @@ computed here, and the tables say which.
 
 Experiments (``--experiments``):
 
+- ``tetanic``: the preset's curves against Scott, Brown & Loeb 1996, and
+  refitted (:func:`tetanic`).
+- ``herzog-leonard``: force after isokinetic shortening and stretching,
+  Herzog & Leonard 1997 (:func:`herzog_leonard`).
 - ``rack-westbury``: rate-dependent active force-length, Rack & Westbury
   1969 Fig. 8 (the continuous curves d03..d60, distributed stimulation at 3, 5,
   10, 35 and 60 impulses/s). The figure's length ticks are unlabelled; they sit
@@ -286,9 +290,125 @@ def tetanic(out: Path, progress=None) -> Experiment:
     return exp
 
 
-EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic}
+#: Models driven with Herzog & Leonard's measured lengths, at their default coefficients.
+HL_MODELS = ("millard", "aflc1", "aflc2")
+HL_DT = 1e-3  # s, the uniform grid the digitized traces are put on
+HL_START = 1.0  # s: simulations start in the isometric hold before the ramps
+HL_END = 4.15  # s: the last time every digitized force trace reaches
+HL_ISOMETRIC_FORCE = "c11"  # the dashed line: isometric force at the final length (0 mm)
+
+
+def _on_grid(xy: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """A digitized trace on the grid ``t``: points sorted by time, points at the
+    same time averaged, then linear interpolation (no extrapolation needed:
+    the grid lies inside every trace)."""
+    order = np.argsort(xy[:, 0], kind="stable")
+    x, y = xy[order, 0], xy[order, 1]
+    ux, inverse = np.unique(x, return_inverse=True)
+    uy = np.bincount(inverse, weights=y) / np.bincount(inverse)
+    return np.interp(t, ux, uy)
+
+
+def herzog_leonard(out: Path, progress=None) -> Experiment:
+    """History dependence after isokinetic ramps: Herzog & Leonard 1997, Fig. 1A.
+
+    The ten traces (c01-c05: shortening from +4 mm, c06-c10: stretching from
+    −4 mm, to 0 mm at several speeds, then held) are put on a 1 ms grid
+    (:func:`_on_grid`); the length traces are the digitized corner points,
+    joined by straight lines as in the figure. 0 mm is taken as the preset's
+    reference MT length plus an offset, and activation 1 (tetanic nerve
+    stimulation) at the holds; f_o and the offset are fitted to the three
+    isometric forces at −4, 0 (the dashed line, c11) and +4 mm. Then, as the
+    AFLC paper's protocol does, each trace's activation is inverted from its
+    own isometric hold just before the ramp (mean force over 1.3-1.5 s), and
+    each model is driven from 1.0 s with the measured length. Reported: RMSE
+    during the ramp and during the hold after it, and the force left at the
+    end relative to the isometric force at 0 mm (force depression after
+    shortening, enhancement after stretching), measured beside predicted.
+    """
+    from .benchmark.pipeline import inverse_activation
+    from .simulation import simulate
+
+    tick = progress or (lambda label: None)
+    forces = load_digitized("fig_HerzogLeonard1997Fig1A_forces")
+    lengths = load_digitized("fig_HerzogLeonard1997Fig1A_length")
+    names = [f"c{i:02d}" for i in range(1, 11)]
+    t = np.arange(round((HL_END - HL_START) / HL_DT) + 1) * HL_DT + HL_START
+    force = np.stack([_on_grid(forces[n], t) for n in names], 1)  # (T, 10) N
+    disp = np.stack([_on_grid(lengths[n], t) for n in names], 1) * 1e-3  # (T, 10) m
+    ramp_end = np.array([lengths[n][np.argsort(lengths[n][:, 0])][2, 0] for n in names])  # s
+    ramp_start = np.array([lengths[n][np.argsort(lengths[n][:, 0])][1, 0] for n in names])
+    iso_force = float(forces[HL_ISOMETRIC_FORCE][:, 1].mean())
+    hold = (t >= 1.3) & (t <= 1.5)
+    params = MuscleParams.cat_soleus()
+    l_ref = params.reference_mt_length()
+    # The three isometric forces: each hold's mean at +-4 mm, the dashed line at 0 mm.
+    iso = [(4e-3, force[hold][:, :5].mean()), (-4e-3, force[hold][:, 5:].mean()), (0.0, iso_force)]
+    exp = Experiment("herzog-leonard", SOURCES["fig_HerzogLeonard1997Fig1A_forces"])
+    predicted = {}
+    for model in HL_MODELS:
+        static = fitting.fit(model, [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]),
+                                                   activation=1.0)],
+                             {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)}, params=params)
+        p, offset = static.params, static.values["length_offset"]
+        lmt = l_ref + offset + disp
+        act = inverse_activation(model, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
+        sim = simulate(model, lmt, np.tile(act, (len(t), 1)), dt=HL_DT, params=p).force.detach().numpy()
+        iso_model = equilibrium(model, l_ref + offset, act, params=p).force.numpy()
+        predicted[model] = (sim, iso_model, static, act)
+        tick(f"herzog-leonard: {model}")
+
+    end = t >= HL_END - 0.05
+    rows = []
+    for j, n in enumerate(names):
+        ramp = (t >= ramp_start[j]) & (t <= ramp_end[j])
+        after = t > ramp_end[j]
+        speed = 4.0 / (ramp_end[j] - ramp_start[j])
+        kind = "shortening" if j < 5 else "stretching"
+        left = float(force[end, j].mean() - iso_force)
+        cells = []
+        for model, (sim, iso_model, _, _) in predicted.items():
+            e_ramp = float(np.sqrt(np.mean((sim[ramp, j] - force[ramp, j]) ** 2)))
+            e_after = float(np.sqrt(np.mean((sim[after, j] - force[after, j]) ** 2)))
+            left_model = float(sim[end, j].mean() - iso_model[j])
+            cells.append((model, e_ramp, e_after, left_model))
+            exp.rows += [(exp.name, model, f"rmse N during ramp, {n}", "", e_ramp, ""),
+                         (exp.name, model, f"rmse N during hold after ramp, {n}", "", e_after, ""),
+                         (exp.name, model, f"force left vs isometric N, {n}", left, left_model, left_model - left)]
+        rows.append((n, kind, speed, left, cells))
+
+    lines = ["Herzog & Leonard 1997 Fig. 1A (REAL data, cat soleus): each model driven with the measured length, "
+             "activation inverted from each trace's isometric hold; RMSE (N) during the ramp / the hold after it, and "
+             f"the force left at {HL_END - 0.05:.2f}-{HL_END:.2f} s minus the isometric force at 0 mm ({iso_force:.1f} N "
+             "measured; each model's own)\n",
+             "| trace | ramp | speed (mm/s) | force left, measured (N) | " + " | ".join(f"{m}: RMSE ramp / hold, left (N)" for m in HL_MODELS) + " |",
+             "|---|---|---|---|" + "---|" * len(HL_MODELS)]
+    for n, kind, speed, left, cells in rows:
+        lines.append(f"| {n} | {kind} | {speed:.1f} | {left:+.1f} | "
+                     + " | ".join(f"{a:.1f} / {b:.1f}, {c:+.1f}" for _, a, b, c in cells) + " |")
+    lines.append("\nFitted to the three isometric forces (activation 1): " + "; ".join(
+        f"{m}: f_o {st.values['max_isometric_force']:.1f} N, offset {1e3 * st.values['length_offset']:.1f} mm, "
+        f"RMSE {st.rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
+        for m, (_, _, st, a) in predicted.items()))
+    exp.tables.append("\n".join(lines))
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(HL_MODELS), figsize=(4.2 * len(HL_MODELS), 3.4), sharey=True, squeeze=False)
+    for ax, (model, (sim, *_)) in zip(axes[0], predicted.items()):
+        for j in range(10):
+            ax.plot(t, force[:, j], color="k", lw=0.8, alpha=0.6)
+            ax.plot(t, sim[:, j], color="C0" if j < 5 else "C3", lw=0.8)
+        ax.axhline(iso_force, color="k", ls="--", lw=0.6)
+        ax.set_title(f"{model} (blue: shortening, red: stretching; black: measured)", fontsize=8)
+        ax.set_xlabel("time (s)")
+    axes[0, 0].set_ylabel("force (N)")
+    _save(fig, exp, out / "herzog_leonard.png", "REAL data: Herzog & Leonard 1997 Fig. 1A (cat soleus) and models driven by its lengths")
+    return exp
+
+
+EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic, "herzog-leonard": herzog_leonard}
 #: Fits each experiment runs (for the progress bar).
-FITS = {"rack-westbury": len(RW_MODELS), "tetanic": len(TETANIC_FREE)}
+FITS = {"rack-westbury": len(RW_MODELS), "tetanic": len(TETANIC_FREE), "herzog-leonard": len(HL_MODELS)}
 
 
 def main(argv=None):

@@ -50,3 +50,22 @@ def test_validate_refuses_an_unwritable_out(tmp_path):
     (tmp_path / "f").write_text("")
     with pytest.raises(SystemExit, match="not a writable folder"):
         validate.main(["--out", str(tmp_path / "f" / "x")])
+
+
+def test_herzog_leonard_on_one_model(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "HL_MODELS", ("millard",))
+    exp = validate.herzog_leonard(tmp_path)
+    left = {q.split(", ")[1]: (m, p) for e, model, q, m, p, _ in exp.rows if q.startswith("force left")}
+    assert len(left) == 10
+    # The data: force depressed after shortening (c01-c05), enhanced after stretching (c06-c10).
+    assert all(left[f"c{i:02d}"][0] < 0 for i in range(1, 6)) and all(left[f"c{i:02d}"][0] > 0 for i in range(6, 11))
+    # A Hill-type model returns to its isometric force: no history dependence.
+    assert all(abs(p) < 0.5 for _, p in left.values())
+    rmse = [p for e, m, q, _, p, _ in exp.rows if q.startswith("rmse")]
+    assert len(rmse) == 20 and all(0 < r < 15 for r in rmse)
+    assert (tmp_path / "herzog_leonard.png").is_file()
+
+
+def test_digitized_traces_go_on_the_grid_sorted_and_averaged():
+    xy = np.array([[0.0, 1.0], [2.0, 3.0], [1.0, 2.0], [1.0, 4.0]])
+    np.testing.assert_allclose(validate._on_grid(xy, np.array([0.0, 0.5, 1.0, 1.5, 2.0])), [1.0, 2.0, 3.0, 3.0, 3.0])
