@@ -128,6 +128,23 @@ class MuscleParams:
         kw.update(overrides)
         return cls(**kw)
 
+    @classmethod
+    def cat_soleus_scott1996(cls, **overrides) -> "MuscleParams":
+        """:meth:`cat_soleus` with its active force-length, passive force-length
+        and force-velocity curves refitted to Scott, Brown & Loeb 1996 (Figs.
+        3A, 4A; real cat-soleus data, specimens S8-S12).
+
+        A FIT, offered as an alternative: the default preset, the benchmark and
+        the environment do not use it. ``aflc-gym validate --experiments
+        tetanic`` reproduces the shipped file (``data/real/cat_soleus_scott1996.json``)
+        and prints the fit's RMSE and standard errors. The active curve is
+        stored as the damped models use it (minimum 0).
+        """
+        import importlib.resources
+
+        path = Path(str(importlib.resources.files("aflc_gym.data"))) / "real" / "cat_soleus_scott1996.json"
+        return cls.load(path).replace(**overrides)
+
     def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
         """MT length (m) with the fiber at l_opt and the tendon at
         ``tendon_stretch`` × l_s: near the length of maximal active force,

@@ -209,6 +209,11 @@ TETANIC_FREE = {
 }
 
 
+#: The refitted curves on the cat-soleus muscle, written by ``tetanic`` and
+#: shipped as ``data/real/`` + this name (:meth:`MuscleParams.cat_soleus_scott1996`).
+PRESET_FILE = "cat_soleus_scott1996.json"
+
+
 def tetanic(out: Path, progress=None) -> Experiment:
     """The cat-soleus preset's curves against Scott, Brown & Loeb 1996 (Figs. 3A, 4A), and refitted.
 
@@ -219,7 +224,8 @@ def tetanic(out: Path, progress=None) -> Experiment:
     active minimum 0, flat force-velocity ends). Each curve is refitted alone
     through :func:`aflc_gym.fit.fit`, on a unit rigid-tendon muscle (l_opt =
     l_s = 1, no pennation), so the model force is the curve itself; one start,
-    the preset's values.
+    the preset's values. The refitted curves on the preset's muscle are written
+    to :data:`PRESET_FILE`.
     """
     tick = progress or (lambda label: None)
     fl3 = load_digitized("fig_ScottBrownLoeb1996_fig3")
@@ -264,6 +270,10 @@ def tetanic(out: Path, progress=None) -> Experiment:
             was = getattr(getattr(in_use, curve_name), fitting.CURVE_ALIASES.get(name, name))
             exp.rows.append((exp.name, "fitted", f"{q} (se {res.standard_errors[q]:.3g})", was, v, v - was))
 
+    # The refitted curves on the preset's muscle: MuscleParams.cat_soleus_scott1996() ships this file.
+    refit = preset.replace(**{curve_name: getattr(res.params, curve_name) for _, _, curve_name, _, _, _, res in results.values()})
+    refit.save(out / PRESET_FILE)
+
     lines = ["Scott, Brown & Loeb 1996 (REAL data, cat soleus, specimens S8-S12): RMSE of the cat-soleus preset's curves "
              "(as the millard model uses them) and of the same curves REFITTED to these data, in F0\n",
              "| curve | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |", "|---|---|---|---|---|---|"]
@@ -286,6 +296,7 @@ def tetanic(out: Path, progress=None) -> Experiment:
         ax.set_xlabel("L0/s" if key == "velocity" else "fascicle length (L0)", fontsize=8)
     axes[0].set_ylabel("force (F0)")
     axes[0].legend(fontsize=7)
+    exp.figures.append(PRESET_FILE)
     _save(fig, exp, out / "tetanic.png", "REAL data: Scott, Brown & Loeb 1996 Figs. 3A, 4A (cat soleus) against the preset's curves")
     return exp
 

@@ -72,6 +72,9 @@ def test_wheel_runs_the_benchmark_outside_the_source_tree(tmp_path):
     where = subprocess.run([str(venv / "bin" / "python"), "-c", "import aflc_gym; print(aflc_gym.__file__)"],
                            cwd=elsewhere, env=env, capture_output=True, text=True, check=True).stdout
     assert str(site) in where and str(ROOT) not in where
+    preset = subprocess.run([str(venv / "bin" / "python"), "-c", "import aflc_gym; aflc_gym.MuscleParams.cat_soleus_scott1996()"],
+                            cwd=elsewhere, env=env, capture_output=True, text=True)
+    assert preset.returncode == 0, preset.stderr[-2000:]
     run = subprocess.run([str(venv / "bin" / "aflc-gym"), "benchmark", "--out", "out"], cwd=elsewhere, env=env,
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]

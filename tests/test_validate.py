@@ -69,3 +69,20 @@ def test_herzog_leonard_on_one_model(tmp_path, monkeypatch):
 def test_digitized_traces_go_on_the_grid_sorted_and_averaged():
     xy = np.array([[0.0, 1.0], [2.0, 3.0], [1.0, 2.0], [1.0, 4.0]])
     np.testing.assert_allclose(validate._on_grid(xy, np.array([0.0, 0.5, 1.0, 1.5, 2.0])), [1.0, 2.0, 3.0, 3.0, 3.0])
+
+
+def test_the_shipped_scott1996_preset_is_what_the_tetanic_experiment_writes(tmp_path):
+    import dataclasses
+
+    import aflc_gym
+
+    validate.tetanic(tmp_path)
+    written = aflc_gym.MuscleParams.load(tmp_path / validate.PRESET_FILE)
+    shipped = aflc_gym.MuscleParams.cat_soleus_scott1996()
+    default = aflc_gym.MuscleParams.cat_soleus()
+    for curve in ("active_force_length", "passive_force_length", "force_velocity"):
+        a, b = dataclasses.asdict(getattr(written, curve)), dataclasses.asdict(getattr(shipped, curve))
+        assert a.keys() == b.keys() and all(abs(a[k] - b[k]) < 1e-6 * max(1.0, abs(b[k])) for k in a), curve
+        assert a != dataclasses.asdict(getattr(default, curve)), f"{curve} was not refitted"
+    assert shipped.tendon_force_length.stiffness_at_one_norm_force == default.tendon_force_length.stiffness_at_one_norm_force
+    assert shipped.max_isometric_force == default.max_isometric_force
