@@ -10,6 +10,8 @@ Experiments (``--experiments``):
   refitted (:func:`tetanic`).
 - ``herzog-leonard``: force after isokinetic shortening and stretching,
   Herzog & Leonard 1997 (:func:`herzog_leonard`).
+- ``kirsch``: stiffness and damping under stochastic length perturbations,
+  Kirsch, Boskov & Rymer 1994 (:func:`kirsch`).
 - ``rack-westbury``: rate-dependent active force-length, Rack & Westbury
   1969 Fig. 8 (the continuous curves d03..d60, distributed stimulation at 3, 5,
   10, 35 and 60 impulses/s). The figure's length ticks are unlabelled; they sit
@@ -417,9 +419,164 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     return exp
 
 
-EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic, "herzog-leonard": herzog_leonard}
+#: Kirsch, Boskov & Rymer 1994: perturbation amplitude (m), bandwidths (Hz), trial and analysis.
+KBR_AMPLITUDE = 1.6e-3
+KBR_BANDWIDTHS = (15.0, 90.0)
+KBR_DT = 1e-3  # s
+KBR_SECONDS = 4.0
+KBR_SKIP = 0.5  # s of start transient left out of the spectra
+KBR_SEGMENT = 512  # samples per Welch segment (1.95 Hz resolution)
+KBR_FIT_FROM = 3.0  # Hz: the paper's lower frequency limit for its fits (Fig. 3, dashed line)
+#: Tonic forces (N) of the simulated trials, covering Fig. 12's soleus range.
+KBR_TONIC_N = (1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 11.5)
+
+
+def _band_limited(rng, n: int, cutoff_hz: float, dt: float) -> np.ndarray:
+    """Gaussian noise low-passed at ``cutoff_hz`` (zeroed FFT bins), scaled to a peak of 1."""
+    spectrum = np.fft.rfft(rng.standard_normal(n))
+    spectrum[np.fft.rfftfreq(n, dt) > cutoff_hz] = 0.0
+    x = np.fft.irfft(spectrum, n)
+    return x / np.abs(x).max()
+
+
+def _welch(x: np.ndarray, y: np.ndarray, dt: float, segment: int):
+    """Frequencies (Hz), H = S_xy / S_xx and coherence² of columns of x -> y
+    (Hann-windowed segments, 50 % overlap, means removed)."""
+    window = np.hanning(segment)[:, None]
+    starts = range(0, len(x) - segment + 1, segment // 2)
+    sxx = syy = sxy = 0.0
+    for s0 in starts:
+        xs, ys = x[s0:s0 + segment], y[s0:s0 + segment]
+        fx = np.fft.rfft((xs - xs.mean(0)) * window, axis=0)
+        fy = np.fft.rfft((ys - ys.mean(0)) * window, axis=0)
+        sxx, syy, sxy = sxx + np.abs(fx) ** 2, syy + np.abs(fy) ** 2, sxy + np.conj(fx) * fy
+    return np.fft.rfftfreq(segment, dt), sxy / sxx, np.abs(sxy) ** 2 / (sxx * syy)
+
+
+def kirsch(out: Path, progress=None) -> Experiment:
+    """Stiffness and damping under stochastic length perturbations: Kirsch, Boskov & Rymer 1994, Figs. 3 and 12.
+
+    As in the paper, the MT length is perturbed by band-limited random
+    displacements of ±1.6 mm peak with 15 Hz and 90 Hz bandwidth (Gaussian
+    noise, FFT low-passed, scaled to the peak; fixed seeds) around the preset's
+    reference length. The activation of each trial is constant, inverted (static
+    equilibrium) so that the tonic force takes the values of
+    :data:`KBR_TONIC_N`, which span Fig. 12's soleus range; all tonic levels and
+    both bandwidths run as one batch per model (preset muscle, f_o = 22 N).
+    The frequency response force/length (N/mm), its phase and coherence² come
+    from Welch cross- and auto-spectra; a spring-damper K + jωB is fitted by
+    linear least squares to the complex response from 3 Hz (the paper's lower
+    limit) to the bandwidth. Compared: gain and phase with Fig. 3 (the paper's
+    trial's tonic force is not given, so each model is shown at the level whose
+    gain matches Fig. 3 best, a choice among the simulated levels), and K and B
+    against tonic force with Fig. 12's soleus points (the 90 Hz trials).
+    """
+    from .benchmark.pipeline import inverse_activation
+    from .simulation import simulate
+
+    tick = progress or (lambda label: None)
+    gain = load_digitized("fig_KirschBoskovRymer1994_Fig3_gain")
+    phase = load_digitized("fig_KirschBoskovRymer1994_Fig3_phase")
+    # Curve1 runs to 98 Hz (the 90 Hz bandwidth), Curve2 to 22 Hz (15 Hz); in
+    # Fig. 12 Curve1 reaches 11.5 N, the soleus (open squares), Curve2 is MG.
+    measured = {90.0: (gain["Curve1"], phase["Curve1"]), 15.0: (gain["Curve2"], phase["Curve2"])}
+    k12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_K")["Curve1"]
+    b12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_D")["Curve1"]
+    params = MuscleParams.cat_soleus()
+    l_ref = params.reference_mt_length()
+    n = round(KBR_SECONDS / KBR_DT) + 1
+    rng = np.random.default_rng(1994)
+    shapes = {bw: _band_limited(rng, n, bw, KBR_DT) for bw in KBR_BANDWIDTHS}
+    levels = np.array(KBR_TONIC_N)
+    columns = [(bw, f) for bw in KBR_BANDWIDTHS for f in levels]
+    disp = np.stack([KBR_AMPLITUDE * shapes[bw] for bw, _ in columns], 1)  # (T, C) m
+    keep = slice(round(KBR_SKIP / KBR_DT), None)
+    exp = Experiment("kirsch", SOURCES["fig_KirschBoskovRymer1994_Fig3_gain"] + " and Fig. 12")
+    results = {}
+    for model in HL_MODELS:
+        act = inverse_activation(model, np.array([f for _, f in columns]), np.full(len(columns), l_ref), params).numpy()
+        force = simulate(model, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=params).force.detach().numpy()
+        freq, H, coh = _welch(1e3 * disp[keep], force[keep], KBR_DT, KBR_SEGMENT)  # H in N/mm
+        fits = []
+        for c, (bw, _) in enumerate(columns):
+            band = (freq >= KBR_FIT_FROM) & (freq <= bw)
+            w = 2 * np.pi * freq[band]
+            fits.append((float(H[band, c].real.mean()), float((w * H[band, c].imag).sum() / (w * w).sum())))
+        results[model] = (freq, H, coh, fits, force[keep].mean(0))
+        tick(f"kirsch: {model}")
+
+    def fig3_error(freq, H, c, bw):
+        g, p = measured[bw]
+        gm = np.interp(g[:, 0], freq, np.abs(H[:, c]))
+        pm = np.interp(p[:, 0], freq, np.degrees(np.angle(H[:, c])))
+        return float(np.sqrt(np.mean((gm - g[:, 1]) ** 2))), float(np.sqrt(np.mean((pm - p[:, 1]) ** 2)))
+
+    order = np.argsort(k12[:, 0])
+    lines = ["Kirsch, Boskov & Rymer 1994 (REAL data, cat soleus): ±1.6 mm stochastic length perturbations. Fig. 3: RMSE of "
+             "gain (N/mm) and phase (deg) against the paper's curves, each model at its best-matching tonic level; Fig. 12: "
+             "spring-damper K (N/mm) and B (N s/mm) fitted from 3 Hz to the bandwidth, 90 Hz trials, beside the soleus "
+             "points (interpolated in force)\n",
+             "| model | Fig. 3, 15 Hz: tonic N, gain RMSE, phase RMSE | Fig. 3, 90 Hz: tonic N, gain RMSE, phase RMSE | "
+             "K (data) at the lowest / middle / highest tonic force | B (data), same forces |", "|---|---|---|---|---|"]
+    for model, (freq, H, coh, fits, tonic) in results.items():
+        cells = []
+        for bw in KBR_BANDWIDTHS:
+            cols = [c for c, (b, _) in enumerate(columns) if b == bw]
+            errs = {c: fig3_error(freq, H, c, bw) for c in cols}
+            best = min(errs, key=lambda c: errs[c][0])
+            cells.append(f"{tonic[best]:.1f}, {errs[best][0]:.2f}, {errs[best][1]:.1f}")
+            for c in cols:
+                exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz gain rmse N/mm, tonic {tonic[c]:.2f} N", "", errs[c][0], ""))
+                exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz phase rmse deg, tonic {tonic[c]:.2f} N", "", errs[c][1], ""))
+        cols90 = [c for c, (b, _) in enumerate(columns) if b == 90.0]
+        ks, bs = [], []
+        for c in cols90:
+            k_data = float(np.interp(tonic[c], k12[order, 0], k12[order, 1]))
+            b_data = float(np.interp(tonic[c], b12[np.argsort(b12[:, 0]), 0], b12[np.argsort(b12[:, 0]), 1]))
+            exp.rows.append((exp.name, model, f"K N/mm at tonic {tonic[c]:.2f} N", k_data, fits[c][0], fits[c][0] - k_data))
+            exp.rows.append((exp.name, model, f"B N s/mm at tonic {tonic[c]:.2f} N", b_data, fits[c][1], fits[c][1] - b_data))
+            ks.append(f"{tonic[c]:.1f} N: {fits[c][0]:.2f} ({k_data:.2f})")
+            bs.append(f"{fits[c][1]:.4f} ({b_data:.4f})")
+        pick = [0, len(cols90) // 2, len(cols90) - 1]
+        lines.append(f"| {model} | {cells[0]} | {cells[1]} | " + " / ".join(ks[i] for i in pick) + " | "
+                     + " / ".join(bs[i] for i in pick) + " |")
+    peak = {bw: float(np.abs(np.diff(KBR_AMPLITUDE * x)).max() / KBR_DT) for bw, x in shapes.items()}
+    vmax = params.max_contraction_velocity * params.optimal_fiber_length
+    lines.append("\nThe tonic force is each trial's mean force under the perturbation (the activations were set for static "
+                 f"forces of {KBR_TONIC_N[0]:g}-{KBR_TONIC_N[-1]:g} N). Peak MT velocity of the perturbations: "
+                 + ", ".join(f"{bw:g} Hz: {1e3 * v:.0f} mm/s ({v / vmax:.1f} v_max l_opt)" for bw, v in peak.items()))
+    exp.tables.append("\n".join(lines))
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    freq, H, coh, fits, tonic = results["millard"]
+    for bw, style in ((15.0, "C1"), (90.0, "C0")):
+        g, p = measured[bw]
+        axes[0].plot(g[:, 0], g[:, 1], "k.", ms=3)
+        axes[1].plot(p[:, 0], p[:, 1], "k.", ms=3)
+        for c, (b, _) in enumerate(columns):
+            if b == bw:
+                band = freq <= bw
+                axes[0].plot(freq[band], np.abs(H[band, c]), style, lw=0.6, alpha=0.7)
+                axes[1].plot(freq[band], np.degrees(np.angle(H[band, c])), style, lw=0.6, alpha=0.7)
+    axes[0].set(title="gain (millard; black: Fig. 3)", xlabel="Hz", ylabel="N/mm")
+    axes[1].set(title="phase (orange 15 Hz, blue 90 Hz)", xlabel="Hz", ylabel="deg")
+    axes[2].plot(k12[:, 0], k12[:, 1], "ks", ms=3, mfc="none", label="soleus (Fig. 12)")
+    axes[3].plot(b12[:, 0], b12[:, 1], "ks", ms=3, mfc="none")
+    for model, (_, _, _, fits, tonic) in results.items():
+        cols90 = [c for c, (b, _) in enumerate(columns) if b == 90.0]
+        axes[2].plot(tonic[cols90], [fits[c][0] for c in cols90], "o-", ms=3, label=model)
+        axes[3].plot(tonic[cols90], [fits[c][1] for c in cols90], "o-", ms=3)
+    axes[2].set(title="stiffness K", xlabel="tonic force (N)", ylabel="N/mm")
+    axes[3].set(title="damping B", xlabel="tonic force (N)", ylabel="N s/mm")
+    axes[2].legend(fontsize=7)
+    _save(fig, exp, out / "kirsch.png", "REAL data: Kirsch, Boskov & Rymer 1994 Figs. 3, 12 (cat soleus) and models under the same perturbations")
+    return exp
+
+
+EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic, "herzog-leonard": herzog_leonard, "kirsch": kirsch}
 #: Fits each experiment runs (for the progress bar).
-FITS = {"rack-westbury": len(RW_MODELS), "tetanic": len(TETANIC_FREE), "herzog-leonard": len(HL_MODELS)}
+FITS = {"rack-westbury": len(RW_MODELS), "tetanic": len(TETANIC_FREE), "herzog-leonard": len(HL_MODELS), "kirsch": len(HL_MODELS)}
 
 
 def main(argv=None):

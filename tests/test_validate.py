@@ -86,3 +86,29 @@ def test_the_shipped_scott1996_preset_is_what_the_tetanic_experiment_writes(tmp_
         assert a != dataclasses.asdict(getattr(default, curve)), f"{curve} was not refitted"
     assert shipped.tendon_force_length.stiffness_at_one_norm_force == default.tendon_force_length.stiffness_at_one_norm_force
     assert shipped.max_isometric_force == default.max_isometric_force
+
+
+def test_kirsch_on_one_model(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "HL_MODELS", ("millard",))
+    monkeypatch.setattr(validate, "KBR_TONIC_N", (2.0, 6.0))
+    exp = validate.kirsch(tmp_path)
+    k = [(q, m, p) for e, model, q, m, p, _ in exp.rows if q.startswith("K N/mm")]
+    b = [(q, m, p) for e, model, q, m, p, _ in exp.rows if q.startswith("B N s/mm")]
+    assert len(k) == len(b) == 2
+    # Stiffness and damping grow with tonic force, in the model as in the data.
+    assert k[1][2] > k[0][2] > 0 and b[1][2] > b[0][2] > 0 and k[1][1] > k[0][1]
+    assert "Peak MT velocity" in exp.tables[0] and (tmp_path / "kirsch.png").is_file()
+
+
+def test_welch_recovers_a_known_spring_damper():
+    rng = np.random.default_rng(0)
+    dt, n = 1e-3, 8192
+    x = validate._band_limited(rng, n, 90.0, dt)
+    # y = K x + B dx/dt, K = 3 N/mm, B = 0.02 N s/mm: H(f) = K + j 2 pi f B.
+    y = 3.0 * x + 0.02 * np.gradient(x, dt)
+    freq, H, coh = validate._welch(x[:, None], y[:, None], dt, 512)
+    band = (freq > 3) & (freq < 60)
+    np.testing.assert_allclose(H[band, 0].real, 3.0, rtol=0.02)
+    # Window leakage (the derivative of the Hann window) scatters the imaginary part by a few %.
+    np.testing.assert_allclose(H[band, 0].imag, 2 * np.pi * freq[band] * 0.02, rtol=0.1)
+    assert coh[band, 0].min() > 0.99
