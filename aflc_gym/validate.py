@@ -477,9 +477,11 @@ def kirsch(out: Path, progress=None) -> Experiment:
     tick = progress or (lambda label: None)
     gain = load_digitized("fig_KirschBoskovRymer1994_Fig3_gain")
     phase = load_digitized("fig_KirschBoskovRymer1994_Fig3_phase")
+    coherence = load_digitized("fig_KirschBoskovRymer1994_Fig3_coherence")
     # Curve1 runs to 98 Hz (the 90 Hz bandwidth), Curve2 to 22 Hz (15 Hz); in
     # Fig. 12 Curve1 reaches 11.5 N, the soleus (open squares), Curve2 is MG.
-    measured = {90.0: (gain["Curve1"], phase["Curve1"]), 15.0: (gain["Curve2"], phase["Curve2"])}
+    measured = {90.0: (gain["Curve1"], phase["Curve1"], coherence["Curve1"]),
+                15.0: (gain["Curve2"], phase["Curve2"], coherence["Curve2"])}
     k12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_K")["Curve1"]
     b12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_D")["Curve1"]
     params = MuscleParams.cat_soleus()
@@ -506,7 +508,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
         tick(f"kirsch: {model}")
 
     def fig3_error(freq, H, c, bw):
-        g, p = measured[bw]
+        g, p, _ = measured[bw]
         gm = np.interp(g[:, 0], freq, np.abs(H[:, c]))
         pm = np.interp(p[:, 0], freq, np.degrees(np.angle(H[:, c])))
         return float(np.sqrt(np.mean((gm - g[:, 1]) ** 2))), float(np.sqrt(np.mean((pm - p[:, 1]) ** 2)))
@@ -516,7 +518,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
              "gain (N/mm) and phase (deg) against the paper's curves, each model at its best-matching tonic level; Fig. 12: "
              "spring-damper K (N/mm) and B (N s/mm) fitted from 3 Hz to the bandwidth, 90 Hz trials, beside the soleus "
              "points (interpolated in force)\n",
-             "| model | Fig. 3, 15 Hz: tonic N, gain RMSE, phase RMSE | Fig. 3, 90 Hz: tonic N, gain RMSE, phase RMSE | "
+             "| model | Fig. 3, 15 Hz: tonic N, gain RMSE, phase RMSE, mean coherence² (data) | Fig. 3, 90 Hz: same | "
              "K (data) at the lowest / middle / highest tonic force | B (data), same forces |", "|---|---|---|---|---|"]
     for model, (freq, H, coh, fits, tonic) in results.items():
         cells = []
@@ -524,7 +526,14 @@ def kirsch(out: Path, progress=None) -> Experiment:
             cols = [c for c, (b, _) in enumerate(columns) if b == bw]
             errs = {c: fig3_error(freq, H, c, bw) for c in cols}
             best = min(errs, key=lambda c: errs[c][0])
-            cells.append(f"{tonic[best]:.1f}, {errs[best][0]:.2f}, {errs[best][1]:.1f}")
+            # Mean coherence² over the fit band, 3 Hz to the bandwidth, model beside Fig. 3.
+            band = (freq >= KBR_FIT_FROM) & (freq <= bw)
+            cd = measured[bw][2]
+            coh_data = float(cd[(cd[:, 0] >= KBR_FIT_FROM) & (cd[:, 0] <= bw), 1].mean())
+            coh_model = float(coh[band, best].mean())
+            exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz mean coherence2 3 Hz-bandwidth, tonic {tonic[best]:.2f} N",
+                             coh_data, coh_model, coh_model - coh_data))
+            cells.append(f"{tonic[best]:.1f}, {errs[best][0]:.2f}, {errs[best][1]:.1f}, {coh_model:.3f} ({coh_data:.3f})")
             for c in cols:
                 exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz gain rmse N/mm, tonic {tonic[c]:.2f} N", "", errs[c][0], ""))
                 exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz phase rmse deg, tonic {tonic[c]:.2f} N", "", errs[c][1], ""))
@@ -551,7 +560,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     freq, H, coh, fits, tonic = results["millard"]
     for bw, style in ((15.0, "C1"), (90.0, "C0")):
-        g, p = measured[bw]
+        g, p, _ = measured[bw]
         axes[0].plot(g[:, 0], g[:, 1], "k.", ms=3)
         axes[1].plot(p[:, 0], p[:, 1], "k.", ms=3)
         for c, (b, _) in enumerate(columns):

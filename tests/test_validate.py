@@ -98,6 +98,8 @@ def test_kirsch_on_one_model(tmp_path, monkeypatch):
     # Stiffness and damping grow with tonic force, in the model as in the data.
     assert k[1][2] > k[0][2] > 0 and b[1][2] > b[0][2] > 0 and k[1][1] > k[0][1]
     assert "Peak MT velocity" in exp.tables[0] and (tmp_path / "kirsch.png").is_file()
+    coherence = [(m, p) for e, model, q, m, p, _ in exp.rows if "coherence2" in q]
+    assert len(coherence) == 2 and all(0 < p <= 1 and 0 < m <= 1 for m, p in coherence)
 
 
 def test_welch_recovers_a_known_spring_damper():
