@@ -46,7 +46,7 @@ from .models import get_model
 from .params import MuscleParams
 from .simulation import as_seconds, equilibrium, simulate
 
-__all__ = ["Trial", "FitResult", "fit", "CURVE_ALIASES"]
+__all__ = ["Trial", "FitResult", "fit", "passive_force", "CURVE_ALIASES"]
 
 #: OpenSim's parameter names where this package spells them differently.
 CURVE_ALIASES = {
@@ -270,37 +270,36 @@ class _Problem:
         v = torch.cat([v, v[-1:].expand(T - len(v))]) if len(v) < T else v
         return v[:, None].expand(T, R), name
 
-    def _batch(self, which, R, params, coeffs, K, T, pad):
+    def _batch(self, which, R, params, coeffs, offset, K, T):
+        """Parameters, coefficients and MT lengths (T, R*len(which)) of the
+        trials ``which``; shorter trials are padded with their last sample,
+        columns are restart-major (r*len(which) + k)."""
         p = params.replace(**{n: self._select(getattr(params, n), which, R, K) for n in params.numeric_fields()})
         c = {n: self._select(v, which, R, K) for n, v in coeffs.items()}
         lmt = []
         for k in which:
             v = torch.tensor(self.trials[k].mt_length)
-            lmt.append(torch.cat([v, v[-1:].expand(T - len(v))]) if pad and len(v) < T else v)
-        return p, c, lmt
+            lmt.append(torch.cat([v, v[-1:].expand(T - len(v))]) if len(v) < T else v)
+        L = torch.stack(lmt, 1).repeat(1, R)
+        if offset is not None:
+            L = L + offset.repeat_interleave(len(which))[None, :]
+        return p, c, L
 
     def _static(self, which, R, params, coeffs, acts, offset, K):
         # One equilibrium call: samples along dim 0, (restart, trial) along dim 1.
         T = max(len(self.trials[k].mt_length) for k in which)
-        p, c, lmt = self._batch(which, R, params, coeffs, K, T, pad=True)
-        L = self._restart_major(lmt, R, T)
-        if offset is not None:
-            L = L + offset.repeat_interleave(len(which))[None, :]
+        p, c, L = self._batch(which, R, params, coeffs, offset, K, T)
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
         f = equilibrium(self.model, L, A, params=p, **c).force
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
         if bool(active_only.any()):
-            rest = equilibrium(self.model, L, torch.zeros_like(A), params=p.replace(minimum_activation=0.0), **c).force
-            f = torch.where(active_only, f - rest, f)
+            f = torch.where(active_only, f - passive_force(self.model, L, p, **c), f)
         return self._split(f, which, R)
 
     def _dynamic(self, which, R, params, coeffs, acts, offset, K):
         T = self.T
-        p, c, lmt = self._batch(which, R, params, coeffs, K, T, pad=True)
-        L = self._restart_major(lmt, R, T)
-        if offset is not None:
-            L = L + offset.repeat_interleave(len(which))[None, :]
+        p, c, L = self._batch(which, R, params, coeffs, offset, K, T)
         drives = [self._drive(k, acts, R, T) for k in which]
         names = {n for _, n in drives}
         if len(names) > 1:
@@ -308,11 +307,6 @@ class _Problem:
         A = self._restart_major_cols(torch.cat([d for d, _ in drives], 1), R, len(which))
         f = simulate(self.model, L, dt=self.dt, params=p, **{names.pop(): A}, **c).force
         return self._split(f, which, R)
-
-    @staticmethod
-    def _restart_major(lmt, R, T):  # noqa: ARG004 - T documents the shape
-        """(T, R*K) with column r*K + k = trial k, from per-trial (T,) tensors."""
-        return torch.stack(lmt, 1).repeat(1, R)
 
     @staticmethod
     def _restart_major_cols(A, R, K):
@@ -358,6 +352,13 @@ class _Problem:
         residual = self.residual(x)
         (g,) = torch.autograd.grad(0.5 * (residual * residual).sum(), x)
         return torch.where(curve, from_jacobian, g)
+
+
+def passive_force(model: str, lmt, params: MuscleParams, **coupling) -> torch.Tensor:
+    """Tendon force (N) of the unstimulated muscle at rest: activation 0, the
+    minimum-activation clamp lifted. Subtracted from the total to form the
+    active tension that force-length experiments report."""
+    return equilibrium(model, lmt, 0.0, params=params.replace(minimum_activation=0.0), **coupling).force
 
 
 def _groups(trials) -> list:

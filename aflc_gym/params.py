@@ -140,10 +140,9 @@ class MuscleParams:
         and prints the fit's RMSE and standard errors. The active curve is
         stored as the damped models use it (minimum 0).
         """
-        import importlib.resources
+        from .realdata import real_data_dir
 
-        path = Path(str(importlib.resources.files("aflc_gym.data"))) / "real" / "cat_soleus_scott1996.json"
-        return cls.load(path).replace(**overrides)
+        return cls.load(real_data_dir() / "cat_soleus_scott1996.json").replace(**overrides)
 
     def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
         """MT length (m) with the fiber at l_opt and the tendon at

@@ -12,11 +12,12 @@ followed by ``x,y`` rows; blank lines between series are allowed.
 """
 from __future__ import annotations
 
-import importlib.resources
 import math
 from pathlib import Path
 
 import numpy as np
+
+from .data import folder as data_folder
 
 __all__ = ["DigitizedDataError", "real_data_dir", "load_digitized", "SOURCES"]
 
@@ -46,7 +47,7 @@ class DigitizedDataError(ValueError):
 
 def real_data_dir() -> Path:
     """The folder of the shipped real data (``data/real/``)."""
-    return Path(str(importlib.resources.files("aflc_gym.data"))) / "real"
+    return data_folder() / "real"
 
 
 def load_digitized(path) -> dict[str, np.ndarray]:

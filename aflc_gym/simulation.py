@@ -54,7 +54,8 @@ def _compiled(fn):
 BACKENDS = {"eager": muscle_step, "compile": _compiled(muscle_step)}
 
 
-def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
+def _to_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
+    """A finite float32/float64 tensor from an array or tensor, in ``like``'s dtype and device."""
     if isinstance(x, torch.Tensor):
         t = x
     else:
@@ -70,12 +71,18 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
     check_dtype(name, t.dtype)
     if like is not None:
         t = t.to(dtype=like.dtype, device=like.device)
+    if not bool(torch.isfinite(t.detach()).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return t
+
+
+def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
+    """:func:`_to_tensor` of a trial: shape (T,) or (T, N), T >= 1."""
+    t = _to_tensor(name, x, like)
     if t.dim() not in (1, 2):
         raise ValueError(f"{name} must have shape (T,) or (T, N), got {tuple(t.shape)}")
     if t.shape[0] == 0:
         raise ValueError(f"{name} has no samples: a trial needs T >= 1 (shape {tuple(t.shape)})")
-    if not bool(torch.isfinite(t.detach()).all()):
-        raise ValueError(f"{name} contains NaN or inf")
     return t
 
 
@@ -250,23 +257,8 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     if not isinstance(params, MuscleParams):
         raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
     like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
-    tensors = []
-    for name, x in (("lmt", lmt), ("activation", activation)):
-        if isinstance(x, torch.Tensor):
-            t = x
-        else:
-            arr = np.asarray(x)
-            if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
-                raise TypeError(f"{name} must be numeric, got {x!r}")
-            t = torch.as_tensor(arr)
-        t = t.to(torch.float64 if like is None else like.dtype) if not t.is_floating_point() else t
-        if like is not None:
-            t = t.to(dtype=like.dtype, device=like.device)
-        check_dtype(name, t.dtype)
-        if not bool(torch.isfinite(t.detach()).all()):
-            raise ValueError(f"{name} contains NaN or inf")
-        tensors.append(t)
-    L, A = tensors
+    L = _to_tensor("lmt", lmt, like)
+    A = _to_tensor("activation", activation, L)
     if bool((L.detach() <= 0).any()):
         raise ValueError("lmt must be positive (musculotendon length in metres)")
     if bool(((A.detach() < 0) | (A.detach() > 1)).any()):

@@ -118,8 +118,7 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
         for rate in series:
             lmt = to_lmt(grid) + offset
             total = equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force
-            rest = equilibrium(model, lmt, 0.0, params=res.params.replace(minimum_activation=0.0), **res.coefficients).force
-            curves[rate] = (total - rest).numpy()
+            curves[rate] = (total - fitting.passive_force(model, lmt, res.params, **res.coefficients)).numpy()
         fits[label] = (res, curves)
         for trial, pred, (rate, xy) in zip(trials, res.predicted, series.items()):
             for x, m, p in zip(xy[:, 0], trial.force, pred):
@@ -513,7 +512,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
         pm = np.interp(p[:, 0], freq, np.degrees(np.angle(H[:, c])))
         return float(np.sqrt(np.mean((gm - g[:, 1]) ** 2))), float(np.sqrt(np.mean((pm - p[:, 1]) ** 2)))
 
-    order = np.argsort(k12[:, 0])
+    k12, b12 = k12[np.argsort(k12[:, 0])], b12[np.argsort(b12[:, 0])]
     lines = ["Kirsch, Boskov & Rymer 1994 (REAL data, cat soleus): ±1.6 mm stochastic length perturbations. Fig. 3: RMSE of "
              "gain (N/mm) and phase (deg) against the paper's curves, each model at its best-matching tonic level; Fig. 12: "
              "spring-damper K (N/mm) and B (N s/mm) fitted from 3 Hz to the bandwidth, 90 Hz trials, beside the soleus "
@@ -540,8 +539,8 @@ def kirsch(out: Path, progress=None) -> Experiment:
         cols90 = [c for c, (b, _) in enumerate(columns) if b == 90.0]
         ks, bs = [], []
         for c in cols90:
-            k_data = float(np.interp(tonic[c], k12[order, 0], k12[order, 1]))
-            b_data = float(np.interp(tonic[c], b12[np.argsort(b12[:, 0]), 0], b12[np.argsort(b12[:, 0]), 1]))
+            k_data = float(np.interp(tonic[c], k12[:, 0], k12[:, 1]))
+            b_data = float(np.interp(tonic[c], b12[:, 0], b12[:, 1]))
             exp.rows.append((exp.name, model, f"K N/mm at tonic {tonic[c]:.2f} N", k_data, fits[c][0], fits[c][0] - k_data))
             exp.rows.append((exp.name, model, f"B N s/mm at tonic {tonic[c]:.2f} N", b_data, fits[c][1], fits[c][1] - b_data))
             ks.append(f"{tonic[c]:.1f} N: {fits[c][0]:.2f} ({k_data:.2f})")

@@ -5,3 +5,10 @@
 - ``real/``: real cat-soleus measurements digitized from published figures,
   with their provenance and licences (``real/PROVENANCE.md``).
 """
+import importlib.resources
+from pathlib import Path
+
+
+def folder() -> Path:
+    """This folder, wherever the package is installed."""
+    return Path(str(importlib.resources.files(__name__)))

@@ -16,7 +16,6 @@ Real recordings in this schema run through the same benchmark with
 from __future__ import annotations
 
 import csv
-import importlib.resources
 import json
 import math
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data import folder as data_folder
 from ..params import MuscleParams
 
 COLUMNS = ("time_s", "mt_length_m", "force_n", "stimulus")
@@ -33,7 +33,7 @@ _FORMATS = ("{:.3f}", "{:.9f}", "{:.6f}", "{:d}")
 def shipped_data() -> Path:
     """The folder of the shipped synthetic benchmark set (``data/`` of the
     repository, installed as the package ``aflc_gym.data``)."""
-    return Path(str(importlib.resources.files("aflc_gym.data")))
+    return data_folder()
 
 
 class DataError(ValueError):
