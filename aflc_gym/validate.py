@@ -6,8 +6,8 @@ computed here, and the tables say which.
 
 Experiments (``--experiments``):
 
-- ``tetanic``: the preset's curves against Scott, Brown & Loeb 1996, and
-  refitted (:func:`tetanic`).
+- ``tetanic``: the preset's curves against Scott, Brown & Loeb 1996, refitted,
+  and both against Brown et al. 1996 and 1998, held out (:func:`tetanic`).
 - ``herzog-leonard``: force after isokinetic shortening and stretching,
   Herzog & Leonard 1997 (:func:`herzog_leonard`).
 - ``kirsch``: stiffness and damping under stochastic length perturbations,
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -210,29 +211,55 @@ TETANIC_FREE = {
 }
 
 
+#: Held-out tetanic data: compared before and after the refit, not fitted. The
+#: Brown et al. papers come from the same laboratory (Brown, Scott & Loeb 1996
+#: is the model paper built on Scott, Brown & Loeb's measurements), so this
+#: tests the refit on other figures and specimens, not on independent muscles.
+TETANIC_HELD_OUT = {
+    "active": [("fig_BrownScottLoeb1996_fig7", ("fl",)), ("BrownChengLoeb1998_Fig2", ("fl0",))],
+    "passive": [("BrownChengLoeb1998_Fig2", ("fpe0", "fpe1", "fpe2"))],
+    "velocity": [("fig_BrownScottLoeb1996_Fig8", ("fv",)), ("fig_BrownScottLoeb1996_Fig9", ("fv",))],
+}
+
+
 #: The refitted curves on the cat-soleus muscle, written by ``tetanic`` and
 #: shipped as ``data/real/`` + this name (:meth:`MuscleParams.cat_soleus_scott1996`).
 PRESET_FILE = "cat_soleus_scott1996.json"
 
 
 def tetanic(out: Path, progress=None) -> Experiment:
-    """The cat-soleus preset's curves against Scott, Brown & Loeb 1996 (Figs. 3A, 4A), and refitted.
+    """The cat-soleus preset's curves against tetanic cat-soleus data, and refitted.
 
-    The data are normalised by the papers: force in F0, fascicle length in L0,
-    velocity in L0/s (lengthening positive), so x = velocity / v_max for the
-    force-velocity curve (v_max = 4.65 L0/s in the preset). The curves are
-    compared as the ``millard`` model uses them (OpenSim's damped variant:
-    active minimum 0, flat force-velocity ends). Each curve is refitted alone
-    through :func:`aflc_gym.fit.fit`, on a unit rigid-tendon muscle (l_opt =
-    l_s = 1, no pennation), so the model force is the curve itself; one start,
-    the preset's values. The refitted curves on the preset's muscle are written
-    to :data:`PRESET_FILE`.
+    Fitted: Scott, Brown & Loeb 1996 Figs. 3A (active and passive force-length,
+    specimens S8-S12) and 4A (force-velocity). Held out (:data:`TETANIC_HELD_OUT`):
+    Brown, Scott & Loeb 1996 Figs. 7-9 and Brown, Cheng & Loeb 1998 Fig. 2,
+    compared with the curves before and after the refit. The data are
+    normalised by the papers: force in F0, fascicle length in L0, velocity in
+    L0/s (lengthening positive), so x = velocity / v_max for the force-velocity
+    curve (v_max = 4.65 L0/s in the preset). The curves are compared as the
+    ``millard`` model uses them (OpenSim's damped variant: active minimum 0,
+    flat force-velocity ends). Each curve is refitted alone through
+    :func:`aflc_gym.fit.fit`, on a unit rigid-tendon muscle (l_opt = l_s = 1,
+    no pennation), so the model force is the curve itself; one start, the
+    preset's values. The refitted curves on the preset's muscle are written to
+    :data:`PRESET_FILE`.
+
+    Brown, Scott & Loeb 1996 Fig. 3 (the digitization names its series
+    ``fpe``; the x label is cut off the image) is read as the series-elastic
+    element, force against SE length over L_T0, the SE length at F0: its force
+    reaches F0 at x = 1.00, as that normalisation implies, and no passive
+    fascicle curve in these data comes near F0 at L0. It is compared with the
+    preset's tendon curve at l_T/l_s = x (1 + ε0), ε0 the curve's strain at
+    F0, and not refitted: a fit runs through a model, and in an elastic-tendon
+    model the tendon force is also the fiber's.
     """
     tick = progress or (lambda label: None)
     fl3 = load_digitized("fig_ScottBrownLoeb1996_fig3")
     fv4 = load_digitized("fig_ScottBrownLoeb1996_fig4")["fv"]
-    active = np.concatenate([v for k, v in fl3.items() if k.startswith("fl")])
-    passive = np.concatenate([v for k, v in fl3.items() if k.startswith("fp")])
+    fitted_on = {"active": np.concatenate([v for k, v in fl3.items() if k.startswith("fl")]),
+                 "passive": np.concatenate([v for k, v in fl3.items() if k.startswith("fp")]), "velocity": fv4}
+    held_out = {key: [(stem, np.concatenate([load_digitized(stem)[n] for n in names])) for stem, names in sources]
+                for key, sources in TETANIC_HELD_OUT.items()}
     preset = MuscleParams.cat_soleus()
     vmax = preset.max_contraction_velocity
     in_use = get_model("millard").curves_in_use(preset)
@@ -242,63 +269,95 @@ def tetanic(out: Path, progress=None) -> Experiment:
                         passive_force_length=in_use.passive_force_length, tendon_force_length=in_use.tendon_force_length)
     dt = 1e-3
     t = np.arange(3) * dt
+    active, passive = fitted_on["active"], fitted_on["passive"]
     cases = {
-        "active": ("active force-length (F0 vs L0)", active, "active_force_length", lambda c, x: c.exact(x)[0].numpy(),
+        "active": ("active force-length (F0 vs L0)", "active_force_length", lambda c, x: c.exact(x)[0].numpy(),
                    [fitting.Trial(1.0 + active[:, 0], active[:, 1], activation=1.0, active_only=True)]),
-        "passive": ("passive force-length (F0 vs L0)", passive, "passive_force_length", lambda c, x: c.exact(x)[0].numpy(),
+        "passive": ("passive force-length (F0 vs L0)", "passive_force_length", lambda c, x: c.exact(x)[0].numpy(),
                     [fitting.Trial(1.0 + passive[:, 0], passive[:, 1], activation=0.0)]),
         # One three-sample ramp per point; the middle sample is at l = l_opt
         # with MT velocity v, where the rigid muscle's force is f_V(v / v_max).
-        "velocity": ("force-velocity (F/F_iso vs L0/s)", fv4, "force_velocity", lambda c, x: c.exact(x / vmax)[0].numpy(),
+        "velocity": ("force-velocity (F/F_iso vs L0/s)", "force_velocity", lambda c, x: c.exact(x / vmax)[0].numpy(),
                      [fitting.Trial(2.0 + v * (t - dt), np.full(3, f), activation=1.0, dt=dt, weight=[0.0, 1.0, 0.0])
                       for v, f in fv4]),
     }
-    exp = Experiment("tetanic", SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and Fig. 4A")
+    exp = Experiment("tetanic", SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and 4A (fitted); Brown, Scott & Loeb 1996 "
+                     "Figs. 3, 7-9 and Brown, Cheng & Loeb 1998 Fig. 2 (held out)")
+    short = lambda stem: re.sub(r", [^,]*\d+:\d+-\d+", "", SOURCES[stem])  # noqa: E731 (no journal)
+    rmse = lambda pred, data: float(np.sqrt(np.mean((pred - data[:, 1]) ** 2)))  # noqa: E731
+
+    def compare(key, stem, data, before, after=None):
+        for (x, y), b in zip(data, before):
+            exp.rows.append((exp.name, "preset", f"{key} {stem} x={x:.4f}", y, float(b), float(b - y)))
+        exp.rows.append((exp.name, "preset", f"{key} rmse {stem}", "", rmse(before, data), ""))
+        if after is not None:
+            for (x, y), a in zip(data, after):
+                exp.rows.append((exp.name, "fitted", f"{key} {stem} x={x:.4f}", y, float(a), float(a - y)))
+            exp.rows.append((exp.name, "fitted", f"{key} rmse {stem}", "", rmse(after, data), ""))
+
+    lines = ["Tetanic curves (REAL data, cat soleus): RMSE in F0 of the cat-soleus preset's curves (as the millard model "
+             "uses them) and of the same curves REFITTED to Scott, Brown & Loeb 1996; the other rows are held out of the fit\n",
+             "| curve | data | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |",
+             "|---|---|---|---|---|---|---|"]
     results = {}
-    for key, (label, data, curve_name, evaluate, trials) in cases.items():
-        before = evaluate(getattr(in_use, curve_name), data[:, 0])
+    for key, (label, curve_name, evaluate, trials) in cases.items():
+        curve = lambda p, x, name=curve_name, evaluate=evaluate: evaluate(getattr(p, name), x)  # noqa: E731
         res = fitting.fit("millard-rigid", trials, TETANIC_FREE[key], params=unit, restarts=1, max_iterations=25)
         tick(f"tetanic: {key}")
-        after = evaluate(getattr(res.params, curve_name), data[:, 0])
-        results[key] = (label, data, curve_name, evaluate, before, after, res)
-        for (x, y), b, a in zip(data, before, after):
-            exp.rows.append((exp.name, "preset", f"{key} x={x:.4f}", y, float(b), float(b - y)))
-            exp.rows.append((exp.name, "fitted", f"{key} x={x:.4f}", y, float(a), float(a - y)))
-        exp.rows.append((exp.name, "preset", f"{key} rmse", "", float(np.sqrt(np.mean((before - data[:, 1]) ** 2))), ""))
-        exp.rows.append((exp.name, "fitted", f"{key} rmse", "", float(np.sqrt(np.mean((after - data[:, 1]) ** 2))), ""))
+        results[key] = (label, curve, res)
+        data = fitted_on[key]
+        before, after = curve(in_use, data[:, 0]), curve(res.params, data[:, 0])
+        compare(key, "fig_ScottBrownLoeb1996", data, before, after)
         for q, v in res.values.items():
             name = q.split(".")[1]
             was = getattr(getattr(in_use, curve_name), fitting.CURVE_ALIASES.get(name, name))
             exp.rows.append((exp.name, "fitted", f"{q} (se {res.standard_errors[q]:.3g})", was, v, v - was))
-
-    # The refitted curves on the preset's muscle: MuscleParams.cat_soleus_scott1996() ships this file.
-    refit = preset.replace(**{curve_name: getattr(res.params, curve_name) for _, _, curve_name, _, _, _, res in results.values()})
-    refit.save(out / PRESET_FILE)
-
-    lines = ["Scott, Brown & Loeb 1996 (REAL data, cat soleus, specimens S8-S12): RMSE of the cat-soleus preset's curves "
-             "(as the millard model uses them) and of the same curves REFITTED to these data, in F0\n",
-             "| curve | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |", "|---|---|---|---|---|---|"]
-    for key, (label, data, curve_name, _, before, after, res) in results.items():
         params_ = ", ".join(f"{q.split('.')[1]} {v:.3g} ± {res.standard_errors[q]:.2g}" for q, v in res.values.items())
-        lines.append(f"| {label} | {len(data)} | {np.sqrt(np.mean((before - data[:, 1]) ** 2)):.3f} | "
-                     f"{np.sqrt(np.mean((after - data[:, 1]) ** 2)):.3f} | {params_} | "
-                     f"{', '.join(q.split('.')[1] for q in res.on_bound) or '-'} |")
+        lines.append(f"| {label} | Scott, Brown & Loeb 1996 (fitted) | {len(data)} | {rmse(before, data):.3f} | "
+                     f"{rmse(after, data):.3f} | {params_} | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'} |")
+        for stem, data in held_out[key]:
+            before, after = curve(in_use, data[:, 0]), curve(res.params, data[:, 0])
+            compare(key, stem, data, before, after)
+            lines.append(f"| {label} | {short(stem)} (held out) | {len(data)} | {rmse(before, data):.3f} | "
+                         f"{rmse(after, data):.3f} | | |")
+
+    tendon_curve = in_use.tendon_force_length
+    tendon_data = load_digitized("fig_BrownScottLoeb1996_fig3")["fpe"]
+    tendon = lambda x: tendon_curve.exact(x * (1.0 + tendon_curve.strain_at_one_norm_force))[0].numpy()  # noqa: E731
+    compare("tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, tendon(tendon_data[:, 0]))
+    lines.append(f"| tendon force-length (F0 vs L_T/L_T0) | {short('fig_BrownScottLoeb1996_fig3')} (held out) | "
+                 f"{len(tendon_data)} | {rmse(tendon(tendon_data[:, 0]), tendon_data):.3f} | not refitted | | |")
     exp.tables.append("\n".join(lines))
 
+    # The refitted curves on the preset's muscle: MuscleParams.cat_soleus_scott1996() ships this file.
+    refit = preset.replace(**{cases[key][1]: getattr(res.params, cases[key][1]) for key, (_, _, res) in results.items()})
+    refit.save(out / PRESET_FILE)
+    exp.figures.append(PRESET_FILE)
+
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-    for ax, (key, (label, data, curve_name, evaluate, _, _, res)) in zip(axes, results.items()):
-        lo, hi = data[:, 0].min(), data[:, 0].max()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    markers = ("^", "s", "v")
+    for ax, (key, (label, curve, res)) in zip(axes, results.items()):
+        everything = np.concatenate([fitted_on[key]] + [d for _, d in held_out[key]])
+        lo, hi = everything[:, 0].min(), everything[:, 0].max()
         x = np.linspace(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), 300)
-        ax.plot(data[:, 0], data[:, 1], "k.", ms=4, label="measured")
-        ax.plot(x, evaluate(getattr(in_use, curve_name), x), "C0", label="cat-soleus preset")
-        ax.plot(x, evaluate(getattr(res.params, curve_name), x), "C3--", label="refitted")
+        ax.plot(fitted_on[key][:, 0], fitted_on[key][:, 1], "k.", ms=4, label="Scott et al. 1996 (fitted)")
+        for (stem, data), m in zip(held_out[key], markers):
+            ax.plot(data[:, 0], data[:, 1], m, mfc="none", ms=4, color="0.45", label=short(stem))
+        ax.plot(x, curve(in_use, x), "C0", label="cat-soleus preset")
+        ax.plot(x, curve(res.params, x), "C3--", label="refitted")
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("L0/s" if key == "velocity" else "fascicle length (L0)", fontsize=8)
+        ax.legend(fontsize=6)
+    x = np.linspace(tendon_data[:, 0].min() - 0.01, 1.01, 200)
+    axes[3].plot(tendon_data[:, 0], tendon_data[:, 1], "^", mfc="none", ms=4, color="0.45", label=short("fig_BrownScottLoeb1996_fig3"))
+    axes[3].plot(x, tendon(x), "C0", label="cat-soleus preset")
+    axes[3].set_title("series elastic (tendon), held out", fontsize=9)
+    axes[3].set_xlabel("SE length / SE length at F0", fontsize=8)
+    axes[3].legend(fontsize=6)
     axes[0].set_ylabel("force (F0)")
-    axes[0].legend(fontsize=7)
-    exp.figures.append(PRESET_FILE)
-    _save(fig, exp, out / "tetanic.png", "REAL data: Scott, Brown & Loeb 1996 Figs. 3A, 4A (cat soleus) against the preset's curves")
+    _save(fig, exp, out / "tetanic.png", "REAL data (cat soleus): Scott, Brown & Loeb 1996 (fitted) and Brown et al. 1996, 1998 "
+          "(held out) against the preset's curves")
     return exp
 
 

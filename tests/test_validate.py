@@ -26,11 +26,19 @@ def test_rack_westbury_on_two_models(tmp_path):
     assert len(points) == 2 * 42 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
 
 
-def test_tetanic_refit_does_not_do_worse_than_the_preset(tmp_path):
+def test_tetanic_refit_does_not_do_worse_than_the_preset_on_its_data_and_reports_held_out_data(tmp_path):
     exp = validate.tetanic(tmp_path)
-    rmse = {(m, q.split()[0]): r for e, m, q, _, r, _ in exp.rows if q.endswith(" rmse")}
+    rmse = {(m, q.split()[0], q.split()[2]): r for e, m, q, _, r, _ in exp.rows if q.split()[1:2] == ["rmse"]}
     for curve in ("active", "passive", "velocity"):
-        assert rmse[("fitted", curve)] <= rmse[("preset", curve)] + 1e-9
+        assert rmse[("fitted", curve, "fig_ScottBrownLoeb1996")] <= rmse[("preset", curve, "fig_ScottBrownLoeb1996")] + 1e-9
+    held_out = {(m, c, stem) for m, c, stem in rmse if stem != "fig_ScottBrownLoeb1996"}
+    expected = {(m, c, stem) for c, sources in validate.TETANIC_HELD_OUT.items() for stem, _ in sources for m in ("preset", "fitted")}
+    assert held_out == expected | {("preset", "tendon", "fig_BrownScottLoeb1996_fig3")}
+    # Each held-out point is a row, with its error.
+    points = [r for r in exp.rows if r[2].startswith("active fig_BrownScottLoeb1996_fig7 x=")]
+    assert len(points) == 2 * 15 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
+    # The series-elastic data end at F0 at SE length L_T0: the preset's tendon curve must too.
+    assert 0.0 < rmse[("preset", "tendon", "fig_BrownScottLoeb1996_fig3")] < 0.15
     assert (tmp_path / "tetanic.png").is_file()
 
 
