@@ -328,22 +328,40 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
         _, ft, dft = _tendon(norm, mt_length, m, cos)
         return fm * cos - ft, dfm_dl * cos + fm * dcos - dft
 
-    # Safeguarded Newton on a bracket: robust from any start, 50 rounds reach
-    # round-off in float64. It runs without autograd: differentiating through
-    # the rounds is costly, and a bisection branch's inf/NaN (0 · inf in the
-    # chain rule) poisons gradients even where the branch is not taken.
+    # Newton on a bracket, falling back to Illinois false position: robust
+    # from any start. Bisection as the fallback took ~45 rounds where a root
+    # sits near a bracket end or the residual is flat (tendon and fiber both
+    # near zero force); Illinois converges superlinearly there. It runs without
+    # autograd: differentiating through the rounds is costly, and a fallback
+    # branch's inf/NaN (0 · inf in the chain rule) poisons gradients even
+    # where the branch is not taken.
     with torch.no_grad():
-        at_slack = residual(lo)[0] >= 0
+        r_lo = residual(lo)[0]
+        at_slack = r_lo >= 0
         norm = hi.clone()
         a, b = lo.clone(), hi.clone()
-        for _ in range(50):
+        ra, rb = r_lo, torch.ones_like(r_lo)
+        moved = torch.zeros_like(r_lo)  # the end the last round replaced: -1 a, +1 b
+        for _ in range(60):
             r, dr = residual(norm)
-            if bool(((r.abs() <= 1e-14) | at_slack).all()):  # normalised force: converged to round-off
+            # Converged: the normalised force balances to round-off, or the
+            # bracket is as narrow as float64 round-off in the residual allows.
+            done = (r.abs() <= 1e-14) | at_slack | (b - a <= 1e-13 * b)
+            if bool(done.all()):
                 break
-            a = torch.where(r < 0, norm, a)
-            b = torch.where(r >= 0, norm, b)
-            step = norm - r / dr
-            norm = torch.where((step > a) & (step < b) & torch.isfinite(step), step, 0.5 * (a + b))
+            below = r < 0
+            a, ra = torch.where(below, norm, a), torch.where(below, r, ra)
+            b, rb = torch.where(below, b, norm), torch.where(below, rb, r)
+            # Illinois: an end kept twice running has its residual halved, so
+            # false position cannot stall on it.
+            rb = torch.where(below & (moved < 0), 0.5 * rb, rb)
+            ra = torch.where(~below & (moved > 0), 0.5 * ra, ra)
+            moved = torch.where(below, -1.0, 1.0)
+            newton = norm - r / dr
+            secant = (a * rb - b * ra) / (rb - ra)
+            inside = lambda x: (x > a) & (x < b) & torch.isfinite(x)  # noqa: E731
+            step = torch.where(inside(newton), newton, torch.where(inside(secant), secant, 0.5 * (a + b)))
+            norm = torch.where(done, norm, step)
         norm = torch.where(at_slack, lo, norm)
     # One Newton step with autograd from the solution: its value is the
     # solution (r = 0 there) and its derivative the implicit-function one,
