@@ -8,6 +8,7 @@ import torch
 import aflc_gym
 from aflc_gym import fit as F
 from aflc_gym import realdata
+from aflc_gym.models import get_model
 
 P = aflc_gym.MuscleParams.cat_soleus()
 L0 = P.reference_mt_length()
@@ -55,6 +56,28 @@ def test_equilibrium_is_the_first_sample_of_simulate(model):
     sim = aflc_gym.simulate(model, np.tile(lmt, (3, 1)), np.tile(act, (3, 1)), dt=1e-3)
     for name in ("force", "fiber_length", "pennation_angle", "tendon_length"):
         torch.testing.assert_close(getattr(eq, name), getattr(sim, name)[0])
+
+
+def test_equilibrium_balances_fiber_and_tendon_and_does_not_depend_on_its_batch():
+    # From a slack tendon to a long muscle, passive to tetanic: entries that
+    # converge early must stay put while the rest of the batch iterates.
+    lmt = np.linspace(P.tendon_slack_length + 0.4 * P.optimal_fiber_length, L0 + 0.02, 61)
+    act = np.array([0.0, 0.01, 0.3, 1.0])
+    params = P.replace(minimum_activation=0.0)
+    eq = aflc_gym.equilibrium("millard", lmt[:, None], act, params=params)
+    curves = get_model("millard").curves_in_use(params)
+    norm = eq.fiber_length / P.optimal_fiber_length
+    act_t = torch.as_tensor(act, dtype=torch.float64)
+    fiber = (act_t * curves.active_force_length.exact(norm)[0] + curves.passive_force_length.exact(norm)[0]) * torch.cos(eq.pennation_angle)
+    tendon = curves.tendon_force_length.exact(eq.tendon_length / P.tendon_slack_length)[0]
+    # A slack tendon holds no force; the fiber then sits at its minimum length.
+    taut = tendon > 1e-9
+    assert bool(taut.any()) and bool((~taut).any())
+    torch.testing.assert_close(torch.where(taut, fiber, tendon), tendon, atol=1e-9, rtol=0)
+    torch.testing.assert_close(eq.force, P.max_isometric_force * tendon, atol=1e-9, rtol=0)
+    for j in (0, 17, 40, 60):
+        alone = aflc_gym.equilibrium("millard", lmt[j], act, params=params)
+        torch.testing.assert_close(alone.fiber_length, eq.fiber_length[j], atol=1e-12, rtol=0)
 
 
 def test_equilibrium_broadcasts_and_refuses_bad_input():
