@@ -13,7 +13,7 @@ import numpy as np
 
 from .params import MuscleParams
 
-__all__ = ["opensim_trial", "opensim_curves", "available", "MISSING"]
+__all__ = ["opensim_trial", "opensim_one_call", "opensim_curves", "available", "MISSING"]
 
 MISSING = "OpenSim 4.6 is not installed; install it with: pip install 'aflc-gym[oracle]' (or pip install opensim==4.6)"
 
@@ -59,21 +59,11 @@ def opensim_curves(params: MuscleParams):
     return a, v, p, t
 
 
-def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: float,
-                  params: MuscleParams | None = None, accuracy: float = 1e-7) -> dict:
-    """Integrate one trial with OpenSim's ``Millard2012EquilibriumMuscle``.
-
-    ``model`` is "millard", "millard-equilibrium" or "millard-rigid"; ``lmt``
-    and the drive are (T,) arrays sampled every ``dt``; ``params`` must be a
-    single muscle. Returns numpy arrays ``force`` (N), ``fiber_length`` (m),
-    ``fiber_velocity`` (m/s), ``activation`` and the wall time ``seconds`` of
-    the integration alone.
-    """
+def _model(model: str, lmt, drive, *, dt: float, params: MuscleParams | None, prescribe_activation: bool):
+    """The one-muscle OpenSim model of a trial, its muscle and its equilibrated initial state."""
     osim = _osim()
     damping, rigid = _VARIANTS[model]
     params = MuscleParams.cat_soleus() if params is None else params
-    lmt = np.asarray(lmt, dtype=float)
-    drive = np.asarray(activation if activation is not None else excitation, dtype=float)
     times = np.arange(len(lmt)) * dt
 
     m_ = osim.Model()
@@ -107,7 +97,7 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
     mus.set_TendonForceLengthCurve(t)
     mus.set_fiber_damping(damping)
     mus.set_ignore_tendon_compliance(rigid)
-    mus.set_ignore_activation_dynamics(activation is not None)
+    mus.set_ignore_activation_dynamics(prescribe_activation)
     mus.set_default_activation(float(max(drive[0], f("minimum_activation"))))
     mus.addNewPathPoint("origin", m_.getGround(), osim.Vec3(0))
     mus.addNewPathPoint("insertion", body, osim.Vec3(0))
@@ -123,18 +113,70 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
 
     state = m_.initSystem()
     m_.equilibrateMuscles(state)
+    return m_, mus, state
+
+
+def _inputs(lmt, activation, excitation):
+    lmt = np.asarray(lmt, dtype=float)
+    drive = np.asarray(activation if activation is not None else excitation, dtype=float)
+    return lmt, drive
+
+
+def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: float,
+                  params: MuscleParams | None = None, accuracy: float = 1e-7, at=None) -> dict:
+    """Integrate one trial with OpenSim's ``Millard2012EquilibriumMuscle``.
+
+    ``model`` is "millard", "millard-equilibrium" or "millard-rigid"; ``lmt``
+    and the drive are (T,) arrays sampled every ``dt``; ``params`` must be a
+    single muscle. The integrator stops at every sample (or at the increasing
+    times ``at``, s) to report it. Returns numpy arrays ``force`` (N),
+    ``fiber_length`` (m), ``fiber_velocity`` (m/s), ``activation``, ``time``
+    (s), and the wall time ``seconds`` of the integration alone.
+    """
+    osim = _osim()
+    lmt, drive = _inputs(lmt, activation, excitation)
+    m_, mus, state = _model(model, lmt, drive, dt=dt, params=params, prescribe_activation=activation is not None)
     manager = osim.Manager(m_)
     manager.setIntegratorAccuracy(accuracy)
     manager.initialize(state)
 
+    times = np.arange(len(lmt)) * dt if at is None else np.asarray(at, dtype=float)
     out = {k: np.empty(len(times)) for k in ("force", "fiber_length", "fiber_velocity", "activation")}
     start = time.perf_counter()
     for i, t in enumerate(times):
-        s = manager.integrate(float(t)) if i else state
+        s = manager.integrate(float(t)) if t > state.getTime() else state
         m_.realizeDynamics(s)
         out["force"][i] = mus.getTendonForce(s)
         out["fiber_length"][i] = mus.getFiberLength(s)
         out["fiber_velocity"][i] = mus.getFiberVelocity(s)
         out["activation"][i] = mus.getActivation(s)
     out["seconds"] = time.perf_counter() - start
+    out["time"] = times
     return out
+
+
+def opensim_one_call(model: str, lmt, activation=None, excitation=None, *, dt: float,
+                     params: MuscleParams | None = None, accuracy: float = 1e-7) -> dict:
+    """The trial of :func:`opensim_trial` integrated in one ``Manager.integrate``
+    call to its end, OpenSim's fastest mode: no stop at the samples.
+
+    Returns ``seconds`` (wall time of that call alone), and ``time`` (s) and
+    ``force`` (N) at the integrator's own steps, computed from the recorded
+    states after the timed call.
+    """
+    osim = _osim()
+    lmt, drive = _inputs(lmt, activation, excitation)
+    m_, mus, state = _model(model, lmt, drive, dt=dt, params=params, prescribe_activation=activation is not None)
+    manager = osim.Manager(m_)
+    manager.setIntegratorAccuracy(accuracy)
+    manager.initialize(state)
+    start = time.perf_counter()
+    manager.integrate(float((len(lmt) - 1) * dt))
+    seconds = time.perf_counter() - start
+    trajectory = osim.StatesTrajectory.createFromStatesTable(m_, manager.getStatesTable())
+    times, force = np.empty(trajectory.getSize()), np.empty(trajectory.getSize())
+    for i in range(trajectory.getSize()):
+        s = trajectory.get(i)
+        m_.realizeDynamics(s)
+        times[i], force[i] = s.getTime(), mus.getTendonForce(s)
+    return {"seconds": seconds, "time": times, "force": force}

@@ -1,8 +1,22 @@
-"""Speed of the batched core against batch size, backend and OpenSim 4.6.
+"""Speed of the batched core against batch size and backend, and against peers.
 
 ``aflc-gym speed`` prints muscle-steps per second (median of repeats) for each
-model, batch size, dtype float32, device and backend, then the same trial
-through OpenSim's Millard2012EquilibriumMuscle, all in one run.
+model, batch size, device and backend (float32, dt = 1 ms), then, in the same
+run, two peers, each in its fastest honest mode:
+
+- OpenSim 4.6's ``Millard2012EquilibriumMuscle`` (damped) on the same trial,
+  integrated in one ``Manager.integrate`` call per trial, over a sweep of its
+  integrator accuracy; the loosest accuracy whose RMS force deviation from a
+  1e-9 run is no larger than ours is the matched one.
+- MuJoCo's muscle actuator through ``mujoco.rollout`` (optional, ``pip install
+  mujoco``), over batch layouts (muscles per model × models per rollout), on
+  all of torch's threads.
+
+What a step includes differs, and the output says so: ours is an elastic
+tendon, pennation and OpenSim's curves in float32 with the MT length given;
+OpenSim adds rigid-body dynamics (a prescribed slider) in float64 with error
+control; MuJoCo integrates a body on a slider per muscle, in float64, with a
+rigid tendon, no pennation and its own simpler curves.
 """
 from __future__ import annotations
 
@@ -21,6 +35,11 @@ from .simulation import simulate
 from .trials import random_trial
 
 DT = 1e-3
+#: OpenSim integrator accuracies swept for the matched-accuracy comparison.
+OPENSIM_ACCURACIES = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
+#: MuJoCo batch layouts tried: independent muscles in one model.
+MUJOCO_MUSCLES_PER_MODEL = (1, 16, 256, 4096)
+MUJOCO_MISSING = "MuJoCo is not installed; install it with: pip install mujoco"
 
 
 def _trial(steps: int, seed: int = 0):
@@ -65,52 +84,118 @@ def table_build_seconds() -> float:
     return time.perf_counter() - start
 
 
-def opensim_speed(steps: int):
-    """OpenSim's damped Millard muscle on the same trial: wall time at accuracy
-    1e-7, and the RMS force deviation (N) of that run and of ours from an
-    OpenSim run at 1e-9."""
-    from .oracle import opensim_trial
+def opensim_speed(steps: int, repeats: int, accuracies=OPENSIM_ACCURACIES):
+    """OpenSim's damped Millard muscle on the trial, one integrate call per trial.
 
+    Returns (rows, ours, per_sample): rows of (accuracy, median seconds per
+    trial, RMS force deviation in N at the integrator's own steps from an
+    OpenSim run at 1e-9 stopped at those times); our RMS deviation from the
+    1e-9 run at the samples; and the median seconds at 1e-7 when the
+    integrator stops at every sample instead (how the tests read OpenSim).
+    """
     lmt, act = _trial(steps)
     p = MuscleParams.cat_soleus()
-    ref = opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-9)
-    runs = [opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-7) for _ in range(3)]
+    ref = oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-9)
     ours = simulate("millard", lmt, act, dt=DT, params=p).force.numpy()
-    rms = lambda f: float(np.sqrt(np.mean((f - ref["force"]) ** 2)))  # noqa: E731
-    return statistics.median(r["seconds"] for r in runs), rms(runs[0]["force"]), rms(ours)
+    rows = []
+    for accuracy in tqdm(accuracies, desc="OpenSim accuracy sweep", unit="accuracy"):
+        runs = [oracle.opensim_one_call("millard", lmt, act, dt=DT, params=p, accuracy=accuracy) for _ in range(repeats)]
+        at = oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-9, at=runs[0]["time"])["force"]
+        rows.append((accuracy, statistics.median(r["seconds"] for r in runs), float(np.sqrt(np.mean((runs[0]["force"] - at) ** 2)))))
+    per_sample = statistics.median(oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-7)["seconds"]
+                                   for _ in range(repeats))
+    return rows, float(np.sqrt(np.mean((ours - ref["force"]) ** 2))), per_sample
+
+
+def _mujoco_model(muscles: int, params: MuscleParams):
+    """``muscles`` independent sliders, each moved by a muscle actuator on its joint."""
+    import mujoco  # noqa: PLC0415 - optional peer
+
+    span = 0.5 * float(params.optimal_fiber_length)
+    bodies = "".join(
+        f'<body pos="0 {i} 0"><joint name="j{i}" type="slide" axis="1 0 0" stiffness="500" damping="5" range="{-span} {span}"/>'
+        f'<geom type="sphere" size="0.01" mass="0.1" contype="0" conaffinity="0"/></body>' for i in range(muscles))
+    actuators = "".join(f'<muscle joint="j{i}" lengthrange="{-span} {span}" force="{float(params.max_isometric_force)}" '
+                        f'ctrlrange="0 1"/>' for i in range(muscles))
+    return mujoco.MjModel.from_xml_string(f'<mujoco><option timestep="{DT}"/><worldbody>{bodies}</worldbody>'
+                                          f'<actuator>{actuators}</actuator></mujoco>')
+
+
+def mujoco_speed(n: int, steps: int, repeats: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
+    """Rows of (muscles per model, models per rollout, muscle-steps/s) for ``n``
+    muscles driven by the trial's activation as excitation, each rollout on
+    torch's thread count of ``MjData``."""
+    import mujoco  # noqa: PLC0415 - optional peer
+    from mujoco import rollout  # noqa: PLC0415
+
+    _, act = _trial(steps)
+    rows = []
+    for k in tqdm([k for k in layouts if k <= n], desc="MuJoCo layouts", unit="layout"):
+        model = _mujoco_model(k, MuscleParams.cat_soleus())
+        data = [mujoco.MjData(model) for _ in range(torch.get_num_threads())]
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data[0], state, spec)
+        batch = n // k
+        initial = np.tile(state, (batch, 1))
+        control = np.ascontiguousarray(np.broadcast_to(act[None, :, None], (batch, steps, k)))
+        run = lambda: rollout.rollout(model, data, initial, control, persistent_pool=True)  # noqa: E731
+        run()  # warm-up: the thread pool and the output buffers' first touch
+        rows.append((k, batch, batch * k * steps / _time(run, repeats)))
+    rollout.shutdown_persistent_pool()
+    return rows
+
+
+def _mujoco_available() -> bool:
+    try:
+        import mujoco  # noqa: F401, PLC0415
+    except ImportError:
+        return False
+    return True
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="aflc-gym speed", description=__doc__,
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time")
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536], help="batch sizes N (muscles per call)")
-    ap.add_argument("--steps", type=int, default=500, help="time steps per call (dt = 1 ms)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed calls per configuration; the median is reported")
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time (default: all)")
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536], help="batch sizes N, muscles per call "
+                    "(default: 1 64 4096 65536); the peers are compared at the largest")
+    ap.add_argument("--steps", type=int, default=500, help="time steps per call, dt = 1 ms (default: 500)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls per configuration; the median is reported (default: 3)")
     ap.add_argument("--backends", nargs="+", default=["eager", "compile"], choices=["eager", "compile"],
-                    help="step backends (compile: torch.compile, compiles on first use)")
+                    help="step backends (compile: torch.compile, compiles on first use; default: both)")
+    ap.add_argument("--devices", nargs="+", choices=["cpu", "cuda"], default=None,
+                    help="devices to time (default: cpu, and cuda when available)")
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
+    ap.add_argument("--no-mujoco", action="store_true", help="skip the MuJoCo comparison")
     args = ap.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1:
         ap.error("--sizes, --steps and --repeats must be positive")
+    devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    if "cuda" in devices and not torch.cuda.is_available():
+        ap.error("--devices cuda: this torch build sees no CUDA device")
     if not args.no_opensim and not oracle.available():
         print(f"{oracle.MISSING}\nSkipping the OpenSim comparison (as with --no-opensim).")
         args.no_opensim = True
+    if not args.no_mujoco and not _mujoco_available():
+        print(f"{MUJOCO_MISSING}\nSkipping the MuJoCo comparison (as with --no-mujoco).")
+        args.no_mujoco = True
 
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     build = statistics.median(table_build_seconds() for _ in range(args.repeats))
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
+    n = max(args.sizes)
+    osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
+    mj = None if args.no_mujoco else mujoco_speed(n, args.steps, args.repeats)
 
     print(f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
-    header = "| model | device | backend | " + " | ".join(f"N={n}" for n in args.sizes) + " |"
-    print(header)
+    print("| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
     print("|" + "---|" * (3 + len(args.sizes)))
     table = {}
-    for model, device, backend, n, rate, _ in rows:
-        table.setdefault((model, device, backend), {})[n] = rate
+    for model, device, backend, size, rate, _ in rows:
+        table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
-        print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[n]:.3g}" for n in args.sizes) + " |")
+        print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
 
     print(f"\nstart-up: one model's four curve tables build in {build:.3f} s (median of {args.repeats}), "
           f"paid once by the first simulate() of a process")
@@ -118,22 +203,47 @@ def main(argv=None):
         print()
         for device in devices:
             for backend in args.backends:
-                n = max(args.sizes)
                 ratio = table[("aflc1", device, backend)][n] / table[("aflc2", device, backend)][n]
                 print(f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
 
-    if not args.no_opensim:
-        sec, osim_err, our_err = opensim_speed(args.steps)
+    ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
+    if osim is not None and ours:
+        sweep, our_rms, per_sample = osim
         trial_s = args.steps * DT
-        print(f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, accuracy 1e-7: {sec:.3f} s for a "
-              f"{trial_s:g} s trial = {trial_s / sec:.3g} muscle-seconds per wall-second")
-        print(f"RMS force deviation from OpenSim at accuracy 1e-9: OpenSim 1e-7 {osim_err:.2e} N, aflc-gym {our_err:.2e} N")
-        for device in devices:
-            for backend in args.backends:
-                n = max(args.sizes)
-                rate = table[("millard", device, backend)][n] * DT  # muscle-seconds per wall-second
-                print(f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-seconds per wall-second "
-                      f"= {rate / (trial_s / sec):.3g}x OpenSim")
+        print(f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, the same {trial_s:g} s trial integrated "
+              "in one Manager.integrate call (float64, error-controlled, a prescribed slider's rigid-body dynamics), "
+              f"median of {args.repeats}; RMS force deviation from OpenSim at 1e-9, at the integrator's own steps:\n")
+        print("| accuracy | s per trial | muscle-steps/s | RMS deviation (N) |\n|---|---|---|---|")
+        for accuracy, sec, rms in sweep:
+            print(f"| {accuracy:g} | {sec:.4f} | {args.steps / sec:.3g} | {rms:.2e} |")
+        one_call = [sec for accuracy, sec, _ in sweep if accuracy == 1e-7]
+        if one_call:
+            print(f"\nstopping at every sample instead (as the tests read OpenSim), accuracy 1e-7: {per_sample:.4f} s per "
+                  f"trial, {per_sample / one_call[0]:.2g}x the one-call time")
+        matched = [row for row in sweep if row[2] <= our_rms]
+        print(f"\naflc-gym millard (float32, dt = 1 ms): RMS deviation from OpenSim at 1e-9 {our_rms:.2e} N at the samples")
+        if matched:
+            accuracy, sec, _ = matched[0]
+            print(f"matched accuracy: the loosest OpenSim setting at least as accurate as ours is {accuracy:g} "
+                  f"({args.steps / sec:.3g} muscle-steps/s)")
+            for (device, backend), rate in ours.items():
+                print(f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = "
+                      f"{rate / (args.steps / sec):.3g}x OpenSim at matched accuracy")
+        else:
+            print("no swept OpenSim accuracy is as accurate as ours; no matched ratio")
+    if mj is not None and ours:
+        best = max(mj, key=lambda row: row[2])
+        print(f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
+              f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
+              "rigid tendon, no pennation; rollout writes the full state every step), median of "
+              f"{args.repeats}:\n")
+        print("| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
+        for k, batch, rate in mj:
+            print(f"| {k} | {batch} | {rate:.3g} |")
+        print()
+        for (device, backend), rate in ours.items():
+            print(f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = {rate / best[2]:.3g}x "
+                  f"MuJoCo's best layout ({best[0]} muscles per model)")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,72 @@
+"""The speed command's peers (issue 11): OpenSim in one integrate call, MuJoCo's muscle actuator."""
+import numpy as np
+import pytest
+
+from aflc_gym import oracle, speed
+from aflc_gym.params import MuscleParams
+
+L0 = MuscleParams.cat_soleus().reference_mt_length()
+needs_opensim = pytest.mark.skipif(not oracle.available(), reason="needs opensim==4.6")
+needs_mujoco = pytest.mark.skipif(not speed._mujoco_available(), reason="needs mujoco")
+
+
+@needs_opensim
+def test_opensim_in_one_call_reports_its_own_steps_and_agrees_with_the_per_sample_run():
+    lmt, act = speed._trial(200)
+    one = oracle.opensim_one_call("millard", lmt, act, dt=speed.DT, accuracy=1e-7)
+    t = one["time"]
+    assert t[0] == 0.0 and np.isclose(t[-1], 0.199) and np.all(np.diff(t) > 0)
+    # Its own steps, not the 200 samples: the point of the one-call mode.
+    assert 2 < len(t) < 200 and one["seconds"] > 0
+    stopped = oracle.opensim_trial("millard", lmt, act, dt=speed.DT, accuracy=1e-9, at=t)
+    np.testing.assert_allclose(one["force"], stopped["force"], atol=1e-2)  # N, of ~10 N
+    np.testing.assert_allclose(stopped["time"], t)
+
+
+@needs_opensim
+def test_opensim_sweep_gets_more_accurate_as_the_accuracy_tightens():
+    rows, ours, per_sample = speed.opensim_speed(100, 1, accuracies=(1e-3, 1e-8))
+    (_, _, loose), (_, _, tight) = rows
+    assert tight < 1e-2 * loose
+    assert 0 < ours < 0.05  # N: float32 at dt = 1 ms against OpenSim at 1e-9
+    assert per_sample > 0
+
+
+@needs_mujoco
+def test_mujoco_layouts_step_every_muscle():
+    rows = speed.mujoco_speed(32, 10, 1, layouts=(1, 16, 64))
+    assert [(k, batch) for k, batch, _ in rows] == [(1, 32), (16, 2)]  # 64 > N is skipped
+    assert all(rate > 0 for *_, rate in rows)
+
+
+@needs_mujoco
+def test_mujoco_muscles_respond_to_the_excitation():
+    import mujoco
+
+    model = speed._mujoco_model(2, MuscleParams.cat_soleus())
+    data = mujoco.MjData(model)
+    data.ctrl[:] = [0.0, 1.0]
+    for _ in range(200):
+        mujoco.mj_step(model, data)
+    assert data.act[0] < 0.05 < 0.9 < data.act[1]
+    assert abs(data.actuator_force[1]) > 10 * abs(data.actuator_force[0])
+
+
+def test_speed_prints_the_peers_side_by_side(capsys):
+    speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager"])
+    out = capsys.readouterr().out
+    assert "| millard | cpu | eager |" in out
+    if oracle.available():
+        assert "integrated in one Manager.integrate call" in out and "x OpenSim at matched accuracy" in out
+        assert "stopping at every sample instead" in out
+    if speed._mujoco_available():
+        assert "| 16 | 1 |" in out and "MuJoCo's best layout" in out
+
+
+def test_speed_refuses_cuda_without_cuda():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    with pytest.raises(SystemExit):
+        speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco"])
