@@ -148,6 +148,16 @@ def test_constructor_type_errors():
         aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
 
 
+def test_compiled_physics_fuses_the_control_step_and_matches_eager():
+    # Two sub-steps per control step keep the compile short; the fused graph is the same at ten.
+    kw = dict(control_dt=0.002, episode_steps=4, num_envs=2)
+    eager = aflc_gym.ForceTrackingVectorEnv(**kw)
+    fused = aflc_gym.ForceTrackingVectorEnv(backend="compile", **kw)
+    a, b = rollout(eager, 3, 3, action=0.7), rollout(fused, 3, 3, action=0.7)
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
+
+
 def test_torch_output():
     env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu")
     obs, _ = env.reset(seed=0)

@@ -70,3 +70,14 @@ def test_speed_refuses_cuda_without_cuda():
         pytest.skip("CUDA is available here")
     with pytest.raises(SystemExit):
         speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco"])
+
+
+def test_env_speed_times_the_single_env_and_the_vector_env():
+    import gymnasium as gym
+
+    from aflc_gym.envs import speed as env_speed
+    from aflc_gym.envs.force_tracking import ForceTrackingVectorEnv
+
+    for make, n in ((lambda n: gym.make("aflc_gym/ForceTracking-v0"), 1), (lambda n: ForceTrackingVectorEnv(n), 3)):
+        rate, first = env_speed._rate(make, n, 2, 1)
+        assert rate > 0 and first > 0

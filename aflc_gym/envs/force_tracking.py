@@ -19,7 +19,11 @@ Constructor keywords (both envs; units in brackets):
   per episode; ``randomize_coefficients``: the same for the coupling coefficients.
 - ``plant``: an :class:`~aflc_gym.envs.task.Plant` to produce the force
   instead of the nominal model (sim-to-real gap studies).
-- ``backend``: "eager" or "compile" for the physics step.
+- ``backend``: "eager" or "compile": the physics of a control step (its ten
+  sub-steps) as one torch.compile call, much faster at every num_envs; the
+  first step compiles, for one to two minutes per num_envs on 2 cores
+  (seconds once torch's on-disk cache holds it). ``aflc-gym env-speed``
+  measures both.
 
 Actions outside [0, 1] are clipped; a NaN or infinite action raises
 ``ValueError`` and leaves the state as it was. ``device`` is checked when the

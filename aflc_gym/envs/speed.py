@@ -1,9 +1,11 @@
 """Throughput of the force-tracking environments: env-steps per second.
 
 ``aflc-gym env-speed`` times, in one run and with the default physics
-sub-stepping (10 muscle steps per control step): the native batched vector
+sub-stepping (10 muscle steps per control step): the single env from
+``gymnasium.make`` (eager and compiled physics), the native batched vector
 env (numpy and torch outputs, eager and compiled physics),
 ``gymnasium.vector.SyncVectorEnv`` of the single env, and the SB3 adapter.
+Compiled physics pays its compilation in the first step, reported apart.
 """
 from __future__ import annotations
 
@@ -20,17 +22,21 @@ from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, make_sb3_v
 
 
 def _rate(make, n, steps, repeats, torch_actions=False):
+    """(env-steps/s, seconds of the first step: compilation for compiled physics)."""
     env = make(n)
     env.reset(seed=0) if not hasattr(env, "step_async") else env.reset()
-    action = torch.full((n, 1), 0.4) if torch_actions else np.full((n, 1), 0.4, np.float32)
-    env.step(action)  # warm-up (compilation for the compiled backend)
+    shape = env.action_space.shape if n == 1 and not hasattr(env, "num_envs") else (n, 1)
+    action = torch.full(shape, 0.4) if torch_actions else np.full(shape, 0.4, np.float32)
+    start = time.perf_counter()
+    env.step(action)
+    first = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         for _ in range(steps):
             env.step(action)
         times.append(time.perf_counter() - start)
-    return n * steps / statistics.median(times)
+    return n * steps / statistics.median(times), first
 
 
 def main(argv=None):
@@ -44,17 +50,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     variants = {
+        "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),
+        "single env, gym.make, compiled physics": (lambda n: gym.make("aflc_gym/ForceTracking-v0", backend="compile"), False),
         "native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n), False),
         "native vector env, torch": (lambda n: ForceTrackingVectorEnv(n, output="torch"), True),
         "native vector env, numpy, compiled physics": (lambda n: ForceTrackingVectorEnv(n, backend="compile"), False),
         "SyncVectorEnv of ForceTrackingEnv": (lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n), False),
         "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
     }
-    rates = {}
-    jobs = [(name, n) for name in variants for n in args.sizes if not (name.startswith("Sync") and n > args.sync_max)]
+    rates, first = {}, {}
+    jobs = [(name, n) for name in variants for n in args.sizes
+            if not (name.startswith("Sync") and n > args.sync_max) and not (name.startswith("single") and n != 1)]
     for name, n in tqdm(jobs, desc="env speed", unit="config"):
         make, torch_actions = variants[name]
-        rates[(name, n)] = _rate(make, n, args.steps, args.repeats, torch_actions)
+        rates[(name, n)], first[(name, n)] = _rate(make, n, args.steps, args.repeats, torch_actions)
 
     print(f"\nenv-steps per second (control step 10 ms, 10 physics steps each), median of {args.repeats} x "
           f"{args.steps} steps (torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
@@ -63,6 +72,10 @@ def main(argv=None):
     for name in variants:
         cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
         print(f"| {name} | " + " | ".join(cells) + " |")
+    compiled = [(key, sec) for key, sec in first.items() if "compiled" in key[0]]
+    if compiled:
+        print("\nfirst step of compiled physics (compilation, or loading it from torch's on-disk cache): "
+              + ", ".join(f"{name} at num_envs={n}: {sec:.1f} s" for (name, n), sec in compiled))
     n = max(args.sizes)
     env = ForceTrackingVectorEnv(n)
     env.reset(seed=0)
@@ -72,6 +85,8 @@ def main(argv=None):
     print(f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
           f"An episode is 200 steps, so it adds {100 * reset_s / (200 * n / rates[('native vector env, numpy', n)]):.1f} % "
           f"to eager stepping.")
+    if ("single env, gym.make", 1) in rates:
+        print(f"single env, gym.make: compiled physics {rates[('single env, gym.make, compiled physics', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
     sync = max(v for (name, _), v in rates.items() if name.startswith("Sync"))
     for name in ("native vector env, numpy", "native vector env, numpy, compiled physics"):
         print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")

@@ -36,9 +36,9 @@ from typing import NamedTuple
 
 import torch
 
-from ..models import MuscleState, activation_step, at_rest, get_model, muscle_tensors
+from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors
 from ..params import MuscleParams
-from ..simulation import BACKENDS, as_seconds, coupling_coefficients
+from ..simulation import _compiled, as_seconds, coupling_coefficients
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -111,8 +111,8 @@ class TaskConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (0 <= v <= hi):
                 raise ValueError(f"{name} must be a finite number in [0, {hi}], got {v!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.backend not in PHYSICS:
+            raise ValueError(f"backend must be one of {', '.join(PHYSICS)}, got {self.backend!r}")
         if self.plant is not None and not isinstance(self.plant, Plant):
             raise ValueError("plant must be an aflc_gym.envs.Plant")
         coupling_coefficients(self.model, None, torch.float64, "cpu", **self.coefficients)
@@ -276,28 +276,41 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
     return obs.float()
 
 
+def physics(muscle: MuscleState, activation, excitation, l0, l1, m, coeffs, model, substeps: int, dt: float):
+    """One control step of physics: ``substeps`` muscle steps of ``dt`` s with
+    the excitation held and the MT length (m) moving linearly from ``l0`` to
+    ``l1``. Returns the muscle state, the activation and the tendon force (N)."""
+    velocity = (l1 - l0) / (substeps * dt)
+    a = activation
+    for j in range(1, substeps + 1):
+        a = activation_step(a, excitation, dt, m)
+        muscle, out = muscle_step(muscle, l0 + (l1 - l0) * (j / substeps), velocity, a, dt, m, model, coeffs)
+    return muscle, a, out.force
+
+
+#: Physics backends of the task. "compile" fuses a whole control step (all its
+#: sub-steps) into one torch.compile call, so one env pays one call per step,
+#: not hundreds of small operations (``aflc-gym env-speed`` measures both);
+#: its first call compiles, for minutes per batch size on 2 cores (seconds
+#: once torch's on-disk cache holds it).
+PHYSICS = {"eager": physics, "compile": _compiled(physics)}
+
+
 def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor]:
     """Apply excitation ``action`` (N,) in [0, 1] for one control step.
 
     Returns the new state, the reward (N,) and ``truncated`` (N,) bool.
     """
     m, coeffs = s.plant
-    model = get_model(cfg.plant_spec.model)
-    physics = BACKENDS[cfg.backend]
-    k = cfg.substeps
     i = s.step
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
-    velocity = (l1 - l0) / cfg.control_dt
-    muscle, a = s.muscle, s.activation
-    for j in range(1, k + 1):
-        # The MT length moves linearly between control instants.
-        a = activation_step(a, action, cfg.physics_dt, m)
-        muscle, out = physics(muscle, l0 + (l1 - l0) * (j / k), velocity, a, cfg.physics_dt, m, model, coeffs)
+    muscle, a, force = PHYSICS[cfg.backend](s.muscle, s.activation, action, l0, l1, m, coeffs,
+                                            get_model(cfg.plant_spec.model), cfg.substeps, cfg.physics_dt)
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
-    error = (out.force - target).abs() / cfg.params.max_isometric_force
+    error = (force - target).abs() / cfg.params.max_isometric_force
     reward = -error - cfg.effort_weight * action * action
-    new = s._replace(muscle=muscle, activation=a, force=out.force, previous_action=action, step=i + 1)
+    new = s._replace(muscle=muscle, activation=a, force=force, previous_action=action, step=i + 1)
     return new, reward, new.step >= cfg.episode_steps
 
 
