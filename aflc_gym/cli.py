@@ -13,6 +13,7 @@ _COMMANDS = {
     "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
     "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
     "validate": ("aflc_gym.validate", "the models against real cat-soleus measurements (fits, tables, figures)"),
+    "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
 }
 
 

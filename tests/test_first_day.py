@@ -330,7 +330,7 @@ def test_unknown_command_and_version(capsys):
     assert capsys.readouterr().out.strip() == f"aflc-gym {aflc_gym.__version__}"
 
 
-@pytest.mark.parametrize("command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed"])
+@pytest.mark.parametrize("command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed", "validate", "fit-many"])
 def test_every_option_has_help(command, capsys):
     with pytest.raises(SystemExit):
         cli.main([command, "--help"])

@@ -1,0 +1,230 @@
+"""Population fits: one :func:`aflc_gym.fit.fit` per data set, as Ray tasks.
+
+    rows = aflc_gym.population.fit_many(["subject1", "subject2"], "aflc1",
+                                        {"gamma": (0, 3), "activation": (0, 1)})
+
+Each data set is a folder with a ``trials.csv`` of static samples (each an
+isometric equilibrium), one row per sample::
+
+    trial,group,mt_length_m,force_n,activation
+    a=0.2,g0,0.0650,4.81,0.2
+
+``trial`` names the trial its row belongs to; ``group``: trials with the same
+group share a fitted activation level; ``mt_length_m``: MT length, m;
+``force_n``: measured tendon force, N; ``activation`` in [0, 1], or empty in
+every row of a trial when ``activation`` is a free quantity.
+
+Every data set is one Ray task that asks for ``cpus_per_task`` CPUs and runs
+its fit batched (all trials and restarts in one tensor call) on that many torch
+threads. Ray is an optional extra (``pip install 'aflc-gym[ray]'``); it runs
+on this machine by default, or on an existing cluster with ``address="auto"``
+(or ``RAY_ADDRESS``). A data set whose fit fails gets a row with its error;
+the others go on.
+
+``aflc-gym fit-many`` is the command line: it prints a markdown table and
+writes ``fit_many.csv`` with the columns ``data,model,quantity,value,
+standard_error,on_bound,rmse_n,node,error``, one row per fitted quantity
+(activation levels as ``activation[GROUP]``).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import fit as fitting
+from .cli import writable_dir
+from .params import MuscleParams
+
+__all__ = ["load_trials", "save_trials", "fit_many", "RAY_MISSING", "COLUMNS"]
+
+RAY_MISSING = "Ray is not installed; install it with: pip install 'aflc-gym[ray]' (or pip install ray)"
+#: The columns of ``trials.csv``.
+COLUMNS = ("trial", "group", "mt_length_m", "force_n", "activation")
+#: The columns of ``fit_many.csv``.
+OUTPUT_COLUMNS = ("data", "model", "quantity", "value", "standard_error", "on_bound", "rmse_n", "node", "error")
+
+
+def load_trials(folder) -> list[fitting.Trial]:
+    """The static trials of ``folder/trials.csv`` (see the module docstring).
+    A malformed file raises ``ValueError`` naming the file and line."""
+    path = Path(folder) / "trials.csv"
+    if not path.is_file():
+        raise ValueError(f"{path}: not found; a data set is a folder with a trials.csv")
+    rows: dict[str, list] = {}
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None or tuple(reader.fieldnames) != COLUMNS:
+            raise ValueError(f"{path}: line 1: the header must be {','.join(COLUMNS)}, got {','.join(reader.fieldnames or [])}")
+        for line, row in enumerate(reader, start=2):
+            try:
+                lmt, force = float(row["mt_length_m"]), float(row["force_n"])
+                act = float(row["activation"]) if row["activation"] else None
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}: line {line}: mt_length_m and force_n must be numbers, activation a number "
+                                 f"or empty, got {row}") from None
+            if not (math.isfinite(lmt) and math.isfinite(force)) or (act is not None and not 0 <= act <= 1):
+                raise ValueError(f"{path}: line {line}: lengths and forces must be finite, activation in [0, 1]")
+            rows.setdefault(row["trial"], []).append((line, row["group"], lmt, force, act))
+    if not rows:
+        raise ValueError(f"{path}: no samples")
+    trials = []
+    for name, samples in rows.items():
+        groups = {g for _, g, *_ in samples}
+        if len(groups) != 1:
+            raise ValueError(f"{path}: line {samples[0][0]}: trial {name!r} has rows in several groups {sorted(groups)}")
+        acts = [a for *_, a in samples]
+        if any(a is None for a in acts) and not all(a is None for a in acts):
+            raise ValueError(f"{path}: line {samples[0][0]}: trial {name!r} mixes empty and given activations")
+        trials.append(fitting.Trial(np.array([s[2] for s in samples]), np.array([s[3] for s in samples]),
+                                    activation=None if acts[0] is None else np.array(acts),
+                                    group=groups.pop() or None, name=name))
+    return trials
+
+
+def save_trials(folder, trials: list[fitting.Trial]) -> Path:
+    """Write static ``trials`` as ``folder/trials.csv`` (the format :func:`load_trials` reads)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "trials.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        for i, t in enumerate(trials):
+            if t.dt is not None:
+                raise ValueError("save_trials writes static samples (dt=None) only")
+            act = [""] * len(t.force) if t.activation is None else [repr(float(a)) for a in t.activation]
+            for lmt, force, a in zip(t.mt_length, t.force, act):
+                w.writerow([t.name or f"trial{i}", "" if t.group is None else t.group, repr(float(lmt)), repr(float(force)), a])
+    return path
+
+
+def _fit_one(folder: str, model: str, free: dict, fit_kwargs: dict, threads: int) -> dict:
+    """One data set's fit, as a Ray task: its result and the node it ran on."""
+    import ray  # noqa: PLC0415 - only inside a Ray worker
+
+    torch.set_num_threads(threads)
+    res = fitting.fit(model, load_trials(folder), free, **fit_kwargs)
+    return {"values": res.values, "standard_errors": res.standard_errors, "on_bound": res.on_bound,
+            "rmse": res.rmse, "node": ray.get_runtime_context().get_node_id()}
+
+
+def _rows(folder: str, model: str, result: dict | None, error: str = "") -> list[dict]:
+    if result is None:
+        return [{"data": folder, "model": model, "quantity": "", "value": "", "standard_error": "", "on_bound": "",
+                 "rmse_n": "", "node": "", "error": error}]
+    rows = []
+    for quantity, value in result["values"].items():
+        named = value.items() if isinstance(value, dict) else [(None, value)]
+        for group, v in named:
+            label = quantity if group is None else f"{quantity}[{group}]"
+            se = result["standard_errors"][quantity] if group is None else result["standard_errors"][quantity][group]
+            rows.append({"data": folder, "model": model, "quantity": label, "value": v, "standard_error": se,
+                         "on_bound": label in result["on_bound"], "rmse_n": result["rmse"], "node": result["node"],
+                         "error": ""})
+    return rows
+
+
+def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpus_per_task: int = 1,
+             progress: bool = True, **fit_kwargs) -> list[dict]:
+    """Fit ``model``'s ``free`` quantities to every data set in ``folders``, one
+    Ray task each; rows as in ``fit_many.csv`` (see the module docstring).
+
+    address: a Ray cluster ("auto", or host:port); default ``RAY_ADDRESS``, else
+        a local Ray on this machine's CPUs. An already initialised Ray is used
+        as it is.
+    fit_kwargs: passed to :func:`aflc_gym.fit.fit` (``restarts``, ``params``, ...).
+    """
+    try:
+        import ray  # noqa: PLC0415 - optional extra
+    except ImportError:
+        raise ModuleNotFoundError(RAY_MISSING) from None
+    folders = [str(f) for f in folders]
+    if not folders:
+        raise ValueError("fit_many needs at least one data set")
+    if not isinstance(cpus_per_task, int) or cpus_per_task < 1:
+        raise ValueError(f"cpus_per_task must be a positive integer, got {cpus_per_task!r}")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
+        pending = {task.remote(folder, model, free, fit_kwargs, cpus_per_task): folder for folder in folders}
+        results = {}
+        with tqdm(total=len(folders), desc="fit-many", unit="data set", disable=not progress) as bar:
+            while pending:
+                (ref,), _ = ray.wait(list(pending), num_returns=1)
+                folder = pending.pop(ref)
+                try:
+                    results[folder] = _rows(folder, model, ray.get(ref))
+                except ray.exceptions.RayTaskError as e:
+                    cause = e.cause if getattr(e, "cause", None) is not None else e
+                    results[folder] = _rows(folder, model, None, f"{type(cause).__name__}: {cause}")
+                bar.update()
+    finally:
+        if started:
+            ray.shutdown()
+    return [row for folder in folders for row in results[folder]]
+
+
+def _bounds(text: str):
+    name, _, rng = text.partition("=")
+    parts = rng.split(":")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if not name or len(values) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"expected NAME=LOWER:UPPER or NAME=LOWER:UPPER:START, got {text!r}")
+    return name, values
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="aflc-gym fit-many", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", nargs="+", required=True, help="data set folders, each with a trials.csv")
+    ap.add_argument("--model", default="aflc1", help="model to fit (default: aflc1)")
+    ap.add_argument("--free", nargs="+", type=_bounds, required=True, metavar="NAME=LO:HI[:START]",
+                    help="free quantities with bounds, e.g. gamma=0:3 activation=0:1 max_isometric_force=5:100")
+    ap.add_argument("--params", type=Path, default=None,
+                    help="a MuscleParams JSON file (MuscleParams.save) for the fixed fields (default: the cat soleus)")
+    ap.add_argument("--restarts", type=int, default=16, help="starting points per fit, batched (default: 16)")
+    ap.add_argument("--cpus-per-task", type=int, default=1, help="CPUs each data set's task asks Ray for (default: 1)")
+    ap.add_argument("--address", default=None,
+                    help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else a local Ray on this machine)")
+    ap.add_argument("--out", type=Path, default=Path("results/fit_many"), help="folder for fit_many.csv (default: results/fit_many)")
+    args = ap.parse_args(argv)
+    try:
+        import ray  # noqa: F401, PLC0415
+    except ImportError:
+        raise SystemExit(RAY_MISSING) from None
+    out = writable_dir(args.out)
+    params = MuscleParams.load(args.params) if args.params else None
+    rows = fit_many(args.data, args.model, dict(args.free), address=args.address, cpus_per_task=args.cpus_per_task,
+                    restarts=args.restarts, params=params)
+    with open(out / "fit_many.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=OUTPUT_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    print(f"\n{args.model} fitted to each data set (one Ray task each)\n")
+    print("| data | RMSE (N) | fitted (± SE) | on a bound | error |\n|---|---|---|---|---|")
+    for folder in args.data:
+        mine = [r for r in rows if r["data"] == str(folder)]
+        if mine[0]["error"]:
+            print(f"| {folder} | | | | {mine[0]['error']} |")
+            continue
+        fitted = ", ".join(f"{r['quantity']} {r['value']:.4g} ± {r['standard_error']:.2g}" for r in mine)
+        bound = ", ".join(r["quantity"] for r in mine if r["on_bound"]) or "-"
+        print(f"| {folder} | {mine[0]['rmse_n']:.3g} | {fitted} | {bound} | |")
+    print(f"\nwrote {out / 'fit_many.csv'}")
+    return 0 if not any(r["error"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
