@@ -116,10 +116,16 @@ def _model(model: str, lmt, drive, *, dt: float, params: MuscleParams | None, pr
     return m_, mus, state
 
 
-def _inputs(lmt, activation, excitation):
+def _manager(model, lmt, activation, excitation, dt, params, accuracy):
+    """The trial's model, muscle and initial state, and a Manager ready to integrate it."""
+    osim = _osim()
     lmt = np.asarray(lmt, dtype=float)
     drive = np.asarray(activation if activation is not None else excitation, dtype=float)
-    return lmt, drive
+    m_, mus, state = _model(model, lmt, drive, dt=dt, params=params, prescribe_activation=activation is not None)
+    manager = osim.Manager(m_)
+    manager.setIntegratorAccuracy(accuracy)
+    manager.initialize(state)
+    return m_, mus, state, manager
 
 
 def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: float,
@@ -133,13 +139,7 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
     ``fiber_length`` (m), ``fiber_velocity`` (m/s), ``activation``, ``time``
     (s), and the wall time ``seconds`` of the integration alone.
     """
-    osim = _osim()
-    lmt, drive = _inputs(lmt, activation, excitation)
-    m_, mus, state = _model(model, lmt, drive, dt=dt, params=params, prescribe_activation=activation is not None)
-    manager = osim.Manager(m_)
-    manager.setIntegratorAccuracy(accuracy)
-    manager.initialize(state)
-
+    m_, mus, state, manager = _manager(model, lmt, activation, excitation, dt, params, accuracy)
     times = np.arange(len(lmt)) * dt if at is None else np.asarray(at, dtype=float)
     out = {k: np.empty(len(times)) for k in ("force", "fiber_length", "fiber_velocity", "activation")}
     start = time.perf_counter()
@@ -164,16 +164,11 @@ def opensim_one_call(model: str, lmt, activation=None, excitation=None, *, dt: f
     ``force`` (N) at the integrator's own steps, computed from the recorded
     states after the timed call.
     """
-    osim = _osim()
-    lmt, drive = _inputs(lmt, activation, excitation)
-    m_, mus, state = _model(model, lmt, drive, dt=dt, params=params, prescribe_activation=activation is not None)
-    manager = osim.Manager(m_)
-    manager.setIntegratorAccuracy(accuracy)
-    manager.initialize(state)
+    m_, mus, state, manager = _manager(model, lmt, activation, excitation, dt, params, accuracy)
     start = time.perf_counter()
     manager.integrate(float((len(lmt) - 1) * dt))
     seconds = time.perf_counter() - start
-    trajectory = osim.StatesTrajectory.createFromStatesTable(m_, manager.getStatesTable())
+    trajectory = _osim().StatesTrajectory.createFromStatesTable(m_, manager.getStatesTable())
     times, force = np.empty(trajectory.getSize()), np.empty(trajectory.getSize())
     for i in range(trajectory.getSize()):
         s = trajectory.get(i)
