@@ -84,6 +84,17 @@ def table_build_seconds() -> float:
     return time.perf_counter() - start
 
 
+def first_call_seconds() -> float:
+    """Seconds a first, two-step ``simulate()`` takes in a fresh process
+    beyond its imports (curve tables and first dispatch), in a subprocess."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    code = ("import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
+            "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)")
+    return float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
+
+
 def opensim_speed(steps: int, repeats: int, accuracies=OPENSIM_ACCURACIES):
     """OpenSim's damped Millard muscle on the trial, one integrate call per trial.
 
@@ -182,6 +193,7 @@ def main(argv=None):
         args.no_mujoco = True
 
     build = statistics.median(table_build_seconds() for _ in range(args.repeats))
+    first = statistics.median(first_call_seconds() for _ in range(args.repeats))
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
     n = max(args.sizes)
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
@@ -198,7 +210,8 @@ def main(argv=None):
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
 
     print(f"\nstart-up: one model's four curve tables build in {build:.3f} s (median of {args.repeats}), "
-          f"paid once by the first simulate() of a process")
+          f"paid once by the first simulate() of a process; a first two-step call (millard, float64, eager) "
+          f"takes {first:.3f} s beyond the imports in a fresh process (median of {args.repeats})")
     if "aflc1" in args.models and "aflc2" in args.models:
         print()
         for device in devices:

@@ -81,3 +81,7 @@ def test_env_speed_times_the_single_env_and_the_vector_env():
     for make, n in ((lambda n: gym.make("aflc_gym/ForceTracking-v0"), 1), (lambda n: ForceTrackingVectorEnv(n), 3)):
         rate, first = env_speed._rate(make, n, 2, 1)
         assert rate > 0 and first > 0
+
+
+def test_first_call_is_timed_in_a_fresh_process():
+    assert 0 < speed.first_call_seconds() < 60
