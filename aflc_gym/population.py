@@ -18,7 +18,8 @@ Every data set is one Ray task that asks for ``cpus_per_task`` CPUs and runs
 its fit batched (all trials and restarts in one tensor call) on that many torch
 threads. Ray is an optional extra (``pip install 'aflc-gym[ray]'``); it runs
 on this machine by default, or on an existing cluster with ``address="auto"``
-(or ``RAY_ADDRESS``). A data set whose fit fails gets a row with its error;
+(or ``RAY_ADDRESS``), where every node must read the data sets at the same
+path (a shared filesystem). A data set whose fit fails gets a row with its error;
 the others go on.
 
 ``aflc-gym fit-many`` is the command line: it prints a markdown table and
@@ -155,7 +156,9 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
-        pending = {task.remote(folder, model, free, fit_kwargs, cpus_per_task): folder for folder in folders}
+        # Workers do not share the driver's working directory: pass absolute paths.
+        pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task): folder
+                   for folder in folders}
         results = {}
         with tqdm(total=len(folders), desc="fit-many", unit="data set", disable=not progress) as bar:
             while pending:
