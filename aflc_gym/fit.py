@@ -127,15 +127,22 @@ class FitResult:
     cost_per_restart: np.ndarray  # 0.5 Σ w r² per restart at its end
     iterations: int
 
-    def table(self) -> str:
-        """A markdown table of the values, their standard errors and bound flags."""
-        lines = ["| quantity | value | standard error | on bound |", "|---|---|---|---|"]
+    def rows(self) -> list[tuple[str, float, float, bool]]:
+        """(quantity, value, standard error, on a bound) per fitted number;
+        activation levels as ``activation[GROUP]``."""
+        out = []
         for name, value in self.values.items():
             items = value.items() if isinstance(value, dict) else [(None, value)]
             for g, v in items:
                 label = name if g is None else f"{name}[{g}]"
                 se = self.standard_errors[name] if g is None else self.standard_errors[name][g]
-                lines.append(f"| {label} | {v:.4g} | {se:.2g} | {'yes' if label in self.on_bound else ''} |")
+                out.append((label, v, se, label in self.on_bound))
+        return out
+
+    def table(self) -> str:
+        """A markdown table of the values, their standard errors and bound flags."""
+        lines = ["| quantity | value | standard error | on bound |", "|---|---|---|---|"]
+        lines += [f"| {q} | {v:.4g} | {se:.2g} | {'yes' if bound else ''} |" for q, v, se, bound in self.rows()]
         return "\n".join(lines)
 
 
@@ -208,7 +215,6 @@ class _Problem:
                 raise ValueError(f"{t.name or 'a trial'}: give its activation (or excitation), or make 'activation' free")
         self.measured = torch.tensor(np.concatenate([t.force for t in trials]))
         self.weight = torch.tensor(np.concatenate([t.weight for t in trials]))
-        self.has_curves = any(s.kind == "curve" for s in slots)
 
     def _columns(self, x, kind):
         return {s.key: x[:, j] for j, s in enumerate(self.slots) if s.kind == kind}

@@ -112,24 +112,15 @@ def _fit_one(folder: str, model: str, free: dict, fit_kwargs: dict, threads: int
 
     torch.set_num_threads(threads)
     res = fitting.fit(model, load_trials(folder), free, **fit_kwargs)
-    return {"values": res.values, "standard_errors": res.standard_errors, "on_bound": res.on_bound,
-            "rmse": res.rmse, "node": ray.get_runtime_context().get_node_id()}
+    return {"rows": res.rows(), "rmse": res.rmse, "node": ray.get_runtime_context().get_node_id()}
 
 
 def _rows(folder: str, model: str, result: dict | None, error: str = "") -> list[dict]:
     if result is None:
         return [{"data": folder, "model": model, "quantity": "", "value": "", "standard_error": "", "on_bound": "",
                  "rmse_n": "", "node": "", "error": error}]
-    rows = []
-    for quantity, value in result["values"].items():
-        named = value.items() if isinstance(value, dict) else [(None, value)]
-        for group, v in named:
-            label = quantity if group is None else f"{quantity}[{group}]"
-            se = result["standard_errors"][quantity] if group is None else result["standard_errors"][quantity][group]
-            rows.append({"data": folder, "model": model, "quantity": label, "value": v, "standard_error": se,
-                         "on_bound": label in result["on_bound"], "rmse_n": result["rmse"], "node": result["node"],
-                         "error": ""})
-    return rows
+    return [{"data": folder, "model": model, "quantity": q, "value": v, "standard_error": se, "on_bound": bound,
+             "rmse_n": result["rmse"], "node": result["node"], "error": ""} for q, v, se, bound in result["rows"]]
 
 
 def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpus_per_task: int = 1,

@@ -263,8 +263,8 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
         raise ValueError("lmt must be positive (musculotendon length in metres)")
     if bool(((A.detach() < 0) | (A.detach() > 1)).any()):
         raise ValueError("activation must be in [0, 1]")
-    coeffs = coupling_coefficients(model, params.batch_size(), L.dtype, L.device, **coupling)
     pn = params.batch_size()
+    coeffs = coupling_coefficients(model, pn, L.dtype, L.device, **coupling)
     try:
         shape = torch.broadcast_shapes(L.shape, A.shape, (pn,) if pn else (), *(c.shape for c in coeffs.values()))
     except RuntimeError:

@@ -77,6 +77,10 @@ class Experiment:
     figures: list = field(default_factory=list)  # file names written
 
 
+def _rmse(predicted, measured) -> float:
+    return float(np.sqrt(np.mean((np.asarray(predicted) - np.asarray(measured)) ** 2)))
+
+
 def _pyplot():
     import matplotlib
 
@@ -115,16 +119,15 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
         tick(f"rack-westbury: {label}")
         act = res.values["activation"]
         offset = res.values["length_offset"]
-        curves = {}
-        for rate in series:
-            lmt = to_lmt(grid) + offset
-            total = equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force
-            curves[rate] = (total - fitting.passive_force(model, lmt, res.params, **res.coefficients)).numpy()
+        lmt = to_lmt(grid) + offset
+        passive = fitting.passive_force(model, lmt, res.params, **res.coefficients)
+        curves = {rate: (equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force - passive).numpy()
+                  for rate in series}
         fits[label] = (res, curves)
         for trial, pred, (rate, xy) in zip(trials, res.predicted, series.items()):
             for x, m, p in zip(xy[:, 0], trial.force, pred):
                 exp.rows.append((exp.name, label, f"active tension N, {rate}/s, x={x:.3f}", m, p, p - m))
-            exp.rows.append((exp.name, label, f"rmse N, {rate}/s", "", float(np.sqrt(np.mean((pred - trial.force) ** 2))), ""))
+            exp.rows.append((exp.name, label, f"rmse N, {rate}/s", "", _rmse(pred, trial.force), ""))
             exp.rows.append((exp.name, label, f"peak length cm, {rate}/s", float(xy[np.argmax(xy[:, 1]), 0]),
                              float(grid[np.argmax(curves[rate])]), float(grid[np.argmax(curves[rate])] - xy[np.argmax(xy[:, 1]), 0])))
         exp.rows.append((exp.name, label, "rmse N, all", "", res.rmse, ""))
@@ -284,16 +287,16 @@ def tetanic(out: Path, progress=None) -> Experiment:
     exp = Experiment("tetanic", SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and 4A (fitted); Brown, Scott & Loeb 1996 "
                      "Figs. 3, 7-9 and Brown, Cheng & Loeb 1998 Fig. 2 (held out)")
     short = lambda stem: re.sub(r", [^,]*\d+:\d+-\d+", "", SOURCES[stem])  # noqa: E731 (no journal)
-    rmse = lambda pred, data: float(np.sqrt(np.mean((pred - data[:, 1]) ** 2)))  # noqa: E731
 
-    def compare(key, stem, data, before, after=None):
-        for (x, y), b in zip(data, before):
-            exp.rows.append((exp.name, "preset", f"{key} {stem} x={x:.4f}", y, float(b), float(b - y)))
-        exp.rows.append((exp.name, "preset", f"{key} rmse {stem}", "", rmse(before, data), ""))
-        if after is not None:
-            for (x, y), a in zip(data, after):
-                exp.rows.append((exp.name, "fitted", f"{key} {stem} x={x:.4f}", y, float(a), float(a - y)))
-            exp.rows.append((exp.name, "fitted", f"{key} rmse {stem}", "", rmse(after, data), ""))
+    def compare(key, stem, data, **predicted):
+        """Rows of each point and the RMSE, per curve set (``preset=``, ``fitted=``); the RMSEs."""
+        errors = {}
+        for label, values in predicted.items():
+            for (x, y), v in zip(data, values):
+                exp.rows.append((exp.name, label, f"{key} {stem} x={x:.4f}", y, float(v), float(v - y)))
+            errors[label] = _rmse(values, data[:, 1])
+            exp.rows.append((exp.name, label, f"{key} rmse {stem}", "", errors[label], ""))
+        return errors
 
     lines = ["Tetanic curves (REAL data, cat soleus): RMSE in F0 of the cat-soleus preset's curves (as the millard model "
              "uses them) and of the same curves REFITTED to Scott, Brown & Loeb 1996; the other rows are held out of the fit\n",
@@ -305,28 +308,26 @@ def tetanic(out: Path, progress=None) -> Experiment:
         res = fitting.fit("millard-rigid", trials, TETANIC_FREE[key], params=unit, restarts=1, max_iterations=25)
         tick(f"tetanic: {key}")
         results[key] = (label, curve, res)
-        data = fitted_on[key]
-        before, after = curve(in_use, data[:, 0]), curve(res.params, data[:, 0])
-        compare(key, "fig_ScottBrownLoeb1996", data, before, after)
-        for q, v in res.values.items():
-            name = q.split(".")[1]
-            was = getattr(getattr(in_use, curve_name), fitting.CURVE_ALIASES.get(name, name))
-            exp.rows.append((exp.name, "fitted", f"{q} (se {res.standard_errors[q]:.3g})", was, v, v - was))
-        params_ = ", ".join(f"{q.split('.')[1]} {v:.3g} ± {res.standard_errors[q]:.2g}" for q, v in res.values.items())
-        lines.append(f"| {label} | Scott, Brown & Loeb 1996 (fitted) | {len(data)} | {rmse(before, data):.3f} | "
-                     f"{rmse(after, data):.3f} | {params_} | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'} |")
-        for stem, data in held_out[key]:
-            before, after = curve(in_use, data[:, 0]), curve(res.params, data[:, 0])
-            compare(key, stem, data, before, after)
-            lines.append(f"| {label} | {short(stem)} (held out) | {len(data)} | {rmse(before, data):.3f} | "
-                         f"{rmse(after, data):.3f} | | |")
+        sources = [("fig_ScottBrownLoeb1996", "Scott, Brown & Loeb 1996 (fitted)", fitted_on[key])]
+        sources += [(stem, f"{short(stem)} (held out)", data) for stem, data in held_out[key]]
+        for stem, source, data in sources:
+            err = compare(key, stem, data, preset=curve(in_use, data[:, 0]), fitted=curve(res.params, data[:, 0]))
+            fit_cells = "|"
+            if source.endswith("(fitted)"):
+                for q, v in res.values.items():
+                    name = q.split(".")[1]
+                    was = getattr(getattr(in_use, curve_name), fitting.CURVE_ALIASES.get(name, name))
+                    exp.rows.append((exp.name, "fitted", f"{q} (se {res.standard_errors[q]:.3g})", was, v, v - was))
+                fit_cells = (", ".join(f"{q.split('.')[1]} {v:.3g} ± {res.standard_errors[q]:.2g}" for q, v in res.values.items())
+                             + f" | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'}")
+            lines.append(f"| {label} | {source} | {len(data)} | {err['preset']:.3f} | {err['fitted']:.3f} | {fit_cells} |")
 
     tendon_curve = in_use.tendon_force_length
     tendon_data = load_digitized("fig_BrownScottLoeb1996_fig3")["fpe"]
     tendon = lambda x: tendon_curve.exact(x * (1.0 + tendon_curve.strain_at_one_norm_force))[0].numpy()  # noqa: E731
-    compare("tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, tendon(tendon_data[:, 0]))
+    err = compare("tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, preset=tendon(tendon_data[:, 0]))
     lines.append(f"| tendon force-length (F0 vs L_T/L_T0) | {short('fig_BrownScottLoeb1996_fig3')} (held out) | "
-                 f"{len(tendon_data)} | {rmse(tendon(tendon_data[:, 0]), tendon_data):.3f} | not refitted | | |")
+                 f"{len(tendon_data)} | {err['preset']:.3f} | not refitted | | |")
     exp.tables.append("\n".join(lines))
 
     # The refitted curves on the preset's muscle: MuscleParams.cat_soleus_scott1996() ships this file.
@@ -439,8 +440,8 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
         left = float(force[end, j].mean() - iso_force)
         cells = []
         for model, (sim, iso_model, _, _) in predicted.items():
-            e_ramp = float(np.sqrt(np.mean((sim[ramp, j] - force[ramp, j]) ** 2)))
-            e_after = float(np.sqrt(np.mean((sim[after, j] - force[after, j]) ** 2)))
+            e_ramp = _rmse(sim[ramp, j], force[ramp, j])
+            e_after = _rmse(sim[after, j], force[after, j])
             left_model = float(sim[end, j].mean() - iso_model[j])
             cells.append((model, e_ramp, e_after, left_model))
             exp.rows += [(exp.name, model, f"rmse N during ramp, {n}", "", e_ramp, ""),
@@ -569,7 +570,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
         g, p, _ = measured[bw]
         gm = np.interp(g[:, 0], freq, np.abs(H[:, c]))
         pm = np.interp(p[:, 0], freq, np.degrees(np.angle(H[:, c])))
-        return float(np.sqrt(np.mean((gm - g[:, 1]) ** 2))), float(np.sqrt(np.mean((pm - p[:, 1]) ** 2)))
+        return _rmse(gm, g[:, 1]), _rmse(pm, p[:, 1])
 
     k12, b12 = k12[np.argsort(k12[:, 0])], b12[np.argsort(b12[:, 0])]
     lines = ["Kirsch, Boskov & Rymer 1994 (REAL data, cat soleus): ±1.6 mm stochastic length perturbations. Fig. 3: RMSE of "
