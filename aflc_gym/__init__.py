@@ -6,17 +6,20 @@ from . import curves
 from .models import MODELS
 from .params import MuscleParams
 from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, simulate
-from .envs import ForceTrackingEnv, ForceTrackingVectorEnv, Plant, make_sb3_vec_env
+from .envs import (ForceTrackingEnv, ForceTrackingVectorEnv, Plant, StimulationTrackingEnv, StimulationTrackingVectorEnv,
+                   make_sb3_vec_env)
 
 __all__ = [
     "curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS",
-    "ForceTrackingEnv", "ForceTrackingVectorEnv", "Plant", "make_sb3_vec_env",
+    "ForceTrackingEnv", "ForceTrackingVectorEnv", "StimulationTrackingEnv", "StimulationTrackingVectorEnv", "Plant",
+    "make_sb3_vec_env",
 ]
 __version__ = "0.1.0"
 
-if "aflc_gym/ForceTracking-v0" not in _gym.registry:
-    _gym.register(
-        id="aflc_gym/ForceTracking-v0",
-        entry_point="aflc_gym.envs:ForceTrackingEnv",
-        vector_entry_point="aflc_gym.envs:ForceTrackingVectorEnv",
-    )
+for _name in ("ForceTracking", "StimulationTracking"):
+    if f"aflc_gym/{_name}-v0" not in _gym.registry:
+        _gym.register(
+            id=f"aflc_gym/{_name}-v0",
+            entry_point=f"aflc_gym.envs:{_name}Env",
+            vector_entry_point=f"aflc_gym.envs:{_name}VectorEnv",
+        )

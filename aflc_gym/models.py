@@ -101,19 +101,34 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     return activation * fl, activation * dfl * slope
 
 
-def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta):
+def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta, recruitment):
     """Hatze (1977) as written by Rockenfeller et al. (2015): the active state
     q = (q₀ + (ρ γ)^ν) / (1 + (ρ γ)^ν), ρ = c η (k − 1) / (k − l̃) · l̃, of the
     free calcium γ (the ``activation`` input, in [0, 1]). Calcium sensitivity
     rises with fiber length, so at low γ the force-length optimum moves to
-    longer lengths while tetanic force (q → 1) is unchanged."""
+    longer lengths while tetanic force (q → 1) is unchanged.
+
+    ``recruitment`` is the fraction of fibers that the calcium drives (1: the
+    whole muscle); the other fibers are taken as passive. Electrical
+    stimulation excites only part of a muscle, at different times, and
+    fatigued fibers make no force, so the stimulation task gives calcium
+    per group of motor units, shape (N, G), and recruitment as each group's
+    share of the muscle's fresh fibers, (N, G); the active state is their sum.
+    """
     fl, dfl = active_curve.value_and_slope(norm_fiber_length)
     length = norm_fiber_length.clamp(max=k - 0.05)  # ρ is singular at l̃ = k
     rho = c_eta * (k - 1.0) * length / (k - length)
-    drho = c_eta * (k - 1.0) * k / (k - length) ** 2
-    x = (rho * calcium) ** nu
-    q = (q0 + x) / (1.0 + x)
-    dq = (1.0 - q0) * nu * x / (rho * (1.0 + x) ** 2) * drho
+    # d ln ρ / d l̃
+    dlog_rho = k / (length * (k - length))
+    grouped = calcium.dim() > norm_fiber_length.dim()
+    lift = lambda t: t[..., None] if isinstance(t, Tensor) and t.dim() else t  # noqa: E731
+    q0_g = lift(q0)
+    x = (lift(rho) * (calcium if grouped else lift(calcium))) ** lift(nu)
+    qg = (q0_g + x) / (1.0 + x)
+    weight = recruitment if grouped else lift(recruitment)
+    # dq/dρ = ν (1 − q)(q − q₀) / ((1 − q₀) ρ): the factors of the muscle leave the sum.
+    q = (qg * weight).sum(-1)
+    dq = ((1.0 - qg) * (qg - q0_g) * weight).sum(-1) * (nu / (1.0 - q0) * dlog_rho)
     dq = torch.where(norm_fiber_length < k - 0.05, dq, torch.zeros_like(dq))
     return q * fl, dq * fl + q * dfl
 
@@ -166,6 +181,7 @@ CALCIUM_COUPLING = Coupling(
         "nu": (3.0, (1.0, 5.0), "Hill exponent of calcium binding"),
         "k": (2.9, (2.0, 5.0), "length dependence of calcium sensitivity"),
         "c_eta": (1.37e-4 * 5.27e4, (0.1, 100.0), "c * eta: maximal calcium sensitivity"),
+        "recruitment": (1.0, (0.0, 1.0), "fraction of fibers the calcium drives (excited and not fatigued)"),
     },
 )
 

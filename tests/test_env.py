@@ -183,7 +183,7 @@ def test_plant_and_domain_randomisation():
     assert not np.allclose(rn[:, :, 0], ro[:, :, 0])  # different force
     rand = aflc_gym.ForceTrackingVectorEnv(64, randomize=0.2, randomize_coefficients=0.5)
     rand.reset(seed=0)
-    m, coeffs = rand.state.plant
+    m, coeffs, _ = rand.state.plant
     assert m.max_isometric_force.shape == (64,) and m.max_isometric_force.std() > 0
     assert coeffs["gamma"].shape == (64,) and coeffs["gamma"].std() > 0
 

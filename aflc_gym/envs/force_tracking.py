@@ -1,6 +1,7 @@
-"""Gymnasium shells over :mod:`aflc_gym.envs.task`: one env, a batched vector env, an SB3 adapter.
+"""Gymnasium shells over :mod:`aflc_gym.envs.task`: one env, a batched vector env, an SB3 adapter,
+for each of the two tasks (``ForceTracking-v0`` and ``StimulationTracking-v0``).
 
-Constructor keywords (both envs; units in brackets):
+Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
 
 - ``model``: "aflc1" (default), "millard" or "aflc2": the nominal muscle model.
 - ``params``: a single-muscle :class:`~aflc_gym.MuscleParams` (default cat soleus).
@@ -25,6 +26,26 @@ Constructor keywords (both envs; units in brackets):
   (seconds once torch's on-disk cache holds it). ``aflc-gym env-speed``
   measures both.
 
+``StimulationTracking`` takes the same keywords, with other defaults, and
+these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
+
+- action: (rate / ``max_rate_hz``, recruitment), both in [0, 1]: the pulse
+  rate and the fraction of motor units a pulse excites.
+- ``model``: "hatze" (the only one: its activation input is calcium).
+- ``control_dt`` [s]: 0.02 (at most one pulse per step at 50 Hz);
+  ``physics_dt`` [s]: 0.0025, 8 sub-steps (pulse times and calcium are exact
+  at any step; the contraction's force differs from 0.5 ms steps by 1.2e-3
+  f_o RMS under random actions at a still length); ``episode_steps``: 3000
+  (60 s, long enough for fatigue to show); ``preview_steps``: 5 (100 ms).
+- ``effort_weight``: 0.01: weight of the delivered charge, rate / max rate ×
+  recruitment, in the reward.
+- ``max_rate_hz`` [Hz]: 50; ``release_s`` [s]: 0.010, calcium release per
+  pulse; ``calcium_rate`` [1/s]: 11.25.
+- ``fatigue_rate``, ``recovery_rate`` [1/s]: 0.00589 and 0.0182 (Frey-Law
+  et al. 2012, ankle); ``randomize`` spreads them too.
+
+Fatigue is hidden: the observation shows only its effect on force.
+
 Actions outside [0, 1] are clipped; a NaN or infinite action raises
 ``ValueError`` and leaves the state as it was. ``device`` is checked when the
 env is made (a CUDA device without CUDA raises ``ValueError`` there).
@@ -39,7 +60,7 @@ import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import task
-from .task import TaskConfig
+from .task import StimulationConfig, TaskConfig
 
 if TYPE_CHECKING:
     from .sb3 import SB3VecEnv
@@ -49,16 +70,16 @@ _OUTPUTS = {"numpy": lambda t: t.detach().cpu().numpy(), "torch": lambda t: t}
 
 def _spaces(cfg: TaskConfig):
     obs = gym.spaces.Box(-np.inf, np.inf, (cfg.observation_size,), np.float32)
-    act = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+    act = gym.spaces.Box(0.0, 1.0, (len(cfg.drive.action_names),), np.float32)
     return obs, act
 
 
-def _actions(action, n: int, device) -> torch.Tensor:
-    """(n,) excitations from an (n, 1) or (n,) array or tensor, checked and clipped."""
+def _actions(action, n: int, size: int, device) -> torch.Tensor:
+    """(n, size) actions from an (n, size) array or tensor ((n,) for size 1), checked and clipped."""
     a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
-    if a.shape not in ((n, 1), (n,)):
-        raise ValueError(f"action must have shape ({n}, 1), got {tuple(a.shape)}")
-    a = a.to(device=device, dtype=torch.float32).reshape(n)
+    if a.shape != (n, size) and not (size == 1 and a.shape == (n,)):
+        raise ValueError(f"action must have shape ({n}, {size}), got {tuple(a.shape)}")
+    a = a.to(device=device, dtype=torch.float32).reshape(n, size)
     if not bool(torch.isfinite(a).all()):
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
     return a.clamp(0.0, 1.0)
@@ -78,24 +99,39 @@ def _device(device) -> torch.device:
     return d
 
 
+#: What a rendered episode shows under the force, per drive: (label, upper
+#: limit, the value for environment i of a TaskState).
+TRACES = {
+    "excitation": (("activation", 1.0, lambda cfg, s, i: float(s.drive[i])),),
+    "stimulation": (
+        ("rate (Hz)", None, lambda cfg, s, i: float(s.previous_action[i, 0]) * cfg.max_rate_hz),
+        ("recruitment", 1.0, lambda cfg, s, i: float(s.previous_action[i, 1])),
+        ("fatigued fraction", None, lambda cfg, s, i: 1.0 - float(s.drive.fitness[i].mean())),
+    ),
+}
+
+
 def _render(history, cfg: TaskConfig) -> np.ndarray:
-    """An RGB frame of target, force and activation over the episode so far."""
+    """An RGB frame of target, force and the drive over the episode so far."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t, target, force, act = (np.array(x) for x in zip(*history))
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6, 4), sharex=True, dpi=80, height_ratios=[3, 1])
+    t, target, force, *drive = (np.array(x) for x in zip(*history))
+    traces = TRACES[cfg.drive_name]
+    fig, (ax, *axes) = plt.subplots(1 + len(traces), 1, figsize=(6, 3 + len(traces)), sharex=True, dpi=80,
+                                    height_ratios=[3] + [1] * len(traces))
     ax.plot(t, target, "k--", label="target")
     ax.plot(t, force, "C0", label="force")
     ax.set_ylabel("tendon force (N)")
     ax.legend(loc="upper right")
-    ax2.plot(t, act, "C1")
-    ax2.set_ylabel("activation")
-    ax2.set_ylim(0, 1)
-    ax2.set_xlabel("time (s)")
-    ax2.set_xlim(0, cfg.episode_steps * cfg.control_dt)
+    for k, (axk, (label, top, _), values) in enumerate(zip(axes, traces, drive)):
+        axk.plot(t, values, f"C{k + 1}")
+        axk.set_ylabel(label)
+        axk.set_ylim(0, top if top is not None else max(1e-3, 1.1 * float(np.max(values))))
+    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlim(0, cfg.episode_steps * cfg.control_dt)
     fig.tight_layout()
     fig.canvas.draw()
     image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
@@ -104,9 +140,9 @@ def _render(history, cfg: TaskConfig) -> np.ndarray:
 
 
 def _record(cfg: TaskConfig, s: task.TaskState, i: int = 0):
-    """(time, target, force, activation) of environment ``i`` now."""
+    """(time, target, force, *traces) of environment ``i`` now."""
     k = int(s.step[i])
-    return (k * cfg.control_dt, float(s.target[i, k]), float(s.force[i]), float(s.activation[i]))
+    return (k * cfg.control_dt, float(s.target[i, k]), float(s.force[i]), *(f(cfg, s, i) for *_, f in TRACES[cfg.drive_name]))
 
 
 class ForceTrackingVectorEnv(VectorEnv):
@@ -119,6 +155,7 @@ class ForceTrackingVectorEnv(VectorEnv):
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 10}
+    config_class = TaskConfig
 
     def __init__(self, num_envs: int = 1, device: str | torch.device = "cpu", output: str = "numpy",
                  render_mode: str | None = None, **task_kwargs):
@@ -129,9 +166,9 @@ class ForceTrackingVectorEnv(VectorEnv):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         try:
-            self.config = TaskConfig(**task_kwargs)
+            self.config = self.config_class(**task_kwargs)
         except TypeError as e:
-            raise TypeError(f"ForceTracking: {e}") from None
+            raise TypeError(f"{type(self).__name__}: {e}") from None
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.device = _device(device)
@@ -162,7 +199,7 @@ class ForceTrackingVectorEnv(VectorEnv):
     def step(self, actions) -> tuple:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        a = _actions(actions, self.num_envs, self.device)
+        a = _actions(actions, self.num_envs, self.single_action_space.shape[0], self.device)
         state, reward, truncated = task.step(self.config, self.state, a)
         obs = task.observe(self.config, state)
         infos = {}
@@ -196,16 +233,17 @@ class ForceTrackingEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    vector_class = ForceTrackingVectorEnv
 
     def __init__(self, render_mode: str | None = None, **task_kwargs):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self._vec = ForceTrackingVectorEnv(1, **task_kwargs)
+        self._vec = self.vector_class(1, **task_kwargs)
         self.config = self._vec.config
         self.observation_space = self._vec.single_observation_space
         self.action_space = self._vec.single_action_space
-        self._history: list[tuple[float, float, float, float]] = []
+        self._history: list[tuple] = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -220,9 +258,11 @@ class ForceTrackingEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if int(self._vec.state.step[0]) >= self.config.episode_steps:
             raise RuntimeError(f"the episode ended (truncated after {self.config.episode_steps} steps); call reset()")
-        if tuple(np.shape(action)) != (1,):
-            raise ValueError(f"action must have shape (1,), got {tuple(np.shape(action))}")
-        a = _actions(action, 1, self._vec.device)
+        size = self.action_space.shape[0]
+        if tuple(np.shape(action)) != (size,):
+            raise ValueError(f"action must have shape ({size},), got {tuple(np.shape(action))}")
+        a = _actions(np.reshape(action, (1, size)) if not isinstance(action, torch.Tensor) else action.reshape(1, size),
+                     1, size, self._vec.device)
         state, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
         self._history.append(_record(self.config, state))
@@ -237,8 +277,32 @@ class ForceTrackingEnv(gym.Env):
         return _render(self._history, self.config)
 
 
-def make_sb3_vec_env(num_envs: int, **kwargs) -> "SB3VecEnv":
-    """A stable-baselines3 ``VecEnv`` backed by one :class:`ForceTrackingVectorEnv`."""
+class StimulationTrackingVectorEnv(ForceTrackingVectorEnv):
+    """N stimulation-tracking environments stepped as batched tensor
+    operations: ``ForceTrackingVectorEnv`` with the stimulation drive (see
+    :class:`~aflc_gym.envs.task.StimulationConfig`)."""
+
+    config_class = StimulationConfig
+
+
+class StimulationTrackingEnv(ForceTrackingEnv):
+    """One stimulation-tracking environment (the batched task with N = 1).
+
+    ``render_mode="rgb_array"`` renders target and produced force, and the
+    pulse rate, recruitment and fatigued fraction over the episode so far.
+    """
+
+    vector_class = StimulationTrackingVectorEnv
+
+
+def make_sb3_vec_env(num_envs: int, task: str = "force", **kwargs) -> "SB3VecEnv":
+    """A stable-baselines3 ``VecEnv`` backed by one batched vector env of
+    ``task``: "force" (ForceTracking) or "stimulation" (StimulationTracking)."""
     from .sb3 import SB3VecEnv
 
-    return SB3VecEnv(ForceTrackingVectorEnv(num_envs, output="numpy", **kwargs))
+    if task not in VECTOR_ENVS:
+        raise ValueError(f"task must be one of {', '.join(VECTOR_ENVS)}, got {task!r}")
+    return SB3VecEnv(VECTOR_ENVS[task](num_envs, output="numpy", **kwargs))
+
+
+VECTOR_ENVS = {"force": ForceTrackingVectorEnv, "stimulation": StimulationTrackingVectorEnv}

@@ -1,41 +1,54 @@
-"""The force-tracking task as pure batched functions: ``reset`` and ``step``.
+"""The tracking tasks as pure batched functions: ``reset`` and ``step``.
 
 One musculotendon unit per environment must produce a target tendon force.
-The agent sets the excitation u in [0, 1] every control step; activation
-dynamics and the muscle model run at the physics step in between.
+Two tasks share this core and differ only in their :class:`Drive`, how an
+action reaches the muscle model (a row of :data:`DRIVES`):
+
+- ``ForceTracking-v0`` (:class:`TaskConfig`, drive ``"excitation"``): the
+  agent sets the excitation u in [0, 1] every control step; first-order
+  activation dynamics and the muscle model run at the physics step between.
+- ``StimulationTracking-v0`` (:class:`StimulationConfig`, drive
+  ``"stimulation"``): the agent sets a pulse rate and the fraction of motor
+  units a pulse recruits, as a functional electrical stimulator does; pulses
+  release calcium, Hatze's length-dependent calcium sensitivity turns it into
+  force, and recruited fibers fatigue (see :class:`StimulationConfig`).
 
 Everything is a tensor of leading dimension N (environments) on one device;
 the Gymnasium shells in :mod:`aflc_gym.envs.force_tracking` only convert.
 
-Observation (float32, 5 + preview_steps values, all normalised):
+Observation (float32, 4 + preview_steps + action size values, normalised):
 
 ====================  =====================================================
 force / f_o           the measured tendon force: what a force sensor gives
 target / f_o          the target now: the task
 preview / f_o         the target at the next ``preview_steps`` control steps:
-                      activation lags excitation by ~10-40 ms, so a
-                      controller needs to see where the target goes
+                      force lags the command by tens of ms, so a controller
+                      needs to see where the target goes
 (lmt - l_ref) / 1 cm  MT length: sets the force the muscle can make
 lmt velocity / v_max  MT velocity, in l_opt v_max: moves force at fixed u
-previous action       the excitation sent last step: with the force, what
-                      the controller knows of its activation
+previous action       the action sent last step (1 or 2 values): with the
+                      force, what the controller knows of the muscle's state
 ====================  =====================================================
 
-Reward per control step: −|f − f*| / f_o − ``effort_weight`` · u², the
-tracking error in units of f_o and a small penalty on the excitation.
+Reward per control step: −|f − f*| / f_o − ``effort_weight`` · effort, the
+tracking error in units of f_o and a small cost of the command: u² for
+excitation, the delivered charge (rate / max rate × recruitment) for
+stimulation.
 
 Targets are profiles p(t) in [0.05, 0.8] (steps, ramps, sines, smooth
-random) times the force the nominal muscle makes at full activation at rest
-at the current MT length, so every target is reachable.
+random) times the force the nominal muscle makes at full drive (u = 1, or
+the maximum rate at full recruitment, fresh) at rest at the current MT
+length, so every target is reachable by a fresh muscle.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Callable, ClassVar, NamedTuple
 
 import torch
 
+from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
 from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors
 from ..params import MuscleParams
 from ..simulation import _compiled, as_seconds, coupling_coefficients
@@ -45,6 +58,9 @@ TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 PROFILE_RANGE = (0.05, 0.8)
 #: Normalisation of the MT length deviation, m.
 LENGTH_SCALE = 0.01
+#: Motor units of the stimulation task, in bins of equal size ordered by
+#: threshold: a pulse of recruitment r excites the first r · BINS bins.
+RECRUITMENT_BINS = 10
 
 
 @dataclass
@@ -61,10 +77,16 @@ class Plant:
     coefficients: dict = field(default_factory=dict)
 
 
+def _check_number(name, v, lo, hi):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (lo <= v <= hi):
+        raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {v!r}")
+
+
 @dataclass
 class TaskConfig:
-    """Constants of the task; every field is documented in the Gymnasium env."""
+    """Constants of the force-tracking task; every field is documented in the Gymnasium env."""
 
+    drive_name: ClassVar[str] = "excitation"
     model: str = "aflc1"
     params: MuscleParams = field(default_factory=MuscleParams.cat_soleus)
     coefficients: dict = field(default_factory=dict)
@@ -83,9 +105,11 @@ class TaskConfig:
     _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        get_model(self.model)
-        if self.model not in ("millard", "aflc1", "aflc2"):
-            raise ValueError(f"model must be one of millard, aflc1, aflc2, got {self.model!r}")
+        models = self.drive.models
+        for role, name in (("model", self.model), ("plant model", self.plant_spec.model if isinstance(self.plant, Plant) else self.model)):
+            get_model(name)
+            if name not in models:
+                raise ValueError(f"{role} must be one of {', '.join(models)} for this task, got {name!r}")
         if not isinstance(self.params, MuscleParams) or self.params.batch_size() is not None:
             raise ValueError("params must be a single-muscle MuscleParams (floats, not tensors)")
         for name in ("control_dt", "physics_dt"):
@@ -108,14 +132,19 @@ class TaskConfig:
         self.displacement_mm = tuple(float(d) for d in displacements) if isinstance(self.displacement_mm, (tuple, list)) else float(self.displacement_mm)
         for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
                          ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (0 <= v <= hi):
-                raise ValueError(f"{name} must be a finite number in [0, {hi}], got {v!r}")
+            _check_number(name, getattr(self, name), 0, hi)
         if self.backend not in PHYSICS:
             raise ValueError(f"backend must be one of {', '.join(PHYSICS)}, got {self.backend!r}")
         if self.plant is not None and not isinstance(self.plant, Plant):
             raise ValueError("plant must be an aflc_gym.envs.Plant")
-        coupling_coefficients(self.model, None, torch.float64, "cpu", **self.coefficients)
+        for spec in {self.model: self.coefficients, self.plant_spec.model: self.plant_spec.coefficients}.items():
+            if set(spec[1]) & set(self.drive.sets):
+                raise ValueError(f"coefficients {sorted(set(spec[1]) & set(self.drive.sets))} are set by the task's drive every step")
+            coupling_coefficients(*spec[:1], None, torch.float64, "cpu", **spec[1])
+
+    @property
+    def drive(self) -> "Drive":
+        return DRIVES[self.drive_name]
 
     @property
     def substeps(self) -> int:
@@ -123,7 +152,7 @@ class TaskConfig:
 
     @property
     def observation_size(self) -> int:
-        return 5 + self.preview_steps
+        return 4 + self.preview_steps + len(self.drive.action_names)
 
     @property
     def plant_spec(self) -> Plant:
@@ -136,21 +165,203 @@ class TaskConfig:
         return self.params.reference_mt_length()
 
 
+@dataclass
+class StimulationConfig(TaskConfig):
+    """Constants of the stimulation task; every field is documented in the Gymnasium env.
+
+    The plant, per environment and physics step:
+
+    1. **Pulses.** A phase accumulator advances by rate × dt; a pulse falls
+       where it crosses 1, at its exact time within the step, so any rate is
+       honoured exactly (N pulses in N / rate seconds, never rounded to the
+       physics step). The first pulse of a train falls at its onset.
+    2. **Recruitment.** The fibers are ``RECRUITMENT_BINS`` equal bins of
+       motor units in a fixed order, as a fixed electrode recruits them: a
+       pulse of recruitment r excites the first r · BINS bins (a fraction of
+       the last). The stimulator's charge-to-recruitment curve (a sigmoid in
+       practice) is taken as calibrated, so the action is the fraction.
+    3. **Calcium.** Each pulse releases calcium in the fibers it excites for
+       ``release_s`` (σ = 1); free calcium follows dγ/dt = m (σ − γ), m =
+       ``calcium_rate``, per bin, solved exactly for σ piecewise constant
+       within the step (the benchmark's virtual soleus: Hatze 1977;
+       Rockenfeller et al. 2015). A bin left out of the train keeps making
+       force while its calcium decays; a bin taken in makes force once its
+       first pulse has released calcium.
+    4. **Fatigue.** Each bin's fibers are fresh or fatigued: the
+       three-compartment flows of Xia & Frey-Law (2008), dμ/dt = −F x μ +
+       R (1 − μ) for the fresh fraction μ of a bin driven at activity x (its
+       excited fraction × rate / ``max_rate_hz``: fatigue builds with the
+       pulses delivered and recovers at rest). F = ``fatigue_rate``, R =
+       ``recovery_rate``: Frey-Law, Looft & Heitsman (2012)'s ankle values,
+       fitted to voluntary endurance times. Electrically evoked contractions
+       fatigue faster, so these are mild. Solved exactly per control step
+       (the command is constant over it); forces within a step use the
+       fitness at its start (it changes by ~1e-4 per step).
+    5. **Force.** Hatze's length-dependent active state q(γ_k, l̃) of each
+       bin (model ``"hatze"``), weighted by the bin's excited, fresh share of
+       the fibers, in the damped elastic-tendon contraction of the other
+       models.
+    """
+
+    drive_name: ClassVar[str] = "stimulation"
+    model: str = "hatze"
+    control_dt: float = 0.02
+    physics_dt: float = 0.0025
+    episode_steps: int = 3000
+    effort_weight: float = 0.01
+    max_rate_hz: float = 50.0
+    release_s: float = RELEASE_S
+    calcium_rate: float = CALCIUM_RATE
+    fatigue_rate: float = 0.00589
+    recovery_rate: float = 0.0182
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, lo, hi in (("max_rate_hz", 1.0, 200.0), ("release_s", 1e-4, 0.1), ("calcium_rate", 0.1, 1000.0),
+                             ("fatigue_rate", 0.0, 1.0), ("recovery_rate", 0.0, 1.0)):
+            _check_number(name, getattr(self, name), lo, hi)
+        if self.max_rate_hz * self.physics_dt > 1:
+            raise ValueError(f"max_rate_hz ({self.max_rate_hz}) allows more than one pulse per physics step ({self.physics_dt} s)")
+        if self.release_s < self.physics_dt:
+            raise ValueError(f"release_s ({self.release_s}) must last at least one physics step ({self.physics_dt} s)")
+
+
+# --------------------------------------------------------------------------
+# Drives: how an action reaches the muscle model
+# --------------------------------------------------------------------------
+
+
+class PulseState(NamedTuple):
+    """State of the stimulated muscle's drive: ``phase`` (N,), the rest (N, RECRUITMENT_BINS)."""
+
+    phase: torch.Tensor  # fraction of the inter-pulse interval elapsed; 1: a pulse is due
+    release_left: torch.Tensor  # s of calcium release left from each bin's last pulse
+    calcium: torch.Tensor  # free calcium γ in each bin's excited fibers, in [0, 1]
+    excited: torch.Tensor  # fraction of each bin that its last pulses excited
+    targeted: torch.Tensor  # bool: the bins this control step's pulses excite
+    fitness: torch.Tensor  # fresh fraction μ of each bin's fibers
+
+
+class PulseParams(NamedTuple):
+    """Constants of the stimulation drive ((N, 1) tensors where randomised)."""
+
+    max_rate: float  # Hz
+    release: float  # s
+    calcium_rate: float  # 1/s
+    fatigue_rate: torch.Tensor  # 1/s
+    recovery_rate: torch.Tensor  # 1/s
+
+
+def _excitation_initial(cfg, p, m, n, device, dtype):
+    return m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
+
+
+def _excitation_control(state, action, coeffs, p, control_dt):
+    return state, coeffs
+
+
+def _excitation_substep(activation, action, dt, m, p):
+    a = activation_step(activation, action[:, 0], dt, m)
+    return a, a
+
+
+def _stimulation_initial(cfg, p, m, n, device, dtype):
+    zeros = torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)
+    return PulseState(torch.ones(n, device=device, dtype=dtype), zeros, zeros, zeros, zeros > 0, zeros + 1.0)
+
+
+def _excited(recruitment):
+    """(N, BINS) fraction of each bin a pulse of recruitment r (N,) excites."""
+    bins = torch.arange(RECRUITMENT_BINS, device=recruitment.device, dtype=recruitment.dtype)
+    return (recruitment[:, None] * RECRUITMENT_BINS - bins).clamp(0.0, 1.0)
+
+
+def _stimulation_control(state: PulseState, action, coeffs, p: PulseParams, control_dt):
+    now = _excited(action[:, 1])
+    # A bin left out of the train keeps its fibers' share while their calcium
+    # decays; a bin taken in makes force once its first pulse releases calcium.
+    excited = torch.where(now > 0, now, state.excited)
+    coeffs = {**coeffs, "recruitment": excited * state.fitness / RECRUITMENT_BINS}
+    # Fresh fraction of each bin: dμ/dt = −F x μ + R (1 − μ), exact for x constant over the step.
+    rate = p.fatigue_rate * now * action[:, :1] + p.recovery_rate
+    steady = p.recovery_rate / rate.clamp_min(1e-30)
+    fitness = steady + (state.fitness - steady) * torch.exp(-rate * control_dt)
+    return state._replace(excited=excited, targeted=now > 0, fitness=fitness), coeffs
+
+
+def _stimulation_substep(state: PulseState, action, dt, m, p: PulseParams):
+    rate = action[:, 0] * p.max_rate
+    phase = state.phase + rate * dt
+    pulse = (phase >= 1.0) & (rate > 0)
+    # Time of the pulse within the step, s (dt: no pulse).
+    at = torch.where(pulse, ((1.0 - state.phase) / rate.clamp_min(1e-30)).clamp(0.0, dt), torch.full_like(rate, dt))
+    phase = torch.where(pulse, phase - 1.0, phase)
+    hit = pulse[:, None] & state.targeted
+    at = at[:, None]
+    # Release is on over [0, on] (the last pulse's) and, in a bin this step's
+    # pulse hits, [at, dt] (a release outlasts a step, release_s >= dt); each
+    # on-interval [a, b] adds exp(−k (dt − b)) − exp(−k (dt − a)) to γ(dt).
+    k = p.calcium_rate
+    on = state.release_left.clamp(max=dt)
+    decay = math.exp(-k * dt)
+    g = state.calcium * decay + (torch.exp(-k * (dt - on)) - decay)
+    g = torch.where(hit, g + 1.0 - torch.exp(-k * (dt - torch.maximum(on, at))), g)
+    left = torch.where(hit, torch.maximum(state.release_left, at + p.release), state.release_left) - dt
+    return state._replace(phase=phase, release_left=left.clamp_min(0.0), calcium=g), g
+
+
+@dataclass(frozen=True)
+class Drive:
+    """How an action reaches the muscle model: a row of :data:`DRIVES`.
+
+    - ``initial(cfg, drive_params, m, n, device, dtype)``: the drive's state at rest;
+    - ``control(state, action, coeffs, drive_params, control_dt)``: once per
+      control step, before the physics sub-steps: the state and the coupling
+      coefficients the muscle uses over the step;
+    - ``substep(state, action, dt, m, drive_params)``: once per physics step:
+      the state and the muscle model's activation input at its end;
+    - ``effort(action)``: (N,) cost of the action in the reward.
+    """
+
+    action_names: tuple
+    models: tuple  # plant models whose activation input this drive makes
+    sets: tuple  # coupling coefficients the drive sets every step
+    initial: Callable
+    control: Callable
+    substep: Callable
+    effort: Callable
+
+
+DRIVES = {
+    "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
+                        _excitation_initial, _excitation_control, _excitation_substep,
+                        lambda action: action[:, 0] * action[:, 0]),
+    "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
+                         _stimulation_initial, _stimulation_control, _stimulation_substep,
+                         lambda action: action[:, 0] * action[:, 1]),
+}
+
+
 class TaskState(NamedTuple):
     """Batched state of N environments."""
 
     muscle: MuscleState
-    activation: torch.Tensor  # (N,)
+    drive: torch.Tensor | PulseState  # the activation (N,), or the stimulated muscle's PulseState
     force: torch.Tensor  # (N,) N, measured at the last control step
-    previous_action: torch.Tensor  # (N,)
+    previous_action: torch.Tensor  # (N, action size)
     step: torch.Tensor  # (N,) int64, control steps taken this episode
     target: torch.Tensor  # (N, episode_steps + preview_steps + 1) N
     mt_length: torch.Tensor  # (N, episode_steps + 1) m, at control instants
-    plant: tuple  # (MuscleTensors, coefficients) of the plant, batched when randomised
+    plant: tuple  # (MuscleTensors, coefficients, drive params) of the plant, batched when randomised
+
+
+def _full_drive(cfg: TaskConfig) -> float:
+    """The activation input at full drive: u = 1, or the mean calcium at the maximum rate."""
+    return min(1.0, cfg.max_rate_hz * cfg.release_s) if cfg.drive_name == "stimulation" else 1.0
 
 
 def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
-    """Force (N) of the nominal muscle at full activation, at rest, at ``lmt``.
+    """Force (N) of the nominal muscle at full drive, at rest, at ``lmt``.
 
     It depends on the MT length alone, so it is solved once per config on a
     grid spanning every length an episode can reach (static equilibrium,
@@ -165,8 +376,8 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
         span = 1e-3 * d + 1e-3
         grid = torch.linspace(cfg.reference_length - span, cfg.reference_length + span, max(3, round(2 * span / 5e-5) + 1),
                               dtype=torch.float64)
-        ones = torch.ones_like(grid)
-        _, out = at_rest(grid, ones, m, model, coeffs)
+        full = _full_drive(cfg) * torch.ones_like(grid)
+        _, out = at_rest(grid, full, m, model, coeffs)
         cfg._reachable = (float(grid[0]), float(grid[1] - grid[0]), out.force)
     start, step, force = cfg._reachable
     force = force.to(device=lmt.device, dtype=lmt.dtype)
@@ -218,11 +429,12 @@ def _profiles(gen, n, t, cfg: TaskConfig, device, dtype):
 
 
 def _plant(cfg: TaskConfig, gen, n, device, dtype):
-    """The plant's tensors; with randomisation, each environment its own muscle."""
+    """The plant's tensors, coefficients and drive constants; with
+    randomisation, each environment its own muscle."""
     plant = cfg.plant_spec
     params, coeffs = plant.params, dict(plant.coefficients)
+    spread = lambda: 1.0 + cfg.randomize * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
     if cfg.randomize > 0:
-        spread = lambda: 1.0 + cfg.randomize * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
         params = params.replace(**{
             name: float(getattr(params, name)) * spread()
             for name in ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "max_contraction_velocity")
@@ -230,27 +442,37 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
     model = get_model(plant.model)
     if cfg.randomize_coefficients > 0 and model.coupling.coefficients:
         for name, (default, (lo, hi), _) in model.coupling.coefficients.items():
+            if name in cfg.drive.sets:
+                continue
             base = float(coeffs.get(name, default))
             draw = base * (1.0 + cfg.randomize_coefficients * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1))
             coeffs[name] = draw.clamp(lo, hi)
     m = muscle_tensors(params, model, dtype, device)
-    return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs)
+    drive = None
+    if cfg.drive_name == "stimulation":
+        rates = [torch.as_tensor(getattr(cfg, name) * (spread() if cfg.randomize > 0 else torch.ones(n, dtype=torch.float64)),
+                                 dtype=dtype).to(device)[:, None] for name in ("fatigue_rate", "recovery_rate")]
+        drive = PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, *rates)
+    return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), drive
 
 
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
-    """N fresh episodes drawn from ``gen``."""
+    """N fresh episodes drawn from ``gen``: the muscle at rest, undriven and fresh."""
     t = torch.arange(cfg.episode_steps + cfg.preview_steps + 1, device=device, dtype=dtype) * cfg.control_dt
     choices = torch.tensor(cfg.displacement_mm if isinstance(cfg.displacement_mm, tuple) else (cfg.displacement_mm,), dtype=dtype)
     displacement = choices[torch.randint(len(choices), (n,), generator=gen)].to(device)[:, None] * 1e-3
     lmt_all = cfg.reference_length + displacement * _smooth(gen, n, t, cfg.length_change_hz, device, dtype)
     target = _profiles(gen, n, t, cfg, device, dtype) * _reachable_force(cfg, lmt_all)
     lmt = lmt_all[:, : cfg.episode_steps + 1]
-    plant_m, plant_c = _plant(cfg, gen, n, device, dtype)
-    a0 = plant_m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
-    model = get_model(cfg.plant_spec.model)
-    muscle, out = at_rest(lmt[:, 0], a0, plant_m, model, plant_c)
-    zeros = torch.zeros(n, device=device, dtype=dtype)
-    return TaskState(muscle, a0, out.force, zeros, torch.zeros(n, dtype=torch.long, device=device), target, lmt, (plant_m, plant_c))
+    plant_m, plant_c, plant_d = _plant(cfg, gen, n, device, dtype)
+    action = torch.zeros(n, len(cfg.drive.action_names), device=device, dtype=dtype)
+    drive = cfg.drive.initial(cfg, plant_d, plant_m, n, device, dtype)
+    # The undriven muscle's activation input and coefficients: a step of no length.
+    _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
+    _, rest = cfg.drive.substep(drive, action, 0.0, plant_m, plant_d)
+    muscle, out = at_rest(lmt[:, 0], rest, plant_m, get_model(cfg.plant_spec.model), rest_coeffs)
+    return TaskState(muscle, drive, out.force, action, torch.zeros(n, dtype=torch.long, device=device), target, lmt,
+                     (plant_m, plant_c, plant_d))
 
 
 def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
@@ -269,23 +491,25 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
             targets,
             ((here - cfg.reference_length) / LENGTH_SCALE)[:, None],
             (velocity / (p.max_contraction_velocity * p.optimal_fiber_length))[:, None],
-            s.previous_action[:, None],
+            s.previous_action,
         ],
         dim=1,
     )
     return obs.float()
 
 
-def physics(muscle: MuscleState, activation, excitation, l0, l1, m, coeffs, model, substeps: int, dt: float):
+def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
+            substeps: int, dt: float):
     """One control step of physics: ``substeps`` muscle steps of ``dt`` s with
-    the excitation held and the MT length (m) moving linearly from ``l0`` to
-    ``l1``. Returns the muscle state, the activation and the tendon force (N)."""
+    the action (N, action size) held and the MT length (m) moving linearly
+    from ``l0`` to ``l1``. Returns the muscle state, the drive state and the
+    tendon force (N)."""
     velocity = (l1 - l0) / (substeps * dt)
-    a = activation
+    drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     for j in range(1, substeps + 1):
-        a = activation_step(a, excitation, dt, m)
+        drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
         muscle, out = muscle_step(muscle, l0 + (l1 - l0) * (j / substeps), velocity, a, dt, m, model, coeffs)
-    return muscle, a, out.force
+    return muscle, drive_state, out.force
 
 
 #: Physics backends of the task. "compile" fuses a whole control step (all its
@@ -297,20 +521,21 @@ PHYSICS = {"eager": physics, "compile": _compiled(physics)}
 
 
 def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor]:
-    """Apply excitation ``action`` (N,) in [0, 1] for one control step.
+    """Apply ``action`` (N, action size), in [0, 1], for one control step.
 
     Returns the new state, the reward (N,) and ``truncated`` (N,) bool.
     """
-    m, coeffs = s.plant
+    m, coeffs, drive_params = s.plant
     i = s.step
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
-    muscle, a, force = PHYSICS[cfg.backend](s.muscle, s.activation, action, l0, l1, m, coeffs,
-                                            get_model(cfg.plant_spec.model), cfg.substeps, cfg.physics_dt)
+    muscle, drive_state, force = PHYSICS[cfg.backend](s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
+                                                      get_model(cfg.plant_spec.model), cfg.drive, cfg.substeps,
+                                                      cfg.physics_dt)
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
     error = (force - target).abs() / cfg.params.max_isometric_force
-    reward = -error - cfg.effort_weight * action * action
-    new = s._replace(muscle=muscle, activation=a, force=force, previous_action=action, step=i + 1)
+    reward = -error - cfg.effort_weight * cfg.drive.effort(action)
+    new = s._replace(muscle=muscle, drive=drive_state, force=force, previous_action=action, step=i + 1)
     return new, reward, new.step >= cfg.episode_steps
 
 

@@ -1,0 +1,188 @@
+"""The stimulation-tracking task: checkers, determinism, bad actions, and the plant's physiology
+(pulse timing, twitch fusion, the force-length shift at low rates, fatigue and recovery)."""
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import aflc_gym
+from aflc_gym.envs import StimulationConfig, task
+
+ID = "aflc_gym/StimulationTracking-v0"
+# Force sampled at every physics step: control step = physics step.
+FINE = dict(control_dt=0.0025, physics_dt=0.0025)
+
+
+def drive(env, action, steps):
+    """(steps, N) tendon force, N, under a constant (N, 2) action."""
+    out = []
+    for _ in range(steps):
+        env.step(action)
+        out.append(env.state.force.clone())
+    return torch.stack(out)
+
+
+def test_checkers_pass():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded Box and [0, 1] actions are warned about, by design
+        env = gym.make(ID, render_mode="rgb_array", episode_steps=20)
+        check_env(env.unwrapped)
+        sb3_check_env(aflc_gym.StimulationTrackingEnv(episode_steps=20))
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([0.5, 0.7], np.float32))
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3
+
+
+def test_spaces_vector_env_and_sb3_adapter():
+    env = gym.make_vec(ID, num_envs=4, vectorization_mode="vector_entry_point", episode_steps=3)
+    assert env.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    obs, _ = env.reset(seed=1)
+    cfg = env.unwrapped.config
+    assert obs.shape == (4, cfg.observation_size) == (4, 4 + cfg.preview_steps + 2)
+    assert env.action_space.shape == (4, 2)
+    for _ in range(3):
+        obs, reward, term, trunc, info = env.step(np.full((4, 2), 0.5, np.float32))
+    assert trunc.all() and "final_obs" in info
+    # The last action is observed; fatigue is not.
+    np.testing.assert_array_equal(info["final_obs"][:, -2:], 0.5)
+    sb3 = aflc_gym.make_sb3_vec_env(3, task="stimulation", episode_steps=4)
+    assert sb3.reset().shape == (3, cfg.observation_size) and sb3.action_space.shape == (2,)
+    with pytest.raises(ValueError, match="task must be one of force, stimulation"):
+        aflc_gym.make_sb3_vec_env(1, task="fes")
+
+
+def test_determinism_and_single_env_equals_vector_env_of_one():
+    def run(env, seed):
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for k in range(25):
+            out.append(env.step(np.array([0.3 + 0.02 * k, 0.6], np.float32).reshape(env.action_space.shape))[0])
+        return np.array(out)
+
+    kw = dict(displacement_mm=1.0, randomize=0.2)
+    single = gym.make(ID, **kw)
+    vec = gym.make_vec(ID, num_envs=1, vectorization_mode="vector_entry_point", **kw)
+    a, b, c = run(single, 4), run(single, 4), run(single, 5)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a[:, 1], c[:, 1])
+    np.testing.assert_array_equal(a, run(vec, 4)[:, 0])
+
+
+def test_bad_actions_raise_and_leave_the_state_alone():
+    env = aflc_gym.StimulationTrackingVectorEnv(2)
+    env.reset(seed=0)
+    before = env.state
+    for bad, match in [(np.full((2, 1), 0.5), r"shape \(2, 2\)"), (np.full((2,), 0.5), r"shape \(2, 2\)"),
+                       (np.array([[0.5, np.nan], [0.5, 0.5]]), "NaN or inf")]:
+        with pytest.raises(ValueError, match=match):
+            env.step(bad)
+        assert env.state is before
+    single = aflc_gym.StimulationTrackingEnv()
+    single.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        single.step(np.array([0.5], np.float32))
+    # Out of range is clipped: 2 is the maximum rate, -1 no recruitment.
+    a, b = aflc_gym.StimulationTrackingVectorEnv(1), aflc_gym.StimulationTrackingVectorEnv(1)
+    a.reset(seed=3), b.reset(seed=3)
+    np.testing.assert_array_equal(a.step(np.array([[2.0, -1.0]]))[0], b.step(np.array([[1.0, 0.0]]))[0])
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(model="aflc1"), "model must be one of hatze"),
+    (dict(max_rate_hz=150.0, physics_dt=0.01), "more than one pulse per physics step"),
+    (dict(release_s=0.001), "at least one physics step"),
+    (dict(fatigue_rate=-0.1), "fatigue_rate must be a finite number"),
+    (dict(coefficients={"recruitment": 0.5}), "set by the task's drive"),
+    (dict(plant=aflc_gym.Plant("millard", aflc_gym.MuscleParams.cat_soleus())), "plant model must be one of hatze"),
+])
+def test_invalid_configuration_names_the_problem(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        StimulationConfig(**kwargs)
+
+
+@pytest.mark.parametrize("rate_hz", [7.3, 10.0, 23.7, 50.0])
+def test_pulses_honour_any_rate_within_one_pulse(rate_hz):
+    # The pulse train alone: phase accumulator and calcium, no muscle.
+    cfg = StimulationConfig()
+    dt, seconds = cfg.physics_dt, 3.0
+    p = task.PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, torch.zeros(1, 1), torch.zeros(1, 1))
+    state = task._stimulation_initial(cfg, p, None, 1, "cpu", torch.float64)
+    action = torch.tensor([[rate_hz / cfg.max_rate_hz, 1.0]], dtype=torch.float64)
+    state, _ = task._stimulation_control(state, action, {}, p, cfg.control_dt)
+    pulses, calcium = 0, []
+    for _ in range(round(seconds / dt)):
+        new, g = task._stimulation_substep(state, action, dt, None, p)
+        pulses += int(new.phase[0] < state.phase[0])
+        state = new
+        calcium.append(float(g[0, 0]))
+    assert abs(pulses - rate_hz * seconds) <= 1
+    # Calcium stays in [0, 1] and rises with every pulse.
+    assert 0 < min(calcium[len(calcium) // 2:]) and max(calcium) < 1
+
+
+def test_force_fuses_between_10_and_30_hz():
+    rates = torch.tensor([5.0, 10.0, 20.0, 30.0, 50.0])
+    env = aflc_gym.StimulationTrackingVectorEnv(len(rates), episode_steps=700, **FINE)
+    env.reset(seed=0)
+    force = drive(env, torch.stack([rates / 50.0, torch.ones_like(rates)], 1), 600)[-200:]  # the last 0.5 s
+    mean = force.mean(0)
+    ripple = (force.max(0).values - force.min(0).values) / mean
+    relative = mean / mean[-1]
+    assert ripple[1] > 0.5 and ripple[3] < 0.05  # unfused at 10 Hz, fused at 30 Hz
+    assert (relative.diff() > 0).all()  # force rises with rate...
+    assert relative[1] < 0.5 and relative[3] > 0.85  # ...mostly between 10 and 30 Hz
+
+
+def test_force_length_optimum_moves_to_longer_lengths_at_low_rate():
+    env = aflc_gym.StimulationTrackingVectorEnv(2, episode_steps=10, **FINE)
+    ref = env.config.reference_length
+    lengths = ref + torch.arange(-12.0, 16.5, 1.5) * 1e-3
+    n = len(lengths)
+    env = aflc_gym.StimulationTrackingVectorEnv(2 * n, episode_steps=700, **FINE)
+    env.reset(seed=0)
+    held = torch.cat([lengths, lengths])
+    env.state = env.state._replace(mt_length=held[:, None].expand(-1, 701).contiguous())
+    passive = drive(env, torch.zeros(2 * n, 2), 200)[-1]
+    rates = torch.cat([torch.full((n,), 10.0), torch.full((n,), 50.0)])
+    active = drive(env, torch.stack([rates / 50.0, torch.ones(2 * n)], 1), 400)[-200:].mean(0) - passive
+    low, high = int(active[:n].argmax()), int(active[n:].argmax())
+    assert 0 < low < n - 1 and 0 < high < n - 1  # both optima inside the sweep
+    assert lengths[low] - lengths[high] >= 4e-3  # 10 Hz peaks at least 4 mm longer
+
+
+def test_fatigue_builds_with_pulses_and_recovers_at_rest():
+    # Fast fatigue so that the test takes seconds: F = 0.1/s, R = 0.02/s.
+    env = aflc_gym.StimulationTrackingVectorEnv(2, control_dt=0.1, physics_dt=0.01, episode_steps=400,
+                                                fatigue_rate=0.1, recovery_rate=0.02)
+    env.reset(seed=0)
+    full = torch.ones(2, 2)
+    force = drive(env, full, 100)  # 10 s at 50 Hz, all units
+    assert float(force[-1, 0]) < 0.6 * float(force[5, 0])  # falls over the train
+    np.testing.assert_allclose(env.state.drive.fitness, 0.02 / 0.12 + (1 - 0.02 / 0.12) * math.exp(-0.12 * 10), rtol=1e-4)
+    tired = float(force[-1, 1])
+    rest = torch.tensor([[1.0, 1.0], [0.0, 0.0]])
+    drive(env, rest, 150)  # env 1 rests 15 s; env 0 goes on
+    again = drive(env, full, 10)[-1]
+    assert float(again[1]) > 1.25 * tired  # rested muscle recovered part of its force
+    assert float(again[1]) > 1.5 * float(again[0])  # and beats the one that kept going
+    # Only stimulated fibers fatigue: at half recruitment, the other half stays fresh.
+    env.reset(seed=0)
+    drive(env, torch.tensor([[1.0, 0.5], [1.0, 0.5]]), 50)
+    fitness = env.state.drive.fitness[0]
+    assert (fitness[:5] < 0.8).all() and (fitness[5:] == 1).all()
+
+
+def test_reward_charges_delivered_charge():
+    a, b = aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=0.0), aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=1.0)
+    a.reset(seed=2), b.reset(seed=2)
+    action = np.array([[0.5, 0.4]], np.float32)
+    ra, rb = a.step(action)[1], b.step(action)[1]
+    np.testing.assert_allclose(ra - rb, 0.5 * 0.4, rtol=1e-6)
