@@ -1,7 +1,8 @@
-"""Classical controllers for the force-tracking task, batched over environments.
+"""Classical controllers for both tracking tasks, batched over environments.
 
 Each controller reads the same observation as the learned policy (see
-``aflc_gym.envs.task``) and returns excitations of shape (N, 1):
+``aflc_gym.envs.task``). For ``ForceTracking-v0`` they return excitations of
+shape (N, 1):
 
 - ``zero``: no stimulation.
 - ``constant``: one excitation for every step (tuned).
@@ -11,13 +12,29 @@ Each controller reads the same observation as the learned policy (see
   the current MT length (static equilibrium, activation ≈ excitation), plus
   PI feedback on the force error.
 
+For ``StimulationTracking-v0`` they return (rate / max rate, recruitment),
+shape (N, 2):
+
+- ``stim-constant``: one rate and recruitment for every step (tuned).
+- ``stim-pid``: the PID above on the rate, at a fixed recruitment (tuned).
+- ``stim-feedforward-pi``: the AFLC 1 static model inverted for the previewed
+  target at the current MT length gives an activation; a rate-to-activation
+  map, fitted to the plant's fresh steady state at the reference length
+  (``rate_activation_map``), turns it into a rate; PI feedback on the force
+  error adds to it; recruitment fixed (tuned). The map is fitted once, on the
+  fresh muscle, as a clinician would calibrate a stimulator, so fatigue is
+  left to the feedback.
+
 Gains are tuned by grid search on the training distribution (seeds disjoint
 from the evaluation seeds): every grid point runs in its own environment of
 one batched vector env, so a whole grid is one rollout (``tune``).
 
-Run ``python agents/baselines.py`` to re-tune; the defaults below are its
-output (constant 0.4; PID kp 4, ki 320, kd 0.01; feedforward-PI kp 4, ki 20,
-lead 2), printed in the README.
+Run ``python agents/baselines.py`` (``--env stimulation``) to re-tune; the
+defaults below are its output, printed in the README: force: constant 0.4;
+PID kp 4, ki 320, kd 0.01; feedforward-PI kp 4, ki 20, lead 2 (tuned before
+grid points shared their episodes); stimulation (``--episodes 8``): constant
+rate 0.8, recruitment 0.4; PID kp 4, ki 0.5, kd 0.02, recruitment 0.6;
+feedforward-PI kp 2, ki 0, lead 2, recruitment 0.8.
 """
 from __future__ import annotations
 
@@ -35,11 +52,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import aflc_gym  # noqa: E402
 from aflc_gym.benchmark.pipeline import inverse_activation  # noqa: E402
-from aflc_gym.envs.task import LENGTH_SCALE  # noqa: E402
+from aflc_gym.envs.force_tracking import VECTOR_ENVS  # noqa: E402
+from aflc_gym.envs import task  # noqa: E402
+from aflc_gym.envs.task import LENGTH_SCALE, StimulationConfig  # noqa: E402
 
 TRAIN_SEEDS = (1, 2, 3)
-# Observation layout (aflc_gym.envs.task.observe).
-FORCE, TARGET = 0, 1
+# Observation layout (aflc_gym.envs.task.observe), with the default 5 preview steps.
+FORCE, TARGET, LENGTH = 0, 1, 7
 
 
 def _preview(obs, k):
@@ -117,45 +136,155 @@ class FeedforwardPI(PID):
 
     def __call__(self, obs):
         fo = self.params.max_isometric_force
-        lmt = self._lref + obs[:, -3] * LENGTH_SCALE
+        lmt = self._lref + obs[:, LENGTH] * LENGTH_SCALE
         target = _preview(obs, self.lead) * fo
         ff = inverse_activation(self.model, target, lmt, self.params).numpy()
         return self._feedback(obs[:, TARGET] - obs[:, FORCE], ff)
 
 
-def rollout(controller, seed, episodes, **env_kwargs):
-    """One episode in each of ``episodes`` batched envs: force and target (N)
-    and the excitation, each of shape (steps, episodes)."""
-    env = aflc_gym.ForceTrackingVectorEnv(episodes, **env_kwargs)
-    obs, _ = env.reset(seed=seed)
+@dataclass
+class StimConstant:
+    rate: float | np.ndarray = 0.8
+    recruitment: float | np.ndarray = 0.4
+    name = "stim-constant"
+
+    def reset(self, n):
+        pass
+
+    def __call__(self, obs):
+        n = len(obs)
+        return np.stack([np.broadcast_to(self.rate, n), np.broadcast_to(self.recruitment, n)], 1).astype(np.float32)
+
+
+@dataclass
+class StimPID(PID):
+    """PID on the rate (fraction of the maximum) at a fixed recruitment."""
+
+    kp: float | np.ndarray = 4.0
+    ki: float | np.ndarray = 0.5
+    kd: float | np.ndarray = 0.02
+    recruitment: float | np.ndarray = 0.6
+    dt: float = StimulationConfig.control_dt
+    name = "stim-pid"
+
+    def __call__(self, obs):
+        rate = super().__call__(obs)[:, 0]
+        return np.stack([rate, np.broadcast_to(self.recruitment, rate.shape)], 1).astype(np.float32)
+
+
+def rate_activation_map(recruitment: float, rates=np.linspace(0.0, 1.0, 41), seconds=1.5):
+    """(rates, activations): the AFLC 1 activation that explains the fresh
+    plant's mean steady force at each rate (a fraction of the maximum), at
+    the reference MT length and the given recruitment. Measured on the task's
+    own plant, as a stimulator is calibrated on a patient."""
+    cfg = StimulationConfig(control_dt=0.0025, physics_dt=0.0025)
+    env = aflc_gym.StimulationTrackingVectorEnv(len(rates), output="torch", control_dt=cfg.control_dt,
+                                               physics_dt=cfg.physics_dt, episode_steps=round(seconds / cfg.control_dt) + 1)
+    env.reset(seed=0)
+    action = torch.tensor(np.stack([rates, np.full_like(rates, recruitment)], 1), dtype=torch.float32)
+    steps = round(seconds / cfg.control_dt)
+    force = []
+    for k in range(steps):
+        env.step(action)
+        if k >= steps // 2:
+            force.append(env.state.force.double())
+    force = torch.stack(force).mean(0)
+    lref = torch.full_like(force, cfg.reference_length)
+    activation = inverse_activation("aflc1", force, lref, cfg.params).numpy()
+    return rates, np.maximum.accumulate(activation)
+
+
+@dataclass
+class StimFeedforwardPI(StimPID):
+    """AFLC 1 inverted for the target ``lead`` steps ahead, through the
+    fitted rate-to-activation map, plus PI feedback on the rate."""
+
+    kp: float | np.ndarray = 2.0
+    ki: float | np.ndarray = 0.0
+    kd: float | np.ndarray = 0.0
+    lead: int = 2
+    recruitment: float | np.ndarray = 0.8
+    name = "stim-feedforward-pi"
+
+    def __post_init__(self):
+        self.params = StimulationConfig().params
+        self._lref = self.params.reference_mt_length()
+        self._maps = {}
+
+    def __call__(self, obs):
+        fo = self.params.max_isometric_force
+        lmt = self._lref + obs[:, LENGTH] * LENGTH_SCALE
+        activation = inverse_activation("aflc1", _preview(obs, self.lead) * fo, lmt, self.params).numpy()
+        recruitment = np.broadcast_to(self.recruitment, activation.shape)
+        ff = np.empty_like(activation)
+        for r in np.unique(recruitment):
+            if float(r) not in self._maps:
+                self._maps[float(r)] = rate_activation_map(float(r))
+            rates, acts = self._maps[float(r)]
+            here = recruitment == r
+            ff[here] = np.interp(activation[here], acts, rates)
+        rate = self._feedback(obs[:, TARGET] - obs[:, FORCE], ff)[:, 0]
+        return np.stack([rate, recruitment], 1).astype(np.float32)
+
+
+def rollout(controller, seed, episodes, env="force", repeat: int | None = None, **env_kwargs):
+    """One episode in each of ``episodes`` batched envs of task ``env``:
+    force and target (N) and the action's effort (u², or the delivered
+    charge), each of shape (steps, episodes). ``repeat``: the first
+    ``repeat`` episodes, repeated to fill the batch."""
+    venv = VECTOR_ENVS[env](episodes, **env_kwargs)
+    obs, _ = venv.reset(seed=seed)
+    if repeat is not None:
+        venv.state = task.take(venv.state, torch.arange(episodes) % repeat)
+        obs = task.observe(venv.config, venv.state).numpy()
     controller.reset(episodes)
-    fo = env.config.params.max_isometric_force
+    fo = venv.config.params.max_isometric_force
     force, target, effort = [], [], []
-    for _ in range(env.config.episode_steps):
+    for _ in range(venv.config.episode_steps):
         action = controller(obs)
-        obs, _, _, _, info = env.step(action)
+        obs, _, _, _, info = venv.step(action)
         last = info.get("final_obs", obs)
         force.append(last[:, FORCE] * fo)
         target.append(last[:, TARGET] * fo)
-        effort.append(np.clip(np.asarray(action, dtype=float).reshape(-1), 0, 1))
+        sent = np.clip(np.asarray(action, dtype=np.float32).reshape(episodes, -1), 0, 1)
+        effort.append(venv.config.drive.effort(torch.from_numpy(sent)).numpy())
     return np.array(force), np.array(target), np.array(effort)
 
 
-def mean_error(controller, env_kwargs, seeds, n_per_seed):
+def mean_error(controller, env_kwargs, seeds, n_per_seed, env="force", repeat=None):
     """Mean |force − target| / f_o per environment over one episode per seed."""
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
-    errors = [np.abs(f - t).mean(0) / fo for f, t, _ in (rollout(controller, s, n_per_seed, **env_kwargs) for s in seeds)]
+    errors = [np.abs(f - t).mean(0) / fo for f, t, _ in
+              (rollout(controller, s, n_per_seed, env, repeat, **env_kwargs) for s in seeds)]
     return np.mean(errors, axis=0)
 
 
-def tune(make, grid: dict, env_kwargs, episodes=16):
-    """Grid search: each grid point × ``episodes`` environments in one batch."""
+def tune(make, grid: dict, env_kwargs, episodes=16, env="force"):
+    """Grid search: each grid point × ``episodes`` environments in one batch,
+    every point on the same ``episodes`` episodes per seed."""
     points = list(itertools.product(*grid.values()))
     n = len(points) * episodes
     gains = {k: np.repeat([p[i] for p in points], episodes) for i, k in enumerate(grid)}
-    err = mean_error(make(**gains), env_kwargs, TRAIN_SEEDS, n).reshape(len(points), episodes).mean(1)
+    err = mean_error(make(**gains), env_kwargs, TRAIN_SEEDS, n, env, repeat=episodes)
+    err = err.reshape(len(points), episodes).mean(1)
     best = int(np.argmin(err))
     return dict(zip(grid, points[best])), float(err[best])
+
+
+GRIDS = {
+    "force": [
+        ("constant", lambda level: Constant(level), {"level": np.round(np.arange(0.05, 0.8, 0.05), 2)}),
+        ("pid", PID, {"kp": [1, 2, 4, 8, 16, 32], "ki": [40, 80, 160, 320, 640, 1280], "kd": [0.0, 0.01, 0.03, 0.1]}),
+        ("feedforward-pi", FeedforwardPI, {"kp": [2, 4, 8, 16, 32], "ki": [0, 20, 80, 320, 1280], "lead": [1, 2, 3]}),
+    ],
+    "stimulation": [
+        ("stim-constant", StimConstant, {"rate": np.round(np.arange(0.1, 1.01, 0.1), 2), "recruitment": [0.2, 0.4, 0.6, 0.8, 1.0]}),
+        ("stim-pid", StimPID, {"kp": [2, 4, 8, 16, 32], "ki": [0, 0.5, 1, 2, 5], "kd": [0.0, 0.02],
+                               "recruitment": [0.6, 0.8, 1.0]}),
+        ("stim-feedforward-pi", StimFeedforwardPI, {"kp": [1, 2, 4], "ki": [0, 0.5, 1, 2], "lead": [0, 1, 2],
+                                                    "recruitment": [0.6, 0.8, 1.0]}),
+    ],
+}
 
 
 def main(argv=None):
@@ -163,19 +292,18 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=16, help="episodes per grid point and training seed (default: 16)")
     ap.add_argument("--displacements", nargs="+", type=float, default=[0.0, 1.0, 8.0],
                     help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
+    ap.add_argument("--env", choices=list(VECTOR_ENVS), default="force", help="the task (default: force)")
+    ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default="compile",
+                    help="physics backend (default: compile; each grid's batch size compiles once, 1-2 min)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
     torch.set_num_threads(2)
-    env_kwargs = {"displacement_mm": tuple(args.displacements)}
-    print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs)
-    grids = [
-        ("constant", lambda level: Constant(level), {"level": np.round(np.arange(0.05, 0.8, 0.05), 2)}),
-        ("pid", PID, {"kp": [1, 2, 4, 8, 16, 32], "ki": [40, 80, 160, 320, 640, 1280], "kd": [0.0, 0.01, 0.03, 0.1]}),
-        ("feedforward-pi", FeedforwardPI, {"kp": [2, 4, 8, 16, 32], "ki": [0, 20, 80, 320, 1280], "lead": [1, 2, 3]}),
-    ]
+    env_kwargs = {"displacement_mm": tuple(args.displacements), "backend": args.backend}
+    print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs, "on", args.env)
+    grids = GRIDS[args.env]
     for name, make, grid in tqdm(grids, desc="tuning", unit="controller"):
-        gains, err = tune(make, grid, env_kwargs, args.episodes)
+        gains, err = tune(make, grid, env_kwargs, args.episodes, args.env)
         tqdm.write(f"{name}: {gains}  mean error {err:.4f} f_o")
 
 

@@ -1,7 +1,8 @@
-"""Evaluate stimulation controllers on a fixed force-tracking suite.
+"""Evaluate controllers of both tracking tasks on fixed suites.
 
-    python agents/evaluate.py                                  # shipped checkpoint + every baseline
-    python agents/evaluate.py --checkpoint runs/ppo runs/sac   # your runs
+    python agents/evaluate.py                                  # shipped checkpoints + every baseline, both tasks
+    python agents/evaluate.py --checkpoint runs/ppo runs/sac   # your runs (each on the task it was trained on)
+    python agents/evaluate.py --env stimulation                # one task
 
 The suite: every target kind (step, ramp, sine, smooth), MT length held still
 or moved by 1 mm and 8 mm, on the default plant (the task's ``aflc1`` cat
@@ -11,9 +12,18 @@ softer tendon). Each condition runs ``--episodes`` episodes as one batched
 env per seed in ``--seeds`` (default 101 and 102: held out from training,
 seed 0, and from the baselines' tuning seeds 1-3), with compiled physics.
 
-Writes ``eval.csv`` (controller, plant, displacement_mm, rmse_percent: RMS
-of force − target in % of f_o; effort: mean squared excitation) and
-``episodes_<controller>.png`` under ``--out``, and prints the table.
+The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
+target kind mixed in one batch (each episode draws one), MT length still or
+moved by 1 mm and 8 mm, ``--episodes`` episodes per seed, on the default
+plant. Each condition is reported over the whole episode and over its fresh
+first half and fatigued second half (fatigue is hidden state: it builds over
+the episode).
+
+Writes ``eval.csv`` (env, controller, plant, displacement_mm, period:
+episode, first half or second half; rmse_percent: RMS of force − target in
+% of f_o; effort: mean squared excitation, or mean delivered charge rate /
+max rate × recruitment) and ``episodes_<controller>.png`` under ``--out``,
+and prints the tables.
 """
 from __future__ import annotations
 
@@ -39,7 +49,7 @@ from aflc_gym.envs.task import TARGET_KINDS  # noqa: E402
 
 import baselines  # noqa: E402
 
-CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "ppo"
+CHECKPOINTS = [Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo")]
 SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)
 BACKEND = "compile"
@@ -58,7 +68,8 @@ class Learned:
         from stable_baselines3 import PPO, SAC
 
         args = json.loads((path / "args.json").read_text())
-        self.name = args["algo"]
+        self.env = args.get("env", "force")
+        self.name = args["algo"] if self.env == "force" else f"stim-{args['algo']}"
         self.model = (PPO if args["algo"] == "ppo" else SAC).load(path / "model.zip", device="cpu")
         self.norm = pickle.loads((path / "vecnormalize.pkl").read_bytes())
 
@@ -90,14 +101,82 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                         eff.append((u**2).mean())
                         if plant_name == next(iter(plants)) and seed == seeds[0]:
                             examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", f[:, 0], t[:, 0]))
-                rows.append((c.name, plant_name, d, 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
+                rows.append(("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
     bar.close()
-    with open(out / "eval.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["controller", "plant", "displacement_mm", "rmse_percent", "effort"])
-        w.writerows((c, p, f"{d:g}", f"{r:.3f}", f"{e:.4f}") for c, p, d, r, e in rows)
     _plots(examples, out, next(iter(plants)), seeds[0])
     return rows
+
+
+def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"),
+                         displacements=DISPLACEMENTS, backend=BACKEND, **task):
+    """The stimulation suite's rows, and an episode plot per controller;
+    ``task``: further StimulationTracking keywords (e.g. a shorter ``episode_steps``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
+    rows = []
+    bar = tqdm(total=len(controllers) * len(displacements) * len(seeds), desc="evaluate stimulation", unit="rollout")
+    for c in controllers:
+        for d in displacements:
+            err, eff = [], []
+            for seed in seeds:
+                bar.set_postfix_str(f"{c.name}, {d:g} mm, seed {seed}")
+                f, t, u = baselines.rollout(c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend, **task)
+                bar.update()
+                err.append((f - t) ** 2)
+                eff.append(u)
+            err, eff = np.concatenate(err, 1), np.concatenate(eff, 1)
+            half = len(err) // 2
+            for period, part in (("episode", slice(None)), ("first half", slice(None, half)), ("second half", slice(half, None))):
+                rows.append(("stimulation", c.name, "default", d, period, 100 * np.sqrt(err[part].mean()) / fo,
+                             float(eff[part].mean())))
+        _stim_plot(c, out, seeds[0], backend=backend, **task)
+    bar.close()
+    return rows
+
+
+def _stim_plot(controller, out: Path, seed: int, displacement=1.0, **task):
+    """One stimulation episode: target and force, rate, recruitment, fatigue."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=displacement, **task)
+    obs, _ = env.reset(seed=seed)
+    controller.reset(1)
+    cfg = env.config
+    trace = []
+    for _ in range(cfg.episode_steps - 1):  # the last step would show the next episode (autoreset)
+        action = np.clip(np.asarray(controller(obs), dtype=np.float32).reshape(1, 2), 0, 1)
+        target = float(env.state.target[0, int(env.state.step[0]) + 1])
+        obs, *_ = env.step(action)
+        trace.append((target, float(env.state.force[0]), action[0, 0] * cfg.max_rate_hz, action[0, 1],
+                      1.0 - float(env.state.drive.fitness[0].mean())))
+    target, force, rate, recruitment, fatigued = np.array(trace).T
+    time = np.arange(1, len(target) + 1) * cfg.control_dt
+    fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
+    axes[0].plot(time, target, "k--", lw=1, label="target")
+    axes[0].plot(time, force, "C0", lw=1, label="force")
+    axes[0].set_ylabel("tendon force (N)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    for ax, y, label, k in ((axes[1], rate, "rate (Hz)", 1), (axes[2], recruitment, "recruitment", 2),
+                            (axes[3], fatigued, "fatigued fraction\n(hidden)", 3)):
+        ax.plot(time, y, f"C{k}", lw=1)
+        ax.set_ylabel(label, fontsize=8)
+    axes[2].set_ylim(0, 1.05)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law fatigue; "
+                 f"seed {seed}, {displacement:g} mm)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / f"episodes_{controller.name}.png", dpi=80)
+    plt.close(fig)
+
+
+def write_csv(rows, out: Path):
+    with open(out / "eval.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["env", "controller", "plant", "displacement_mm", "period", "rmse_percent", "effort"])
+        w.writerows((env, c, p, f"{d:g}", period, f"{r:.3f}", f"{e:.4f}") for env, c, p, d, period, r, e in rows)
 
 
 def _plots(examples, out: Path, plant: str, seed: int):
@@ -126,6 +205,8 @@ def _plots(examples, out: Path, plant: str, seed: int):
 
 
 def table(rows) -> str:
+    """The force-tracking rows as a markdown table: a column per plant and displacement."""
+    rows = [r[1:4] + r[5:] for r in rows if r[0] == "force"]
     plants = sorted({p for _, p, *_ in rows}, key=list(PLANTS).index)
     disps = sorted({d for _, _, d, *_ in rows})
     head = "| controller | " + " | ".join(f"{p}, {d:g} mm" for p in plants for d in disps) + " | mean | effort |"
@@ -138,10 +219,30 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def stimulation_table(rows) -> str:
+    """The stimulation rows as a markdown table: a column per displacement and
+    half of the episode, and the delivered charge."""
+    rows = [r for r in rows if r[0] == "stimulation"]
+    disps = sorted({r[3] for r in rows})
+    cols = [(d, period) for d in disps for period in ("first half", "second half")]
+    head = ("| controller | " + " | ".join(f"{d:g} mm, {'fresh' if p == 'first half' else 'fatigued'}" for d, p in cols)
+            + " | episode mean | charge |")
+    lines = [head, "|---|" + "---|" * (len(cols) + 2)]
+    for c in dict.fromkeys(r[1] for r in rows):
+        mine = {(d, p): (r, e) for _, cc, _, d, p, r, e in rows if cc == c}
+        whole = [mine[(d, "episode")] for d in disps]
+        lines.append(f"| {c} | " + " | ".join(f"{mine[k][0]:.2f}" for k in cols)
+                     + f" | {np.mean([r for r, _ in whole]):.2f} | {np.mean([e for _, e in whole]):.3f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", nargs="*", type=Path, default=[CHECKPOINT],
-                    help="run folders of trained policies (default: the shipped PPO checkpoint); none: baselines only")
+    ap.add_argument("--checkpoint", nargs="*", type=Path, default=CHECKPOINTS,
+                    help="run folders of trained policies, each evaluated on its task (default: the shipped PPO "
+                         "checkpoints of both tasks); none: baselines only")
+    ap.add_argument("--env", nargs="+", choices=["force", "stimulation"], default=["force", "stimulation"],
+                    help="tasks to evaluate (default: both)")
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
     ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
     ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=list(PLANTS), help="plants (default: all)")
@@ -160,13 +261,29 @@ def main(argv=None):
         ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
     writable_dir(args.out)
     torch.set_num_threads(2)
-    controllers = [Learned(p) for p in args.checkpoint]
-    if not args.no_baselines:
-        controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
-    rows = evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
-                    tuple(args.displacements), tuple(args.targets), args.backend)
-    print("\nforce-tracking RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")
-    print(table(rows))
+    learned = [Learned(p) for p in args.checkpoint]
+    rows = []
+    if "force" in args.env:
+        controllers = [c for c in learned if c.env == "force"]
+        if not args.no_baselines:
+            controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
+        rows += evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
+                         tuple(args.displacements), tuple(args.targets), args.backend)
+    if "stimulation" in args.env:
+        controllers = [c for c in learned if c.env == "stimulation"]
+        if not args.no_baselines:
+            controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
+        rows += evaluate_stimulation(controllers, tuple(args.seeds), args.episodes, args.out, tuple(args.displacements),
+                                     args.backend)
+    write_csv(rows, args.out)
+    if "force" in args.env:
+        print("\nForceTracking-v0: RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")
+        print(table(rows))
+    if "stimulation" in args.env:
+        print("\nStimulationTracking-v0 (simulated plant): RMSE, % of f_o (lower is better), fresh first and fatigued "
+              "second half of each 60 s episode, and mean delivered charge (rate / max rate x recruitment); seeds",
+              args.seeds, "\n")
+        print(stimulation_table(rows))
     print(f"\nwrote eval.csv and episodes_*.png to {args.out}")
     return rows
 

@@ -1,6 +1,7 @@
-"""Train a stimulation policy for the force-tracking task with stable-baselines3.
+"""Train a policy for a tracking task with stable-baselines3.
 
-    python agents/train.py                      # PPO, the shipped checkpoint's settings
+    python agents/train.py                      # PPO on ForceTracking-v0, the shipped checkpoint's settings
+    python agents/train.py --env stimulation --out runs/stim   # PPO on StimulationTracking-v0
     python agents/train.py --algo sac --out runs/sac
     python agents/train.py --out runs/ppo --resume   # continue an interrupted run
 
@@ -36,7 +37,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import aflc_gym  # noqa: E402
-from aflc_gym.envs import TaskConfig  # noqa: E402
+from aflc_gym.envs.force_tracking import VECTOR_ENVS  # noqa: E402
 from stable_baselines3 import PPO, SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format  # noqa: E402
@@ -49,6 +50,7 @@ def arg(default, help: str):  # noqa: A002 - argparse's word
 
 @dataclass
 class Args:
+    env: str = arg("force", "the task: force (ForceTracking-v0, excitation) or stimulation (StimulationTracking-v0, pulses)")
     algo: str = arg("ppo", "ppo or sac")
     total_timesteps: int = arg(10_000_000, "environment steps to train for, in total (on --resume: the new total)")
     num_envs: int = arg(256, "batched environments")
@@ -56,10 +58,10 @@ class Args:
     device: str = arg("cpu", "torch device the policy trains on")
     env_device: str = arg("cpu", "torch device the muscles are simulated on")
     physics_backend: str = arg("compile", "eager or compile (fuses each control step's physics; compiles once, 1-2 min on 2 cores)")
-    model: str = arg("aflc1", "the task's muscle model: millard, aflc1 or aflc2")
+    model: str = arg("", "the task's muscle model: millard, aflc1 or aflc2 for force; hatze for stimulation; empty: the task's own, aflc1 or hatze")
     displacements_mm: tuple = arg((0.0, 1.0, 8.0), "MT length displacements, mm; each episode draws one")
     learning_rate: float = arg(3e-4, "Adam learning rate")
-    gamma: float = arg(0.98, "discount; 0.98 at 100 Hz looks ~0.5 s ahead")
+    gamma: float = arg(0.98, "discount; 0.98 looks ~50 control steps ahead: 0.5 s at 100 Hz (force), 1 s at 50 Hz (stimulation)")
     net_arch: tuple = arg((128, 128), "hidden layer sizes of policy and value networks")
     # PPO
     n_steps: int = arg(64, "PPO: rollout length per environment")
@@ -137,10 +139,13 @@ def parse(argv=None) -> Args:
     for name in ("total_timesteps", "num_envs", "checkpoint_every"):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be positive, got {getattr(args, name)}")
-    try:
-        TaskConfig(model=args.model, displacement_mm=args.displacements_mm, backend=args.physics_backend)
-    except (TypeError, ValueError) as e:
-        problems.append(f"the task refuses these arguments: {e} (--model, --displacements_mm, --physics_backend)")
+    if args.env not in VECTOR_ENVS:
+        problems.append(f"--env must be one of {', '.join(VECTOR_ENVS)}, got {args.env!r}")
+    else:
+        try:
+            VECTOR_ENVS[args.env].config_class(**task_kwargs(args))
+        except (TypeError, ValueError) as e:
+            problems.append(f"the task refuses these arguments: {e} (--model, --displacements_mm, --physics_backend)")
     if problems:
         ap.error("; ".join(problems))
     return args
@@ -157,9 +162,13 @@ def _atomic(path: Path, write) -> None:
 CHECKPOINT_FILES = ("model.zip", "vecnormalize.pkl", "replay_buffer.pkl")
 
 
+def task_kwargs(args: Args) -> dict:
+    """The task's keywords from the arguments (the task's own model unless ``--model``)."""
+    return {"displacement_mm": args.displacements_mm, "backend": args.physics_backend, **({"model": args.model} if args.model else {})}
+
+
 def make_env(args: Args, training: bool = True):
-    venv = aflc_gym.make_sb3_vec_env(args.num_envs, device=args.env_device, model=args.model,
-                                     displacement_mm=args.displacements_mm, backend=args.physics_backend)
+    venv = aflc_gym.make_sb3_vec_env(args.num_envs, task=args.env, device=args.env_device, **task_kwargs(args))
     venv.seed(args.seed)
     return VecNormalize(VecMonitor(venv), training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
 

@@ -19,9 +19,9 @@ import evaluate  # noqa: E402
 import train  # noqa: E402
 
 
-def hold(controller, level=0.4, steps=200, n=4):
+def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVectorEnv):
     """Track a constant target of ``level`` × the reachable force; mean |error| / f_o over the last half."""
-    env = aflc_gym.ForceTrackingVectorEnv(n, episode_steps=steps)
+    env = env(n, episode_steps=steps)
     obs, _ = env.reset(seed=0)
     target = torch.full_like(env.state.target, level * env.state.target.max().item() / 0.8)
     env.state = env.state._replace(target=target)
@@ -39,6 +39,21 @@ def test_feedback_controllers_hold_a_constant_target(controller, bound):
     assert hold(controller) < bound  # within 1 % of f_o once settled
 
 
+@pytest.mark.parametrize("controller", [baselines.StimPID(), baselines.StimFeedforwardPI()])
+def test_stimulation_feedback_controllers_hold_a_constant_target(controller):
+    # Held by the rate, force ripples: at the 14-18 Hz this target needs, twitches
+    # are not fused, so the error cannot fall to the excitation task's 1 %.
+    error = hold(controller, steps=100, env=aflc_gym.StimulationTrackingVectorEnv)  # 2 s
+    assert error < 0.1
+    assert hold(baselines.StimConstant(0.0, 0.0), steps=100, env=aflc_gym.StimulationTrackingVectorEnv) > 3 * error
+
+
+def test_rate_activation_map_is_monotone_from_rest_to_tetanus():
+    rates, activation = baselines.rate_activation_map(1.0, rates=np.linspace(0, 1, 6), seconds=1.0)
+    assert activation[0] < 0.05 and activation[-1] > 0.9
+    assert (np.diff(activation) >= 0).all() and activation[2] > 0.5  # 20 Hz is most of the way: fusion
+
+
 def test_open_loop_baselines():
     obs = np.zeros((3, 10), np.float32)
     assert (baselines.Zero()(obs) == 0).all()
@@ -49,15 +64,35 @@ def test_open_loop_baselines():
 def test_evaluate_on_a_tiny_suite(tmp_path):
     rows = evaluate.evaluate([baselines.PID(), baselines.Zero()], seeds=(7,), episodes=2, out=tmp_path,
                              plants={"default": None}, displacements=(0.0, 8.0), targets=("sine",))
-    assert [(c, p, d) for c, p, d, *_ in rows] == [("pid", "default", 0.0), ("pid", "default", 8.0),
-                                                   ("zero", "default", 0.0), ("zero", "default", 8.0)]
+    assert [(e, c, p, d) for e, c, p, d, *_ in rows] == [
+        ("force", "pid", "default", 0.0), ("force", "pid", "default", 8.0),
+        ("force", "zero", "default", 0.0), ("force", "zero", "default", 8.0)]
+    evaluate.write_csv(rows, tmp_path)
     header = (tmp_path / "eval.csv").read_text().splitlines()[0]
-    assert header == "controller,plant,displacement_mm,rmse_percent,effort"
-    rmse = {(c, d): r for c, _, d, r, _ in rows}
+    assert header == "env,controller,plant,displacement_mm,period,rmse_percent,effort"
+    rmse = {(c, d): r for _, c, _, d, _, r, _ in rows}
     assert rmse[("pid", 0.0)] < 0.5 * rmse[("zero", 0.0)]
-    assert {r[4] for r in rows if r[0] == "zero"} == {0.0}
+    assert {r[-1] for r in rows if r[1] == "zero"} == {0.0}
     assert (tmp_path / "episodes_pid.png").exists()
     assert "| pid |" in evaluate.table(rows)
+
+
+def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
+    run = tmp_path / "run"
+    train.main(TINY + ["--env", "stimulation", "--total_timesteps", "256", "--out", str(run)])
+    learned = evaluate.Learned(run)
+    assert learned.env == "stimulation" and learned.name == "stim-ppo"
+    rows = evaluate.evaluate_stimulation([learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0)], seeds=(7,),
+                                         episodes=2, out=tmp_path, displacements=(0.0,), backend="eager", episode_steps=40)
+    periods = [(c, period) for _, c, _, _, period, *_ in rows]
+    assert periods == [(c, p) for c in ("stim-ppo", "stim-pid", "stim-constant")
+                       for p in ("episode", "first half", "second half")]
+    rmse = {(c, p): r for _, c, _, _, p, r, _ in rows}
+    assert rmse[("stim-pid", "second half")] < 0.5 * rmse[("stim-constant", "second half")]
+    charge = {(c, p): e for _, c, _, _, p, _, e in rows}
+    assert charge[("stim-constant", "episode")] == 0.0 and charge[("stim-pid", "episode")] > 0
+    assert (tmp_path / "episodes_stim-pid.png").exists()
+    assert "| stim-pid |" in evaluate.stimulation_table(rows)
 
 
 def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
@@ -191,9 +226,9 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     real = matplotlib.figure.Figure.savefig
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
                         lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1])
-    rows = evaluate.main(["--checkpoint", "--seeds", "5", "--episodes", "1", "--plants", "millard-variant",
+    rows = evaluate.main(["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "millard-variant",
                           "--displacements", "1", "--targets", "sine", "--backend", "eager", "--out", str(tmp_path)])
-    assert {(p, d) for _, p, d, *_ in rows} == {("millard-variant", 1.0)}
+    assert {(e, p, d) for e, _, p, d, *_ in rows} == {("force", "millard-variant", 1.0)}
     assert len(rows) == 4  # the four baselines
     err = capsys.readouterr().err
     assert "evaluate" in err and "4/4" in err  # the progress bar

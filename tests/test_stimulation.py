@@ -186,3 +186,19 @@ def test_reward_charges_delivered_charge():
     action = np.array([[0.5, 0.4]], np.float32)
     ra, rb = a.step(action)[1], b.step(action)[1]
     np.testing.assert_allclose(ra - rb, 0.5 * 0.4, rtol=1e-6)
+
+
+def test_default_physics_step_is_close_to_a_fine_one():
+    def forces(physics_dt):
+        env = aflc_gym.StimulationTrackingVectorEnv(16, physics_dt=physics_dt, episode_steps=100, output="torch")
+        env.reset(seed=3)
+        gen = torch.Generator().manual_seed(0)  # the same random actions at both steps
+        out = []
+        for _ in range(100):
+            env.step(torch.rand(16, 2, generator=gen))
+            out.append(env.state.force.clone())
+        return torch.stack(out)
+
+    fo = StimulationConfig().params.max_isometric_force
+    rms = float(((forces(StimulationConfig().physics_dt) - forces(0.0005)) / fo).pow(2).mean().sqrt())
+    assert rms < 3e-3

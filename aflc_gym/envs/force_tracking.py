@@ -34,8 +34,8 @@ these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
 - ``model``: "hatze" (the only one: its activation input is calcium).
 - ``control_dt`` [s]: 0.02 (at most one pulse per step at 50 Hz);
   ``physics_dt`` [s]: 0.0025, 8 sub-steps (pulse times and calcium are exact
-  at any step; the contraction's force differs from 0.5 ms steps by 1.2e-3
-  f_o RMS under random actions at a still length); ``episode_steps``: 3000
+  at any step; the contraction's force stays within 3e-3 f_o RMS of 0.5 ms
+  steps under random actions at a still length, tested); ``episode_steps``: 3000
   (60 s, long enough for fatigue to show); ``preview_steps``: 5 (100 ms).
 - ``effort_weight``: 0.01: weight of the delivered charge, rate / max rate ×
   recruitment, in the reward.

@@ -1,11 +1,14 @@
-"""Throughput of the force-tracking environments: env-steps per second.
+"""Throughput of the tracking environments: env-steps per second.
 
-``aflc-gym env-speed`` times, in one run and with the default physics
-sub-stepping (10 muscle steps per control step): the single env from
-``gymnasium.make`` (eager and compiled physics), the native batched vector
-env (numpy and torch outputs, eager and compiled physics),
-``gymnasium.vector.SyncVectorEnv`` of the single env, and the SB3 adapter.
-Compiled physics pays its compilation in the first step, reported apart.
+``aflc-gym env-speed`` times, in one run and with each task's default physics
+sub-stepping: for ``ForceTracking-v0`` (10 muscle steps of 1 ms per 10 ms
+control step) the single env from ``gymnasium.make`` (eager and compiled
+physics), the native batched vector env (numpy and torch outputs, eager and
+compiled physics), ``gymnasium.vector.SyncVectorEnv`` of the single env, and
+the SB3 adapter; for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms,
+with pulses, calcium per motor-unit bin and fatigue, per 20 ms control step)
+the single env and the native vector env, eager. Compiled physics pays its
+compilation in the first step, reported apart.
 """
 from __future__ import annotations
 
@@ -18,14 +21,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, make_sb3_vec_env
+from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
 
 
 def _rate(make, n, steps, repeats, torch_actions=False):
     """(env-steps/s, seconds of the first step: compilation for compiled physics)."""
     env = make(n)
     env.reset(seed=0) if not hasattr(env, "step_async") else env.reset()
-    shape = env.action_space.shape if n == 1 and not hasattr(env, "num_envs") else (n, 1)
+    shape = (n, env.action_space.shape[-1]) if hasattr(env, "num_envs") else env.action_space.shape
     action = torch.full(shape, 0.4) if torch_actions else np.full(shape, 0.4, np.float32)
     start = time.perf_counter()
     env.step(action)
@@ -42,7 +45,7 @@ def _rate(make, n, steps, repeats, torch_actions=False):
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="aflc-gym env-speed", description=__doc__,
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 16384], help="numbers of environments")
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 4096, 16384], help="numbers of environments")
     ap.add_argument("--steps", type=int, default=20, help="control steps per timing")
     ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the median is reported")
     ap.add_argument("--sync-max", type=int, default=64,
@@ -57,15 +60,18 @@ def main(argv=None):
         "native vector env, numpy, compiled physics": (lambda n: ForceTrackingVectorEnv(n, backend="compile"), False),
         "SyncVectorEnv of ForceTrackingEnv": (lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n), False),
         "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
+        "stimulation: single env, gym.make": (lambda n: gym.make("aflc_gym/StimulationTracking-v0"), False),
+        "stimulation: native vector env, numpy": (lambda n: StimulationTrackingVectorEnv(n), False),
     }
     rates, first = {}, {}
     jobs = [(name, n) for name in variants for n in args.sizes
-            if not (name.startswith("Sync") and n > args.sync_max) and not (name.startswith("single") and n != 1)]
+            if not (name.startswith("Sync") and n > args.sync_max) and not ("single env" in name and n != 1)]
     for name, n in tqdm(jobs, desc="env speed", unit="config"):
         make, torch_actions = variants[name]
         rates[(name, n)], first[(name, n)] = _rate(make, n, args.steps, args.repeats, torch_actions)
 
-    print(f"\nenv-steps per second (control step 10 ms, 10 physics steps each), median of {args.repeats} x "
+    print(f"\nenv-steps per second (force: control step 10 ms, 10 physics steps each; stimulation: 20 ms, 8 physics "
+          f"steps each), median of {args.repeats} x "
           f"{args.steps} steps (torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
     print("| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
     print("|---|" + "---|" * len(args.sizes))
@@ -87,9 +93,10 @@ def main(argv=None):
           f"to eager stepping.")
     if ("single env, gym.make", 1) in rates:
         print(f"single env, gym.make: compiled physics {rates[('single env, gym.make, compiled physics', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
-    sync = max(v for (name, _), v in rates.items() if name.startswith("Sync"))
+    sync = max((v for (name, _), v in rates.items() if name.startswith("Sync")), default=None)
     for name in ("native vector env, numpy", "native vector env, numpy, compiled physics"):
-        print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
+        if sync is not None:
+            print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
     print(f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
 
 

@@ -266,8 +266,9 @@ def _excitation_substep(activation, action, dt, m, p):
 
 
 def _stimulation_initial(cfg, p, m, n, device, dtype):
-    zeros = torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)
-    return PulseState(torch.ones(n, device=device, dtype=dtype), zeros, zeros, zeros, zeros > 0, zeros + 1.0)
+    # Distinct tensors: compiled physics guards on aliasing, and a later step's state has none.
+    zeros = lambda: torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)  # noqa: E731
+    return PulseState(torch.ones(n, device=device, dtype=dtype), zeros(), zeros(), zeros(), zeros() > 0, zeros() + 1.0)
 
 
 def _excited(recruitment):
@@ -320,7 +321,12 @@ class Drive:
       coefficients the muscle uses over the step;
     - ``substep(state, action, dt, m, drive_params)``: once per physics step:
       the state and the muscle model's activation input at its end;
-    - ``effort(action)``: (N,) cost of the action in the reward.
+    - ``effort(action)``: (N,) cost of the action in the reward;
+    - ``compile_whole_step``: the "compile" backend fuses a whole control
+      step into one call, or else compiles one physics step and loops over
+      it. Compile time grows faster than the graph: a stimulation control
+      step of 8 physics steps had not compiled after 8 min on 2 cores, while
+      4 took 80 s and one takes ~20 s.
     """
 
     action_names: tuple
@@ -330,15 +336,16 @@ class Drive:
     control: Callable
     substep: Callable
     effort: Callable
+    compile_whole_step: bool
 
 
 DRIVES = {
     "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
                         _excitation_initial, _excitation_control, _excitation_substep,
-                        lambda action: action[:, 0] * action[:, 0]),
+                        lambda action: action[:, 0] * action[:, 0], True),
     "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
                          _stimulation_initial, _stimulation_control, _stimulation_substep,
-                         lambda action: action[:, 0] * action[:, 1]),
+                         lambda action: action[:, 0] * action[:, 1], False),
 }
 
 
@@ -498,26 +505,46 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
     return obs.float()
 
 
-def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-            substeps: int, dt: float):
-    """One control step of physics: ``substeps`` muscle steps of ``dt`` s with
-    the action (N, action size) held and the MT length (m) moving linearly
-    from ``l0`` to ``l1``. Returns the muscle state, the drive state and the
-    tendon force (N)."""
-    velocity = (l1 - l0) / (substeps * dt)
-    drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
-    for j in range(1, substeps + 1):
-        drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
-        muscle, out = muscle_step(muscle, l0 + (l1 - l0) * (j / substeps), velocity, a, dt, m, model, coeffs)
+def physics_step(muscle: MuscleState, drive_state, action, mt_length, mt_velocity, m, coeffs, drive_params, model,
+                 drive: Drive, dt: float):
+    """One physics step of ``dt`` s: the drive, then the muscle at MT length
+    ``mt_length`` (m) and velocity ``mt_velocity`` (m/s). Returns the muscle
+    state, the drive state and the tendon force (N)."""
+    drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
+    muscle, out = muscle_step(muscle, mt_length, mt_velocity, a, dt, m, model, coeffs)
     return muscle, drive_state, out.force
 
 
-#: Physics backends of the task. "compile" fuses a whole control step (all its
-#: sub-steps) into one torch.compile call, so one env pays one call per step,
-#: not hundreds of small operations (``aflc-gym env-speed`` measures both);
-#: its first call compiles, for minutes per batch size on 2 cores (seconds
-#: once torch's on-disk cache holds it).
-PHYSICS = {"eager": physics, "compile": _compiled(physics)}
+def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
+            substeps: int, dt: float, step_fn: Callable = physics_step):
+    """One control step of physics: ``substeps`` physics steps of ``dt`` s
+    with the action (N, action size) held and the MT length (m) moving
+    linearly from ``l0`` to ``l1``. Returns the muscle state, the drive state
+    and the tendon force (N)."""
+    velocity = (l1 - l0) / (substeps * dt)
+    drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
+    for j in range(1, substeps + 1):
+        muscle, drive_state, force = step_fn(muscle, drive_state, action, l0 + (l1 - l0) * (j / substeps), velocity,
+                                             m, coeffs, drive_params, model, drive, dt)
+    return muscle, drive_state, force
+
+
+_fused_physics, _compiled_step = _compiled(physics), _compiled(physics_step)
+
+
+def compiled_physics(*args):
+    """:func:`physics` through torch.compile: the whole control step as one
+    call where the drive allows it (``Drive.compile_whole_step``), else a
+    loop over one compiled physics step."""
+    drive = args[9]
+    return _fused_physics(*args) if drive.compile_whole_step else physics(*args, step_fn=_compiled_step)
+
+
+#: Physics backends of the task. "compile" makes one env pay one or a few
+#: calls per step, not hundreds of small operations (``aflc-gym env-speed``
+#: measures both); its first call compiles, for minutes per batch size on 2
+#: cores (seconds once torch's on-disk cache holds it).
+PHYSICS = {"eager": physics, "compile": compiled_physics}
 
 
 def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor]:
@@ -539,17 +566,26 @@ def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState
     return new, reward, new.step >= cfg.episode_steps
 
 
+def _map(fn, n: int, *states):
+    """``fn`` over the batched (leading dimension ``n``) tensors of states of
+    the same structure; everything else is taken from the first."""
+    a = states[0]
+    if isinstance(a, torch.Tensor):
+        return fn(*states) if a.dim() and a.shape[0] == n else a
+    if isinstance(a, dict):
+        return {key: _map(fn, n, *(s[key] for s in states)) for key in a}
+    if isinstance(a, tuple):
+        items = [_map(fn, n, *parts) for parts in zip(*states)]
+        return type(a)(*items) if hasattr(a, "_fields") else tuple(items)
+    return a
+
+
 def merge(mask: torch.Tensor, fresh: TaskState, old: TaskState) -> TaskState:
     """Take ``fresh`` where ``mask`` (N,) is true, ``old`` elsewhere."""
+    return _map(lambda a, b: torch.where(mask.reshape(-1, *([1] * (a.dim() - 1))), a, b), mask.shape[0], fresh, old)
 
-    def pick(a, b):
-        if isinstance(a, torch.Tensor):
-            mk = mask.reshape(-1, *([1] * (a.dim() - 1))) if a.dim() and a.shape[0] == mask.shape[0] else None
-            return torch.where(mk, a, b) if mk is not None else a
-        if isinstance(a, dict):
-            return {key: pick(a[key], b[key]) for key in a}
-        if isinstance(a, tuple):
-            return type(a)(*[pick(x, y) for x, y in zip(a, b)]) if hasattr(a, "_fields") else tuple(pick(x, y) for x, y in zip(a, b))
-        return a
 
-    return pick(fresh, old)
+def take(s: TaskState, index: torch.Tensor) -> TaskState:
+    """Environments ``index`` (M,) of the batch, as a batch of M: e.g. the
+    same episodes repeated, so that controllers are compared on equal terms."""
+    return _map(lambda a: a[index], s.step.shape[0], s)
