@@ -201,6 +201,12 @@ class StimulationConfig(TaskConfig):
        bin (model ``"hatze"``), weighted by the bin's excited, fresh share of
        the fibers, in the damped elastic-tendon contraction of the other
        models.
+
+    Xia, T. & Frey Law, L. A. (2008). A theoretical approach for modeling
+    peripheral muscle fatigue and recovery. J. Biomech. 41, 3046-3052.
+    Frey-Law, L. A., Looft, J. M. & Heitsman, J. (2012). A three-compartment
+    muscle fatigue model accurately predicts joint-specific maximum endurance
+    times for sustained isometric tasks. J. Biomech. 45, 1803-1808.
     """
 
     drive_name: ClassVar[str] = "stimulation"
