@@ -177,12 +177,12 @@ def rate_activation_map(recruitment: float, rates=np.linspace(0.0, 1.0, 41), sec
     plant's mean steady force at each rate (a fraction of the maximum), at
     the reference MT length and the given recruitment. Measured on the task's
     own plant, as a stimulator is calibrated on a patient."""
-    cfg = StimulationConfig(control_dt=0.0025, physics_dt=0.0025)
-    env = aflc_gym.StimulationTrackingVectorEnv(len(rates), output="torch", control_dt=cfg.control_dt,
-                                               physics_dt=cfg.physics_dt, episode_steps=round(seconds / cfg.control_dt) + 1)
+    dt = StimulationConfig.physics_dt  # force at every physics step: a control step of one
+    steps = round(seconds / dt)
+    env = aflc_gym.StimulationTrackingVectorEnv(len(rates), output="torch", control_dt=dt, physics_dt=dt, episode_steps=steps + 1)
+    cfg = env.config
     env.reset(seed=0)
     action = torch.tensor(np.stack([rates, np.full_like(rates, recruitment)], 1), dtype=torch.float32)
-    steps = round(seconds / cfg.control_dt)
     force = []
     for k in range(steps):
         env.step(action)

@@ -45,6 +45,7 @@ import aflc_gym  # noqa: E402
 from aflc_gym.curves import TendonForceLengthCurve  # noqa: E402
 from aflc_gym.envs import Plant  # noqa: E402
 from aflc_gym.cli import writable_dir  # noqa: E402
+from aflc_gym.envs.force_tracking import record  # noqa: E402
 from aflc_gym.envs.task import TARGET_KINDS  # noqa: E402
 
 import baselines  # noqa: E402
@@ -147,13 +148,9 @@ def _stim_plot(controller, out: Path, seed: int, displacement=1.0, **task):
     cfg = env.config
     trace = []
     for _ in range(cfg.episode_steps - 1):  # the last step would show the next episode (autoreset)
-        action = np.clip(np.asarray(controller(obs), dtype=np.float32).reshape(1, 2), 0, 1)
-        target = float(env.state.target[0, int(env.state.step[0]) + 1])
-        obs, *_ = env.step(action)
-        trace.append((target, float(env.state.force[0]), action[0, 0] * cfg.max_rate_hz, action[0, 1],
-                      1.0 - float(env.state.drive.fitness[0].mean())))
-    target, force, rate, recruitment, fatigued = np.array(trace).T
-    time = np.arange(1, len(target) + 1) * cfg.control_dt
+        obs, *_ = env.step(controller(obs))
+        trace.append(record(cfg, env.state))  # what the env renders: time, target, force, rate, recruitment, fatigue
+    time, target, force, rate, recruitment, fatigued = np.array(trace).T
     fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
     axes[0].plot(time, target, "k--", lw=1, label="target")
     axes[0].plot(time, force, "C0", lw=1, label="force")

@@ -114,7 +114,7 @@ def test_pulses_honour_any_rate_within_one_pulse(rate_hz):
     cfg = StimulationConfig()
     dt, seconds = cfg.physics_dt, 3.0
     p = task.PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, torch.zeros(1, 1), torch.zeros(1, 1))
-    state = task._stimulation_initial(cfg, p, None, 1, "cpu", torch.float64)
+    state = task._stimulation_initial(None, 1, "cpu", torch.float64)
     action = torch.tensor([[rate_hz / cfg.max_rate_hz, 1.0]], dtype=torch.float64)
     state, _ = task._stimulation_control(state, action, {}, p, cfg.control_dt)
     pulses, calcium = 0, []

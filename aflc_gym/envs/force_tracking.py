@@ -139,8 +139,9 @@ def _render(history, cfg: TaskConfig) -> np.ndarray:
     return image
 
 
-def _record(cfg: TaskConfig, s: task.TaskState, i: int = 0):
-    """(time, target, force, *traces) of environment ``i`` now."""
+def record(cfg: TaskConfig, s: task.TaskState, i: int = 0):
+    """(time s, target N, force N, *TRACES values) of environment ``i`` now:
+    one frame of what ``render`` plots."""
     k = int(s.step[i])
     return (k * cfg.control_dt, float(s.target[i, k]), float(s.force[i]), *(f(cfg, s, i) for *_, f in TRACES[cfg.drive_name]))
 
@@ -193,7 +194,7 @@ class ForceTrackingVectorEnv(VectorEnv):
             fresh = task.merge(mask, fresh, self.state)
         self.state = fresh
         if self.render_mode:
-            self._history = [_record(self.config, self.state)]
+            self._history = [record(self.config, self.state)]
         return self._out(task.observe(self.config, self.state)), {}
 
     def step(self, actions) -> tuple:
@@ -204,13 +205,13 @@ class ForceTrackingVectorEnv(VectorEnv):
         obs = task.observe(self.config, state)
         infos = {}
         if self.render_mode:
-            self._history.append(_record(self.config, state))
+            self._history.append(record(self.config, state))
         if bool(truncated.any()):
             infos = {"final_obs": self._out(obs), "_final_obs": self._out(truncated)}
             state = task.merge(truncated, task.reset(self.config, self._gen, self.num_envs, self.device), state)
             obs = task.observe(self.config, state)
             if self.render_mode and bool(truncated[0]):
-                self._history = [_record(self.config, state)]
+                self._history = [record(self.config, state)]
         self.state = state
         terminated = torch.zeros_like(truncated)
         return self._out(obs), self._out(reward.float()), self._out(terminated), self._out(truncated), infos
@@ -250,7 +251,7 @@ class ForceTrackingEnv(gym.Env):
         if seed is not None:
             self.action_space.seed(seed)
         obs, _ = self._vec.reset(seed=seed)
-        self._history = [_record(self.config, self._vec.state)]
+        self._history = [record(self.config, self._vec.state)]
         return obs[0], {}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -261,11 +262,10 @@ class ForceTrackingEnv(gym.Env):
         size = self.action_space.shape[0]
         if tuple(np.shape(action)) != (size,):
             raise ValueError(f"action must have shape ({size},), got {tuple(np.shape(action))}")
-        a = _actions(np.reshape(action, (1, size)) if not isinstance(action, torch.Tensor) else action.reshape(1, size),
-                     1, size, self._vec.device)
+        a = _actions(np.reshape(action, (1, size)), 1, size, self._vec.device)
         state, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
-        self._history.append(_record(self.config, state))
+        self._history.append(record(self.config, state))
         obs = task.observe(self.config, state)[0].numpy()
         return obs, float(reward[0]), False, bool(truncated[0]), {}
 

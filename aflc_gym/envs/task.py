@@ -105,11 +105,12 @@ class TaskConfig:
     _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        models = self.drive.models
-        for role, name in (("model", self.model), ("plant model", self.plant_spec.model if isinstance(self.plant, Plant) else self.model)):
+        if self.plant is not None and not isinstance(self.plant, Plant):
+            raise ValueError("plant must be an aflc_gym.envs.Plant")
+        for role, name in (("model", self.model), ("plant model", self.plant_spec.model)):
             get_model(name)
-            if name not in models:
-                raise ValueError(f"{role} must be one of {', '.join(models)} for this task, got {name!r}")
+            if name not in self.drive.models:
+                raise ValueError(f"{role} must be one of {', '.join(self.drive.models)} for this task, got {name!r}")
         if not isinstance(self.params, MuscleParams) or self.params.batch_size() is not None:
             raise ValueError("params must be a single-muscle MuscleParams (floats, not tensors)")
         for name in ("control_dt", "physics_dt"):
@@ -135,12 +136,11 @@ class TaskConfig:
             _check_number(name, getattr(self, name), 0, hi)
         if self.backend not in PHYSICS:
             raise ValueError(f"backend must be one of {', '.join(PHYSICS)}, got {self.backend!r}")
-        if self.plant is not None and not isinstance(self.plant, Plant):
-            raise ValueError("plant must be an aflc_gym.envs.Plant")
-        for spec in {self.model: self.coefficients, self.plant_spec.model: self.plant_spec.coefficients}.items():
-            if set(spec[1]) & set(self.drive.sets):
-                raise ValueError(f"coefficients {sorted(set(spec[1]) & set(self.drive.sets))} are set by the task's drive every step")
-            coupling_coefficients(*spec[:1], None, torch.float64, "cpu", **spec[1])
+        for model, coefficients in {self.model: self.coefficients, self.plant_spec.model: self.plant_spec.coefficients}.items():
+            taken = sorted(set(coefficients) & set(self.drive.sets))
+            if taken:
+                raise ValueError(f"coefficients {taken} are set by the task's drive every step")
+            coupling_coefficients(model, None, torch.float64, "cpu", **coefficients)
 
     @property
     def drive(self) -> "Drive":
@@ -163,6 +163,16 @@ class TaskConfig:
     def reference_length(self) -> float:
         """The MT length the episode moves around, m (:meth:`MuscleParams.reference_mt_length`)."""
         return self.params.reference_mt_length()
+
+    @property
+    def full_drive(self) -> float:
+        """The model's activation input at full drive: u = 1."""
+        return 1.0
+
+    def drive_params(self, spread, n: int, device, dtype):
+        """Constants of the drive (none for excitation); ``spread()`` draws
+        one relative spread per environment for randomised ones."""
+        return None
 
 
 @dataclass
@@ -231,6 +241,19 @@ class StimulationConfig(TaskConfig):
         if self.release_s < self.physics_dt:
             raise ValueError(f"release_s ({self.release_s}) must last at least one physics step ({self.physics_dt} s)")
 
+    @property
+    def full_drive(self) -> float:
+        """The model's activation input at full drive: the mean calcium at the maximum rate."""
+        return min(1.0, self.max_rate_hz * self.release_s)
+
+    def drive_params(self, spread, n: int, device, dtype) -> "PulseParams":
+        def per_env(value):
+            value = value * (spread() if self.randomize > 0 else torch.ones(n, dtype=torch.float64))
+            return value.to(device=device, dtype=dtype)[:, None]
+
+        return PulseParams(self.max_rate_hz, self.release_s, self.calcium_rate, per_env(self.fatigue_rate),
+                           per_env(self.recovery_rate))
+
 
 # --------------------------------------------------------------------------
 # Drives: how an action reaches the muscle model
@@ -258,7 +281,7 @@ class PulseParams(NamedTuple):
     recovery_rate: torch.Tensor  # 1/s
 
 
-def _excitation_initial(cfg, p, m, n, device, dtype):
+def _excitation_initial(m, n, device, dtype):
     return m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
 
 
@@ -271,7 +294,7 @@ def _excitation_substep(activation, action, dt, m, p):
     return a, a
 
 
-def _stimulation_initial(cfg, p, m, n, device, dtype):
+def _stimulation_initial(m, n, device, dtype):
     # Distinct tensors: compiled physics guards on aliasing, and a later step's state has none.
     zeros = lambda: torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)  # noqa: E731
     return PulseState(torch.ones(n, device=device, dtype=dtype), zeros(), zeros(), zeros(), zeros() > 0, zeros() + 1.0)
@@ -321,7 +344,7 @@ def _stimulation_substep(state: PulseState, action, dt, m, p: PulseParams):
 class Drive:
     """How an action reaches the muscle model: a row of :data:`DRIVES`.
 
-    - ``initial(cfg, drive_params, m, n, device, dtype)``: the drive's state at rest;
+    - ``initial(m, n, device, dtype)``: the drive's state at rest;
     - ``control(state, action, coeffs, drive_params, control_dt)``: once per
       control step, before the physics sub-steps: the state and the coupling
       coefficients the muscle uses over the step;
@@ -368,11 +391,6 @@ class TaskState(NamedTuple):
     plant: tuple  # (MuscleTensors, coefficients, drive params) of the plant, batched when randomised
 
 
-def _full_drive(cfg: TaskConfig) -> float:
-    """The activation input at full drive: u = 1, or the mean calcium at the maximum rate."""
-    return min(1.0, cfg.max_rate_hz * cfg.release_s) if cfg.drive_name == "stimulation" else 1.0
-
-
 def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
     """Force (N) of the nominal muscle at full drive, at rest, at ``lmt``.
 
@@ -389,7 +407,7 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
         span = 1e-3 * d + 1e-3
         grid = torch.linspace(cfg.reference_length - span, cfg.reference_length + span, max(3, round(2 * span / 5e-5) + 1),
                               dtype=torch.float64)
-        full = _full_drive(cfg) * torch.ones_like(grid)
+        full = cfg.full_drive * torch.ones_like(grid)
         _, out = at_rest(grid, full, m, model, coeffs)
         cfg._reachable = (float(grid[0]), float(grid[1] - grid[0]), out.force)
     start, step, force = cfg._reachable
@@ -446,7 +464,7 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
     randomisation, each environment its own muscle."""
     plant = cfg.plant_spec
     params, coeffs = plant.params, dict(plant.coefficients)
-    spread = lambda: 1.0 + cfg.randomize * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
+    spread = lambda width=cfg.randomize: 1.0 + width * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
     if cfg.randomize > 0:
         params = params.replace(**{
             name: float(getattr(params, name)) * spread()
@@ -457,16 +475,9 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
         for name, (default, (lo, hi), _) in model.coupling.coefficients.items():
             if name in cfg.drive.sets:
                 continue
-            base = float(coeffs.get(name, default))
-            draw = base * (1.0 + cfg.randomize_coefficients * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1))
-            coeffs[name] = draw.clamp(lo, hi)
+            coeffs[name] = (float(coeffs.get(name, default)) * spread(cfg.randomize_coefficients)).clamp(lo, hi)
     m = muscle_tensors(params, model, dtype, device)
-    drive = None
-    if cfg.drive_name == "stimulation":
-        rates = [torch.as_tensor(getattr(cfg, name) * (spread() if cfg.randomize > 0 else torch.ones(n, dtype=torch.float64)),
-                                 dtype=dtype).to(device)[:, None] for name in ("fatigue_rate", "recovery_rate")]
-        drive = PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, *rates)
-    return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), drive
+    return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), cfg.drive_params(spread, n, device, dtype)
 
 
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
@@ -479,7 +490,7 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     lmt = lmt_all[:, : cfg.episode_steps + 1]
     plant_m, plant_c, plant_d = _plant(cfg, gen, n, device, dtype)
     action = torch.zeros(n, len(cfg.drive.action_names), device=device, dtype=dtype)
-    drive = cfg.drive.initial(cfg, plant_d, plant_m, n, device, dtype)
+    drive = cfg.drive.initial(plant_m, n, device, dtype)
     # The undriven muscle's activation input and coefficients: a step of no length.
     _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
     _, rest = cfg.drive.substep(drive, action, 0.0, plant_m, plant_d)
@@ -538,11 +549,12 @@ def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_p
 _fused_physics, _compiled_step = _compiled(physics), _compiled(physics_step)
 
 
-def compiled_physics(*args):
+def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
+                     substeps: int, dt: float):
     """:func:`physics` through torch.compile: the whole control step as one
     call where the drive allows it (``Drive.compile_whole_step``), else a
     loop over one compiled physics step."""
-    drive = args[9]
+    args = (muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt)
     return _fused_physics(*args) if drive.compile_whole_step else physics(*args, step_fn=_compiled_step)
 
 
