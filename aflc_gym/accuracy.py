@@ -4,7 +4,10 @@
 1 s) through OpenSim's Millard2012EquilibriumMuscle (adaptive integrator,
 accuracy 1e-7, output every 1 ms) and through the batched core, and prints the
 RMS force error in % of f_o: the measurements behind the choice of BDF2 with
-``NEWTON_ITERATIONS`` Newton iterations at 1 kHz.
+``NEWTON_ITERATIONS`` Newton iterations at 1 kHz. A step may take more
+iterations, or a bracketed solve, where Newton has not converged
+(``NEWTON_TOLERANCE``), so the columns differ by what stopping after k
+iterations costs where it is allowed.
 """
 from __future__ import annotations
 
@@ -27,12 +30,12 @@ def main(argv=None):
     ap.add_argument("--trials", type=int, default=4, help="number of random 1 s trials (one OpenSim run each, per model)")
     ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0],
                     help="step sizes of the batched core, ms (each a whole multiple of OpenSim's 1 ms output)")
-    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3], help="Newton iterations per step to compare")
+    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3], help="Newton iterations before each step's convergence test, to compare")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error(f"--trials must be at least 1, got {args.trials}")
-    if any(k < 1 for k in args.iterations):
-        ap.error("--iterations must be positive")
+    if any(not 1 <= k <= models.MAX_NEWTON_ITERATIONS for k in args.iterations):
+        ap.error(f"--iterations must be in [1, {models.MAX_NEWTON_ITERATIONS}] (MAX_NEWTON_ITERATIONS)")
     if any(s <= 0 or abs(s - round(s)) > 1e-9 for s in args.steps_ms):
         ap.error(f"--steps-ms must be positive whole milliseconds, got {args.steps_ms}")
     if not oracle.available():

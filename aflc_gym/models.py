@@ -21,6 +21,13 @@ tendon stiffness × v_max / β, thousands per second) needs no sub-stepping,
 and the same residual with β = 0 is the undamped equilibrium model (no
 inverse force-velocity curve is needed: f_V is strictly increasing there).
 ``aflc-gym accuracy`` measures the choice against OpenSim.
+
+A fixed number of Newton iterations is not always enough: where the fiber
+velocity crosses the knee of f_V at isometric (a sudden change of activation
+or MT velocity, or a long step), Newton overshoots from the predictor and can
+cycle. So each entry iterates until its residual before the last update is
+below ``NEWTON_TOLERANCE``, and what has not converged after
+``MAX_NEWTON_ITERATIONS`` is solved on a bracket (:func:`muscle_step`).
 """
 from __future__ import annotations
 
@@ -43,17 +50,30 @@ __all__ = [
     "static_equilibrium",
     "at_rest",
     "muscle_step",
+    "newton_step",
+    "solving",
     "activation_step",
     "pennation_and_tendon_length",
 ]
 
 Tensor = torch.Tensor
 
-#: Newton iterations per implicit step, from a linear predictor. Measured on
-#: random ±4 mm trials against OpenSim (``aflc-gym accuracy``): 2
-#: iterations leave a fiber-tendon force imbalance of ~3e-5 f_o and the same
-#: 0.001-0.003 % f_o RMS error as 3 or 4; 1 iteration gives ~0.01 %.
+#: Newton iterations every implicit step takes, from a linear predictor,
+#: before its convergence test. On random ±4 mm trials against OpenSim
+#: (``aflc-gym accuracy``), 2 fixed iterations gave the same 0.001-0.003 %
+#: f_o RMS error as 3 or 4, and 1 gave ~0.01 %.
 NEWTON_ITERATIONS = 2
+#: Under random excitations or pulse trains, whose activation changes
+#: faster than the predictor assumes, 2 iterations leave residuals above
+#: NEWTON_TOLERANCE in 13-28 % of steps and 4 in ~0.01 %: :func:`muscle_step`
+#: iterates up to this many times while any entry is unconverged, and the
+#: environments' compiled physics always does.
+MAX_NEWTON_ITERATIONS = 4
+#: Newton has converged when the residual before its last update is below
+#: this (units of f_o): the last update then leaves ~10 × its square, ~1e-5.
+#: Entries still above it go to the bracketed solve: there Newton cycles
+#: across the knee of f_V.
+NEWTON_TOLERANCE = 1e-3
 
 
 # --------------------------------------------------------------------------
@@ -298,6 +318,9 @@ class StepOutput(NamedTuple):
     force: Tensor  # tendon force, N
     fiber_length: Tensor  # m
     fiber_velocity: Tensor  # m/s, positive lengthening
+    # bool: Newton ended above NEWTON_TOLERANCE here (muscle_step and
+    # solving() have then solved the step on a bracket).
+    unconverged: Tensor
 
 
 def _geometry(norm_len: Tensor, sin_opt: Tensor) -> tuple[Tensor, Tensor]:
@@ -326,6 +349,49 @@ def _tendon(norm_len, mt_length, m: MuscleTensors, cos):
     return tendon_length, ft, -dft * (lopt / ls) / cos
 
 
+def _increasing_root(residual, x, a, b, ra, done, converged):
+    """Root of an increasing ``residual(x) -> (r, dr)`` on the bracket [a, b]
+    (``ra`` = r(a) < 0 <= r(b)), from ``x``, where ``done`` is false.
+
+    Newton on the bracket, falling back to Illinois false position where
+    Newton leaves the bracket or stops halving it: robust from any start.
+    Bisection as the fallback took ~45 rounds where a root sits near a
+    bracket end or the residual is flat (tendon and fiber both near zero
+    force); Illinois converges superlinearly there. Run it without
+    autograd: differentiating through the rounds is costly, and a fallback
+    branch's inf/NaN (0 · inf in the chain rule) poisons gradients even where
+    the branch is not taken. ``converged(r, a, b)`` says which entries are
+    solved.
+    """
+    a, b = a.clone(), b.clone()
+    rb = torch.ones_like(ra)
+    moved = torch.zeros_like(ra)  # the end the last round replaced: -1 a, +1 b
+    for round_ in range(60):
+        r, dr = residual(x)
+        done = done | converged(r, a, b)
+        if bool(done.all()):
+            break
+        below = r < 0
+        width = b - a
+        a, ra = torch.where(below, x, a), torch.where(below, r, ra)
+        b, rb = torch.where(below, b, x), torch.where(below, rb, r)
+        # Illinois: an end kept twice running has its residual halved, so
+        # false position cannot stall on it.
+        rb = torch.where(below & (moved < 0), 0.5 * rb, rb)
+        ra = torch.where(~below & (moved > 0), 0.5 * ra, ra)
+        moved = torch.where(below, -1.0, 1.0)
+        newton = x - r / dr
+        secant = (a * rb - b * ra) / (rb - ra)
+        inside = lambda t: (t > a) & (t < b) & torch.isfinite(t)  # noqa: E731
+        # Newton can cycle inside the bracket across a knee of the residual
+        # (f_V at isometric): after the first round, where the last one did
+        # not halve the bracket, false position takes the round instead.
+        newton_ok = inside(newton) & ((b - a <= 0.5 * width) | (round_ == 0))
+        step = torch.where(newton_ok, newton, torch.where(inside(secant), secant, 0.5 * (a + b)))
+        x = torch.where(done, x, step)
+    return x
+
+
 def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> MuscleState:
     """Fiber length at rest (ṽ = 0) where fiber and tendon forces balance, as
     OpenSim's ``equilibrateMuscles`` for a musculotendon at rest."""
@@ -344,40 +410,12 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
         _, ft, dft = _tendon(norm, mt_length, m, cos)
         return fm * cos - ft, dfm_dl * cos + fm * dcos - dft
 
-    # Newton on a bracket, falling back to Illinois false position: robust
-    # from any start. Bisection as the fallback took ~45 rounds where a root
-    # sits near a bracket end or the residual is flat (tendon and fiber both
-    # near zero force); Illinois converges superlinearly there. It runs without
-    # autograd: differentiating through the rounds is costly, and a fallback
-    # branch's inf/NaN (0 · inf in the chain rule) poisons gradients even
-    # where the branch is not taken.
+    eps = torch.finfo(mt_length.dtype).eps
     with torch.no_grad():
         r_lo = residual(lo)[0]
         at_slack = r_lo >= 0
-        norm = hi.clone()
-        a, b = lo.clone(), hi.clone()
-        ra, rb = r_lo, torch.ones_like(r_lo)
-        moved = torch.zeros_like(r_lo)  # the end the last round replaced: -1 a, +1 b
-        for _ in range(60):
-            r, dr = residual(norm)
-            # Converged: the normalised force balances to round-off, or the
-            # bracket is as narrow as float64 round-off in the residual allows.
-            done = (r.abs() <= 1e-14) | at_slack | (b - a <= 1e-13 * b)
-            if bool(done.all()):
-                break
-            below = r < 0
-            a, ra = torch.where(below, norm, a), torch.where(below, r, ra)
-            b, rb = torch.where(below, b, norm), torch.where(below, rb, r)
-            # Illinois: an end kept twice running has its residual halved, so
-            # false position cannot stall on it.
-            rb = torch.where(below & (moved < 0), 0.5 * rb, rb)
-            ra = torch.where(~below & (moved > 0), 0.5 * ra, ra)
-            moved = torch.where(below, -1.0, 1.0)
-            newton = norm - r / dr
-            secant = (a * rb - b * ra) / (rb - ra)
-            inside = lambda x: (x > a) & (x < b) & torch.isfinite(x)  # noqa: E731
-            step = torch.where(inside(newton), newton, torch.where(inside(secant), secant, 0.5 * (a + b)))
-            norm = torch.where(done, norm, step)
+        norm = _increasing_root(residual, hi, lo, hi, r_lo, at_slack,
+                                lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= max(1e-13, 4 * eps) * b))
         norm = torch.where(at_slack, lo, norm)
     # One Newton step with autograd from the solution: its value is the
     # solution (r = 0 there) and its derivative the implicit-function one,
@@ -404,34 +442,118 @@ def _rigid_norm_length(mt_length, m: MuscleTensors):
     return torch.sqrt(along * along + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
 
 
-def _elastic_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
-    lopt, sin_opt = m.optimal_fiber_length, m.sin_pennation_at_optimal
+class _Step(NamedTuple):
+    """The BDF2 residual of one elastic step as a function of the fiber
+    length increment d = l̃ − l̃ₙ: Newton runs on d, not on l̃, so that BDF2's
+    velocity (3 d − dₙ) / (2 dt v_max) is formed from small numbers at full
+    relative precision instead of a difference of three nearly equal lengths
+    (which costs ~1e-4 f_o in float32)."""
+
+    ln: Tensor  # l̃ₙ
+    last: Tensor  # dₙ
+    vscale: Tensor  # 1 / (2 dt v_max)
+    low: Tensor  # the smallest d: the fiber at its minimum length
+    mt_length: Tensor
+    activation: Tensor
+    m: MuscleTensors
+    model: Model
+    coeffs: dict
+
+    def residual(self, d):
+        norm = self.ln + d
+        cos, dcos = _geometry(norm, self.m.sin_pennation_at_optimal)
+        fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - self.last) * self.vscale, self.activation, self.m, self.model,
+                                          self.coeffs)
+        _, ft, dft = _tendon(norm, self.mt_length, self.m, cos)
+        return fm * cos - ft, (dfm_dl + dfm_dv * 3.0 * self.vscale) * cos + fm * dcos - dft
+
+    def output(self, d, unconverged):
+        m = self.m
+        lopt = m.optimal_fiber_length
+        norm = self.ln + d
+        cos, _ = _geometry(norm, m.sin_pennation_at_optimal)
+        _, ft, _ = _tendon(norm, self.mt_length, m, cos)
+        velocity = (3.0 * d - self.last) * (self.vscale * m.max_contraction_velocity * lopt)
+        return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, unconverged)
+
+
+def _elastic(state: MuscleState, mt_length, activation, dt, m: MuscleTensors, model: Model, coeffs) -> _Step:
+    lopt = m.optimal_fiber_length
     ln = state.fiber_length / lopt
-    # Newton runs on the increment d = l̃ - l̃ₙ, not on l̃: BDF2's velocity is
-    # then (3 d - dₙ) / (2 dt v_max), formed from small numbers at full
-    # relative precision instead of a difference of three nearly equal
-    # lengths (which costs ~1e-4 f_o in float32).
-    last = state.fiber_length_step / lopt
-    vscale = 1.0 / (2.0 * dt * m.max_contraction_velocity)
-    dv_dl = 3.0 * vscale
-    low = m.min_norm_fiber_length - ln
-    d = last.clamp_min(low)
-    for _ in range(NEWTON_ITERATIONS):
-        norm = ln + d
-        cos, dcos = _geometry(norm, sin_opt)
-        fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - last) * vscale, activation, m, model, coeffs)
-        _, ft, dft = _tendon(norm, mt_length, m, cos)
-        r = fm * cos - ft
-        dr = (dfm_dl + dfm_dv * dv_dl) * cos + fm * dcos - dft
-        d = (d - r / dr).clamp_min(low)
-    norm = ln + d
-    cos, _ = _geometry(norm, sin_opt)
-    _, ft, _ = _tendon(norm, mt_length, m, cos)
-    velocity = (3.0 * d - last) * (vscale * m.max_contraction_velocity * lopt)
-    return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity)
+    return _Step(ln, state.fiber_length_step / lopt, 1.0 / (2.0 * dt * m.max_contraction_velocity),
+                 m.min_norm_fiber_length - ln, mt_length, activation, m, model, coeffs)
 
 
-def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
+def _elastic_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs,
+                  iterations: int, adaptive: bool):
+    """``iterations`` Newton updates, or fewer if ``adaptive`` and every entry
+    has converged; an entry stops once converged, so that its result does not
+    depend on the rest of the batch."""
+    p = _elastic(state, mt_length, activation, dt, m, model, coeffs)
+    d = p.last.clamp_min(p.low)
+    active = torch.ones_like(d, dtype=torch.bool)
+    for k in range(iterations):
+        r, dr = p.residual(d)
+        d = torch.where(active, (d - r / dr).clamp_min(p.low), d)
+        if k + 1 >= NEWTON_ITERATIONS:
+            active = active & ~(r.abs() <= NEWTON_TOLERANCE)  # NaN stays active
+            if adaptive and not bool(active.any()):
+                break
+    return p.output(d, active)
+
+
+def _select(t, mask: Tensor):
+    """The entries of ``t`` under ``mask``: ``t`` broadcast over the mask's
+    shape (with trailing dimensions of its own, such as calcium per group),
+    or a scalar, which every entry shares."""
+    if not isinstance(t, Tensor) or t.dim() == 0:
+        return t
+    if t.dim() < mask.dim():
+        t = torch.broadcast_to(t, mask.shape)
+    return t.expand(*mask.shape, *t.shape[mask.dim():])[mask]
+
+
+def _bracketed_step(state: MuscleState, new: MuscleState, out: StepOutput, mt_length, activation, dt, m: MuscleTensors,
+                    model: Model, coeffs):
+    """Solve the unconverged entries of an elastic step, on the
+    bracket from the minimum fiber length to the length at which the tendon
+    is slack and the fiber is not shortening (there the residual is >= 0)."""
+    mask = out.unconverged
+    pick = lambda t: _select(t, mask)  # noqa: E731
+    sub = m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f != "curves"})
+    newton = pick(new.fiber_length_step) / sub.optimal_fiber_length
+    p = _elastic(MuscleState(pick(state.fiber_length), pick(state.fiber_length_step)), pick(mt_length), pick(activation),
+                 dt, sub, model, {k: pick(v) for k, v in coeffs.items()})
+    eps = torch.finfo(p.ln.dtype).eps
+    with torch.no_grad():
+        slack = torch.sqrt(((p.mt_length - sub.tendon_slack_length) / sub.optimal_fiber_length).clamp_min(0.0) ** 2
+                           + sub.sin_pennation_at_optimal**2)
+        hi = torch.maximum(torch.maximum(slack - p.ln, p.last / 3.0), p.low)
+        r_low = p.residual(p.low)[0]
+        at_min = r_low >= 0
+        # From Newton's last iterate: the root is usually near.
+        start = torch.where(torch.isfinite(newton), torch.minimum(torch.maximum(newton, p.low), hi), hi)
+        d = _increasing_root(p.residual, start, p.low, hi, r_low, at_min,
+                             lambda r, a, b: (r.abs() <= NEWTON_TOLERANCE**2) | (b - a <= 4 * eps * p.ln))
+    # One Newton step with autograd from there squares the residual (to
+    # ~1e-11 f_o) and gives the implicit-function gradient, as in
+    # static_equilibrium.
+    r, dr = p.residual(d)
+    d = torch.where(at_min, p.low, d - torch.where(at_min, torch.zeros_like(r), r) / torch.where(at_min, torch.ones_like(dr), dr))
+    solved_state, solved = p.output(d, torch.ones_like(at_min))
+
+    def put(full, part):
+        full = full.clone()
+        full[mask] = part
+        return full
+
+    return (MuscleState(put(new.fiber_length, solved_state.fiber_length), put(new.fiber_length_step, solved_state.fiber_length_step)),
+            StepOutput(*(put(a, b) for a, b in zip(out[:3], solved[:3])), out.unconverged))
+
+
+def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs,
+                iterations: int, adaptive: bool):
+    """The fiber length follows from the MT length: nothing to iterate."""
     lopt = m.optimal_fiber_length
     norm = _rigid_norm_length(mt_length, m)
     cos, _ = _geometry(norm, m.sin_pennation_at_optimal)
@@ -441,7 +563,8 @@ def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: M
     velocity = torch.where(at_min, velocity.clamp_min(0.0), velocity)
     fm, _, _ = _fiber_force(norm, velocity / (m.max_contraction_velocity * lopt), activation, m, model, coeffs)
     force = (fm * cos).clamp_min(0.0) * m.max_isometric_force
-    return MuscleState(norm * lopt, norm * lopt - state.fiber_length), StepOutput(force, norm * lopt, velocity)
+    return (MuscleState(norm * lopt, norm * lopt - state.fiber_length),
+            StepOutput(force, norm * lopt, velocity, torch.zeros_like(at_min)))
 
 
 def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: MuscleTensors) -> tuple[Tensor, Tensor]:
@@ -456,14 +579,46 @@ def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: Musc
 _STEPS = {"elastic": _elastic_step, "rigid": _rigid_step}
 
 
+def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
+                m: MuscleTensors, model: Model, coeffs: dict, iterations: int = NEWTON_ITERATIONS) -> tuple[MuscleState, StepOutput]:
+    """One step of ``dt`` s with ``iterations`` Newton iterations and no
+    branch on the data, for torch.compile; ``out.unconverged`` flags the
+    entries that :func:`solving` solves again. Arguments as
+    :func:`muscle_step`."""
+    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, iterations, False)
+
+
+def _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs):
+    if not bool(out.unconverged.any()):
+        return new, out
+    return _bracketed_step(state, new, out, mt_length, activation, dt, m, model, coeffs)
+
+
+def solving(step: Callable) -> Callable:
+    """A step function that runs ``step`` (a compiled :func:`newton_step`)
+    and solves the entries it leaves unconverged on a bracket."""
+
+    def solved(state, mt_length, mt_velocity, activation, dt, m, model, coeffs):
+        new, out = step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+        return _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs)
+
+    return solved
+
+
 def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
                 m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
     """Advance one batch of muscles by ``dt`` seconds.
 
     ``mt_length`` (m), ``mt_velocity`` (m/s) and ``activation`` (in
-    [minimum_activation, 1]) are the inputs at the end of the step.
+    [minimum_activation, 1]) are the inputs at the end of the step. The
+    elastic step's force balance holds to ~1e-5 f_o: Newton,
+    ``NEWTON_ITERATIONS`` times and on while any entry needs it, up to
+    ``MAX_NEWTON_ITERATIONS``, then a bracketed solve where it has not
+    converged.
     """
-    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+    new, out = _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs,
+                                    MAX_NEWTON_ITERATIONS, True)
+    return _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs)
 
 
 def activation_step(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors) -> Tensor:

@@ -8,7 +8,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .models import activation_step, at_rest, get_model, muscle_step, muscle_tensors, pennation_and_tendon_length, static_equilibrium
+from .models import (activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step, pennation_and_tendon_length,
+                     solving, static_equilibrium)
 from .params import MuscleParams
 
 __all__ = ["simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
@@ -49,9 +50,10 @@ def _compiled(fn):
     return call
 
 
-#: Step-function backends. "compile" fuses each step into one kernel with
-#: torch.compile (the first call compiles, which takes seconds).
-BACKENDS = {"eager": muscle_step, "compile": _compiled(muscle_step)}
+#: Step-function backends. "compile" fuses each step's Newton iterations into
+#: one kernel with torch.compile (the first call compiles, which takes
+#: seconds); the rare unconverged entries are then solved eagerly.
+BACKENDS = {"eager": muscle_step, "compile": solving(_compiled(newton_step))}
 
 
 def _to_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
@@ -233,7 +235,7 @@ def simulate(
     force, fiber_length, fiber_velocity = (torch.empty_like(lmt) for _ in range(3))
     for t in range(steps):
         state, out = step(state, lmt[t], vmt[t], act[t], dt, m, mdl, coeffs)
-        force[t], fiber_length[t], fiber_velocity[t] = out
+        force[t], fiber_length[t], fiber_velocity[t] = out[:3]
     pennation, tendon_length = pennation_and_tendon_length(fiber_length, lmt, m)
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
         x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)

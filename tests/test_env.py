@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym.envs import Plant
+from aflc_gym.envs import Plant, task
 
 SHORT = dict(episode_steps=6)
 
@@ -148,12 +148,25 @@ def test_constructor_type_errors():
         aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
 
 
-def test_compiled_physics_fuses_the_control_step_and_matches_eager():
-    # Two sub-steps per control step keep the compile short; the fused graph is the same at ten.
-    kw = dict(control_dt=0.002, episode_steps=4, num_envs=2)
+def test_compiled_physics_fuses_the_control_step_and_matches_eager(monkeypatch):
+    # Two sub-steps per control step keep the compile short; the fused graph
+    # is the same at ten. Two Newton iterations in the graph, not all of
+    # them, leave some environments unconverged under random actions, so the
+    # eager rerun of those is tested too.
+    monkeypatch.setattr(task, "MAX_NEWTON_ITERATIONS", 2)
+    reruns = []
+    eager_physics = task.physics
+    monkeypatch.setattr(task, "physics", lambda *args: reruns.append(args[3].shape[0]) or eager_physics(*args))
+    kw = dict(control_dt=0.002, episode_steps=12, num_envs=16, displacement_mm=8.0)
     eager = aflc_gym.ForceTrackingVectorEnv(**kw)
     fused = aflc_gym.ForceTrackingVectorEnv(backend="compile", **kw)
-    a, b = rollout(eager, 3, 3, action=0.7), rollout(fused, 3, 3, action=0.7)
+    actions = np.random.default_rng(0).uniform(0, 1, (12, 16, 1)).astype(np.float32)
+    runs = []
+    for env in (eager, fused):
+        obs, _ = env.reset(seed=3)
+        runs.append([obs] + [env.step(a)[0] for a in actions])
+    a, b = np.array(runs[0]), np.array(runs[1])
+    assert reruns and all(n < 16 for n in reruns)  # only the unconverged environments ran again
     np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
     assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
 

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym.models import MODELS, NEWTON_ITERATIONS, _elastic_step, get_model, muscle_tensors, static_equilibrium
+from aflc_gym import models
+from aflc_gym.models import MODELS, get_model, muscle_step, muscle_tensors, static_equilibrium
 from aflc_gym.oracle import opensim_trial
 from aflc_gym.simulation import coupling_coefficients
 from conftest import DT
@@ -35,25 +36,79 @@ def test_activation_dynamics_match_opensim(soleus):
     assert rms < 0.002
 
 
+def _worst_imbalance(name, lmt, act, params, dt):
+    """Largest fiber-tendon force imbalance (units of f_o) over the steps of a
+    trial, at the fiber length and velocity each step accepts."""
+    model = get_model(name)
+    m = muscle_tensors(params, model, torch.float64, "cpu")
+    coeffs = coupling_coefficients(name, lmt.shape[1], torch.float64, "cpu")
+    state = static_equilibrium(lmt[0], act[0], m, model, coeffs)
+    worst = 0.0
+    for t in range(1, lmt.shape[0]):
+        state, out = muscle_step(state, lmt[t], None, act[t], dt, m, model, coeffs)
+        lt = out.fiber_length / m.optimal_fiber_length
+        cos = torch.sqrt(1 - (m.sin_pennation_at_optimal / lt) ** 2)
+        v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
+        active, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
+        fm = active * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
+        worst = max(worst, float((fm * cos - out.force / m.max_isometric_force).abs().max()))
+    return worst
+
+
 def test_newton_converges(soleus, random_trials):
-    """After NEWTON_ITERATIONS the fiber-tendon force imbalance is below 1e-4 f_o."""
+    """Every step's fiber-tendon force imbalance is below 1e-4 f_o."""
     lmt, act = (torch.tensor(x) for x in random_trials)
     for name in ["millard", "millard-equilibrium", "aflc1", "aflc2"]:
-        model = get_model(name)
-        m = muscle_tensors(soleus, model, torch.float64, "cpu")
-        coeffs = coupling_coefficients(name, 4, torch.float64, "cpu")
-        state = static_equilibrium(lmt[0], act[0], m, model, coeffs)
-        worst = 0.0
-        for t in range(1, lmt.shape[0]):
-            state, out = _elastic_step(state, lmt[t], None, act[t], DT, m, model, coeffs)
-            # Residual at the accepted fiber length, in units of f_o.
-            lt = out.fiber_length / m.optimal_fiber_length
-            cos = torch.sqrt(1 - (m.sin_pennation_at_optimal / lt) ** 2)
-            v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
-            active, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
-            fm = active * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
-            worst = max(worst, float((fm * cos - out.force / m.max_isometric_force).abs().max()))
-        assert worst < 1e-4, f"{name}: residual {worst:.2e} f_o after {NEWTON_ITERATIONS} iterations"
+        worst = _worst_imbalance(name, lmt, act, soleus, DT)
+        assert worst < 1e-4, f"{name}: residual {worst:.2e} f_o"
+
+
+def _abrupt_trial(soleus, n=64, steps=300, seed=0):
+    """What an agent exploring at random does: excitation drawn anew every
+    10 ms, turned into activation by the activation dynamics, with the MT
+    length moving ±4 mm at up to 4 Hz, piecewise linear between 10 ms
+    control steps."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps) * DT
+    m = muscle_tensors(soleus, get_model("millard"), torch.float64, "cpu")
+    u = torch.tensor(np.repeat(rng.uniform(0, 1, (steps // 10 + 1, n)), 10, axis=0)[:steps])
+    act = [torch.full((n,), 0.05, dtype=torch.float64)]
+    for k in range(1, steps):
+        act.append(models.activation_step(act[-1], u[k], DT, m))
+    phase = rng.uniform(0, 2 * np.pi, n)
+    knots = soleus.reference_mt_length() + 0.004 * np.sin(2 * np.pi * 4 * t[::10, None] + phase)
+    lmt = np.stack([np.interp(t, t[::10], knots[:, i]) for i in range(n)], 1)
+    return torch.tensor(lmt), torch.stack(act)
+
+
+def test_every_step_converges_under_abrupt_inputs(soleus, monkeypatch):
+    """Under random excitation, two fixed Newton iterations leave force
+    imbalances of a good part of f_o (the Newton iterates cycle across the
+    knee of f_V); muscle_step iterates on and brackets until each step holds
+    to ~1e-5 f_o."""
+    lmt, act = _abrupt_trial(soleus)
+    worst = _worst_imbalance("millard", lmt, act, soleus, DT)
+    assert worst < 5e-5, f"residual {worst:.2e} f_o"
+    monkeypatch.setattr(models, "MAX_NEWTON_ITERATIONS", 2)
+    monkeypatch.setattr(models, "NEWTON_TOLERANCE", math.inf)
+    assert _worst_imbalance("millard", lmt, act, soleus, DT) > 0.05  # the case is a hard one
+
+
+def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
+    """Gradients through the steps that needed the bracketed solve match
+    finite differences (the implicit-function derivative)."""
+    bracketed = []
+    solve = models._bracketed_step
+    monkeypatch.setattr(models, "_bracketed_step", lambda *a: bracketed.append(1) or solve(*a))
+    lmt, act = _abrupt_trial(soleus, n=8, steps=120)
+    gamma = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+    loss = lambda g: aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, gamma=g).force.sum()  # noqa: E731
+    (grad,) = torch.autograd.grad(loss(gamma), gamma)
+    h = 1e-6
+    with torch.no_grad():
+        fd = (loss(gamma + h) - loss(gamma - h)) / (2 * h)
+    assert bracketed, "the trial should need the bracketed solve"
+    assert torch.isclose(grad, fd, rtol=1e-5), (float(grad), float(fd))
 
 
 @pytest.mark.parametrize("model,coeffs", [("aflc1", {"gamma": 0.0}), ("aflc2", {"gamma": 0.0, "slack_shift_ratio": 0.7})])

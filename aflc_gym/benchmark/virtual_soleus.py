@@ -36,7 +36,10 @@ from ..params import MuscleParams
 from ..simulation import simulate
 from .protocol import DISPLACEMENTS_MM, DT, Trial
 
-GENERATOR_VERSION = "1"
+# 2: the implicit step solves every step to its tolerance (version 1's two
+# fixed Newton iterations left force errors of up to 0.7 f_o in some steps
+# of the 8 mm trials, where pulses change calcium abruptly).
+GENERATOR_VERSION = "2"
 RELEASE_S = 0.010
 CALCIUM_RATE = 11.25  # m, 1/s
 FATIGUE_PER_GROUP = 0.03

@@ -44,12 +44,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable, ClassVar, NamedTuple
 
 import torch
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors
+from ..models import (MAX_NEWTON_ITERATIONS, MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors,
+                      newton_step)
 from ..params import MuscleParams
 from ..simulation import _compiled, as_seconds, coupling_coefficients
 
@@ -523,39 +525,66 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
 
 
 def physics_step(muscle: MuscleState, drive_state, action, mt_length, mt_velocity, m, coeffs, drive_params, model,
-                 drive: Drive, dt: float):
+                 drive: Drive, dt: float, solve: Callable = muscle_step):
     """One physics step of ``dt`` s: the drive, then the muscle at MT length
-    ``mt_length`` (m) and velocity ``mt_velocity`` (m/s). Returns the muscle
-    state, the drive state and the tendon force (N)."""
+    ``mt_length`` (m) and velocity ``mt_velocity`` (m/s), by ``solve`` (a
+    step function of :mod:`aflc_gym.models`). Returns the muscle state, the
+    drive state and the step's :class:`~aflc_gym.models.StepOutput`."""
     drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
-    muscle, out = muscle_step(muscle, mt_length, mt_velocity, a, dt, m, model, coeffs)
-    return muscle, drive_state, out.force
+    muscle, out = solve(muscle, mt_length, mt_velocity, a, dt, m, model, coeffs)
+    return muscle, drive_state, out
+
+
+def _substeps(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
+              substeps: int, dt: float, step_fn: Callable):
+    velocity = (l1 - l0) / (substeps * dt)
+    drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
+    unconverged = torch.zeros_like(l0, dtype=torch.bool)
+    for j in range(1, substeps + 1):
+        muscle, drive_state, out = step_fn(muscle, drive_state, action, l0 + (l1 - l0) * (j / substeps), velocity,
+                                           m, coeffs, drive_params, model, drive, dt)
+        unconverged = unconverged | out.unconverged
+    return muscle, drive_state, out.force, unconverged
 
 
 def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-            substeps: int, dt: float, step_fn: Callable = physics_step):
+            substeps: int, dt: float):
     """One control step of physics: ``substeps`` physics steps of ``dt`` s
     with the action (N, action size) held and the MT length (m) moving
     linearly from ``l0`` to ``l1``. Returns the muscle state, the drive state
     and the tendon force (N)."""
-    velocity = (l1 - l0) / (substeps * dt)
-    drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
-    for j in range(1, substeps + 1):
-        muscle, drive_state, force = step_fn(muscle, drive_state, action, l0 + (l1 - l0) * (j / substeps), velocity,
-                                             m, coeffs, drive_params, model, drive, dt)
-    return muscle, drive_state, force
+    return _substeps(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt,
+                     physics_step)[:3]
 
 
-_fused_physics, _compiled_step = _compiled(physics), _compiled(physics_step)
+def _newton_physics_step(*args):
+    # All the iterations, in the graph: under random actions two leave ~1 in
+    # 8 environments unconverged somewhere in a control step, each of which
+    # the eager rerun below would then redo.
+    return physics_step(*args, solve=partial(newton_step, iterations=MAX_NEWTON_ITERATIONS))
+
+
+_fused_physics = _compiled(lambda *args: _substeps(*args, _newton_physics_step))
+_compiled_step = _compiled(_newton_physics_step)
 
 
 def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
                      substeps: int, dt: float):
     """:func:`physics` through torch.compile: the whole control step as one
     call where the drive allows it (``Drive.compile_whole_step``), else a
-    loop over one compiled physics step."""
+    loop over one compiled physics step. Both run all
+    ``MAX_NEWTON_ITERATIONS`` Newton iterations in the graph, and nothing
+    else; environments where a physics step did not converge run the control
+    step again eagerly, which solves them on a bracket."""
     args = (muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt)
-    return _fused_physics(*args) if drive.compile_whole_step else physics(*args, step_fn=_compiled_step)
+    muscle1, drive1, force, unconverged = (_fused_physics(*args) if drive.compile_whole_step
+                                           else _substeps(*args, _compiled_step))
+    if not bool(unconverged.any()):
+        return muscle1, drive1, force
+    index = unconverged.nonzero()[:, 0]
+    n = l0.shape[0]
+    redone = physics(*_map(lambda t: t[index], n, args))
+    return _map(lambda full, part: full.index_put((index,), part), n, (muscle1, drive1, force), redone)
 
 
 #: Physics backends of the task. "compile" makes one env pay one or a few
