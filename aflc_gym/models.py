@@ -395,13 +395,13 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
 def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> MuscleState:
     """Fiber length at rest (ṽ = 0) where fiber and tendon forces balance, as
     OpenSim's ``equilibrateMuscles`` for a musculotendon at rest."""
-    lopt, ls, sin_opt = m.optimal_fiber_length, m.tendon_slack_length, m.sin_pennation_at_optimal
+    lopt, sin_opt = m.optimal_fiber_length, m.sin_pennation_at_optimal
     lo = m.min_norm_fiber_length * torch.ones_like(mt_length)
     if model.tendon == "rigid":
         norm = _rigid_norm_length(mt_length, m)
         return MuscleState(norm * lopt, torch.zeros_like(norm))
     # Tendon exactly slack: the residual is >= 0 there.
-    hi = torch.sqrt(((mt_length - ls) / lopt).clamp_min(0.0) ** 2 + sin_opt**2).clamp_min(lo)
+    hi = _rigid_norm_length(mt_length, m)
     zero = torch.zeros_like(mt_length)
 
     def residual(norm):
@@ -526,9 +526,7 @@ def _bracketed_step(state: MuscleState, new: MuscleState, out: StepOutput, mt_le
                  dt, sub, model, {k: pick(v) for k, v in coeffs.items()})
     eps = torch.finfo(p.ln.dtype).eps
     with torch.no_grad():
-        slack = torch.sqrt(((p.mt_length - sub.tendon_slack_length) / sub.optimal_fiber_length).clamp_min(0.0) ** 2
-                           + sub.sin_pennation_at_optimal**2)
-        hi = torch.maximum(torch.maximum(slack - p.ln, p.last / 3.0), p.low)
+        hi = torch.maximum(_rigid_norm_length(p.mt_length, sub) - p.ln, p.last / 3.0)
         r_low = p.residual(p.low)[0]
         at_min = r_low >= 0
         # From Newton's last iterate: the root is usually near.

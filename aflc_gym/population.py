@@ -30,6 +30,7 @@ standard_error,on_bound,rmse_n,node,error``, one row per fitted quantity
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
 import os
@@ -43,7 +44,7 @@ from . import fit as fitting
 from .cli import writable_dir
 from .params import MuscleParams
 
-__all__ = ["load_trials", "save_trials", "fit_many", "RAY_MISSING", "COLUMNS"]
+__all__ = ["load_trials", "save_trials", "fit_many", "ray_session", "error_text", "RAY_MISSING", "COLUMNS"]
 
 RAY_MISSING = "Ray is not installed; install it with: pip install 'aflc-gym[ray]' (or pip install ray)"
 #: The columns of ``trials.csv``.
@@ -123,6 +124,30 @@ def _rows(folder: str, model: str, result: dict | None, error: str = "") -> list
              "rmse_n": result["rmse"], "node": result["node"], "error": ""} for q, v, se, bound in result["rows"]]
 
 
+@contextlib.contextmanager
+def ray_session(address: str | None):
+    """Ray as it is where already initialised; else started for the block on
+    ``address`` ("auto", host:port), ``RAY_ADDRESS``, or this machine's CPUs,
+    and shut down after it."""
+    import ray  # noqa: PLC0415 - optional extra
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def error_text(error: BaseException) -> str:
+    """``Type: message`` of the exception a Ray task or trial raised (a
+    RayTaskError wraps it as its cause)."""
+    cause = getattr(error, "cause", None) or error
+    return f"{type(cause).__name__}: {cause}"
+
+
 def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpus_per_task: int = 1,
              progress: bool = True, **fit_kwargs) -> list[dict]:
     """Fit ``model``'s ``free`` quantities to every data set in ``folders``, one
@@ -142,10 +167,7 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         raise ValueError("fit_many needs at least one data set")
     if not isinstance(cpus_per_task, int) or cpus_per_task < 1:
         raise ValueError(f"cpus_per_task must be a positive integer, got {cpus_per_task!r}")
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False)
-    try:
+    with ray_session(address):
         task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
         # Workers do not share the driver's working directory: pass absolute paths.
         pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task): folder
@@ -158,12 +180,8 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
                 try:
                     results[folder] = _rows(folder, model, ray.get(ref))
                 except ray.exceptions.RayTaskError as e:
-                    cause = e.cause if getattr(e, "cause", None) is not None else e
-                    results[folder] = _rows(folder, model, None, f"{type(cause).__name__}: {cause}")
+                    results[folder] = _rows(folder, model, None, error_text(e))
                 bar.update()
-    finally:
-        if started:
-            ray.shutdown()
     return [row for folder in folders for row in results[folder]]
 
 

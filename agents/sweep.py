@@ -36,7 +36,6 @@ import contextlib
 import csv
 import io
 import math
-import os
 import sys
 import time
 from collections import defaultdict
@@ -45,7 +44,7 @@ from pathlib import Path
 AGENTS = str(Path(__file__).resolve().parent)
 sys.path.insert(0, str(Path(AGENTS).parent))
 
-from aflc_gym.population import RAY_MISSING  # noqa: E402
+from aflc_gym.population import RAY_MISSING, error_text, ray_session  # noqa: E402
 
 #: Columns of sweep.csv after the trial's flags.
 RESULT_COLUMNS = ("score", "timesteps", "seconds", "node", "run", "status", "error")
@@ -143,11 +142,6 @@ def search_space(args) -> dict:
     return {"flags": flags, "threads": args.cpus_per_trial, "root": str(Path(args.out).resolve())}
 
 
-def _error(error) -> str:
-    cause = getattr(error, "cause", None) or error  # a RayTaskError wraps the trial's own exception
-    return f"{type(cause).__name__}: {cause}"
-
-
 def rows(results) -> list[dict]:
     """One dict per trial: its flags, then RESULT_COLUMNS."""
     out = []
@@ -155,7 +149,7 @@ def rows(results) -> list[dict]:
         m = r.metrics or {}
         out.append({**r.config["flags"], "score": m.get("score", math.nan), "timesteps": m.get("timesteps", ""),
                     "seconds": m.get("seconds", ""), "node": m.get("node", ""), "run": m.get("run", ""),
-                    "status": "error" if r.error else "done", "error": _error(r.error) if r.error else ""})
+                    "status": "error" if r.error else "done", "error": error_text(r.error) if r.error else ""})
     return out
 
 
@@ -274,10 +268,7 @@ def main(argv=None) -> list[dict]:
     if __name__ != "__main__":  # imported (tests, notebooks): Ray's workers cannot import agents/ by name
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     out = Path(args.out).resolve()
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=args.address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False)
-    try:
+    with ray_session(args.address):
         trainable = tune.with_resources(trial, {"cpu": args.cpus_per_trial, "gpu": args.gpus_per_trial})
         if args.resume:
             if not tune.Tuner.can_restore(str(out)):
@@ -292,9 +283,6 @@ def main(argv=None) -> list[dict]:
                 run_config=tune.RunConfig(name=out.name, storage_path=str(out.parent), verbose=1),
             )
         table = rows(tuner.fit())
-    finally:
-        if started:
-            ray.shutdown()
     write_results(table, out)
     print(best_table(table))
     print(f"\nwrote sweep.csv and best.md to {out}")

@@ -19,3 +19,18 @@ def random_trials(soleus):
     rng = np.random.default_rng(2026)
     trials = [random_trial(rng, 1001, DT, soleus.reference_mt_length(), 0.004) for _ in range(4)]
     return np.stack([t[0] for t in trials], 1), np.stack([t[1] for t in trials], 1)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A local two-node Ray cluster (1 CPU each), this process connected as its driver."""
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    c.add_node(num_cpus=1)
+    c.wait_for_nodes()
+    ray.init(address=c.address, log_to_driver=False)
+    yield c
+    ray.shutdown()
+    c.shutdown()

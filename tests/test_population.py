@@ -37,20 +37,6 @@ def test_trials_round_trip_and_bad_files_name_file_and_line(tmp_path):
         population.load_trials(tmp_path / "missing")
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    ray = pytest.importorskip("ray")
-    from ray.cluster_utils import Cluster
-
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    c.add_node(num_cpus=1)
-    c.wait_for_nodes()
-    ray.init(address=c.address, log_to_driver=False)
-    yield c
-    ray.shutdown()
-    c.shutdown()
-
-
 def test_fit_many_recovers_each_data_sets_gamma_on_two_nodes_and_reports_a_failure(tmp_path, cluster):
     folders = [_data_set(tmp_path / f"s{i}", g) for i, g in enumerate(GAMMAS)]
     broken = tmp_path / "broken"

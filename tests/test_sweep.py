@@ -19,20 +19,6 @@ TINY = ["total_timesteps=1024", "num_envs=4", "n_steps=16", "batch_size=32", "n_
         "checkpoint_every=256"]
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    import ray
-    from ray.cluster_utils import Cluster
-
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    c.add_node(num_cpus=1)
-    c.wait_for_nodes()
-    yield c
-    if ray.is_initialized():
-        ray.shutdown()
-    c.shutdown()
-
-
 def _read(out: Path) -> list[dict]:
     with (out / "sweep.csv").open() as f:
         return list(csv.DictReader(f))
