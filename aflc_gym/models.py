@@ -51,7 +51,6 @@ __all__ = [
     "at_rest",
     "muscle_step",
     "newton_step",
-    "solving",
     "activation_step",
     "pennation_and_tendon_length",
 ]
@@ -67,7 +66,7 @@ NEWTON_ITERATIONS = 2
 #: faster than the predictor assumes, 2 iterations leave residuals above
 #: NEWTON_TOLERANCE in 13-28 % of steps and 4 in ~0.01 %: :func:`muscle_step`
 #: iterates up to this many times while any entry is unconverged, and the
-#: environments' compiled physics always does.
+#: compiled paths (:func:`newton_step`) always do.
 MAX_NEWTON_ITERATIONS = 4
 #: Newton has converged when the residual before its last update is below
 #: this (units of f_o): the last update then leaves ~10 × its square, ~1e-5.
@@ -318,8 +317,8 @@ class StepOutput(NamedTuple):
     force: Tensor  # tendon force, N
     fiber_length: Tensor  # m
     fiber_velocity: Tensor  # m/s, positive lengthening
-    # bool: Newton ended above NEWTON_TOLERANCE here (muscle_step and
-    # solving() have then solved the step on a bracket).
+    # bool: Newton ended above NEWTON_TOLERANCE here (muscle_step has then
+    # solved the step on a bracket; after newton_step, the caller must).
     unconverged: Tensor
 
 
@@ -578,29 +577,18 @@ _STEPS = {"elastic": _elastic_step, "rigid": _rigid_step}
 
 
 def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
-                m: MuscleTensors, model: Model, coeffs: dict, iterations: int = NEWTON_ITERATIONS) -> tuple[MuscleState, StepOutput]:
-    """One step of ``dt`` s with ``iterations`` Newton iterations and no
-    branch on the data, for torch.compile; ``out.unconverged`` flags the
-    entries that :func:`solving` solves again. Arguments as
-    :func:`muscle_step`."""
-    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, iterations, False)
+                m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
+    """One step of ``dt`` s with all ``MAX_NEWTON_ITERATIONS`` Newton
+    iterations and no branch on the data, for torch.compile;
+    ``out.unconverged`` flags the entries to solve again with
+    :func:`muscle_step`. Arguments as :func:`muscle_step`."""
+    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, MAX_NEWTON_ITERATIONS, False)
 
 
 def _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs):
     if not bool(out.unconverged.any()):
         return new, out
     return _bracketed_step(state, new, out, mt_length, activation, dt, m, model, coeffs)
-
-
-def solving(step: Callable) -> Callable:
-    """A step function that runs ``step`` (a compiled :func:`newton_step`)
-    and solves the entries it leaves unconverged on a bracket."""
-
-    def solved(state, mt_length, mt_velocity, activation, dt, m, model, coeffs):
-        new, out = step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
-        return _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs)
-
-    return solved
 
 
 def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,

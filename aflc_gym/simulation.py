@@ -7,9 +7,10 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch._higher_order_ops.scan import scan
 
-from .models import (activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step, pennation_and_tendon_length,
-                     solving, static_equilibrium)
+from .models import (MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
+                     pennation_and_tendon_length, static_equilibrium)
 from .params import MuscleParams
 
 __all__ = ["simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
@@ -36,24 +37,144 @@ class Equilibrium(NamedTuple):
     tendon_length: torch.Tensor  # m
 
 
+def _tensors(x):
+    """The tensors in nested tuples, lists and dicts (cheaper than torch's pytree, per call)."""
+    if isinstance(x, torch.Tensor):
+        yield x
+    elif isinstance(x, (tuple, list, dict)):
+        for item in x.values() if isinstance(x, dict) else x:
+            yield from _tensors(item)
+
+
 def _compiled(fn):
+    """``fn`` through torch.compile, compiled on first call per device type.
+
+    Every dimension of 2 or more of the tensor arguments is dynamic unless
+    the code fixes it, so one compile serves every batch size from 2 and
+    every trial length (a size of 1 compiles apart, as torch specialises it;
+    numbers such as ``dt`` are constants). On CPU the wrapper around the kernels is C++
+    (``cpp_wrapper``): a loop over time (:func:`torch._higher_order_ops.scan`)
+    then costs no Python per step, which is what limits one muscle.
+    """
     cache = {}
 
     def call(*args):
-        if "fn" not in cache:
-            # Each model, batch shape, dtype and device is one specialisation
-            # of the same step; the default limit of 8 is too few for a sweep.
+        tensors = list(_tensors(args))
+        for t in tensors:
+            for dim, size in enumerate(t.shape):
+                if size >= 2:
+                    torch._dynamo.maybe_mark_dynamic(t, dim)
+        device = tensors[0].device.type
+        if device not in cache:
+            # Each model, dtype and batch structure is one specialisation of
+            # the same function; the default limit of 8 is too few for a sweep.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
-            cache["fn"] = torch.compile(fn, fullgraph=True, dynamic=False)
-        return cache["fn"](*args)
+            cache[device] = torch.compile(fn, fullgraph=True, options={"cpp_wrapper": device == "cpu"})
+        # scan takes no symbolic float, which torch would make of a number
+        # (dt, a drive constant) that differs from the first compile's.
+        with torch._dynamo.config.patch(specialize_float=True):
+            return cache[device](*args)
 
     return call
 
 
-#: Step-function backends. "compile" fuses each step's Newton iterations into
-#: one kernel with torch.compile (the first call compiles, which takes
-#: seconds); the rare unconverged entries are then solved eagerly.
-BACKENDS = {"eager": muscle_step, "compile": solving(_compiled(newton_step))}
+def _scanned_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+    """:func:`newton_step` over the rows of (T, N) inputs, as one scan:
+    per step the force, fiber length and velocity, the state's length step
+    and the unconverged flags, each (T, N)."""
+
+    def body(carry, inputs):
+        new, out = newton_step(MuscleState(*carry), *inputs, dt, m, model, coeffs)
+        # scan refuses an output that aliases the carry
+        return tuple(new), (out.force, out.fiber_length, out.fiber_velocity, new.fiber_length_step.clone(), out.unconverged)
+
+    return scan(body, tuple(state), (lmt, vmt, act))[1]
+
+
+_compiled_trial = _compiled(_scanned_trial)
+
+
+def _pick(t, rows):
+    """Entries ``rows`` (an index tensor or slice) of a per-muscle tensor (N,); a scalar or a (1,) tensor is shared."""
+    return t[rows] if isinstance(t, torch.Tensor) and t.dim() and t.shape[0] > 1 else t
+
+
+def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+    """The trial step by step with :func:`muscle_step`: force, fiber length and velocity, each (T, N)."""
+    # Preallocated outputs: the step's temporaries are freed and reused every
+    # step, instead of each step's results landing in fresh memory; autograd
+    # follows the slice assignments.
+    force, fiber_length, fiber_velocity = (torch.empty_like(lmt) for _ in range(3))
+    for t in range(lmt.shape[0]):
+        state, out = muscle_step(state, lmt[t], vmt[t], act[t], dt, m, model, coeffs)
+        force[t], fiber_length[t], fiber_velocity[t] = out[:3]
+    return force, fiber_length, fiber_velocity
+
+
+#: Steps per compiled scan: the most :func:`_fused_trial` computes again
+#: past an unconverged step, and ~3 % overhead per scan at N = 1.
+WINDOW = 128
+
+
+def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+    """The trial as compiled scans of :func:`newton_step` over windows of
+    time, as :func:`_eager_trial`.
+
+    Where an entry ends a step unconverged, that step is solved again by
+    :func:`muscle_step` (on a bracket) for the entries unconverged anywhere in
+    the window, and they scan on from there to the window's end; the others'
+    results stand, as each muscle is independent of the rest of the batch.
+    """
+    if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, lmt, act, m, coeffs))):
+        # It works, and matches eager to 1e-13 in float64, but its backward
+        # took 12 min to compile for one model on 2 cores.
+        raise ValueError("backend='compile' does not differentiate; use backend='eager' for gradients "
+                         "(or run under torch.no_grad())")
+    steps, n = lmt.shape
+    out = [torch.empty_like(lmt) for _ in range(4)]  # force, fiber length, fiber velocity, length step
+
+    def muscles(rows):
+        """The step's (muscle tensors, model, coefficients) of entries ``rows``."""
+        return (m._replace(**{f: _pick(getattr(m, f), rows) for f in m._fields if f != "curves"}), model,
+                {k: _pick(v, rows) for k, v in coeffs.items()})
+
+    def before(t, rows):
+        """The state before step ``t``; a copy, as ``out`` is written on."""
+        return MuscleState(*(x[rows] for x in (state if t == 0 else (out[1][t - 1], out[3][t - 1]))))
+
+    def solve(t, rows):
+        new, o = muscle_step(before(t, rows), lmt[t, rows], vmt[t, rows], act[t, rows], dt, *muscles(rows))
+        for full, part in zip(out, (*o[:3], new.fiber_length_step)):
+            full[t, rows] = part
+
+    every = torch.arange(n, device=lmt.device)
+    for start in range(0, steps, WINDOW):
+        end, rows = min(start + WINDOW, steps), slice(None)  # all, without copies
+        while start < end:
+            if start == end - 1:  # torch would compile a scan of one step apart
+                solve(start, rows)
+                break
+            *values, bad = _compiled_trial(before(start, rows), lmt[start:end, rows], vmt[start:end, rows],
+                                           act[start:end, rows], dt, *muscles(rows))
+            for full, part in zip(out, values):
+                full[start:end, rows] = part
+            again = bad.any(0)
+            if not bool(again.any()):
+                break
+            t = start + int(bad[:, again].to(torch.uint8).argmax(0).min())
+            rows = every[rows][again]
+            if rows.shape[0] == 1 and n > 1:
+                # A batch of one would compile apart: a converged neighbour comes along.
+                rows = torch.cat([rows, (rows + 1) % n])
+            solve(t, rows)
+            start = t + 1
+    return out[:3]
+
+
+#: Trial backends: each runs a trial from its initial state. "compile" runs
+#: it as a compiled scan over time (the first call per model, dtype and batch
+#: structure compiles, ~20-60 s on 2 cores, seconds from torch's disk cache).
+BACKENDS = {"eager": _eager_trial, "compile": _fused_trial}
 
 
 def _to_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
@@ -158,14 +279,17 @@ def simulate(
         dt: sample interval, s.
         params: the muscles (default :meth:`MuscleParams.cat_soleus`); fields of
             shape (N,) make a batch of different muscles.
-        backend: a key of :data:`BACKENDS`.
+        backend: a key of :data:`BACKENDS`: "eager", or "compile" (compiled
+            scans over time; compiles on first use, and refuses inputs that
+            require grad).
         **coupling: the model's coupling coefficients, floats or (N,) tensors:
             ``gamma`` for aflc1; ``gamma`` and ``slack_shift_ratio`` for aflc2;
             defaults and ranges in ``MODELS[model].coupling.coefficients``.
 
     Returns a :class:`Trajectory` of tensors. Tensors follow the dtype and device
-    of the tensor inputs (float64 on CPU for numpy input); gradients flow from
-    every output to ``lmt``, the activation, the parameters and the coefficients.
+    of the tensor inputs (float64 on CPU for numpy input); with the eager
+    backend, gradients flow from every output to ``lmt``, the activation, the
+    parameters and the coefficients.
     The first sample is the static equilibrium at ``lmt[0]`` (the trial is
     assumed to start at rest). Each step is implicit: it reads ``lmt`` and the
     activation at its end. The rigid tendon takes the MT velocity from
@@ -224,18 +348,11 @@ def simulate(
         act = torch.maximum(drive, m.minimum_activation)
 
     vmt = torch.gradient(lmt, spacing=dt, dim=0)[0] if steps > 1 else torch.zeros_like(lmt)
-    step = BACKENDS[backend]
     vmt[0] = 0.0  # the trial starts at rest
     # From static equilibrium, a step at the same length has zero velocity and
     # zero residual, so sample 0 is the equilibrium itself.
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
-    # Preallocated outputs: the step's temporaries are freed and reused every
-    # step, instead of each step's results landing in fresh memory (~4x faster
-    # compiled at N = 65536); autograd follows the slice assignments.
-    force, fiber_length, fiber_velocity = (torch.empty_like(lmt) for _ in range(3))
-    for t in range(steps):
-        state, out = step(state, lmt[t], vmt[t], act[t], dt, m, mdl, coeffs)
-        force[t], fiber_length[t], fiber_velocity[t] = out[:3]
+    force, fiber_length, fiber_velocity = BACKENDS[backend](state, lmt, vmt, act, dt, m, mdl, coeffs)
     pennation, tendon_length = pennation_and_tendon_length(fiber_length, lmt, m)
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
         x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)

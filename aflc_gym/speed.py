@@ -59,7 +59,8 @@ def _time(fn, repeats: int) -> float:
 
 
 def core_speed(models, sizes, steps, repeats, backends, devices, dtype=torch.float32):
-    """Rows of (model, device, backend, N, muscle-steps/s, seconds per call)."""
+    """Rows of (model, device, backend, N, muscle-steps/s, seconds per call,
+    seconds of the first call: curve tables, and compilation for "compile")."""
     lmt, act = _trial(steps)
     rows = []
     configs = [(m, d, b, n) for d in devices for b in backends for m in models for n in sizes]
@@ -68,10 +69,21 @@ def core_speed(models, sizes, steps, repeats, backends, devices, dtype=torch.flo
         A = torch.tensor(act, dtype=dtype, device=device)[:, None].expand(steps, n).contiguous()
         with torch.no_grad():
             run = lambda: simulate(model, L, A, dt=DT, backend=backend)  # noqa: E731
-            run()  # warm-up: tables, and compilation for "compile"
+            first = _time(run, 1)
             sec = _time(run, repeats)
-        rows.append((model, device, backend, n, n * steps / sec, sec))
+        rows.append((model, device, backend, n, n * steps / sec, sec, first))
     return rows
+
+
+def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32) -> float:
+    """Muscle-steps/s of one muscle, ``millard``, compile backend, over a
+    trial of ``steps`` steps: the per-step rate, without the per-call costs
+    (input checks, static equilibrium) that a 500-step call still shows."""
+    lmt, act = (torch.tensor(x, dtype=dtype, device=device) for x in _trial(steps, seed=1))
+    with torch.no_grad():
+        run = lambda: simulate("millard", lmt, act, dt=DT, backend="compile")  # noqa: E731
+        run()
+        return steps / _time(run, repeats)
 
 
 def table_build_seconds() -> float:
@@ -177,11 +189,13 @@ def main(argv=None):
                     help="step backends (compile: torch.compile, compiles on first use; default: both)")
     ap.add_argument("--devices", nargs="+", choices=["cpu", "cuda"], default=None,
                     help="devices to time (default: cpu, and cuda when available)")
+    ap.add_argument("--long-steps", type=int, default=10000,
+                    help="steps of the long one-muscle trial timed with the compile backend (0: skip; default: 10000)")
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
     ap.add_argument("--no-mujoco", action="store_true", help="skip the MuJoCo comparison")
     args = ap.parse_args(argv)
-    if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1:
-        ap.error("--sizes, --steps and --repeats must be positive")
+    if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
+        ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
     devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     if "cuda" in devices and not torch.cuda.is_available():
         ap.error("--devices cuda: this torch build sees no CUDA device")
@@ -195,6 +209,8 @@ def main(argv=None):
     build = statistics.median(table_build_seconds() for _ in range(args.repeats))
     first = statistics.median(first_call_seconds() for _ in range(args.repeats))
     rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
+    long = ({d: long_trial_speed(args.long_steps, args.repeats, d) for d in devices}
+            if "compile" in args.backends and args.long_steps else {})
     n = max(args.sizes)
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
     mj = None if args.no_mujoco else mujoco_speed(n, args.steps, args.repeats)
@@ -204,11 +220,24 @@ def main(argv=None):
     print("| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
     print("|" + "---|" * (3 + len(args.sizes)))
     table = {}
-    for model, device, backend, size, rate, _ in rows:
+    for model, device, backend, size, rate, _, _ in rows:
         table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
+    compiled = [row for row in rows if row[2] == "compile"]
+    if compiled:
+        print("\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
+              "dtype and device; the rest reuse it):\n")
+        print("| model | device | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
+        print("|" + "---|" * (2 + len(args.sizes)))
+        firsts = {}
+        for model, device, _, size, _, _, first_s in compiled:
+            firsts.setdefault((model, device), {})[size] = first_s
+        for (model, device), by_size in firsts.items():
+            print(f"| {model} | {device} | " + " | ".join(f"{by_size[s]:.1f}" for s in args.sizes) + " |")
 
+    for device, rate in long.items():
+        print(f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s")
     print(f"\nstart-up: one model's four curve tables build in {build:.3f} s (median of {args.repeats}), "
           f"paid once by the first simulate() of a process; a first two-step call (millard, float64, eager) "
           f"takes {first:.3f} s beyond the imports in a fresh process (median of {args.repeats})")

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import aflc_gym
+from aflc_gym import models
 from aflc_gym.envs import Plant, task
 
 SHORT = dict(episode_steps=6)
@@ -148,19 +149,19 @@ def test_constructor_type_errors():
         aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
 
 
-def test_compiled_physics_fuses_the_control_step_and_matches_eager(monkeypatch):
-    # Two sub-steps per control step keep the compile short; the fused graph
-    # is the same at ten. Two Newton iterations in the graph, not all of
-    # them, leave some environments unconverged under random actions, so the
-    # eager rerun of those is tested too.
-    monkeypatch.setattr(task, "MAX_NEWTON_ITERATIONS", 2)
+@pytest.mark.parametrize("vector_env", [aflc_gym.ForceTrackingVectorEnv, aflc_gym.StimulationTrackingVectorEnv])
+def test_compiled_physics_fuses_the_control_step_and_matches_eager(vector_env, monkeypatch):
+    # Two Newton iterations in the graph, not all of them, leave some
+    # environments unconverged under random actions, so the eager rerun of
+    # those is tested too.
+    monkeypatch.setattr(models, "MAX_NEWTON_ITERATIONS", 2)
     reruns = []
     eager_physics = task.physics
     monkeypatch.setattr(task, "physics", lambda *args: reruns.append(args[3].shape[0]) or eager_physics(*args))
-    kw = dict(control_dt=0.002, episode_steps=12, num_envs=16, displacement_mm=8.0)
-    eager = aflc_gym.ForceTrackingVectorEnv(**kw)
-    fused = aflc_gym.ForceTrackingVectorEnv(backend="compile", **kw)
-    actions = np.random.default_rng(0).uniform(0, 1, (12, 16, 1)).astype(np.float32)
+    kw = dict(episode_steps=12, num_envs=16, displacement_mm=8.0)
+    eager = vector_env(**kw)
+    fused = vector_env(backend="compile", **kw)
+    actions = np.random.default_rng(0).uniform(0, 1, (12, 16, eager.single_action_space.shape[0])).astype(np.float32)
     runs = []
     for env in (eager, fused):
         obs, _ = env.reset(seed=3)

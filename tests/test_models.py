@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym import models
+from aflc_gym import models, simulation
 from aflc_gym.models import MODELS, get_model, muscle_step, muscle_tensors, static_equilibrium
 from aflc_gym.oracle import opensim_trial
 from aflc_gym.simulation import coupling_coefficients
@@ -92,6 +92,31 @@ def test_every_step_converges_under_abrupt_inputs(soleus, monkeypatch):
     monkeypatch.setattr(models, "MAX_NEWTON_ITERATIONS", 2)
     monkeypatch.setattr(models, "NEWTON_TOLERANCE", math.inf)
     assert _worst_imbalance("millard", lmt, act, soleus, DT) > 0.05  # the case is a hard one
+
+
+def test_compiled_backend_matches_eager(soleus, monkeypatch):
+    """backend="compile" scans compiled Newton steps over windows of time.
+    On the abrupt trial some steps end unconverged; only those entries are
+    solved again eagerly and scan on from there. It matches eager within
+    the force balance both hold (5e-5 f_o; it differs by ~2e-5 f_o, as it
+    takes all Newton iterations where eager stops once converged), for a
+    batch of different muscles and for one muscle."""
+    lmt, act = (x.float() for x in _abrupt_trial(soleus, n=6, steps=300))
+    params = soleus.replace(optimal_fiber_length=torch.linspace(0.036, 0.040, 6), max_contraction_velocity=np.linspace(4, 6, 6))
+    eager = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params)
+    redone = []
+    solve = simulation.muscle_step
+    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    fused = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params, backend="compile")
+    assert redone and max(redone) < 6, redone  # some steps were solved again, never the whole batch
+    for field, atol in [("force", 5e-5 * soleus.max_isometric_force), ("fiber_length", 1e-7), ("fiber_velocity", 5e-5)]:
+        torch.testing.assert_close(getattr(fused, field), getattr(eager, field), rtol=0, atol=atol)  # N, m, m/s
+    one = aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus, backend="compile")
+    assert one.force.shape == (300,)
+    torch.testing.assert_close(one.force, aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus).force,
+                               rtol=0, atol=5e-5 * soleus.max_isometric_force)
+    with pytest.raises(ValueError, match="does not differentiate"):
+        aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
 
 
 def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):

@@ -7,8 +7,8 @@ physics), the native batched vector env (numpy and torch outputs, eager and
 compiled physics), ``gymnasium.vector.SyncVectorEnv`` of the single env, and
 the SB3 adapter; for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms,
 with pulses, calcium per motor-unit bin and fatigue, per 20 ms control step)
-the single env and the native vector env, eager. Compiled physics pays its
-compilation in the first step, reported apart.
+the single env and the native vector env, eager and compiled. Compiled
+physics pays its compilation in the first step, reported apart.
 """
 from __future__ import annotations
 
@@ -61,7 +61,11 @@ def main(argv=None):
         "SyncVectorEnv of ForceTrackingEnv": (lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n), False),
         "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
         "stimulation: single env, gym.make": (lambda n: gym.make("aflc_gym/StimulationTracking-v0"), False),
+        "stimulation: single env, gym.make, compiled physics": (
+            lambda n: gym.make("aflc_gym/StimulationTracking-v0", backend="compile"), False),
         "stimulation: native vector env, numpy": (lambda n: StimulationTrackingVectorEnv(n), False),
+        "stimulation: native vector env, numpy, compiled physics": (
+            lambda n: StimulationTrackingVectorEnv(n, backend="compile"), False),
     }
     rates, first = {}, {}
     jobs = [(name, n) for name in variants for n in args.sizes

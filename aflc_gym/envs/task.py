@@ -48,10 +48,11 @@ from functools import partial
 from typing import Callable, ClassVar, NamedTuple
 
 import torch
+import torch.utils._pytree as pytree
+from torch._higher_order_ops.scan import scan
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import (MAX_NEWTON_ITERATIONS, MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors,
-                      newton_step)
+from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step
 from ..params import MuscleParams
 from ..simulation import _compiled, as_seconds, coupling_coefficients
 
@@ -352,12 +353,7 @@ class Drive:
       coefficients the muscle uses over the step;
     - ``substep(state, action, dt, m, drive_params)``: once per physics step:
       the state and the muscle model's activation input at its end;
-    - ``effort(action)``: (N,) cost of the action in the reward;
-    - ``compile_whole_step``: the "compile" backend fuses a whole control
-      step into one call, or else compiles one physics step and loops over
-      it. Compile time grows faster than the graph: a stimulation control
-      step of 8 physics steps had not compiled after 8 min on 2 cores, while
-      4 took 80 s and one takes ~20 s.
+    - ``effort(action)``: (N,) cost of the action in the reward.
     """
 
     action_names: tuple
@@ -367,16 +363,15 @@ class Drive:
     control: Callable
     substep: Callable
     effort: Callable
-    compile_whole_step: bool
 
 
 DRIVES = {
     "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
                         _excitation_initial, _excitation_control, _excitation_substep,
-                        lambda action: action[:, 0] * action[:, 0], True),
+                        lambda action: action[:, 0] * action[:, 0]),
     "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
                          _stimulation_initial, _stimulation_control, _stimulation_substep,
-                         lambda action: action[:, 0] * action[:, 1], False),
+                         lambda action: action[:, 0] * action[:, 1]),
 }
 
 
@@ -535,50 +530,62 @@ def physics_step(muscle: MuscleState, drive_state, action, mt_length, mt_velocit
     return muscle, drive_state, out
 
 
-def _substeps(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-              substeps: int, dt: float, step_fn: Callable):
+def _loop(body, carry, xs):
+    """:func:`~torch._higher_order_ops.scan.scan` as a Python loop, so that
+    eager steps may branch on the data."""
+    ys = []
+    for x in xs:
+        carry, y = body(carry, x)
+        ys.append(y)
+    return carry, [torch.stack(column) for column in zip(*ys)]
+
+
+def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
+                  substeps: int, dt: float, solve: Callable, loop: Callable):
+    """One control step of physics: ``substeps`` physics steps of ``dt`` s,
+    each solved by ``solve``, looped by ``loop`` (``scan``'s contract), with
+    the action (N, action size) held and the MT length (m) moving linearly
+    from ``l0`` to ``l1``. Returns the muscle state, the drive state, the
+    tendon force (N) and which environments were unconverged in a step."""
     velocity = (l1 - l0) / (substeps * dt)
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
-    unconverged = torch.zeros_like(l0, dtype=torch.bool)
-    for j in range(1, substeps + 1):
-        muscle, drive_state, out = step_fn(muscle, drive_state, action, l0 + (l1 - l0) * (j / substeps), velocity,
-                                           m, coeffs, drive_params, model, drive, dt)
-        unconverged = unconverged | out.unconverged
-    return muscle, drive_state, out.force, unconverged
+    lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
+
+    # scan carries a flat list of tensors
+    carry, spec = pytree.tree_flatten((muscle, drive_state))
+
+    def body(carry, length):
+        muscle, drive_state, out = physics_step(*pytree.tree_unflatten(carry, spec), action, length, velocity, m, coeffs,
+                                                drive_params, model, drive, dt, solve)
+        # nor may the carry alias its input (the drive keeps some fields)
+        return [t.clone() for t in pytree.tree_leaves((muscle, drive_state))], (out.force, out.unconverged)
+
+    carry, (force, unconverged) = loop(body, carry, lengths)
+    muscle, drive_state = pytree.tree_unflatten(carry, spec)
+    return muscle, drive_state, force[-1], unconverged.any(0)
 
 
 def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
             substeps: int, dt: float):
-    """One control step of physics: ``substeps`` physics steps of ``dt`` s
-    with the action (N, action size) held and the MT length (m) moving
-    linearly from ``l0`` to ``l1``. Returns the muscle state, the drive state
-    and the tendon force (N)."""
-    return _substeps(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt,
-                     physics_step)[:3]
+    """One control step of physics, as :func:`_control_step`, each physics
+    step solved by :func:`~aflc_gym.models.muscle_step`. Returns the muscle
+    state, the drive state and the tendon force (N)."""
+    return _control_step(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt,
+                         muscle_step, _loop)[:3]
 
 
-def _newton_physics_step(*args):
-    # All the iterations, in the graph: under random actions two leave ~1 in
-    # 8 environments unconverged somewhere in a control step, each of which
-    # the eager rerun below would then redo.
-    return physics_step(*args, solve=partial(newton_step, iterations=MAX_NEWTON_ITERATIONS))
-
-
-_fused_physics = _compiled(lambda *args: _substeps(*args, _newton_physics_step))
-_compiled_step = _compiled(_newton_physics_step)
+_compiled_control_step = _compiled(partial(_control_step, solve=newton_step, loop=scan))
 
 
 def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
                      substeps: int, dt: float):
-    """:func:`physics` through torch.compile: the whole control step as one
-    call where the drive allows it (``Drive.compile_whole_step``), else a
-    loop over one compiled physics step. Both run all
-    ``MAX_NEWTON_ITERATIONS`` Newton iterations in the graph, and nothing
-    else; environments where a physics step did not converge run the control
-    step again eagerly, which solves them on a bracket."""
+    """:func:`physics` as one compiled call: the physics steps are a scan of
+    :func:`~aflc_gym.models.newton_step`, which runs all
+    ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
+    environments where a physics step did not converge run the control step
+    again eagerly, which solves them on a bracket."""
     args = (muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt)
-    muscle1, drive1, force, unconverged = (_fused_physics(*args) if drive.compile_whole_step
-                                           else _substeps(*args, _compiled_step))
+    muscle1, drive1, force, unconverged = _compiled_control_step(*args)
     if not bool(unconverged.any()):
         return muscle1, drive1, force
     index = unconverged.nonzero()[:, 0]
@@ -587,10 +594,10 @@ def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_param
     return _map(lambda full, part: full.index_put((index,), part), n, (muscle1, drive1, force), redone)
 
 
-#: Physics backends of the task. "compile" makes one env pay one or a few
-#: calls per step, not hundreds of small operations (``aflc-gym env-speed``
-#: measures both); its first call compiles, for minutes per batch size on 2
-#: cores (seconds once torch's on-disk cache holds it).
+#: Physics backends of the task. "compile" makes one env pay one call per
+#: control step, not hundreds of small operations (``aflc-gym env-speed``
+#: measures both); its first call compiles, once for one environment and
+#: once for any other number of them (seconds once torch's disk cache holds it).
 PHYSICS = {"eager": physics, "compile": compiled_physics}
 
 
