@@ -80,13 +80,13 @@ def _compiled(fn):
 
 def _scanned_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     """:func:`newton_step` over the rows of (T, N) inputs, as one scan:
-    per step the force, fiber length and velocity, the state's length step
-    and the unconverged flags, each (T, N)."""
+    per step the force, fiber length and velocity, pennation, tendon
+    length, the state's length step and the unconverged flags, each (T, N)."""
 
     def body(carry, inputs):
         new, out = newton_step(MuscleState(*carry), *inputs, dt, m, model, coeffs)
         # scan refuses an output that aliases the carry
-        return tuple(new), (out.force, out.fiber_length, out.fiber_velocity, new.fiber_length_step.clone(), out.unconverged)
+        return tuple(new), (*_outputs(out, inputs[0], m), new.fiber_length_step.clone(), out.unconverged)
 
     return scan(body, tuple(state), (lmt, vmt, act))[1]
 
@@ -99,8 +99,14 @@ def _pick(t, rows):
     return t[rows] if isinstance(t, torch.Tensor) and t.dim() and t.shape[0] > 1 else t
 
 
+def _outputs(out, mt_length, m):
+    """A step's force, fiber length and velocity, pennation angle and tendon length."""
+    return (*out[:3], *pennation_and_tendon_length(out.fiber_length, mt_length, m))
+
+
 def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
-    """The trial step by step with :func:`muscle_step`: force, fiber length and velocity, each (T, N)."""
+    """The trial step by step with :func:`muscle_step`: force, fiber length
+    and velocity, pennation angle and tendon length, each (T, N)."""
     # Preallocated outputs: the step's temporaries are freed and reused every
     # step, instead of each step's results landing in fresh memory; autograd
     # follows the slice assignments.
@@ -108,12 +114,15 @@ def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     for t in range(lmt.shape[0]):
         state, out = muscle_step(state, lmt[t], vmt[t], act[t], dt, m, model, coeffs)
         force[t], fiber_length[t], fiber_velocity[t] = out[:3]
-    return force, fiber_length, fiber_velocity
+    return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
 
 
 #: Steps per compiled scan: the most :func:`_fused_trial` computes again
-#: past an unconverged step, and ~3 % overhead per scan at N = 1.
-WINDOW = 128
+#: past an unconverged step, and ~3 % overhead per scan at N = 1. Large
+#: batches take shorter windows, of at most WINDOW_ENTRIES entries (a scan's
+#: outputs are fresh memory, whose first touch costs: at N = 65536, 16 steps
+#: ran 8.2e6 muscle-steps/s and 128 steps 7.5e6).
+WINDOW, WINDOW_ENTRIES = 128, 1 << 20
 
 
 def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
@@ -131,7 +140,7 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
         raise ValueError("backend='compile' does not differentiate; use backend='eager' for gradients "
                          "(or run under torch.no_grad())")
     steps, n = lmt.shape
-    out = [torch.empty_like(lmt) for _ in range(4)]  # force, fiber length, fiber velocity, length step
+    out = [torch.empty_like(lmt) for _ in range(6)]  # the trial's outputs, then the length step
 
     def muscles(rows):
         """The step's (muscle tensors, model, coefficients) of entries ``rows``."""
@@ -139,17 +148,19 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
                 {k: _pick(v, rows) for k, v in coeffs.items()})
 
     def before(t, rows):
-        """The state before step ``t``; a copy, as ``out`` is written on."""
-        return MuscleState(*(x[rows] for x in (state if t == 0 else (out[1][t - 1], out[3][t - 1]))))
+        """The state before step ``t`` of entries ``rows``."""
+        return MuscleState(*(x[rows] for x in (state if t == 0 else (out[1][t - 1], out[5][t - 1]))))
 
     def solve(t, rows):
-        new, o = muscle_step(before(t, rows), lmt[t, rows], vmt[t, rows], act[t, rows], dt, *muscles(rows))
-        for full, part in zip(out, (*o[:3], new.fiber_length_step)):
+        sub_m = muscles(rows)
+        new, o = muscle_step(before(t, rows), lmt[t, rows], vmt[t, rows], act[t, rows], dt, *sub_m)
+        for full, part in zip(out, (*_outputs(o, lmt[t, rows], sub_m[0]), new.fiber_length_step)):
             full[t, rows] = part
 
     every = torch.arange(n, device=lmt.device)
-    for start in range(0, steps, WINDOW):
-        end, rows = min(start + WINDOW, steps), slice(None)  # all, without copies
+    window = max(2, min(WINDOW, WINDOW_ENTRIES // n))
+    for start in range(0, steps, window):
+        end, rows = min(start + window, steps), slice(None)  # all, without copies
         while start < end:
             if start == end - 1:  # torch would compile a scan of one step apart
                 solve(start, rows)
@@ -168,11 +179,12 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
                 rows = torch.cat([rows, (rows + 1) % n])
             solve(t, rows)
             start = t + 1
-    return out[:3]
+    return out[:5]
 
 
-#: Trial backends: each runs a trial from its initial state. "compile" runs
-#: it as a compiled scan over time (the first call per model, dtype and batch
+#: Trial backends: each runs a trial from its initial state and returns its
+#: force, fiber length and velocity, pennation angle and tendon length, each
+#: (T, N). "compile" runs it as compiled scans over time (the first call per model, dtype and batch
 #: structure compiles, ~20-60 s on 2 cores, seconds from torch's disk cache).
 BACKENDS = {"eager": _eager_trial, "compile": _fused_trial}
 
@@ -352,11 +364,8 @@ def simulate(
     # From static equilibrium, a step at the same length has zero velocity and
     # zero residual, so sample 0 is the equilibrium itself.
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
-    force, fiber_length, fiber_velocity = BACKENDS[backend](state, lmt, vmt, act, dt, m, mdl, coeffs)
-    pennation, tendon_length = pennation_and_tendon_length(fiber_length, lmt, m)
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
-        x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)
-    )
+        x.reshape(shape) for x in BACKENDS[backend](state, lmt, vmt, act, dt, m, mdl, coeffs))
     time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
 

@@ -265,7 +265,8 @@ class ForceTrackingEnv(gym.Env):
         a = _actions(np.reshape(action, (1, size)), 1, size, self._vec.device)
         state, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
-        self._history.append(record(self.config, state))
+        if self.render_mode:
+            self._history.append(record(self.config, state))
         obs = task.observe(self.config, state)[0].numpy()
         return obs, float(reward[0]), False, bool(truncated[0]), {}
 

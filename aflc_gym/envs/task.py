@@ -557,8 +557,7 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
     def body(carry, length):
         muscle, drive_state, out = physics_step(*pytree.tree_unflatten(carry, spec), action, length, velocity, m, coeffs,
                                                 drive_params, model, drive, dt, solve)
-        # nor may the carry alias its input (the drive keeps some fields)
-        return [t.clone() for t in pytree.tree_leaves((muscle, drive_state))], (out.force, out.unconverged)
+        return pytree.tree_leaves((muscle, drive_state)), (out.force, out.unconverged)
 
     carry, (force, unconverged) = loop(body, carry, lengths)
     muscle, drive_state = pytree.tree_unflatten(carry, spec)
@@ -574,7 +573,18 @@ def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_p
                          muscle_step, _loop)[:3]
 
 
-_compiled_control_step = _compiled(partial(_control_step, solve=newton_step, loop=scan))
+def _scan(body, carry, xs):
+    """``scan``, with the carry copied: it may not alias its input, and a
+    drive keeps some of its fields."""
+
+    def fresh(carry, x):
+        carry, y = body(carry, x)
+        return [t.clone() for t in carry], y
+
+    return scan(fresh, carry, xs)
+
+
+_compiled_control_step = _compiled(partial(_control_step, solve=newton_step, loop=_scan))
 
 
 def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
