@@ -294,7 +294,7 @@ def main(argv=None):
                     help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
     ap.add_argument("--env", choices=list(VECTOR_ENVS), default="force", help="the task (default: force)")
     ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default="compile",
-                    help="physics backend (default: compile; each grid's batch size compiles once, 1-2 min)")
+                    help="physics backend (default: compile; compiles once per process, ~1 min)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")

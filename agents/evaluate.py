@@ -248,7 +248,7 @@ def main(argv=None):
     ap.add_argument("--targets", nargs="+", choices=TARGET_KINDS, default=list(TARGET_KINDS),
                     help="target kinds (default: all)")
     ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default=BACKEND,
-                    help=f"physics backend (default: {BACKEND}; compiling takes 1-2 min per plant and batch size on 2 cores, eager is faster for small runs)")
+                    help=f"physics backend (default: {BACKEND}; compiling takes ~1 min per plant on 2 cores, eager is faster for small runs)")
     ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
     ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
     args = ap.parse_args(argv)

@@ -57,7 +57,7 @@ class Args:
     seed: int = arg(0, "seed of the policy and of the environments")
     device: str = arg("cpu", "torch device the policy trains on")
     env_device: str = arg("cpu", "torch device the muscles are simulated on")
-    physics_backend: str = arg("compile", "eager or compile (compiles once per run: 1-2 min for force, ~20 s for stimulation, on 2 cores)")
+    physics_backend: str = arg("compile", "eager or compile (compiles once per run: ~1 min on 2 cores)")
     model: str = arg("", "the task's muscle model: millard, aflc1 or aflc2 for force; hatze for stimulation; empty: the task's own, aflc1 or hatze")
     displacements_mm: tuple = arg((0.0, 1.0, 8.0), "MT length displacements, mm; each episode draws one")
     learning_rate: float = arg(3e-4, "Adam learning rate")

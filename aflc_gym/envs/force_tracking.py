@@ -22,9 +22,9 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
   instead of the nominal model (sim-to-real gap studies).
 - ``backend``: "eager" or "compile": the physics of a control step (its ten
   sub-steps) as one torch.compile call, much faster at every num_envs; the
-  first step compiles, for one to two minutes per num_envs on 2 cores
-  (seconds once torch's on-disk cache holds it). ``aflc-gym env-speed``
-  measures both.
+  first step compiles, for ~20 s for one env and ~1 min for any larger
+  num_envs on 2 cores (seconds once torch's on-disk cache holds it).
+  ``aflc-gym env-speed`` measures both.
 
 ``StimulationTracking`` takes the same keywords, with other defaults, and
 these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
