@@ -12,7 +12,8 @@ flags), run in its own folder ``OUT/runs/<trial>`` and asking Ray for
 that many threads. The trainer's atomic checkpoints are the trials'
 checkpoints: a trial that Ray restarts, or that ``--resume`` finds unfinished,
 continues its run with ``train.py --resume``; finished trials are not run
-again. A trial that fails (a configuration train.py refuses, a crash inside
+again, also where the sweep was killed after a run finished but before Tune
+recorded its result. A trial that fails (a configuration train.py refuses, a crash inside
 SB3) is reported with its error and the others go on.
 
 Search space: ``--env`` and ``--seeds`` are grids; ``--grid NAME=V1,V2,...``
@@ -35,6 +36,7 @@ import argparse
 import contextlib
 import csv
 import io
+import json
 import math
 import sys
 import time
@@ -96,6 +98,15 @@ def _score(run: Path) -> tuple[float, int]:
     return score, steps
 
 
+def _finished(run: Path) -> bool:
+    """The run trained to its total_timesteps: train.py writes
+    train_time.json last, after the final checkpoint and logs."""
+    done = run / "train_time.json"
+    if not done.is_file():
+        return False
+    return json.loads(done.read_text())["timesteps"] >= json.loads((run / "args.json").read_text())["total_timesteps"]
+
+
 def trial(config: dict) -> None:
     """The Tune trainable: one run of train.py with the trial's flags, in
     ``OUT/runs/<trial name>``, which the trainer checkpoints atomically."""
@@ -109,7 +120,11 @@ def trial(config: dict) -> None:
     torch.set_num_threads(config["threads"])
     run = Path(config["root"]) / "runs" / tune.get_context().get_trial_name()
     started = time.perf_counter()
-    if (run / "model.zip").is_file():
+    if _finished(run):
+        # Killed after training but before Tune recorded the result: score
+        # the run as it is (train.py --resume would rewrite its last log row).
+        argv = None
+    elif (run / "model.zip").is_file():
         argv = ["--out", str(run), "--resume"]  # restarted: continue from the trainer's last checkpoint
     else:
         argv = _argv({**config["flags"], "out": str(run)})
@@ -122,7 +137,8 @@ def trial(config: dict) -> None:
         except SystemExit:
             message = errors.getvalue().strip().splitlines()[-1]
             raise ValueError("train.py refused the flags: " + message.split("error: ", 1)[-1]) from None
-    train.main(argv)
+    if argv is not None:
+        train.main(argv)
     score, steps = _score(run)
     tune.report({"score": score, "timesteps": steps, "seconds": time.perf_counter() - started,
                  "node": ray.get_runtime_context().get_node_id(), "run": str(run)})
