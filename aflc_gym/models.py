@@ -512,6 +512,13 @@ def _select(t, mask: Tensor):
     return t.expand(*mask.shape, *t.shape[mask.dim():])[mask]
 
 
+def _subset(m: MuscleTensors, coeffs: dict, pick: Callable) -> tuple[MuscleTensors, dict]:
+    """The muscle tensors and coupling coefficients of part of the batch,
+    each tensor taken by ``pick``."""
+    return (m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f != "curves"}),
+            {k: pick(v) for k, v in coeffs.items()})
+
+
 def _bracketed_step(state: MuscleState, new: MuscleState, out: StepOutput, mt_length, activation, dt, m: MuscleTensors,
                     model: Model, coeffs):
     """Solve the unconverged entries of an elastic step, on the
@@ -519,10 +526,10 @@ def _bracketed_step(state: MuscleState, new: MuscleState, out: StepOutput, mt_le
     is slack and the fiber is not shortening (there the residual is >= 0)."""
     mask = out.unconverged
     pick = lambda t: _select(t, mask)  # noqa: E731
-    sub = m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f != "curves"})
+    sub, sub_coeffs = _subset(m, coeffs, pick)
     newton = pick(new.fiber_length_step) / sub.optimal_fiber_length
     p = _elastic(MuscleState(pick(state.fiber_length), pick(state.fiber_length_step)), pick(mt_length), pick(activation),
-                 dt, sub, model, {k: pick(v) for k, v in coeffs.items()})
+                 dt, sub, model, sub_coeffs)
     eps = torch.finfo(p.ln.dtype).eps
     with torch.no_grad():
         hi = torch.maximum(_rigid_norm_length(p.mt_length, sub) - p.ln, p.last / 3.0)

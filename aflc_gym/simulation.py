@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch._higher_order_ops.scan import scan
 
-from .models import (MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
+from .models import (MuscleState, _subset, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
                      pennation_and_tendon_length, static_equilibrium)
 from .params import MuscleParams
 
@@ -144,8 +144,8 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
 
     def muscles(rows):
         """The step's (muscle tensors, model, coefficients) of entries ``rows``."""
-        return (m._replace(**{f: _pick(getattr(m, f), rows) for f in m._fields if f != "curves"}), model,
-                {k: _pick(v, rows) for k, v in coeffs.items()})
+        sub_m, sub_c = _subset(m, coeffs, lambda t: _pick(t, rows))
+        return sub_m, model, sub_c
 
     def before(t, rows):
         """The state before step ``t`` of entries ``rows``."""
