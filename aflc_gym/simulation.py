@@ -71,9 +71,15 @@ def _compiled(fn):
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
             cache[device] = torch.compile(fn, fullgraph=True, options={"cpp_wrapper": device == "cpu"})
         # scan takes no symbolic float, which torch would make of a number
-        # (dt, a drive constant) that differs from the first compile's.
-        with torch._dynamo.config.patch(specialize_float=True):
+        # (dt, a drive constant) that differs from the first compile's. Set
+        # and restored by hand: config.patch costs 40 µs a call, a tenth of one env step.
+        config = torch._dynamo.config
+        specialize = config.specialize_float
+        config.specialize_float = True
+        try:
             return cache[device](*args)
+        finally:
+            config.specialize_float = specialize
 
     return call
 

@@ -150,14 +150,14 @@ def test_constructor_type_errors():
 
 
 @pytest.mark.parametrize("vector_env", [aflc_gym.ForceTrackingVectorEnv, aflc_gym.StimulationTrackingVectorEnv])
-def test_compiled_physics_fuses_the_control_step_and_matches_eager(vector_env, monkeypatch):
+def test_compiled_step_matches_eager(vector_env, monkeypatch):
     # Two Newton iterations in the graph, not all of them, leave some
     # environments unconverged under random actions, so the eager rerun of
     # those is tested too.
     monkeypatch.setattr(models, "MAX_NEWTON_ITERATIONS", 2)
     reruns = []
-    eager_physics = task.physics
-    monkeypatch.setattr(task, "physics", lambda *args: reruns.append(args[3].shape[0]) or eager_physics(*args))
+    eager_step = task._eager_step
+    monkeypatch.setattr(task, "_eager_step", lambda *args: reruns.append(args[3].shape[0]) or eager_step(*args))
     kw = dict(episode_steps=12, num_envs=16, displacement_mm=8.0)
     eager = vector_env(**kw)
     fused = vector_env(backend="compile", **kw)

@@ -20,11 +20,11 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
   per episode; ``randomize_coefficients``: the same for the coupling coefficients.
 - ``plant``: an :class:`~aflc_gym.envs.task.Plant` to produce the force
   instead of the nominal model (sim-to-real gap studies).
-- ``backend``: "eager" or "compile": the physics of a control step (its ten
-  sub-steps) as one torch.compile call, much faster at every num_envs; the
-  first step compiles, for ~20 s for one env and ~1 min for any larger
-  num_envs on 2 cores (seconds once torch's on-disk cache holds it).
-  ``aflc-gym env-speed`` measures both.
+- ``backend``: "eager" or "compile": a control step (its ten physics
+  sub-steps, reward and observation) as one torch.compile call, much faster
+  at every num_envs; the first step compiles, for ~25 s for one env and
+  ~1 min for any larger num_envs on 2 cores (seconds once torch's on-disk
+  cache holds it). ``aflc-gym env-speed`` measures both.
 
 ``StimulationTracking`` takes the same keywords, with other defaults, and
 these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
@@ -75,14 +75,16 @@ def _spaces(cfg: TaskConfig):
 
 
 def _actions(action, n: int, size: int, device) -> torch.Tensor:
-    """(n, size) actions from an (n, size) array or tensor ((n,) for size 1), checked and clipped."""
-    a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
-    if a.shape != (n, size) and not (size == 1 and a.shape == (n,)):
+    """(n, size) float32 actions from an (n, size) array or tensor ((n,) for size 1), checked
+    (the task's step clips them)."""
+    tensor = isinstance(action, torch.Tensor)
+    a = action if tensor else np.asarray(action, dtype=np.float32)
+    if tuple(a.shape) != (n, size) and not (size == 1 and tuple(a.shape) == (n,)):
         raise ValueError(f"action must have shape ({n}, {size}), got {tuple(a.shape)}")
-    a = a.to(device=device, dtype=torch.float32).reshape(n, size)
-    if not bool(torch.isfinite(a).all()):
+    # An array is checked in numpy: a torch operation costs more than the check, for one env.
+    if not (bool(torch.isfinite(a).all()) if tensor else np.isfinite(a).all()):
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
-    return a.clamp(0.0, 1.0)
+    return (a if tensor else torch.from_numpy(a)).to(device=device, dtype=torch.float32).reshape(n, size)
 
 
 def _device(device) -> torch.device:
@@ -201,8 +203,7 @@ class ForceTrackingVectorEnv(VectorEnv):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         a = _actions(actions, self.num_envs, self.single_action_space.shape[0], self.device)
-        state, reward, truncated = task.step(self.config, self.state, a)
-        obs = task.observe(self.config, state)
+        state, obs, reward, truncated = task.step(self.config, self.state, a)
         infos = {}
         if self.render_mode:
             self._history.append(record(self.config, state))
@@ -263,12 +264,11 @@ class ForceTrackingEnv(gym.Env):
         if tuple(np.shape(action)) != (size,):
             raise ValueError(f"action must have shape ({size},), got {tuple(np.shape(action))}")
         a = _actions(np.reshape(action, (1, size)), 1, size, self._vec.device)
-        state, reward, truncated = task.step(self.config, self._vec.state, a)
+        state, obs, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
         if self.render_mode:
             self._history.append(record(self.config, state))
-        obs = task.observe(self.config, state)[0].numpy()
-        return obs, float(reward[0]), False, bool(truncated[0]), {}
+        return obs[0].numpy(), float(reward[0]), False, bool(truncated[0]), {}
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

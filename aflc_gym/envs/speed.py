@@ -9,12 +9,22 @@ the SB3 adapter; for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms,
 with pulses, calcium per motor-unit bin and fatigue, per 20 ms control step)
 the single env and the native vector env, eager and compiled. Compiled
 physics pays its compilation in the first step, reported apart.
+
+With ``--myosuite-python``, the same run times MyoSuite's
+``myoElbowPose1D6MRandom-v0`` as a peer of the single env, in MyoSuite's own
+virtual environment (its pins clash with this stack's):
+
+    python3 -m venv .myosuite && .myosuite/bin/pip install myosuite==3.0.0
+    aflc-gym env-speed --myosuite-python .myosuite/bin/python
 """
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -50,6 +60,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the median is reported")
     ap.add_argument("--sync-max", type=int, default=64,
                     help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step")
+    ap.add_argument("--myosuite-python", metavar="PYTHON",
+                    help="interpreter of a virtual environment with MyoSuite, to time it as a peer (see above)")
     args = ap.parse_args(argv)
 
     variants = {
@@ -102,6 +114,30 @@ def main(argv=None):
         if sync is not None:
             print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
     print(f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
+    if args.myosuite_python:
+        _myosuite_peer(args, rates)
+
+
+#: MyoSuite's peer of the single env: one joint, six muscles.
+MYOSUITE_ENV = "myoElbowPose1D6MRandom-v0"
+
+
+def _myosuite_peer(args, rates):
+    """Time MyoSuite's env in its own interpreter, and print it beside ours."""
+    run = subprocess.run([args.myosuite_python, str(Path(__file__).with_name("myosuite_rate.py")), MYOSUITE_ENV,
+                          str(args.steps), str(args.repeats)], capture_output=True, text=True)
+    if run.returncode != 0:
+        raise SystemExit(f"the MyoSuite peer failed ({args.myosuite_python}):\n{run.stderr[-2000:]}")
+    peer = json.loads(run.stdout.strip().splitlines()[-1])
+    print(f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
+          f"its gym.make: {peer['rate']:.3g} env-steps/s. Its step: {peer['muscles']} MuJoCo muscle actuators "
+          f"(rigid tendons: force from length and velocity, no tendon compliance, no solve), rigid-body dynamics of "
+          f"{peer['dofs']} joint, {peer['substeps']} sub-steps of {peer['timestep_s'] * 1e3:g} ms, float64, its "
+          f"observation and reward in numpy. Ours: 1 muscle with an elastic, damped tendon (a Newton solve for the "
+          f"fiber length every sub-step), no skeleton, 10 sub-steps of 1 ms, float32, observation and reward in torch.")
+    for name in ("single env, gym.make", "single env, gym.make, compiled physics"):
+        if (name, 1) in rates:
+            print(f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")
 
 
 if __name__ == "__main__":

@@ -137,8 +137,8 @@ class TaskConfig:
         for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
                          ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
             _check_number(name, getattr(self, name), 0, hi)
-        if self.backend not in PHYSICS:
-            raise ValueError(f"backend must be one of {', '.join(PHYSICS)}, got {self.backend!r}")
+        if self.backend not in STEPS:
+            raise ValueError(f"backend must be one of {', '.join(STEPS)}, got {self.backend!r}")
         for model, coefficients in {self.model: self.coefficients, self.plant_spec.model: self.plant_spec.coefficients}.items():
             taken = sorted(set(coefficients) & set(self.drive.sets))
             if taken:
@@ -564,15 +564,6 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
     return muscle, drive_state, force[-1], unconverged.any(0)
 
 
-def physics(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-            substeps: int, dt: float):
-    """One control step of physics, as :func:`_control_step`, each physics
-    step solved by :func:`~aflc_gym.models.muscle_step`. Returns the muscle
-    state, the drive state and the tendon force (N)."""
-    return _control_step(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt,
-                         muscle_step, _loop)[:3]
-
-
 def _scan(body, carry, xs):
     """``scan``, with the carry copied: it may not alias its input, and a
     drive keeps some of its fields."""
@@ -584,50 +575,64 @@ def _scan(body, carry, xs):
     return scan(fresh, carry, xs)
 
 
-_compiled_control_step = _compiled(partial(_control_step, solve=newton_step, loop=_scan))
-
-
-def compiled_physics(muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-                     substeps: int, dt: float):
-    """:func:`physics` as one compiled call: the physics steps are a scan of
-    :func:`~aflc_gym.models.newton_step`, which runs all
-    ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
-    environments where a physics step did not converge run the control step
-    again eagerly, which solves them on a bracket."""
-    args = (muscle, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive, substeps, dt)
-    muscle1, drive1, force, unconverged = _compiled_control_step(*args)
-    if not bool(unconverged.any()):
-        return muscle1, drive1, force
-    index = unconverged.nonzero()[:, 0]
-    n = l0.shape[0]
-    redone = physics(*_map(lambda t: t[index], n, args))
-    return _map(lambda full, part: full.index_put((index,), part), n, (muscle1, drive1, force), redone)
-
-
-#: Physics backends of the task. "compile" makes one env pay one call per
-#: control step, not hundreds of small operations (``aflc-gym env-speed``
-#: measures both); its first call compiles, once for one environment and
-#: once for any other number of them (seconds once torch's disk cache holds it).
-PHYSICS = {"eager": physics, "compile": compiled_physics}
-
-
-def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor]:
-    """Apply ``action`` (N, action size), in [0, 1], for one control step.
-
-    Returns the new state, the reward (N,) and ``truncated`` (N,) bool.
-    """
+def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Callable, loop: Callable):
+    """:func:`step` with the physics of :func:`_control_step` by ``solve``
+    and ``loop``; also returns which environments were unconverged in a
+    physics step."""
+    action = action.clamp(0.0, 1.0)
     m, coeffs, drive_params = s.plant
     i = s.step
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
-    muscle, drive_state, force = PHYSICS[cfg.backend](s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
-                                                      get_model(cfg.plant_spec.model), cfg.drive, cfg.substeps,
-                                                      cfg.physics_dt)
+    muscle, drive_state, force, unconverged = _control_step(s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
+                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, solve, loop)
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
     error = (force - target).abs() / cfg.params.max_isometric_force
     reward = -error - cfg.effort_weight * cfg.drive.effort(action)
     new = s._replace(muscle=muscle, drive=drive_state, force=force, previous_action=action, step=i + 1)
-    return new, reward, new.step >= cfg.episode_steps
+    return new, observe(cfg, new), reward, new.step >= cfg.episode_steps, unconverged
+
+
+def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
+    """:func:`_step` as eager operations: a Python loop over
+    :func:`~aflc_gym.models.muscle_step`, which solves an unconverged step
+    on a bracket."""
+    return _step(cfg, model, s, action, muscle_step, _loop)[:4]
+
+
+_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan))
+
+
+def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
+    """:func:`_step` as one compiled call: the physics steps are a scan of
+    :func:`~aflc_gym.models.newton_step`, which runs all
+    ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
+    environments where a physics step did not converge take the control
+    step again eagerly."""
+    *result, unconverged = _compiled_step(cfg, model, s, action)
+    if not bool(unconverged.any()):
+        return tuple(result)
+    index = unconverged.nonzero()[:, 0]
+    n = action.shape[0]
+    redone = _eager_step(cfg, model, take(s, index), action[index])
+    return _map(lambda full, part: full.index_put((index,), part), n, tuple(result), redone)
+
+
+#: Backends of the task's step. "compile" makes a control step one call (its
+#: physics, reward and observation), not hundreds of small operations
+#: (``aflc-gym env-speed`` measures both); its first call compiles, once for
+#: one environment and once for any other number of them (seconds once
+#: torch's disk cache holds it).
+STEPS = {"eager": _eager_step, "compile": _fused_step}
+
+
+def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Apply ``action`` (N, action size), clipped to [0, 1], for one control step.
+
+    Returns the new state, its observation (N, observation_size), the
+    reward (N,) and ``truncated`` (N,) bool.
+    """
+    return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
 
 
 def _map(fn, n: int, *states):
