@@ -46,13 +46,14 @@ def _tensors(x):
             yield from _tensors(item)
 
 
-def _compiled(fn):
-    """``fn`` through torch.compile, compiled on first call per device type.
+def _compiled(fn, batch_size):
+    """``fn`` through torch.compile, compiled on first call per device type,
+    once for one muscle and once for any batch (``batch_size(*args)``, N, of 2
+    or more).
 
     Every dimension of 2 or more of the tensor arguments is dynamic unless
     the code fixes it, so one compile serves every batch size from 2 and
-    every trial length (a size of 1 compiles apart, as torch specialises it;
-    numbers such as ``dt`` are constants). On CPU the wrapper around the kernels is C++
+    every trial length (numbers such as ``dt`` are constants). On CPU the wrapper around the kernels is C++
     (``cpp_wrapper``): a loop over time (:func:`torch._higher_order_ops.scan`)
     then costs no Python per step, which is what limits one muscle.
     """
@@ -65,19 +66,28 @@ def _compiled(fn):
                 if size >= 2:
                     torch._dynamo.maybe_mark_dynamic(t, dim)
         device = tensors[0].device.type
-        if device not in cache:
+        key = device, batch_size(*args) > 1
+        if key not in cache:
             # Each model, dtype and batch structure is one specialisation of
             # the same function; the default limit of 8 is too few for a sweep.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
-            cache[device] = torch.compile(fn, fullgraph=True, options={"cpp_wrapper": device == "cpu"})
+            options = {"cpp_wrapper": device == "cpu"}
+            if key[1]:
+                # Inductor runs a loop in parallel if its size hint, the batch
+                # size of the first call, is large enough; the compile serves
+                # every batch after it. 64 envs first made every later
+                # 16 384-env step serial (1.7x slower), so loops over a batch
+                # are always parallel.
+                options["cpp.min_chunk_size"] = 1
+            cache[key] = torch.compile(fn, fullgraph=True, options=options)
         # scan takes no symbolic float, which torch would make of a number
         # (dt, a drive constant) that differs from the first compile's. Set
-        # and restored by hand: config.patch costs 40 µs a call, a tenth of one env step.
+        # and restored by hand: config.patch costs ~40 µs a call.
         config = torch._dynamo.config
         specialize = config.specialize_float
         config.specialize_float = True
         try:
-            return cache[device](*args)
+            return cache[key](*args)
         finally:
             config.specialize_float = specialize
 
@@ -97,7 +107,7 @@ def _scanned_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     return scan(body, tuple(state), (lmt, vmt, act))[1]
 
 
-_compiled_trial = _compiled(_scanned_trial)
+_compiled_trial = _compiled(_scanned_trial, lambda state, lmt, *rest: lmt.shape[1])
 
 
 def _pick(t, rows):

@@ -83,5 +83,30 @@ def test_env_speed_times_the_single_env_and_the_vector_env():
         assert rate > 0 and first > 0
 
 
+def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside_ours(tmp_path, capsys):
+    import argparse
+    import json
+    import stat
+
+    from aflc_gym.envs import speed as env_speed
+
+    # A stand-in interpreter: MyoSuite lives in its own venv, absent here.
+    fake = tmp_path / "python"
+    peer = {"env_id": env_speed.MYOSUITE_ENV, "rate": 2000.0, "muscles": 6, "substeps": 10, "timestep_s": 0.002,
+            "dofs": 1, "myosuite": "3.0.0", "mujoco": "4.0.1"}
+    fake.write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path}/argv\necho 'MyoSuite banner'\necho '{json.dumps(peer)}'\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    args = argparse.Namespace(myosuite_python=str(fake), steps=7, repeats=2)
+    env_speed._myosuite_peer(args, {("single env, gym.make, compiled physics", 1): 3000.0})
+    out = capsys.readouterr().out
+    assert "2e+03 env-steps/s" in out and "6 MuJoCo muscle actuators" in out
+    assert "single env, gym.make, compiled physics: 1.5x MyoSuite's env-steps/s" in out
+    argv = (tmp_path / "argv").read_text().split()
+    assert argv[0].endswith("myosuite_rate.py") and argv[1:] == [env_speed.MYOSUITE_ENV, "7", "2"]
+    fake.write_text("#!/bin/sh\necho 'No module named myosuite' >&2\nexit 1\n")
+    with pytest.raises(SystemExit, match="No module named myosuite"):
+        env_speed._myosuite_peer(args, {})
+
+
 def test_first_call_is_timed_in_a_fresh_process():
     assert 0 < speed.first_call_seconds() < 60

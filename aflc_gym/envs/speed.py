@@ -32,6 +32,7 @@ import torch
 from tqdm import tqdm
 
 from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
+from .task import TaskConfig
 
 
 def _rate(make, n, steps, repeats, torch_actions=False):
@@ -129,12 +130,14 @@ def _myosuite_peer(args, rates):
     if run.returncode != 0:
         raise SystemExit(f"the MyoSuite peer failed ({args.myosuite_python}):\n{run.stderr[-2000:]}")
     peer = json.loads(run.stdout.strip().splitlines()[-1])
+    ours = TaskConfig()
     print(f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
           f"its gym.make: {peer['rate']:.3g} env-steps/s. Its step: {peer['muscles']} MuJoCo muscle actuators "
           f"(rigid tendons: force from length and velocity, no tendon compliance, no solve), rigid-body dynamics of "
           f"{peer['dofs']} joint, {peer['substeps']} sub-steps of {peer['timestep_s'] * 1e3:g} ms, float64, its "
           f"observation and reward in numpy. Ours: 1 muscle with an elastic, damped tendon (a Newton solve for the "
-          f"fiber length every sub-step), no skeleton, 10 sub-steps of 1 ms, float32, observation and reward in torch.")
+          f"fiber length every sub-step), no skeleton, {ours.substeps} sub-steps of {ours.physics_dt * 1e3:g} ms, float32, "
+          f"observation and reward in torch.")
     for name in ("single env, gym.make", "single env, gym.make, compiled physics"):
         if (name, 1) in rates:
             print(f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")

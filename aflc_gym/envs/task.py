@@ -600,7 +600,7 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     return _step(cfg, model, s, action, muscle_step, _loop)[:4]
 
 
-_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan))
+_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: action.shape[0])
 
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
