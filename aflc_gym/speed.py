@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from functools import partial
 
 import numpy as np
 import torch
@@ -58,21 +59,31 @@ def _time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def core_speed(models, sizes, steps, repeats, backends, devices, dtype=torch.float32):
-    """Rows of (model, device, backend, N, muscle-steps/s, seconds per call,
-    seconds of the first call: curve tables, and compilation for "compile")."""
+def rounds(runs: dict, repeats: int, desc: str):
+    """Seconds of the first call and median seconds of ``repeats`` timed calls
+    of each of ``runs`` (``{key: call}``).
+
+    Every call is made once first (curve tables, compilation, MuJoCo's thread
+    pool); then each round times every one in turn, so that the machine's
+    drift over the run reaches all alike: the ratios printed are between
+    calls timed side by side.
+    """
+    first = {key: _time(run, 1) for key, run in tqdm(runs.items(), desc=f"{desc}: first calls", unit="config")}
+    times = {key: [] for key in runs}
+    for _ in tqdm(range(repeats), desc=f"{desc}: rounds", unit="round"):
+        for key, run in runs.items():
+            times[key].append(_time(run, 1))
+    return first, {key: statistics.median(t) for key, t in times.items()}
+
+
+def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
+    """``{(model, device, backend, N): call}``: each call simulates the speed
+    trial (``steps`` steps of 1 ms) on N muscles, without gradients."""
     lmt, act = _trial(steps)
-    rows = []
-    configs = [(m, d, b, n) for d in devices for b in backends for m in models for n in sizes]
-    for model, device, backend, n in tqdm(configs, desc="core speed", unit="config"):
-        L = torch.tensor(lmt, dtype=dtype, device=device)[:, None].expand(steps, n).contiguous()
-        A = torch.tensor(act, dtype=dtype, device=device)[:, None].expand(steps, n).contiguous()
-        with torch.no_grad():
-            run = lambda: simulate(model, L, A, dt=DT, backend=backend)  # noqa: E731
-            first = _time(run, 1)
-            sec = _time(run, repeats)
-        rows.append((model, device, backend, n, n * steps / sec, sec, first))
-    return rows
+    inputs = {(d, n): tuple(torch.tensor(x, dtype=dtype, device=d)[:, None].expand(steps, n).contiguous()
+                            for x in (lmt, act)) for d in devices for n in sizes}
+    return {(m, d, b, n): torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
+            for d in devices for b in backends for m in models for n in sizes}
 
 
 def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32) -> float:
@@ -144,16 +155,18 @@ def _mujoco_model(muscles: int, params: MuscleParams):
                                           f'<actuator>{actuators}</actuator></mujoco>')
 
 
-def mujoco_speed(n: int, steps: int, repeats: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
-    """Rows of (muscles per model, models per rollout, muscle-steps/s) for ``n``
-    muscles driven by the trial's activation as excitation, each rollout on
-    torch's thread count of ``MjData``."""
+def mujoco_runs(n: int, steps: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
+    """``{muscles per model: call}``: each call rolls out ``n`` muscles, as
+    models of that many muscles, driven by the speed trial's activation as
+    excitation, on torch's thread count of ``MjData`` and rollout's
+    persistent thread pool (the caller shuts it down:
+    ``mujoco.rollout.shutdown_persistent_pool()``)."""
     import mujoco  # noqa: PLC0415 - optional peer
     from mujoco import rollout  # noqa: PLC0415
 
     _, act = _trial(steps)
-    rows = []
-    for k in tqdm([k for k in layouts if k <= n], desc="MuJoCo layouts", unit="layout"):
+    runs = {}
+    for k in (k for k in layouts if k <= n):
         model = _mujoco_model(k, MuscleParams.cat_soleus())
         data = [mujoco.MjData(model) for _ in range(torch.get_num_threads())]
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -162,11 +175,8 @@ def mujoco_speed(n: int, steps: int, repeats: int, layouts=MUJOCO_MUSCLES_PER_MO
         batch = n // k
         initial = np.tile(state, (batch, 1))
         control = np.ascontiguousarray(np.broadcast_to(act[None, :, None], (batch, steps, k)))
-        run = lambda: rollout.rollout(model, data, initial, control, persistent_pool=True)  # noqa: E731
-        run()  # warm-up: the thread pool and the output buffers' first touch
-        rows.append((k, batch, batch * k * steps / _time(run, repeats)))
-    rollout.shutdown_persistent_pool()
-    return rows
+        runs[k] = partial(rollout.rollout, model, data, initial, control, persistent_pool=True)
+    return runs
 
 
 def _mujoco_available() -> bool:
@@ -184,7 +194,7 @@ def main(argv=None):
     ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536], help="batch sizes N, muscles per call "
                     "(default: 1 64 4096 65536); the peers are compared at the largest")
     ap.add_argument("--steps", type=int, default=500, help="time steps per call, dt = 1 ms (default: 500)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed calls per configuration; the median is reported (default: 3)")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds of timed calls, each over every configuration; the median is reported (default: 3)")
     ap.add_argument("--backends", nargs="+", default=["eager", "compile"], choices=["eager", "compile"],
                     help="step backends (compile: torch.compile, compiles on first use; default: both)")
     ap.add_argument("--devices", nargs="+", choices=["cpu", "cuda"], default=None,
@@ -208,19 +218,29 @@ def main(argv=None):
 
     build = statistics.median(table_build_seconds() for _ in range(args.repeats))
     first = statistics.median(first_call_seconds() for _ in range(args.repeats))
-    rows = core_speed(args.models, args.sizes, args.steps, args.repeats, args.backends, devices)
+    n = max(args.sizes)
+    runs = {("ours", *key): run for key, run in core_runs(args.models, args.sizes, args.steps, args.backends,
+                                                           devices).items()}
+    if not args.no_mujoco:
+        runs.update({("mujoco", k): run for k, run in mujoco_runs(n, args.steps).items()})
+    first_s, seconds = rounds(runs, args.repeats, "core speed and MuJoCo" if not args.no_mujoco else "core speed")
+    if not args.no_mujoco:
+        from mujoco import rollout  # noqa: PLC0415 - optional peer
+        rollout.shutdown_persistent_pool()
+    # (model, device, backend, N, muscle-steps/s, seconds of the first call: curve tables, and compilation)
+    rows = [(*key[1:], key[4] * args.steps / sec, first_s[key]) for key, sec in seconds.items() if key[0] == "ours"]
+    mj = None if args.no_mujoco else [(key[1], n // key[1], n * args.steps / sec) for key, sec in seconds.items()
+                                      if key[0] == "mujoco"]
     long = ({d: long_trial_speed(args.long_steps, args.repeats, d) for d in devices}
             if "compile" in args.backends and args.long_steps else {})
-    n = max(args.sizes)
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
-    mj = None if args.no_mujoco else mujoco_speed(n, args.steps, args.repeats)
 
     print(f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
     print("| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
     print("|" + "---|" * (3 + len(args.sizes)))
     table = {}
-    for model, device, backend, size, rate, _, _ in rows:
+    for model, device, backend, size, rate, _ in rows:
         table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
@@ -231,8 +251,8 @@ def main(argv=None):
         print("| model | device | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
         print("|" + "---|" * (2 + len(args.sizes)))
         firsts = {}
-        for model, device, _, size, _, _, first_s in compiled:
-            firsts.setdefault((model, device), {})[size] = first_s
+        for model, device, _, size, _, first_call in compiled:
+            firsts.setdefault((model, device), {})[size] = first_call
         for (model, device), by_size in firsts.items():
             print(f"| {model} | {device} | " + " | ".join(f"{by_size[s]:.1f}" for s in args.sizes) + " |")
 
@@ -278,7 +298,7 @@ def main(argv=None):
         print(f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
               f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
               "rigid tendon, no pennation; rollout writes the full state every step), median of "
-              f"{args.repeats}:\n")
+              f"{args.repeats}, timed in the same rounds as ours:\n")
         print("| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
         for k, batch, rate in mj:
             print(f"| {k} | {batch} | {rate:.3g} |")

@@ -34,9 +34,21 @@ def test_opensim_sweep_gets_more_accurate_as_the_accuracy_tightens():
 
 @needs_mujoco
 def test_mujoco_layouts_step_every_muscle():
-    rows = speed.mujoco_speed(32, 10, 1, layouts=(1, 16, 64))
-    assert [(k, batch) for k, batch, _ in rows] == [(1, 32), (16, 2)]  # 64 > N is skipped
-    assert all(rate > 0 for *_, rate in rows)
+    from mujoco import rollout
+
+    runs = speed.mujoco_runs(32, 10, layouts=(1, 16, 64))
+    assert list(runs) == [1, 16]  # 64 muscles per model > N is skipped
+    for k, run in runs.items():
+        state, _ = run()
+        assert run.args[0].nu == k and state.shape[:2] == (32 // k, 10)  # models x steps
+    rollout.shutdown_persistent_pool()
+
+
+def test_rounds_call_everything_once_first_then_time_each_round_side_by_side():
+    calls = []
+    first, seconds = speed.rounds({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, 3, "test")
+    assert calls == ["a", "b"] * 4  # the untimed first calls, then 3 rounds of both
+    assert set(first) == set(seconds) == {"a", "b"} and all(v >= 0 for v in (*first.values(), *seconds.values()))
 
 
 @needs_mujoco
@@ -72,15 +84,21 @@ def test_speed_refuses_cuda_without_cuda():
         speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco"])
 
 
-def test_env_speed_times_the_single_env_and_the_vector_env():
+def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode():
     import gymnasium as gym
 
     from aflc_gym.envs import speed as env_speed
     from aflc_gym.envs.force_tracking import ForceTrackingVectorEnv
 
-    for make, n in ((lambda n: gym.make("aflc_gym/ForceTracking-v0"), 1), (lambda n: ForceTrackingVectorEnv(n), 3)):
-        rate, first = env_speed._rate(make, n, 2, 1)
-        assert rate > 0 and first > 0
+    jobs = {("single", 1): (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),
+            ("vector", 3): (lambda n: ForceTrackingVectorEnv(n), True)}
+    # Two rounds of a whole episode each: the single env is reset between them
+    # (it refuses a step past its episode).
+    rates, first = env_speed._rates(jobs, env_speed.EPISODE_STEPS, 2)
+    assert set(rates) == set(first) == set(jobs)
+    assert all(v > 0 for v in (*rates.values(), *first.values()))
+    with pytest.raises(SystemExit):
+        env_speed.main(["--steps", str(env_speed.EPISODE_STEPS + 1)])
 
 
 def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside_ours(tmp_path, capsys):
@@ -97,10 +115,10 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     fake.write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path}/argv\necho 'MyoSuite banner'\necho '{json.dumps(peer)}'\n")
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
     args = argparse.Namespace(myosuite_python=str(fake), steps=7, repeats=2)
-    env_speed._myosuite_peer(args, {("single env, gym.make, compiled physics", 1): 3000.0})
+    env_speed._myosuite_peer(args, {("single env, gym.make, compiled step", 1): 3000.0})
     out = capsys.readouterr().out
     assert "2e+03 env-steps/s" in out and "6 MuJoCo muscle actuators" in out
-    assert "single env, gym.make, compiled physics: 1.5x MyoSuite's env-steps/s" in out
+    assert "single env, gym.make, compiled step: 1.5x MyoSuite's env-steps/s" in out
     argv = (tmp_path / "argv").read_text().split()
     assert argv[0].endswith("myosuite_rate.py") and argv[1:] == [env_speed.MYOSUITE_ENV, "7", "2"]
     fake.write_text("#!/bin/sh\necho 'No module named myosuite' >&2\nexit 1\n")

@@ -298,7 +298,7 @@ def _excitation_substep(activation, action, dt, m, p):
 
 
 def _stimulation_initial(m, n, device, dtype):
-    # Distinct tensors: compiled physics guards on aliasing, and a later step's state has none.
+    # Distinct tensors: the compiled step guards on aliasing, and a later step's state has none.
     zeros = lambda: torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)  # noqa: E731
     return PulseState(torch.ones(n, device=device, dtype=dtype), zeros(), zeros(), zeros(), zeros() > 0, zeros() + 1.0)
 
