@@ -53,9 +53,10 @@ def _compiled(fn, batch_size):
 
     Every dimension of 2 or more of the tensor arguments is dynamic unless
     the code fixes it, so one compile serves every batch size from 2 and
-    every trial length (numbers such as ``dt`` are constants). On CPU the wrapper around the kernels is C++
-    (``cpp_wrapper``): a loop over time (:func:`torch._higher_order_ops.scan`)
-    then costs no Python per step, which is what limits one muscle.
+    every trial length (numbers such as ``dt`` are constants). On CPU the
+    wrapper around the kernels is C++ (``cpp_wrapper``): a loop over time
+    (:func:`torch._higher_order_ops.scan`) then costs no Python per step,
+    which is what limits one muscle.
     """
     cache = {}
 
