@@ -59,20 +59,26 @@ def _time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def rounds(runs: dict, repeats: int, desc: str):
+def rounds(runs: dict, repeats: int, desc: str, before: dict | None = None):
     """Seconds of the first call and median seconds of ``repeats`` timed calls
     of each of ``runs`` (``{key: call}``).
 
     Every call is made once first (curve tables, compilation, MuJoCo's thread
     pool); then each round times every one in turn, so that the machine's
     drift over the run reaches all alike: the ratios printed are between
-    calls timed side by side.
+    calls timed side by side. ``before`` (``{key: call}``, optional) runs,
+    untimed, before every call of its key (an env's reset).
     """
-    first = {key: _time(run, 1) for key, run in tqdm(runs.items(), desc=f"{desc}: first calls", unit="config")}
+    def timed(key):
+        if before:
+            before[key]()
+        return _time(runs[key], 1)
+
+    first = {key: timed(key) for key in tqdm(runs, desc=f"{desc}: first calls", unit="config")}
     times = {key: [] for key in runs}
     for _ in tqdm(range(repeats), desc=f"{desc}: rounds", unit="round"):
-        for key, run in runs.items():
-            times[key].append(_time(run, 1))
+        for key in runs:
+            times[key].append(timed(key))
     return first, {key: statistics.median(t) for key, t in times.items()}
 
 

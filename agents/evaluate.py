@@ -10,7 +10,7 @@ soleus) and on a different plant (``millard-variant``: the Millard model, no
 coupling, with a 10 % longer optimal fiber length, 20 % slower fibers and a
 softer tendon). Each condition runs ``--episodes`` episodes as one batched
 env per seed in ``--seeds`` (default 101 and 102: held out from training,
-seed 0, and from the baselines' tuning seeds 1-3), with the compiled step (`backend="compile"`).
+seed 0, and from the baselines' tuning seeds 1-3), with the compiled step (``backend="compile"``).
 
 The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
 target kind mixed in one batch (each episode draws one), MT length still or

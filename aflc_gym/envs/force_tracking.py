@@ -22,7 +22,7 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
   instead of the nominal model (sim-to-real gap studies).
 - ``backend``: "eager" or "compile": a control step (its ten physics
   sub-steps, reward and observation) as one torch.compile call, much faster
-  at every num_envs; the first step compiles, for ~25 s for one env and
+  at every num_envs; the first step compiles, for 25-50 s for one env and
   ~1 min for any larger num_envs on 2 cores (seconds once torch's on-disk
   cache holds it). ``aflc-gym env-speed`` measures both.
 

@@ -9,7 +9,7 @@ batched vector env (numpy and torch outputs, eager and compiled),
 for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms, with pulses,
 calcium per motor-unit bin and fatigue, per 20 ms control step) the single
 env and the native vector env, eager and compiled. A compiled
-step pays its compilation in the first step, reported apart.
+step pays its compilation in the first timing, reported apart.
 
 With ``--myosuite-python``, the same run times MyoSuite's
 ``myoElbowPose1D6MRandom-v0`` as a peer of the single env, in MyoSuite's own
@@ -22,16 +22,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import time
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from ..speed import rounds
 from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
 from .task import TaskConfig
 
@@ -41,33 +41,27 @@ EPISODE_STEPS = TaskConfig.episode_steps
 
 def _rates(jobs, steps, repeats):
     """Env-steps per second (median of ``repeats`` timings of ``steps`` control
-    steps) and seconds of the first step (compilation, for a compiled step),
-    each keyed like ``jobs``: ``{(name, num_envs): (make, torch_actions)}``.
+    steps) and seconds of the first such timing (compilation, for a compiled
+    step), each keyed like ``jobs``: ``{(name, num_envs): (make, torch_actions)}``.
 
-    Every env is made and stepped once first; then each round times every env
-    in turn, so that the machine's drift over the run reaches all alike.
+    Every env is made first, then timed by :func:`aflc_gym.speed.rounds`.
+    Each is reset, untimed, before every timing: a single env must not step
+    past its episode.
     """
-    envs, first = {}, {}
-    for (name, n), (make, torch_actions) in tqdm(jobs.items(), desc="env speed: first steps", unit="config"):
+    runs, resets = {}, {}
+    for (name, n), (make, torch_actions) in jobs.items():
         env = make(n)
-        reset = (lambda env=env: env.reset(seed=0)) if not hasattr(env, "step_async") else env.reset
-        reset()
+        resets[(name, n)] = (lambda env=env: env.reset(seed=0)) if not hasattr(env, "step_async") else env.reset
         shape = (n, env.action_space.shape[-1]) if hasattr(env, "num_envs") else env.action_space.shape
         action = torch.full(shape, 0.4) if torch_actions else np.full(shape, 0.4, np.float32)
-        start = time.perf_counter()
+        runs[(name, n)] = partial(_steps, env, action, steps)
+    first, seconds = rounds(runs, repeats, "env speed", before=resets)
+    return {(name, n): n * steps / seconds[(name, n)] for name, n in jobs}, first
+
+
+def _steps(env, action, steps: int) -> None:
+    for _ in range(steps):
         env.step(action)
-        first[(name, n)] = time.perf_counter() - start
-        envs[(name, n)] = env, reset, action
-    times = {key: [] for key in jobs}
-    for _ in tqdm(range(repeats), desc="env speed: rounds", unit="round"):
-        for key, (env, reset, action) in envs.items():
-            # A single env must not step past its episode; the reset is not timed.
-            reset()
-            start = time.perf_counter()
-            for _ in range(steps):
-                env.step(action)
-            times[key].append(time.perf_counter() - start)
-    return {(name, n): n * steps / statistics.median(times[(name, n)]) for name, n in jobs}, first
 
 
 def main(argv=None):
@@ -111,8 +105,8 @@ def main(argv=None):
     for name in variants:
         cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
         print(f"| {name} | " + " | ".join(cells) + " |")
-    print("\nfirst step, s (compilation, or loading it from torch's on-disk cache; one compile serves "
-          "every num_envs from 2):\n")
+    print(f"\nfirst {args.steps} steps, s (compilation, or loading it from torch's on-disk cache; one compile "
+          "serves every num_envs from 2):\n")
     print("| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
     print("|---|" + "---|" * len(args.sizes))
     for name in (name for name in variants if "compiled" in name):
