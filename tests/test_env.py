@@ -172,6 +172,24 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
     assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
 
 
+@pytest.mark.parametrize("env_class", [aflc_gym.ForceTrackingEnv, aflc_gym.StimulationTrackingEnv])
+def test_compiled_single_env_matches_eager(env_class):
+    """One environment compiles apart from a batch (its physics steps
+    unrolled, not a scan), and matches eager within the force balance both
+    hold. Three physics steps per control step, not the default 10 or 8:
+    the unrolled graph, and its compile time, grow with them."""
+    kw = dict(episode_steps=8, displacement_mm=8.0, control_dt=3 * env_class.vector_class.config_class.physics_dt)
+    eager, fused = env_class(**kw), env_class(backend="compile", **kw)
+    actions = np.random.default_rng(1).uniform(0, 1, (8, eager.action_space.shape[0])).astype(np.float32)
+    runs = []
+    for env in (eager, fused):
+        obs, _ = env.reset(seed=4)
+        runs.append([obs] + [env.step(a)[0] for a in actions])
+    a, b = np.array(runs[0]), np.array(runs[1])
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(a[1], a[4])  # the force moved
+
+
 def test_torch_output():
     env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu")
     obs, _ = env.reset(seed=0)

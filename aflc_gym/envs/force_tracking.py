@@ -22,9 +22,10 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
   instead of the nominal model (sim-to-real gap studies).
 - ``backend``: "eager" or "compile": a control step (its ten physics
   sub-steps, reward and observation) as one torch.compile call, much faster
-  at every num_envs; the first step compiles, for 25-50 s for one env and
-  ~1 min for any larger num_envs on 2 cores (seconds once torch's on-disk
-  cache holds it). ``aflc-gym env-speed`` measures both.
+  at every num_envs; the first step compiles, on 2 cores for ~1 min for one
+  env (its physics steps unrolled into one kernel; ~3.5 min for the
+  stimulation task's) and ~1 min for any larger num_envs (seconds once
+  torch's on-disk cache holds it). ``aflc-gym env-speed`` measures both.
 
 ``StimulationTracking`` takes the same keywords, with other defaults, and
 these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
