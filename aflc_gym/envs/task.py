@@ -532,7 +532,7 @@ def physics_step(muscle: MuscleState, drive_state, action, mt_length, mt_velocit
 
 def _loop(body, carry, xs):
     """:func:`~torch._higher_order_ops.scan.scan` as a Python loop, so that
-    eager steps may branch on the data."""
+    eager steps may branch on the data (and compiled, the steps unroll)."""
     ys = []
     for x in xs:
         carry, y = body(carry, x)
@@ -604,10 +604,10 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: batch. One environment's physics steps are unrolled into one kernel: an
 #: iteration of a scan costs ~15 µs beyond its kernel (its tensor handles
 #: and buffers), more than a step's own arithmetic. Unrolled, the single env
-#: ran 1.5x-1.8x faster in interleaved runs; it compiles in ~80 s, not ~25 s
-#: (the stimulation task's ~230 s, not ~20 s). A batch's physics steps stay a
-#: scan: unrolled, its vectorised kernel took 10 min to compile (then 1.3e6
-#: env-steps/s at 16 384 envs, against 1.0e6-1.2e6 as a scan).
+#: ran 1.5x-1.8x faster in interleaved runs; it compiles in ~60-80 s, not
+#: ~25-50 s (the stimulation task's in ~210-230 s). A batch's physics steps
+#: stay a scan: unrolled, its vectorised kernel took 10 min to compile (then
+#: 1.3e6 env-steps/s at 16 384 envs, against 1.0e6-1.2e6 as a scan).
 _COMPILED_STEPS = {one: _compiled(partial(_step, solve=newton_step, loop=_loop if one else _scan),
                                   lambda cfg, model, s, action: action.shape[0]) for one in (True, False)}
 
