@@ -46,10 +46,10 @@ def _tensors(x):
             yield from _tensors(item)
 
 
-def _compiled(fn, batch_size):
+def _compiled(fn, batch_size, one=None):
     """``fn`` through torch.compile, compiled on first call per device type,
     once for one muscle and once for any batch (``batch_size(*args)``, N, of 2
-    or more).
+    or more); ``one``, if given, is compiled for one muscle instead of ``fn``.
 
     Every dimension of 2 or more of the tensor arguments is dynamic unless
     the code fixes it, so one compile serves every batch size from 2 and
@@ -80,7 +80,7 @@ def _compiled(fn, batch_size):
                 # 16 384-env step serial (1.7x slower), so loops over a batch
                 # are always parallel.
                 options["cpp.min_chunk_size"] = 1
-            cache[key] = torch.compile(fn, fullgraph=True, options=options)
+            cache[key] = torch.compile(fn if key[1] or one is None else one, fullgraph=True, options=options)
         # scan takes no symbolic float, which torch would make of a number
         # (dt, a drive constant) that differs from the first compile's. Set
         # and restored by hand: config.patch costs ~40 µs a call.

@@ -13,13 +13,14 @@ from aflc_gym.envs import Plant, task
 SHORT = dict(episode_steps=6)
 
 
-def rollout(env, seed, steps, action=0.4):
+def observations(env, seed, actions):
+    """The observations from a reset with ``seed`` and then after each of ``actions``."""
     obs, _ = env.reset(seed=seed)
-    out = [obs]
-    for _ in range(steps):
-        obs = env.step(np.full(env.action_space.shape, action, np.float32))[0]
-        out.append(obs)
-    return np.array(out)
+    return np.array([obs] + [env.step(a)[0] for a in actions])
+
+
+def rollout(env, seed, steps, action=0.4):
+    return observations(env, seed, np.full((steps, *env.action_space.shape), action, np.float32))
 
 
 def test_checkers_pass():
@@ -162,11 +163,7 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
     eager = vector_env(**kw)
     fused = vector_env(backend="compile", **kw)
     actions = np.random.default_rng(0).uniform(0, 1, (12, 16, eager.single_action_space.shape[0])).astype(np.float32)
-    runs = []
-    for env in (eager, fused):
-        obs, _ = env.reset(seed=3)
-        runs.append([obs] + [env.step(a)[0] for a in actions])
-    a, b = np.array(runs[0]), np.array(runs[1])
+    a, b = (observations(env, 3, actions) for env in (eager, fused))
     assert reruns and all(n < 16 for n in reruns)  # only the unconverged environments ran again
     np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
     assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
@@ -181,11 +178,7 @@ def test_compiled_single_env_matches_eager(env_class):
     kw = dict(episode_steps=8, displacement_mm=8.0, control_dt=3 * env_class.vector_class.config_class.physics_dt)
     eager, fused = env_class(**kw), env_class(backend="compile", **kw)
     actions = np.random.default_rng(1).uniform(0, 1, (8, eager.action_space.shape[0])).astype(np.float32)
-    runs = []
-    for env in (eager, fused):
-        obs, _ = env.reset(seed=4)
-        runs.append([obs] + [env.step(a)[0] for a in actions])
-    a, b = np.array(runs[0]), np.array(runs[1])
+    a, b = (observations(env, 4, actions) for env in (eager, fused))
     np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
     assert not np.allclose(a[1], a[4])  # the force moved
 

@@ -600,25 +600,25 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     return _step(cfg, model, s, action, muscle_step, _loop)[:4]
 
 
-#: The compiled control step, for one environment (``True``) and for a
-#: batch. One environment's physics steps are unrolled into one kernel: an
-#: iteration of a scan costs ~15 µs beyond its kernel (its tensor handles
-#: and buffers), more than a step's own arithmetic. Unrolled, the single env
-#: ran 1.5x-1.8x faster in interleaved runs; it compiles in ~60-80 s, not
-#: ~25-50 s (the stimulation task's in ~210-230 s). A batch's physics steps
-#: stay a scan: unrolled, its vectorised kernel took 10 min to compile (then
-#: 1.3e6 env-steps/s at 16 384 envs, against 1.0e6-1.2e6 as a scan).
-_COMPILED_STEPS = {one: _compiled(partial(_step, solve=newton_step, loop=_loop if one else _scan),
-                                  lambda cfg, model, s, action: action.shape[0]) for one in (True, False)}
+#: The compiled control step. One environment's physics steps are unrolled
+#: into one kernel: an iteration of a scan costs ~15 µs beyond its kernel
+#: (its tensor handles and buffers), more than a step's own arithmetic.
+#: Unrolled, the single env ran 1.5x-1.8x faster in interleaved runs; it
+#: compiles in ~60-80 s, not ~25-50 s (the stimulation task's in ~210-230 s).
+#: A batch's physics steps stay a scan: unrolled, its vectorised kernel took
+#: 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs, against
+#: 1.0e6-1.2e6 as a scan).
+_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: action.shape[0],
+                           one=partial(_step, solve=newton_step, loop=_loop))
 
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
-    """:func:`_step` as one compiled call (:data:`_COMPILED_STEPS`): its
-    physics steps are :func:`~aflc_gym.models.newton_step`, which runs all
+    """:func:`_step` as one compiled call (``_compiled_step``): its physics
+    steps are :func:`~aflc_gym.models.newton_step`, which runs all
     ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
     environments where a physics step did not converge take the control
     step again eagerly."""
-    *result, unconverged = _COMPILED_STEPS[action.shape[0] == 1](cfg, model, s, action)
+    *result, unconverged = _compiled_step(cfg, model, s, action)
     if not bool(unconverged.any()):
         return tuple(result)
     index = unconverged.nonzero()[:, 0]
