@@ -103,10 +103,11 @@ class Curve:
     def __post_init__(self):
         self._validate()
         pts = torch.tensor([_corner(*c) for c in self._corners()], dtype=torch.float64)
-        self._px = pts[..., 0]  # (segments, 6)
-        self._py = pts[..., 1]
-        self._x_knots = torch.cat([self._px[:, 0], self._px[-1:, 5]])
-        self._resolved: dict = {}
+        # Frozen, as a table is built from the parameters once; these are derived.
+        object.__setattr__(self, "_px", pts[..., 0])  # (segments, 6)
+        object.__setattr__(self, "_py", pts[..., 1])
+        object.__setattr__(self, "_x_knots", torch.cat([self._px[:, 0], self._px[-1:, 5]]))
+        object.__setattr__(self, "_resolved", {})
 
     def _validate(self):
         """Subclasses raise ValueError for parameters outside the valid range."""
@@ -125,7 +126,7 @@ class Curve:
         if not hasattr(self, "_xs"):
             u = torch.linspace(0.0, 1.0, self._U_SAMPLES + 1, dtype=torch.float64)
             xs, _ = _bernstein5(u[None, :], self._px[:, None, :])
-            self._xs = torch.cat([xs[:, :-1].reshape(-1), xs[-1:, -1]])
+            object.__setattr__(self, "_xs", torch.cat([xs[:, :-1].reshape(-1), xs[-1:, -1]]))
         return self._xs
 
     def exact(self, x) -> tuple[torch.Tensor, torch.Tensor]:
@@ -266,7 +267,7 @@ def _check(name, value, lo, hi, lo_open=True, hi_open=True):
         raise ValueError(f"{name} must be in {lb}{lo}, {hi}{rb}, got {value}")
 
 
-@dataclass(eq=False, repr=False)
+@dataclass(eq=False, repr=False, frozen=True)
 class ActiveForceLengthCurve(Curve):
     """Active force-length f_L(l̃) of normalised fiber length l̃ = l_M/l_opt.
 
@@ -313,7 +314,7 @@ class ActiveForceLengthCurve(Curve):
         ]
 
 
-@dataclass(eq=False, repr=False)
+@dataclass(eq=False, repr=False, frozen=True)
 class ForceVelocityCurve(Curve):
     """Force-velocity multiplier f_V(ṽ) of normalised fiber velocity
     ṽ = v_M/(v_max l_opt), negative when shortening; f_V(0) = 1.
@@ -358,7 +359,7 @@ class ForceVelocityCurve(Curve):
         ]
 
 
-@dataclass(eq=False, repr=False)
+@dataclass(eq=False, repr=False, frozen=True)
 class FiberForceLengthCurve(Curve):
     """Passive fiber force f_PE(l̃) of normalised fiber length; zero below
     1 + strain_at_zero_force."""
@@ -387,7 +388,7 @@ class FiberForceLengthCurve(Curve):
         return [(x0, 0.0, 0.0, xlow, ylow, klow, c), (xlow, ylow, klow, x1, 1.0, kiso, c)]
 
 
-@dataclass(eq=False, repr=False)
+@dataclass(eq=False, repr=False, frozen=True)
 class TendonForceLengthCurve(Curve):
     """Tendon force f_T(l̃_T) of normalised tendon length l̃_T = l_T/l_s; zero
     when slack, a curved toe up to ``norm_force_at_toe_end``, then linear."""

@@ -29,7 +29,7 @@ _RANGES = {
 }
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, frozen=True)
 class MuscleParams:
     """Parameters of one muscle or of a batch of N different muscles.
 
@@ -42,6 +42,8 @@ class MuscleParams:
     little between muscles; per-muscle curves would need per-muscle tables).
     Each model uses them as OpenSim 4.6 does for that variant (see
     :data:`aflc_gym.MODELS`).
+
+    Frozen, as the curves are: :meth:`replace` makes a changed copy.
 
     Fields:
         max_isometric_force: f_o, N.
@@ -77,10 +79,10 @@ class MuscleParams:
                 if value.dtype == object or not np.issubdtype(value.dtype, np.number):
                     raise TypeError(f"{name} must be numeric, got a NumPy array of dtype {value.dtype}")
                 value = float(value) if value.ndim == 0 else torch.as_tensor(value, dtype=torch.float64)
-                setattr(self, name, value)
+                object.__setattr__(self, name, value)
             elif isinstance(value, (np.floating, np.integer)):
                 value = float(value)
-                setattr(self, name, value)
+                object.__setattr__(self, name, value)
             if isinstance(value, torch.Tensor):
                 if value.dim() > 1:
                     raise ValueError(f"{name} must be a float or a tensor of shape (N,), got shape {tuple(value.shape)}")

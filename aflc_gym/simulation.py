@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch._higher_order_ops.scan import scan
 
+from .exported import Exported
 from .models import (MuscleState, _subset, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
                      pennation_and_tendon_length, static_equilibrium)
 from .params import MuscleParams
@@ -47,50 +48,61 @@ def _tensors(x):
 
 
 def _compiled(fn, batch_size, one=None):
-    """``fn`` through torch.compile, compiled on first call per device type,
-    once for one muscle and once for any batch (``batch_size(*args)``, N, of 2
-    or more); ``one``, if given, is compiled for one muscle instead of ``fn``.
+    """``fn`` compiled on first call per device type, once for one muscle
+    and once for any batch (``batch_size(*args)``, N, of 2 or more);
+    ``one``, if given, serves one muscle instead of ``fn``.
 
-    Every dimension of 2 or more of the tensor arguments is dynamic unless
-    the code fixes it, so one compile serves every batch size from 2 and
-    every trial length (numbers such as ``dt`` are constants). On CPU the
-    wrapper around the kernels is C++ (``cpp_wrapper``): a loop over time
+    Through torch.compile, every dimension of 2 or more of the tensor
+    arguments is dynamic unless the code fixes it, so one compile serves
+    every batch size from 2 and every trial length (numbers such as ``dt``
+    are constants). On CPU the wrapper around the kernels is C++
+    (``cpp_wrapper``): a loop over time
     (:func:`torch._higher_order_ops.scan`) then costs no Python per step,
-    which is what limits one muscle.
+    which is what limits one muscle. ``one`` on CPU is compiled ahead of time
+    (:class:`~aflc_gym.exported.Exported`): a torch.compile call's guards and
+    wrappers cost ~100 µs, more than one environment's control step.
     """
     cache = {}
 
+    def compile(device, batched):
+        if one is not None and device == "cpu" and not batched:
+            return Exported(one)
+        # Each model, dtype and batch structure is one specialisation of
+        # the same function; the default limit of 8 is too few for a sweep.
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
+        options = {"cpp_wrapper": device == "cpu"}
+        if batched:
+            # Inductor runs a loop in parallel if its size hint, the batch
+            # size of the first call, is large enough; the compile serves
+            # every batch after it. 64 envs first made every later
+            # 16 384-env step serial (1.7x slower), so loops over a batch
+            # are always parallel.
+            options["cpp.min_chunk_size"] = 1
+        compiled = torch.compile(fn if batched or one is None else one, fullgraph=True, options=options)
+
+        def call(*args):
+            for t in _tensors(args):
+                for dim, size in enumerate(t.shape):
+                    if size >= 2:
+                        torch._dynamo.maybe_mark_dynamic(t, dim)
+            # scan takes no symbolic float, which torch would make of a number
+            # (dt, a drive constant) that differs from the first compile's. Set
+            # and restored by hand: config.patch costs ~40 µs a call.
+            config = torch._dynamo.config
+            specialize = config.specialize_float
+            config.specialize_float = True
+            try:
+                return compiled(*args)
+            finally:
+                config.specialize_float = specialize
+
+        return call
+
     def call(*args):
-        tensors = list(_tensors(args))
-        for t in tensors:
-            for dim, size in enumerate(t.shape):
-                if size >= 2:
-                    torch._dynamo.maybe_mark_dynamic(t, dim)
-        device = tensors[0].device.type
-        key = device, batch_size(*args) > 1
+        key = next(_tensors(args)).device.type, batch_size(*args) > 1
         if key not in cache:
-            # Each model, dtype and batch structure is one specialisation of
-            # the same function; the default limit of 8 is too few for a sweep.
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
-            options = {"cpp_wrapper": device == "cpu"}
-            if key[1]:
-                # Inductor runs a loop in parallel if its size hint, the batch
-                # size of the first call, is large enough; the compile serves
-                # every batch after it. 64 envs first made every later
-                # 16 384-env step serial (1.7x slower), so loops over a batch
-                # are always parallel.
-                options["cpp.min_chunk_size"] = 1
-            cache[key] = torch.compile(fn if key[1] or one is None else one, fullgraph=True, options=options)
-        # scan takes no symbolic float, which torch would make of a number
-        # (dt, a drive constant) that differs from the first compile's. Set
-        # and restored by hand: config.patch costs ~40 µs a call.
-        config = torch._dynamo.config
-        specialize = config.specialize_float
-        config.specialize_float = True
-        try:
-            return cache[key](*args)
-        finally:
-            config.specialize_float = specialize
+            cache[key] = compile(*key)
+        return cache[key](*args)
 
     return call
 

@@ -21,11 +21,13 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
 - ``plant``: an :class:`~aflc_gym.envs.task.Plant` to produce the force
   instead of the nominal model (sim-to-real gap studies).
 - ``backend``: "eager" or "compile": a control step (its ten physics
-  sub-steps, reward and observation) as one torch.compile call, much faster
+  sub-steps, reward and observation) as one compiled call, much faster
   at every num_envs; the first step compiles, on 2 cores for ~1 min for one
-  env (its physics steps unrolled into one kernel; ~3.5 min for the
-  stimulation task's) and ~1 min for any larger num_envs (seconds once
-  torch's on-disk cache holds it). ``aflc-gym env-speed`` measures both.
+  env (its physics steps unrolled into one kernel, compiled ahead of time
+  on CPU and kept in ``$AFLC_GYM_CACHE``, default ``~/.cache/aflc_gym``;
+  ~3.5 min for the stimulation task's) and ~1 min for any larger num_envs
+  (torch.compile). Later processes load them in seconds.
+  ``aflc-gym env-speed`` measures both.
 
 ``StimulationTracking`` takes the same keywords, with other defaults, and
 these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):

@@ -66,7 +66,7 @@ LENGTH_SCALE = 0.01
 RECRUITMENT_BINS = 10
 
 
-@dataclass
+@dataclass(frozen=True)
 class Plant:
     """The muscle that produces the force (default: the task's own model).
 
@@ -79,15 +79,23 @@ class Plant:
     params: MuscleParams
     coefficients: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        object.__setattr__(self, "coefficients", dict(self.coefficients))  # the caller's dict may change
+
 
 def _check_number(name, v, lo, hi):
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (lo <= v <= hi):
         raise ValueError(f"{name} must be a finite number in [{lo}, {hi}], got {v!r}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class TaskConfig:
-    """Constants of the force-tracking task; every field is documented in the Gymnasium env."""
+    """Constants of the force-tracking task; every field is documented in the Gymnasium env.
+
+    Frozen (and its dicts copied): the compiled single env's code holds their
+    values, and the reachable force is cached; ``dataclasses.replace`` makes
+    another.
+    """
 
     drive_name: ClassVar[str] = "excitation"
     model: str = "aflc1"
@@ -108,6 +116,7 @@ class TaskConfig:
     _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        object.__setattr__(self, "coefficients", dict(self.coefficients))
         if self.plant is not None and not isinstance(self.plant, Plant):
             raise ValueError("plant must be an aflc_gym.envs.Plant")
         for role, name in (("model", self.model), ("plant model", self.plant_spec.model)):
@@ -117,7 +126,7 @@ class TaskConfig:
         if not isinstance(self.params, MuscleParams) or self.params.batch_size() is not None:
             raise ValueError("params must be a single-muscle MuscleParams (floats, not tensors)")
         for name in ("control_dt", "physics_dt"):
-            setattr(self, name, as_seconds(name, getattr(self, name)))
+            object.__setattr__(self, name, as_seconds(name, getattr(self, name)))
         ratio = self.control_dt / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})")
@@ -126,14 +135,14 @@ class TaskConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < (1 if name == "episode_steps" else 0):
                 raise ValueError(f"{name} must be a {'positive' if name == 'episode_steps' else 'non-negative'} integer, got {v!r}")
         # A single kind given as a string is one kind, not its letters.
-        self.targets = (self.targets,) if isinstance(self.targets, str) else tuple(self.targets)
+        object.__setattr__(self, "targets", (self.targets,) if isinstance(self.targets, str) else tuple(self.targets))
         bad = [t for t in self.targets if t not in TARGET_KINDS]
         if not self.targets or bad:
             raise ValueError(f"targets must be a non-empty subset of {TARGET_KINDS}, got {self.targets!r}")
         displacements = self.displacement_mm if isinstance(self.displacement_mm, (tuple, list)) else (self.displacement_mm,)
         if not displacements or not all(isinstance(d, (int, float)) and 0 <= d <= 20 for d in displacements):
             raise ValueError(f"displacement_mm must be in [0, 20] mm, or a tuple of such values, got {self.displacement_mm!r}")
-        self.displacement_mm = tuple(float(d) for d in displacements) if isinstance(self.displacement_mm, (tuple, list)) else float(self.displacement_mm)
+        object.__setattr__(self, "displacement_mm", tuple(float(d) for d in displacements) if isinstance(self.displacement_mm, (tuple, list)) else float(self.displacement_mm))
         for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
                          ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
             _check_number(name, getattr(self, name), 0, hi)
@@ -178,7 +187,7 @@ class TaskConfig:
         return None
 
 
-@dataclass
+@dataclass(frozen=True)
 class StimulationConfig(TaskConfig):
     """Constants of the stimulation task; every field is documented in the Gymnasium env.
 
@@ -406,7 +415,7 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
                               dtype=torch.float64)
         full = cfg.full_drive * torch.ones_like(grid)
         _, out = at_rest(grid, full, m, model, coeffs)
-        cfg._reachable = (float(grid[0]), float(grid[1] - grid[0]), out.force)
+        object.__setattr__(cfg, "_reachable", (float(grid[0]), float(grid[1] - grid[0]), out.force))
     start, step, force = cfg._reachable
     force = force.to(device=lmt.device, dtype=lmt.dtype)
     u = ((lmt - start) / step).clamp(0, len(force) - 1)
@@ -605,9 +614,11 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: (its tensor handles and buffers), more than a step's own arithmetic.
 #: Unrolled, the single env ran 1.5x-1.8x faster in interleaved runs; it
 #: compiles in ~60-80 s, not ~25-50 s (the stimulation task's in ~210-230 s).
-#: A batch's physics steps stay a scan: unrolled, its vectorised kernel took
-#: 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs, against
-#: 1.0e6-1.2e6 as a scan).
+#: On CPU it is compiled ahead of time (:class:`~aflc_gym.exported.Exported`,
+#: kept on disk), which took its call from ~180-250 µs through torch.compile
+#: to ~75 µs. A batch's physics steps stay a scan: unrolled, its vectorised
+#: kernel took 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs,
+#: against 1.0e6-1.2e6 as a scan).
 _compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: action.shape[0],
                            one=partial(_step, solve=newton_step, loop=_loop))
 

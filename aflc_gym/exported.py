@@ -1,0 +1,177 @@
+"""A function compiled ahead of time by AOTInductor, for calls too small for torch.compile's per-call cost.
+
+A torch.compile call checks dynamo's guards in Python and runs AOT
+autograd's wrappers around the kernel: ~100-130 µs a call on this 2-core CPU,
+twice the kernel of one environment's control step. :class:`Exported` exports
+the function once per structure and tensor layout of its arguments
+(``torch.export``, then ``torch._inductor.aoti_compile_and_package``), and a
+call then costs a walk of the arguments, one C++ check of the tensors'
+layout (torch's own ``TensorGuards``) and the kernel.
+
+Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
+``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
+function and its non-tensor arguments (functions by qualified name), the
+tensors' shapes, strides, dtypes and devices, the torch version, the CPU's
+vector ISA and a hash of this package's source. A later process loads the
+package in milliseconds instead of compiling it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import torch
+import torch._inductor.cpu_vec_isa
+from torch._C._dynamo.guards import TensorGuards
+
+__all__ = ["Exported", "cache_dir"]
+
+#: Stands for a tensor in the skeleton of a call's arguments.
+_TENSOR = object()
+
+
+def cache_dir() -> Path:
+    """Where compiled packages are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
+    return Path(os.environ.get("AFLC_GYM_CACHE") or Path.home() / ".cache" / "aflc_gym")
+
+
+def _split(x, tensors: list):
+    """The skeleton of ``x``: ``x`` with each tensor appended to ``tensors``
+    and replaced by ``_TENSOR``; tuples, named tuples, lists and dicts are walked."""
+    if isinstance(x, torch.Tensor):
+        tensors.append(x)
+        return _TENSOR
+    if isinstance(x, (tuple, list)):
+        return type(x), tuple(_split(item, tensors) for item in x)
+    if isinstance(x, dict):
+        return dict, tuple(x), tuple(_split(item, tensors) for item in x.values())
+    return x
+
+
+def _fill(skeleton, tensors):
+    """The inverse of :func:`_split`: the skeleton with its tensors from the iterator ``tensors``."""
+    if skeleton is _TENSOR:
+        return next(tensors)
+    if isinstance(skeleton, tuple) and skeleton and isinstance(skeleton[0], type):
+        kind = skeleton[0]
+        if kind is dict:
+            return dict(zip(skeleton[1], (_fill(item, tensors) for item in skeleton[2])))
+        items = [_fill(item, tensors) for item in skeleton[1]]
+        return kind(*items) if hasattr(kind, "_fields") else kind(items)
+    return skeleton
+
+
+def _describe(x) -> str:
+    """The skeleton ``x`` as text that is the same in every process: functions and types by qualified name,
+    tensors held by other objects by their values' hash."""
+    if x is _TENSOR:
+        return "tensor"
+    if isinstance(x, torch.Tensor):  # a constant inside an object: its values shape the code
+        data = x.detach().cpu().contiguous()
+        return f"tensor({tuple(x.shape)}, {x.dtype}, sha256 {hashlib.sha256(data.view(torch.uint8).numpy()).hexdigest()})"
+    if isinstance(x, functools.partial):
+        return f"partial({_describe(x.func)}, {_describe(x.args)}, {_describe(x.keywords)})"
+    if isinstance(x, type) or (callable(x) and hasattr(x, "__qualname__") and not dataclasses.is_dataclass(x)):
+        return f"{x.__module__}.{x.__qualname__}"
+    if dataclasses.is_dataclass(x):
+        fields = ", ".join(f"{f.name}={_describe(getattr(x, f.name))}" for f in dataclasses.fields(x) if f.compare)
+        return f"{type(x).__qualname__}({fields})"
+    if isinstance(x, dict):
+        return "{" + ", ".join(f"{_describe(k)}: {_describe(v)}" for k, v in x.items()) + "}"
+    if isinstance(x, (tuple, list)):
+        return f"{type(x).__qualname__}(" + ", ".join(_describe(item) for item in x) + ")"
+    return repr(x)
+
+
+@functools.cache
+def _environment() -> str:
+    """What the compiled code depends on beyond the call: torch, the CPU and this package's source."""
+    source = hashlib.sha256()
+    root = Path(__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        source.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    isa = torch._inductor.cpu_vec_isa.pick_vec_isa()
+    return f"torch {torch.__version__}; {platform.machine()} {isa}; source {source.hexdigest()}"
+
+
+class _Entry(NamedTuple):
+    skeleton: object  # the arguments' skeleton (see _split)
+    text: str  # its _describe
+    guards: TensorGuards  # the tensors' layout
+    run: Callable  # list of tensors -> list of tensors
+    outputs: object  # the outputs' skeleton
+
+
+class Exported:
+    """``fn`` compiled ahead of time, once per structure and tensor layout of its arguments.
+
+    Calls must not need gradients (tensors that require grad are refused)
+    and ``fn`` must be pure: its non-tensor arguments are constants of the
+    compiled code, which serves only calls whose non-tensor arguments are
+    equal and whose tensors have the same shapes, strides, dtypes and
+    devices; any other call compiles (or loads) its own.
+    """
+
+    def __init__(self, fn: Callable):
+        self.fn = fn
+        self._entries: list[_Entry] = []
+
+    def __call__(self, *args):
+        tensors: list = []
+        skeleton = _split(args, tensors)
+        for entry in self._entries:
+            if entry.skeleton == skeleton and entry.guards.check(*tensors):
+                return _fill(entry.outputs, iter(entry.run(tensors)))
+        # Equal arguments in other objects (a reset's new parameters): the
+        # outputs carry the entry's, so the next call takes the test above.
+        text = _describe(skeleton)
+        for entry in self._entries:
+            if entry.text == text and entry.guards.check(*tensors):
+                return _fill(entry.outputs, iter(entry.run(tensors)))
+        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+            raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
+        entry = self._build(skeleton, text, tensors)
+        self._entries.append(entry)
+        return _fill(entry.outputs, iter(entry.run(tensors)))
+
+    def _build(self, skeleton, text: str, tensors) -> _Entry:
+        fn = self.fn
+
+        def flat(*args):
+            outputs: list = []
+            return _split(fn(*_fill(skeleton, iter(args))), outputs), tuple(outputs)
+
+        class Module(torch.nn.Module):
+            def forward(self, *args):
+                return flat(*args)[1]
+
+        with torch.no_grad():
+            outputs = flat(*tensors)[0]
+        layouts = [(tuple(t.shape), t.stride(), t.dtype, t.device.type) for t in tensors]
+        key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts)]).encode())
+        path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with torch.no_grad():
+                program = torch.export.export(Module(), tuple(tensors), strict=False)
+            # Written beside its final name and renamed: no process loads a half-written package.
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".pt2")
+            os.close(fd)
+            try:
+                # Planned memory: a few buffers instead of one allocation per
+                # intermediate (~150 for one env's step), 1.7x faster a call.
+                torch._inductor.aoti_compile_and_package(program, package_path=tmp, inductor_configs={"memory_planning": True})
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+        # Every size and stride given, so none is dynamic (None would be).
+        guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
+                              dynamic_dims_strides=[list(t.stride()) for t in tensors])
+        return _Entry(skeleton, text, guards, torch._inductor.aoti_load_package(str(path)).loader.run, outputs)

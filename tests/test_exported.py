@@ -1,0 +1,83 @@
+"""aflc_gym.exported: a function compiled ahead of time, its disk cache, and what makes it compile again."""
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import pytest
+import torch
+
+from aflc_gym import exported
+from aflc_gym.exported import Exported
+
+
+class State(NamedTuple):
+    x: torch.Tensor
+    v: torch.Tensor
+
+
+@dataclass(eq=False)
+class Spring:  # compared by identity, as MuscleParams is
+    stiffness: float
+
+
+def advance(spring: Spring, s: State, drive: dict, dt: float):
+    """A damped spring's semi-implicit Euler step: the new state, and a passed-through tensor."""
+    v = s.v + dt * (drive["force"] - spring.stiffness * s.x - 0.5 * s.v)
+    return State(s.x + dt * v, v), drive["force"]
+
+
+def args(dtype=torch.float32, stiffness=4.0):
+    s = State(torch.tensor([1.0, -0.5], dtype=dtype), torch.tensor([0.0, 2.0], dtype=dtype))
+    return Spring(stiffness), s, {"force": torch.tensor([0.3, 0.1], dtype=dtype)}, 0.01
+
+
+def packages(tmp_path):
+    return sorted((tmp_path / "aoti").glob("*.pt2"))
+
+
+def check(fn, call_args):
+    (s, force), (ref_s, ref_force) = fn(*call_args), advance(*call_args)
+    assert isinstance(s, State)
+    for a, b in zip((*s, force), (*ref_s, ref_force)):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("AFLC_GYM_CACHE", str(tmp_path))
+    return tmp_path
+
+
+def test_matches_the_function_and_reuses_its_package(cache, monkeypatch):
+    step = Exported(advance)
+    check(step, args())
+    assert len(packages(cache)) == 1
+    # Equal arguments in new objects (a reset's) take the same package, in
+    # this process and in a fresh one (a new Exported), without compiling.
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package",
+                        lambda *a, **k: pytest.fail("compiled again instead of loading the package"))
+    check(step, args())
+    check(Exported(advance), args())
+    assert len(step._entries) == 1 and len(packages(cache)) == 1
+
+
+def test_what_shapes_the_code_compiles_anew(cache, monkeypatch):
+    step = Exported(advance)
+    check(step, args())
+    check(step, args(stiffness=9.0))  # a constant of the code
+    check(step, args(torch.float64))  # a layout
+    s = args()[1]
+    check(step, (Spring(4.0), State(s.x[:1], s.v[:1]), {"force": torch.tensor([0.3])}, 0.01))  # a shape
+    check(step, (*args()[:3], 0.02))  # a number
+    assert len(packages(cache)) == 5
+    # A new torch, CPU or package source is another key.
+    monkeypatch.setattr(exported, "_environment", lambda: "another torch")
+    check(Exported(advance), args())
+    assert len(packages(cache)) == 6
+
+
+def test_refuses_gradients(cache):
+    spring, s, drive, dt = args()
+    with pytest.raises(ValueError, match="does not differentiate"):
+        Exported(advance)(spring, State(s.x.requires_grad_(), s.v), drive, dt)
+    assert not packages(cache)
