@@ -32,6 +32,7 @@ below ``NEWTON_TOLERANCE``, and what has not converged after
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
@@ -288,11 +289,20 @@ class MuscleTensors(NamedTuple):
     curves: MuscleParams  # the curves in use (numeric fields unused)
 
 
+#: Each parameter set's curves in use, per model rule (params are frozen):
+#: the same objects at every reset let a compiled single env
+#: (:class:`~aflc_gym.exported.Exported`) match its arguments by identity.
+_CURVES_IN_USE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def muscle_tensors(params: MuscleParams, model: Model, dtype, device) -> MuscleTensors:
     """Convert ``params`` to tensors of ``dtype`` on ``device`` for ``model``."""
     t = {n: torch.as_tensor(getattr(params, n), dtype=dtype, device=device) for n in params.numeric_fields()}
     sin_opt = torch.sin(t["pennation_angle"])
-    curves = model.curves_in_use(params)
+    rules = _CURVES_IN_USE.setdefault(params, {})
+    if model.curves_in_use not in rules:
+        rules[model.curves_in_use] = model.curves_in_use(params)
+    curves = rules[model.curves_in_use]
     # OpenSim: the fiber may not be shorter than the active curve's minimum
     # active length, nor so short that pennation exceeds its maximum.
     min_len = torch.clamp_min(sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length)
