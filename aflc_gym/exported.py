@@ -36,6 +36,14 @@ __all__ = ["Exported", "cache_dir"]
 _TENSOR = object()
 
 
+class _Node(NamedTuple):
+    """A container in a skeleton: its type, its keys (a dict's) and its items' skeletons."""
+
+    kind: type
+    keys: tuple | None
+    items: tuple
+
+
 def cache_dir() -> Path:
     """Where compiled packages are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
     return Path(os.environ.get("AFLC_GYM_CACHE") or Path.home() / ".cache" / "aflc_gym")
@@ -48,9 +56,9 @@ def _split(x, tensors: list):
         tensors.append(x)
         return _TENSOR
     if isinstance(x, (tuple, list)):
-        return type(x), tuple(_split(item, tensors) for item in x)
+        return _Node(type(x), None, tuple(_split(item, tensors) for item in x))
     if isinstance(x, dict):
-        return dict, tuple(x), tuple(_split(item, tensors) for item in x.values())
+        return _Node(dict, tuple(x), tuple(_split(item, tensors) for item in x.values()))
     return x
 
 
@@ -58,13 +66,28 @@ def _fill(skeleton, tensors):
     """The inverse of :func:`_split`: the skeleton with its tensors from the iterator ``tensors``."""
     if skeleton is _TENSOR:
         return next(tensors)
-    if isinstance(skeleton, tuple) and skeleton and isinstance(skeleton[0], type):
-        kind = skeleton[0]
-        if kind is dict:
-            return dict(zip(skeleton[1], (_fill(item, tensors) for item in skeleton[2])))
-        items = [_fill(item, tensors) for item in skeleton[1]]
-        return kind(*items) if hasattr(kind, "_fields") else kind(items)
+    if isinstance(skeleton, _Node):
+        items = [_fill(item, tensors) for item in skeleton.items]
+        if skeleton.kind is dict:
+            return dict(zip(skeleton.keys, items))
+        return skeleton.kind(*items) if hasattr(skeleton.kind, "_fields") else skeleton.kind(items)
     return skeleton
+
+
+def _leaves(skeleton):
+    """The non-tensor leaves of a skeleton, in order."""
+    if isinstance(skeleton, _Node):
+        for item in skeleton.items:
+            yield from _leaves(item)
+    elif skeleton is not _TENSOR:
+        yield skeleton
+
+
+def _substitute(skeleton, objects: dict):
+    """The skeleton with each leaf found in ``objects`` (by id) replaced by its value there."""
+    if isinstance(skeleton, _Node):
+        return skeleton._replace(items=tuple(_substitute(item, objects) for item in skeleton.items))
+    return objects.get(id(skeleton), skeleton)
 
 
 def _describe(x) -> str:
@@ -72,6 +95,9 @@ def _describe(x) -> str:
     tensors held by other objects by their values' hash."""
     if x is _TENSOR:
         return "tensor"
+    if isinstance(x, _Node):
+        keys = "" if x.keys is None else f"{_describe(x.keys)}: "
+        return f"{_describe(x.kind)}({keys}{_describe(x.items)})"
     if isinstance(x, torch.Tensor):  # a constant inside an object: its values shape the code
         data = x.detach().cpu().contiguous()
         return f"tensor({tuple(x.shape)}, {x.dtype}, sha256 {hashlib.sha256(data.view(torch.uint8).numpy()).hexdigest()})"
@@ -98,6 +124,11 @@ def _environment() -> str:
         source.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
     isa = torch._inductor.cpu_vec_isa.pick_vec_isa()
     return f"torch {torch.__version__}; {platform.machine()} {isa}; source {source.hexdigest()}"
+
+
+#: Argument sets an :class:`Exported` remembers: a few envs' configs, or a
+#: randomised env's last resets.
+ENTRIES = 16
 
 
 class _Entry(NamedTuple):
@@ -128,16 +159,22 @@ class Exported:
         for entry in self._entries:
             if entry.skeleton == skeleton and entry.guards.check(*tensors):
                 return _fill(entry.outputs, iter(entry.run(tensors)))
-        # Equal arguments in other objects (a reset's new parameters): the
-        # outputs carry the entry's, so the next call takes the test above.
+        # Equal arguments in other objects (another env's config, a reset's
+        # new parameters): the entry serves them too, with these objects in
+        # its outputs where it had its own, so that the next call (its state)
+        # takes the test above.
         text = _describe(skeleton)
         for entry in self._entries:
             if entry.text == text and entry.guards.check(*tensors):
-                return _fill(entry.outputs, iter(entry.run(tensors)))
+                objects = {id(old): new for old, new in zip(_leaves(entry.skeleton), _leaves(skeleton))}
+                alias = entry._replace(skeleton=skeleton, outputs=_substitute(entry.outputs, objects))
+                # Newest first; the oldest beyond a few are dropped (and reloaded from disk if needed).
+                self._entries = [alias] + self._entries[:ENTRIES - 1]
+                return _fill(alias.outputs, iter(alias.run(tensors)))
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
         entry = self._build(skeleton, text, tensors)
-        self._entries.append(entry)
+        self._entries = [entry] + self._entries[:ENTRIES - 1]
         return _fill(entry.outputs, iter(entry.run(tensors)))
 
     def _build(self, skeleton, text: str, tensors) -> _Entry:

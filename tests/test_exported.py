@@ -20,9 +20,9 @@ class Spring:  # compared by identity, as MuscleParams is
 
 
 def advance(spring: Spring, s: State, drive: dict, dt: float):
-    """A damped spring's semi-implicit Euler step: the new state, and a passed-through tensor."""
+    """A damped spring's semi-implicit Euler step: the new state, a passed-through tensor, and the spring."""
     v = s.v + dt * (drive["force"] - spring.stiffness * s.x - 0.5 * s.v)
-    return State(s.x + dt * v, v), drive["force"]
+    return State(s.x + dt * v, v), drive["force"], spring
 
 
 def args(dtype=torch.float32, stiffness=4.0):
@@ -35,8 +35,8 @@ def packages(tmp_path):
 
 
 def check(fn, call_args):
-    (s, force), (ref_s, ref_force) = fn(*call_args), advance(*call_args)
-    assert isinstance(s, State)
+    (s, force, spring), (ref_s, ref_force, _) = fn(*call_args), advance(*call_args)
+    assert isinstance(s, State) and spring is call_args[0]  # the caller's own objects come back
     for a, b in zip((*s, force), (*ref_s, ref_force)):
         assert a.dtype == b.dtype and a.shape == b.shape
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
@@ -58,7 +58,19 @@ def test_matches_the_function_and_reuses_its_package(cache, monkeypatch):
                         lambda *a, **k: pytest.fail("compiled again instead of loading the package"))
     check(step, args())
     check(Exported(advance), args())
-    assert len(step._entries) == 1 and len(packages(cache)) == 1
+    assert len(packages(cache)) == 1
+
+
+def test_equal_arguments_in_other_objects_take_the_fast_path(cache, monkeypatch):
+    """Two envs' equal configs, or a reset's new parameters: described once, then matched by identity."""
+    step = Exported(advance)
+    first, second = args(), args()
+    check(step, first)
+    check(step, second)  # described, and served by the first's package
+    monkeypatch.setattr(exported, "_describe", lambda x: pytest.fail("described again"))
+    for call_args in (first, second, first):
+        check(step, call_args)
+    assert len(step._entries) == 2 and len(packages(cache)) == 1
 
 
 def test_what_shapes_the_code_compiles_anew(cache, monkeypatch):
