@@ -234,3 +234,19 @@ def test_short_ppo_run_learns():
     zero = _mean_error(lambda o: np.zeros((len(o), 1), np.float32))
     learned = _mean_error(lambda o: model.predict(o, deterministic=True)[0])
     assert learned < 0.7 * zero, f"PPO error {learned:.3f} f_o vs zero stimulation {zero:.3f} f_o"
+
+
+def test_configs_and_parameters_are_frozen():
+    """The compiled single env holds a config's values, so none changes in place."""
+    import dataclasses
+
+    coefficients = {"gamma": 0.2}
+    cfg = task.TaskConfig(coefficients=coefficients, plant=Plant("aflc2", aflc_gym.MuscleParams.cat_soleus(), coefficients))
+    coefficients["gamma"] = 0.9  # the caller's dict is not the config's
+    assert cfg.coefficients == {"gamma": 0.2} and cfg.plant.coefficients == {"gamma": 0.2}
+    for obj, name, value in ((cfg, "effort_weight", 1.0), (cfg.plant, "model", "millard"), (cfg.params, "max_isometric_force", 30.0),
+                             (cfg.params.tendon_force_length, "curviness", 0.9)):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(obj, name, value)
+    assert cfg.params.replace(max_isometric_force=30.0).max_isometric_force == 30.0
+    assert dataclasses.replace(cfg, effort_weight=1.0).effort_weight == 1.0
