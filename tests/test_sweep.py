@@ -24,7 +24,7 @@ def _read(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_four_trials_run_on_both_nodes_and_failures_are_reported(tmp_path, cluster):
+def test_failures_are_reported_and_the_sweep_goes_on(tmp_path, cluster):
     out = tmp_path / "sweep"
     # batch_size 1 passes train.py's checks and crashes inside SB3's PPO; x is refused by train.py.
     sweep.main(["--out", str(out), "--address", cluster.address, "--seeds", "0", "1", "2", "3",
@@ -38,7 +38,6 @@ def test_four_trials_run_on_both_nodes_and_failures_are_reported(tmp_path, clust
     assert all(r["status"] == "error" and "train.py refused" in r["error"] and "invalid int value: 'x'" in r["error"]
                for r in refused)
     assert all(r["status"] == "error" and "batch_size" in r["error"] and "greater than 1" in r["error"] for r in crashed)
-    assert len({r["node"] for r in done}) == 2  # both nodes ran trials
     for r in done:
         assert float(r["score"]) < 0 and int(r["timesteps"]) == 1024
         assert (Path(r["run"]) / "model.zip").is_file()  # the trainer's own checkpoint
@@ -46,7 +45,7 @@ def test_four_trials_run_on_both_nodes_and_failures_are_reported(tmp_path, clust
     assert "| force |" in best and "| 4 | --batch_size 32 |" in best and "8 of 12 trials failed" in best
 
 
-def test_a_killed_sweep_resumes_without_redoing_finished_trials(tmp_path, cluster):
+def test_a_killed_sweep_resumes_on_both_nodes_without_redoing_finished_trials(tmp_path, cluster):
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(Path(sweep.__file__)), "--out", str(out), "--address", cluster.address,
            "--seeds", "0", "1", "2", "3", "--train", *TINY]
@@ -64,6 +63,9 @@ def test_a_killed_sweep_resumes_without_redoing_finished_trials(tmp_path, cluste
     sweep.main(["--out", str(out), "--address", cluster.address, "--resume"])
     rows = _read(out)
     assert len(rows) == 4 and all(r["status"] == "done" and int(r["timesteps"]) == 1024 for r in rows)
+    # Two trials start at once, one per 1-CPU node. (With quick failures
+    # among them, as above, all good trials may land on one node.)
+    assert len({r["node"] for r in rows}) == 2
     # The trials that had finished were not trained again: their logs are as they were.
     for name, log in finished.items():
         assert (runs / name / "logs" / "progress.csv").read_text() == log
