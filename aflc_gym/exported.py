@@ -13,7 +13,7 @@ Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 function and its non-tensor arguments (functions by qualified name), the
 tensors' shapes, strides, dtypes and devices, the torch version, the CPU's
 vector ISA and a hash of this package's source. A later process loads the
-package in milliseconds instead of compiling it.
+package instead of compiling it.
 """
 from __future__ import annotations
 
@@ -156,9 +156,14 @@ class Exported:
     def __call__(self, *args):
         tensors: list = []
         skeleton = _split(args, tensors)
+        entry = self._entry(skeleton, tensors)
+        return _fill(entry.outputs, iter(entry.run(tensors)))
+
+    def _entry(self, skeleton, tensors) -> _Entry:
+        """The entry that serves these arguments: remembered, an alias of one, or built."""
         for entry in self._entries:
             if entry.skeleton == skeleton and entry.guards.check(*tensors):
-                return _fill(entry.outputs, iter(entry.run(tensors)))
+                return entry
         # Equal arguments in other objects (another env's config, a reset's
         # new parameters): the entry serves them too, with these objects in
         # its outputs where it had its own, so that the next call (its state)
@@ -167,15 +172,15 @@ class Exported:
         for entry in self._entries:
             if entry.text == text and entry.guards.check(*tensors):
                 objects = {id(old): new for old, new in zip(_leaves(entry.skeleton), _leaves(skeleton))}
-                alias = entry._replace(skeleton=skeleton, outputs=_substitute(entry.outputs, objects))
-                # Newest first; the oldest beyond a few are dropped (and reloaded from disk if needed).
-                self._entries = [alias] + self._entries[:ENTRIES - 1]
-                return _fill(alias.outputs, iter(alias.run(tensors)))
+                return self._remember(entry._replace(skeleton=skeleton, outputs=_substitute(entry.outputs, objects)))
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
-        entry = self._build(skeleton, text, tensors)
+        return self._remember(self._build(skeleton, text, tensors))
+
+    def _remember(self, entry: _Entry) -> _Entry:
+        # Newest first; the oldest beyond ENTRIES are dropped (and reloaded from disk if needed).
         self._entries = [entry] + self._entries[:ENTRIES - 1]
-        return _fill(entry.outputs, iter(entry.run(tensors)))
+        return entry
 
     def _build(self, skeleton, text: str, tensors) -> _Entry:
         fn = self.fn

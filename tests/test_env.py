@@ -173,8 +173,9 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
 def test_compiled_single_env_matches_eager(env_class):
     """One environment compiles apart from a batch (ahead of time, its
     physics steps unrolled, not a scan), and matches eager within the force
-    balance both hold, over a reset's new parameters and later steps. Three physics steps per control step, not the default 10 or 8:
-    the unrolled graph, and its compile time, grow with them."""
+    balance both hold, over a reset's new parameters and later steps. Three
+    physics steps per control step, not the default 10 or 8: the unrolled
+    graph, and its compile time, grow with them."""
     kw = dict(episode_steps=8, displacement_mm=8.0, control_dt=3 * env_class.vector_class.config_class.physics_dt)
     eager, fused = env_class(**kw), env_class(backend="compile", **kw)
     actions = np.random.default_rng(1).uniform(0, 1, (8, eager.action_space.shape[0])).astype(np.float32)
