@@ -241,8 +241,11 @@ class Curve:
         row = u.detach().floor().clamp(-1, k) + 1
         t = u - (row - 1)
         # index_select is ~3x faster than advanced indexing on CPU; int32
-        # indices make the compiled kernel ~25 % faster.
-        c = torch.index_select(table, 0, row.reshape(-1).int()).reshape(*x.shape, 4)
+        # indices make the compiled kernel ~25 % faster. Clamped again as
+        # integers: a NaN (a diverged Newton iterate) converts to any
+        # integer, and compiled kernels do not bounds-check their gathers
+        # (simulation.KERNEL_OPTIONS).
+        c = torch.index_select(table, 0, row.reshape(-1).int().clamp(0, k + 1)).reshape(*x.shape, 4)
         c0, c1, c2, c3 = c.unbind(-1)
         value = c0 + t * (c1 + t * (c2 + t * c3))
         slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h

@@ -150,8 +150,9 @@ class Exported:
     devices; any other call compiles (or loads) its own.
     """
 
-    def __init__(self, fn: Callable):
+    def __init__(self, fn: Callable, options: dict | None = None):
         self.fn = fn
+        self.options = dict(options or {})  # Inductor's, for the compile
         self._entries: list[_Entry] = []
 
     def __call__(self, *args):
@@ -197,7 +198,8 @@ class Exported:
         with torch.no_grad():
             outputs = flat(*tensors)[0]
         layouts = [(tuple(t.shape), t.stride(), t.dtype, t.device.type) for t in tensors]
-        key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts)]).encode())
+        key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
+                                        _describe(self.options)]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -213,7 +215,7 @@ class Exported:
                     # Planned memory: a few buffers instead of one allocation per
                     # intermediate (~150 for one env's step), 1.7x faster a call.
                     torch._inductor.aoti_compile_and_package(program, package_path=tmp,
-                                                             inductor_configs={"memory_planning": True})
+                                                             inductor_configs={"memory_planning": True, **self.options})
                     os.replace(tmp, path)
                 finally:
                     if os.path.exists(tmp):

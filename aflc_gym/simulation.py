@@ -47,6 +47,15 @@ def _tensors(x):
             yield from _tensors(item)
 
 
+#: Inductor options of every compiled kernel. Their gathers read curve-table
+#: rows that :meth:`~aflc_gym.curves.Curve.value_and_slope` clamps into the
+#: table, and the task's samples at a step index it clamps to the episode,
+#: so the bounds assert Inductor adds to each gather only costs: without it
+#: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
+#: as fast.
+KERNEL_OPTIONS = {"assert_indirect_indexing": False}
+
+
 def _compiled(fn, batch_size, one=None):
     """``fn`` compiled on first call per device type, once for one muscle
     and once for any batch (``batch_size(*args)``, N, of 2 or more);
@@ -66,11 +75,11 @@ def _compiled(fn, batch_size, one=None):
 
     def compile(device, batched):
         if one is not None and device == "cpu" and not batched:
-            return Exported(one)
+            return Exported(one, KERNEL_OPTIONS)
         # Each model, dtype and batch structure is one specialisation of
         # the same function; the default limit of 8 is too few for a sweep.
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
-        options = {"cpp_wrapper": device == "cpu"}
+        options = {**KERNEL_OPTIONS, "cpp_wrapper": device == "cpu"}
         if batched:
             # Inductor runs a loop in parallel if its size hint, the batch
             # size of the first call, is large enough; the compile serves
@@ -241,8 +250,10 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
 BACKENDS = {"eager": _eager_trial, "compile": _fused_trial}
 
 
-def _to_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
-    """A finite float32/float64 tensor from an array or tensor, in ``like``'s dtype and device."""
+def _to_tensor(name, x, like: torch.Tensor | None) -> tuple[torch.Tensor, float, float]:
+    """A finite float32/float64 tensor from an array or tensor, in ``like``'s
+    dtype and device, with its least and greatest entries (inf and -inf if
+    it is empty)."""
     if isinstance(x, torch.Tensor):
         t = x
     else:
@@ -258,19 +269,36 @@ def _to_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
     check_dtype(name, t.dtype)
     if like is not None:
         t = t.to(dtype=like.dtype, device=like.device)
-    if not bool(torch.isfinite(t.detach()).all()):
+    if t.numel() == 0:
+        return t, math.inf, -math.inf
+    # One pass over the data (aminmax propagates NaN): the finite check and
+    # the range checks as separate tests took ~0.4 s of a 65 536-muscle,
+    # 500-step call.
+    lo, hi = torch.stack(torch.aminmax(t.detach())).tolist()
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"{name} contains NaN or inf")
-    return t
+    return t, lo, hi
 
 
-def _as_tensor(name, x, like: torch.Tensor | None) -> torch.Tensor:
+def _as_tensor(name, x, like: torch.Tensor | None) -> tuple[torch.Tensor, float, float]:
     """:func:`_to_tensor` of a trial: shape (T,) or (T, N), T >= 1."""
-    t = _to_tensor(name, x, like)
+    t, lo, hi = _to_tensor(name, x, like)
     if t.dim() not in (1, 2):
         raise ValueError(f"{name} must have shape (T,) or (T, N), got {tuple(t.shape)}")
     if t.shape[0] == 0:
         raise ValueError(f"{name} has no samples: a trial needs T >= 1 (shape {tuple(t.shape)})")
-    return t
+    return t, lo, hi
+
+
+def _mt_velocity(lmt: torch.Tensor, dt: float) -> torch.Tensor:
+    """MT velocity (m/s) of (T, N) MT lengths sampled every ``dt`` s: zero
+    at the first sample (the trial starts at rest), central differences
+    inside, one-sided at the last, as ``torch.gradient`` (which took ~2x as
+    long)."""
+    rest = torch.zeros_like(lmt[:1])
+    if lmt.shape[0] == 1:
+        return rest
+    return torch.cat([rest, (lmt[2:] - lmt[:-2]).mul_(0.5 / dt), (lmt[-1:] - lmt[-2:-1]) / dt])
 
 
 def check_dtype(name: str, dtype: torch.dtype) -> None:
@@ -357,7 +385,7 @@ def simulate(
     The first sample is the static equilibrium at ``lmt[0]`` (the trial is
     assumed to start at rest). Each step is implicit: it reads ``lmt`` and the
     activation at its end. The rigid tendon takes the MT velocity from
-    ``torch.gradient`` of ``lmt``.
+    central differences of ``lmt``.
     """
     mdl = get_model(model)
     if backend not in BACKENDS:
@@ -372,11 +400,11 @@ def simulate(
     drive_name = "activation" if activation is not None else "excitation"
     drive = activation if activation is not None else excitation
     like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
-    lmt = _as_tensor("lmt", lmt, like)
-    drive = _as_tensor(drive_name, drive, lmt)
-    if bool((lmt.detach() <= 0).any()):
+    lmt, lmt_min, _ = _as_tensor("lmt", lmt, like)
+    drive, drive_min, drive_max = _as_tensor(drive_name, drive, lmt)
+    if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
-    if bool(((drive.detach() < 0) | (drive.detach() > 1)).any()):
+    if drive_min < 0 or drive_max > 1:
         raise ValueError(f"{drive_name} must be in [0, 1]")
     if drive.shape[0] != lmt.shape[0]:
         raise ValueError(f"lmt has {lmt.shape[0]} samples but {drive_name} has {drive.shape[0]}")
@@ -411,8 +439,7 @@ def simulate(
     else:
         act = torch.maximum(drive, m.minimum_activation)
 
-    vmt = torch.gradient(lmt, spacing=dt, dim=0)[0] if steps > 1 else torch.zeros_like(lmt)
-    vmt[0] = 0.0  # the trial starts at rest
+    vmt = _mt_velocity(lmt, dt)
     # From static equilibrium, a step at the same length has zero velocity and
     # zero residual, so sample 0 is the equilibrium itself.
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
@@ -437,11 +464,11 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     if not isinstance(params, MuscleParams):
         raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
     like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
-    L = _to_tensor("lmt", lmt, like)
-    A = _to_tensor("activation", activation, L)
-    if bool((L.detach() <= 0).any()):
+    L, lmt_min, _ = _to_tensor("lmt", lmt, like)
+    A, act_min, act_max = _to_tensor("activation", activation, L)
+    if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
-    if bool(((A.detach() < 0) | (A.detach() > 1)).any()):
+    if act_min < 0 or act_max > 1:
         raise ValueError("activation must be in [0, 1]")
     pn = params.batch_size()
     coeffs = coupling_coefficients(model, pn, L.dtype, L.device, **coupling)

@@ -76,6 +76,20 @@ def test_fast_path_is_differentiable():
     assert torch.allclose(grad, slope, atol=1e-10)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fast_path_reads_inside_its_table_for_any_input(dtype):
+    # A diverged Newton iterate may be NaN or huge; the compiled kernels do
+    # not bounds-check their gathers, so the row must be in the table anyway
+    # (in eager, index_select raises on a row outside it).
+    curve = C.TendonForceLengthCurve()
+    x = torch.tensor([float("nan"), -1e12, 1e12, 1.02], dtype=dtype)
+    value, slope = curve.value_and_slope(x)
+    assert torch.isnan(value[0]) and torch.isnan(slope[0])
+    assert value[1] == 0 and slope[1] == 0  # slack: the left linear row
+    assert value[2] > 1e9 and slope[2] == pytest.approx(curve.stiffness_at_one_norm_force, rel=1e-6)
+    assert value[3] == pytest.approx(float(curve.exact(torch.tensor(1.02))[0]), abs=1e-6)
+
+
 @pytest.mark.parametrize(
     "make,match",
     [

@@ -184,6 +184,21 @@ def test_compiled_single_env_matches_eager(env_class):
     assert not np.allclose(a[1], a[4])  # the force moved
 
 
+def test_a_state_past_its_episode_repeats_its_last_step():
+    # The compiled step's gathers are not bounds-checked, so task.step holds
+    # the step index inside the episode instead of reading past it.
+    cfg = task.TaskConfig(**SHORT)
+    s = task.reset(cfg, torch.Generator().manual_seed(0), 2, "cpu")
+    action = torch.full((2, 1), 0.4)
+    for _ in range(cfg.episode_steps):
+        s, *_ = task.step(cfg, s, action)
+    last, obs, reward, truncated = task.step(cfg, s, action)
+    again, obs2, reward2, truncated2 = task.step(cfg, last, action)
+    assert bool(truncated.all()) and bool(truncated2.all())
+    assert torch.equal(last.step, s.step) and torch.equal(again.step, s.step)
+    assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
+
+
 def test_torch_output():
     env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu")
     obs, _ = env.reset(seed=0)

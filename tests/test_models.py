@@ -230,6 +230,19 @@ def test_cuda_agrees_with_cpu(model, soleus, random_trials):
     torch.testing.assert_close(gpu.force.cpu(), cpu.force, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("steps", [1, 2, 7])
+def test_mt_velocity_is_torch_gradient_from_rest(steps):
+    lmt = (0.06 + 0.01 * torch.rand(steps, 3, dtype=torch.float64)).requires_grad_()
+    velocity = simulation._mt_velocity(lmt, DT)
+    expected = torch.gradient(lmt, spacing=DT, dim=0)[0] if steps > 1 else torch.zeros_like(lmt)
+    expected = torch.cat([torch.zeros_like(lmt[:1]), expected[1:]])
+    assert velocity.shape == lmt.shape
+    assert torch.allclose(velocity, expected, rtol=1e-12, atol=0)
+    if steps > 1:  # the rigid tendon's force depends on it: it must carry gradients to lmt
+        (grad,) = torch.autograd.grad(velocity[-1].sum(), lmt)
+        assert torch.equal(grad[-1], torch.full((3,), 1 / DT, dtype=torch.float64))
+
+
 def test_gradients_reach_parameters_coefficients_and_inputs(soleus, random_trials):
     lmt = torch.tensor(random_trials[0][:200, 0], requires_grad=True)
     act = torch.tensor(random_trials[1][:200, 0], requires_grad=True)

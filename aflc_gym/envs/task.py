@@ -590,7 +590,9 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Cal
     physics step."""
     action = action.clamp(0.0, 1.0)
     m, coeffs, drive_params = s.plant
-    i = s.step
+    # A state past its episode (the envs reset theirs) repeats its last
+    # step: the compiled kernel's gathers are not bounds-checked.
+    i = s.step.clamp(0, cfg.episode_steps - 1)
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
     muscle, drive_state, force, unconverged = _control_step(s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
