@@ -652,7 +652,9 @@ def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState
     """Apply ``action`` (N, action size), clipped to [0, 1], for one control step.
 
     Returns the new state, its observation (N, observation_size), the
-    reward (N,) and ``truncated`` (N,) bool.
+    reward (N,) and ``truncated`` (N,) bool. A state at the end of its
+    episode (``step == cfg.episode_steps``; the envs reset it first) repeats
+    its last control step.
     """
     return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
 
