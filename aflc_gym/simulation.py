@@ -10,6 +10,7 @@ import torch
 from torch._higher_order_ops.scan import scan
 
 from .exported import Exported
+from .gathers import HARDWARE_GATHERS
 from .models import (MuscleState, _subset, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
                      pennation_and_tendon_length, static_equilibrium)
 from .params import MuscleParams
@@ -52,8 +53,10 @@ def _tensors(x):
 #: table, and the task's samples at a step index it clamps to the episode,
 #: so the bounds assert Inductor adds to each gather only costs: without it
 #: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
-#: as fast.
-KERNEL_OPTIONS = {"assert_indirect_indexing": False}
+#: as fast. Those gathers, and strided reads, are hardware gathers
+#: (:mod:`aflc_gym.gathers`): 1.1x-1.2x again for the core's window at
+#: 1000-65 536 muscles, 1.25x for the 16 384-env control step.
+KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": HARDWARE_GATHERS}
 
 
 def _compiled(fn, batch_size, one=None):

@@ -1,0 +1,59 @@
+"""aflc_gym.gathers: hardware gathers in the compiles that ask for them, the same numbers, and no one else's code changed."""
+import pytest
+import torch
+from torch._inductor.cpu_vec_isa import pick_vec_isa
+from torch._inductor.utils import run_and_get_code
+
+from aflc_gym.gathers import HARDWARE_GATHERS
+from aflc_gym.simulation import KERNEL_OPTIONS
+
+pytestmark = pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")
+
+TABLE = torch.randn(64, 3, generator=torch.Generator().manual_seed(0))
+TABLES = {torch.float32: TABLE, torch.float64: TABLE.double()}  # constants of the graph, as the curve tables are
+
+
+def lookup(x, rows):
+    """A table lookup per entry (an indirect read) and a column of an (N, 4) buffer (a strided one)."""
+    table = TABLES[x.dtype]
+    row = (x * 60).floor().int().clamp(0, 63)
+    c0, c1, c2 = torch.index_select(table, 0, row).unbind(-1)
+    return c0 + x * (c1 + x * c2) + rows[:, 1] * rows[:, 3]
+
+
+def compiled_code(options, n, dtype=torch.float32):
+    torch._dynamo.reset()
+    gen = torch.Generator().manual_seed(n)
+    x, rows = torch.rand(n, generator=gen, dtype=dtype), torch.randn(n, 4, generator=gen, dtype=dtype)
+    fn = torch.compile(lookup, options=options)
+    torch._dynamo.maybe_mark_dynamic(x, 0)
+    torch._dynamo.maybe_mark_dynamic(rows, 0)
+    out, code = run_and_get_code(fn, x, rows)
+    return out, lookup(x, rows), "\n".join(code)
+
+
+@pytest.mark.parametrize("n", [1000, 4096])  # 1000: a partial last vector, read the stock way
+@pytest.mark.parametrize("cpp_wrapper", [False, True])
+def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS, "cpp_wrapper": cpp_wrapper}, n)
+    # Three table coefficients (indirect) and two columns (strided).
+    assert code.count("at::vec::gather<4>") == 5
+    assert torch.equal(out, expected)
+
+
+def test_compiles_without_the_switch_are_stock():
+    out, expected, code = compiled_code({}, 4096)
+    assert "at::vec::gather" not in code and "tmpbuf" in code
+    assert torch.equal(out, expected)
+
+
+def test_float64_reads_the_stock_way():
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, 4096, torch.float64)
+    assert "at::vec::gather" not in code
+    assert torch.equal(out, expected)
+
+
+def test_every_compiled_kernel_asks_for_it():
+    assert KERNEL_OPTIONS["post_grad_custom_post_pass"] is HARDWARE_GATHERS
+    # It keys Inductor's cache on the code that makes the gathers.
+    assert HARDWARE_GATHERS.uuid() == HARDWARE_GATHERS.uuid() and len(HARDWARE_GATHERS.uuid()) == 64
