@@ -15,8 +15,9 @@ Two evaluation paths:
   round-off.
 * ``curve(x)`` / ``curve.value_and_slope(x)``: a cubic Hermite table sampled
   once from the exact curve on a uniform grid (exact value and slope at every
-  knot, so the interpolant is C1). One floor, one gather and one Horner per
-  element, in the dtype and on the device of ``x``, differentiable. Its
+  knot, so the interpolant is C1). One floor, a gather per coefficient and
+  one Horner per element, in the dtype and on the device of ``x``,
+  differentiable. Its
   measured error against the exact curve is below 1e-7 (see
   ``tests/test_curves.py``).
 """
@@ -205,7 +206,7 @@ class Curve:
         y1 = coef[-1].sum()
         m1 = coef[-1, 1] + 2 * coef[-1, 2] + 3 * coef[-1, 3]
         # Two linear rows for the extrapolation, written in the same local t so
-        # one gather and one Horner serve every x: the left row is used with
+        # the same gathers and Horner serve every x: the left row is used with
         # t = u + 1 (t = 1 at the first knot), the right row with t = u - k.
         left = torch.stack([y0 - m0, m0, torch.zeros(()), torch.zeros(())]).double()[None]
         right = torch.stack([y1, m1, torch.zeros(()), torch.zeros(())]).double()[None]
@@ -244,9 +245,12 @@ class Curve:
         # indices make the compiled kernel ~25 % faster. Clamped again as
         # integers: a NaN (a diverged Newton iterate) converts to any
         # integer, and compiled kernels do not bounds-check their gathers
-        # (simulation.KERNEL_OPTIONS).
-        c = torch.index_select(table, 0, row.reshape(-1).int().clamp(0, k + 1)).reshape(*x.shape, 4)
-        c0, c1, c2, c3 = c.unbind(-1)
+        # (simulation.KERNEL_OPTIONS). One gather per coefficient column:
+        # gathered as (N, 4) rows, the compiled step first wrote them to a
+        # buffer in a serial loop over muscles; per column each gather fuses
+        # into the step's vector loop (1.2x at 65 536 muscles).
+        rows = row.reshape(-1).int().clamp(0, k + 1)
+        c0, c1, c2, c3 = (torch.index_select(column, 0, rows).reshape(x.shape) for column in table.unbind(1))
         value = c0 + t * (c1 + t * (c2 + t * c3))
         slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
         if nonnegative:
