@@ -4,12 +4,11 @@ Every curve lookup of the core reads four table coefficients at a row that
 differs per muscle. Inductor's CPU backend (torch 2.13) emulates such a
 vector load lane by lane: it stores the index vector to an array, makes one
 scalar load per lane into another and loads that as a vector (16 scalar
-loads per coefficient for AVX-512), and it reads strided buffers the same
-way. ATen's ``at::vec::gather`` is the ``vgatherdps`` instruction on AVX2
-and AVX-512 (and the same lane loop elsewhere). With it, one 16-step window
-of 65 536 muscles ran 1.2x as fast, with bit-identical results (the two
-compiles in one process, calls interleaved; ``aflc-gym speed`` measures
-whole calls).
+loads per coefficient for AVX-512). ATen's ``at::vec::gather`` is the
+``vgatherdps`` instruction on AVX2 and AVX-512 (and the same lane loop
+elsewhere). With it, one 16-step window of 65 536 muscles ran 1.2x as
+fast, with bit-identical results (the two compiles in one process, calls
+interleaved; ``aflc-gym speed`` measures whole calls).
 
 The switch is :data:`HARDWARE_GATHERS`, an Inductor custom post-grad pass
 that changes no graph: set as ``post_grad_custom_post_pass`` in a compile's
@@ -60,16 +59,8 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
         return None
     if kernel.num_elems != kernel.tiling_factor:
         return None  # the loop's tail: rare, and its lanes past the end must not be read
-    var = kernel.args.input(name)
     lane = kernel.itervars[kernel.tiling_idx]
-    stride = kernel._try_get_const_stride(index, lane)
     indirect = [s for s in index.free_symbols if symbol_is_type(s, SymT.TMP)]
-    if not indirect and stride is not None and stride not in (0, 1):
-        # A strided read, such as a coefficient of an (N, 4) buffer of rows:
-        # offsets from the first lane's element.
-        if abs(int(stride)) * kernel.tiling_factor > _INT32_MAX:
-            return None
-        return f"at::vec::gather<4>({var} + {cexpr_index(index)}, at::vec::Vectorized<int32_t>::arange(0, {int(stride)}))"
     numel = V.graph.get_numel(name)
     if len(indirect) != 1 or lane in index.free_symbols or not (
             isinstance(numel, (int, sympy.Integer)) and int(numel) <= _INT32_MAX):
@@ -84,7 +75,8 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
         rows = f"at::vec::convert<int32_t,1,int64_t,2>({rows})"
     elif rows.dtype != torch.int32:
         return None
-    # A table row: ``offset + scale * row``, the row from the vector of rows.
+    # A table column's entry: ``offset + scale * row``, the row from the vector of rows.
+    var = kernel.args.input(name)
     return f"at::vec::gather<4>({var} + {cexpr_index(offset)}, {rows} * at::vec::Vectorized<int32_t>({int(scale)}))"
 
 

@@ -14,7 +14,7 @@ TABLES = {torch.float32: TABLE, torch.float64: TABLE.double()}  # constants of t
 
 
 def lookup(x, rows):
-    """A table lookup per entry (an indirect read) and a column of an (N, 4) buffer (a strided one)."""
+    """A table lookup per entry (indirect reads) and columns of an (N, 4) buffer (strided reads)."""
     table = TABLES[x.dtype]
     row = (x * 60).floor().int().clamp(0, 63)
     c0, c1, c2 = torch.index_select(table, 0, row).unbind(-1)
@@ -36,8 +36,8 @@ def compiled_code(options, n, dtype=torch.float32):
 @pytest.mark.parametrize("cpp_wrapper", [False, True])
 def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
     out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS, "cpp_wrapper": cpp_wrapper}, n)
-    # Three table coefficients (indirect) and two columns (strided).
-    assert code.count("at::vec::gather<4>") == 5
+    # The three table coefficients; the strided columns are read the stock way.
+    assert code.count("at::vec::gather<4>") == 3
     assert torch.equal(out, expected)
 
 
