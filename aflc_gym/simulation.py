@@ -53,9 +53,9 @@ def _tensors(x):
 #: table, and the task's samples at a step index it clamps to the episode,
 #: so the bounds assert Inductor adds to each gather only costs: without it
 #: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
-#: as fast. Those gathers, and strided reads, are hardware gathers
-#: (:mod:`aflc_gym.gathers`): 1.1x-1.2x again for the core's window at
-#: 1000-65 536 muscles, 1.25x for the 16 384-env control step.
+#: as fast. Those gathers are hardware gathers (:mod:`aflc_gym.gathers`):
+#: 1.1x-1.2x again for the core's window at 1000-65 536 muscles, 1.25x for
+#: the 16 384-env control step.
 KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": HARDWARE_GATHERS}
 
 

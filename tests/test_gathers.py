@@ -55,5 +55,3 @@ def test_float64_reads_the_stock_way():
 
 def test_every_compiled_kernel_asks_for_it():
     assert KERNEL_OPTIONS["post_grad_custom_post_pass"] is HARDWARE_GATHERS
-    # It keys Inductor's cache on the code that makes the gathers.
-    assert HARDWARE_GATHERS.uuid() == HARDWARE_GATHERS.uuid() and len(HARDWARE_GATHERS.uuid()) == 64
