@@ -19,6 +19,7 @@ file. Other compiles in the process get Inductor's code unchanged.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,10 +83,16 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
 
 def _load(self, name: str, index: sympy.Expr):
     if isinstance(config.post_grad_custom_post_pass, HardwareGathers):
-        line = _gather_line(self, name, self.rename_indexing(index))
+        renamed = self.rename_indexing(index)
+        try:
+            line = _gather_line(self, name, renamed)
+        except AttributeError as e:  # only torch 2.13 is tested; another's kernel may lack these fields
+            warnings.warn(f"aflc_gym.gathers does not know this torch's Inductor ({e}); its own loads are used",
+                          stacklevel=2)
+            line = None
         if line is not None:
             csevar = self.cse.generate(self.loads, line, dtype=torch.float32)
-            csevar.update_on_args("load", (self, name, self.rename_indexing(index)), {})
+            csevar.update_on_args("load", (self, name, renamed), {})
             csevar.is_vec = True
             return csevar
     return _stock_load(self, name, index)

@@ -1,9 +1,10 @@
-"""aflc_gym.gathers: hardware gathers in the compiles that ask for them, the same numbers, and no one else's code changed."""
+"""aflc_gym.gathers: hardware gathers in the compiles that ask for them, the same numbers, other compiles unchanged."""
 import pytest
 import torch
 from torch._inductor.cpu_vec_isa import pick_vec_isa
 from torch._inductor.utils import run_and_get_code
 
+from aflc_gym import gathers
 from aflc_gym.gathers import HARDWARE_GATHERS
 from aflc_gym.simulation import KERNEL_OPTIONS
 
@@ -49,6 +50,19 @@ def test_compiles_without_the_switch_are_stock():
 
 def test_float64_reads_the_stock_way():
     out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, 4096, torch.float64)
+    assert "at::vec::gather" not in code
+    assert torch.equal(out, expected)
+
+
+def test_an_inductor_it_does_not_know_gets_its_own_loads(monkeypatch):
+    def other_inductor(kernel, name, index):
+        raise AttributeError("'CppVecKernel' object has no attribute 'num_elems'")
+
+    monkeypatch.setattr(gathers, "_gather_line", other_inductor)
+    with pytest.warns(UserWarning, match="does not know this torch's Inductor"):
+        # Compiled afresh: a cached compile would generate no code.
+        options = {"post_grad_custom_post_pass": HARDWARE_GATHERS, "fx_graph_cache": False}
+        out, expected, code = compiled_code(options, 4096)
     assert "at::vec::gather" not in code
     assert torch.equal(out, expected)
 
