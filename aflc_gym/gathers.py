@@ -14,10 +14,14 @@ The switch is :data:`HARDWARE_GATHERS`, an Inductor custom post-grad pass
 that changes no graph: set as ``post_grad_custom_post_pass`` in a compile's
 options (:data:`aflc_gym.simulation.KERNEL_OPTIONS`), it turns the gathers
 on for that compile and, through its ``uuid``, keys Inductor's cache on this
-file. Other compiles in the process get Inductor's code unchanged.
+file. Other compiles in the process get Inductor's code unchanged. The
+first compile that runs the pass installs its load into Inductor's C++
+backend, so that importing aflc-gym does not import that backend
+(0.3-0.7 s).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import warnings
 from dataclasses import dataclass
@@ -26,10 +30,7 @@ from pathlib import Path
 import sympy
 import torch
 from torch._inductor import config
-from torch._inductor.codegen import cpp
-from torch._inductor.codegen.cpp_utils import cexpr_index
 from torch._inductor.custom_graph_pass import CustomGraphPass
-from torch._inductor.virtualized import V
 from torch.utils._sympy.symbol import SymT, symbol_is_type
 
 __all__ = ["HARDWARE_GATHERS", "HardwareGathers"]
@@ -40,7 +41,9 @@ class HardwareGathers(CustomGraphPass):
     """The compile's switch and cache key (see the module docstring)."""
 
     def __call__(self, graph: torch.fx.graph.Graph) -> None:
-        pass  # the graph is unchanged: only the C++ its loads become
+        # The graph is unchanged: only the C++ its loads become. Inductor
+        # runs its post-grad passes before it generates code.
+        _install()
 
     def uuid(self) -> str:
         return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
@@ -49,13 +52,15 @@ class HardwareGathers(CustomGraphPass):
 HARDWARE_GATHERS = HardwareGathers()
 
 _INT32_MAX = 2**31 - 1
-_stock_load = cpp.CppVecKernel.load
 
 
 def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
     """C++ for a hardware gather of float32 buffer ``name`` at ``index`` (the
     kernel's renamed index), or None where a gather does not serve: another
     dtype, a masked or partial vector, or offsets that might not fit int32."""
+    from torch._inductor.codegen.cpp_utils import cexpr_index
+    from torch._inductor.virtualized import V
+
     if V.graph.get_dtype(name) != torch.float32 or kernel._load_mask is not None:
         return None
     if kernel.num_elems != kernel.tiling_factor:
@@ -81,21 +86,27 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
     return f"at::vec::gather<4>({var} + {cexpr_index(offset)}, {rows} * at::vec::Vectorized<int32_t>({int(scale)}))"
 
 
-def _load(self, name: str, index: sympy.Expr):
-    if isinstance(config.post_grad_custom_post_pass, HardwareGathers):
-        renamed = self.rename_indexing(index)
-        try:
-            line = _gather_line(self, name, renamed)
-        except AttributeError as e:  # only torch 2.13 is tested; another's kernel may lack these fields
-            warnings.warn(f"aflc_gym.gathers does not know this torch's Inductor ({e}); its own loads are used",
-                          stacklevel=2)
-            line = None
-        if line is not None:
-            csevar = self.cse.generate(self.loads, line, dtype=torch.float32)
-            csevar.update_on_args("load", (self, name, renamed), {})
-            csevar.is_vec = True
-            return csevar
-    return _stock_load(self, name, index)
+@functools.cache
+def _install() -> None:
+    """Wrap Inductor's vector-kernel load: gathers while the switch is set, its own load otherwise."""
+    from torch._inductor.codegen import cpp
 
+    stock_load = cpp.CppVecKernel.load
 
-cpp.CppVecKernel.load = _load
+    def load(self, name: str, index: sympy.Expr):
+        if isinstance(config.post_grad_custom_post_pass, HardwareGathers):
+            renamed = self.rename_indexing(index)
+            try:
+                line = _gather_line(self, name, renamed)
+            except AttributeError as e:  # only torch 2.13 is tested; another's kernel may lack these fields
+                warnings.warn(f"aflc_gym.gathers does not know this torch's Inductor ({e}); its own loads are used",
+                              stacklevel=2)
+                line = None
+            if line is not None:
+                csevar = self.cse.generate(self.loads, line, dtype=torch.float32)
+                csevar.update_on_args("load", (self, name, renamed), {})
+                csevar.is_vec = True
+                return csevar
+        return stock_load(self, name, index)
+
+    cpp.CppVecKernel.load = load
