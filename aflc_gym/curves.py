@@ -88,6 +88,18 @@ def _remember(key, value):
     return value
 
 
+def _lookup(column: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``column[rows]`` for int32 ``rows`` in range. Eager, an index_select
+    (~3x faster than advanced indexing on CPU, ~2 µs a call against an
+    embedding's ~4.5). Compiled, an embedding: Inductor wraps the indices of
+    an index_select as if they could be negative, with 64-bit vector
+    compares and blends at every lookup, and an embedding's not (a
+    65 536-muscle window ran 1.085x faster without them)."""
+    if torch.compiler.is_compiling():
+        return torch.nn.functional.embedding(rows, column[:, None])
+    return torch.index_select(column, 0, rows)
+
+
 class Curve:
     """A smooth segmented curve: quintic Bezier corners, linear beyond the ends.
 
@@ -241,16 +253,15 @@ class Curve:
         k = table.shape[0] - 2
         row = u.detach().floor().clamp(-1, k) + 1
         t = u - (row - 1)
-        # index_select is ~3x faster than advanced indexing on CPU; int32
-        # indices make the compiled kernel ~25 % faster. Clamped again as
-        # integers: a NaN (a diverged Newton iterate) converts to any
-        # integer, and compiled kernels do not bounds-check their gathers
-        # (simulation.KERNEL_OPTIONS). One gather per coefficient column:
+        # Clamped again as integers: a NaN (a diverged Newton iterate)
+        # converts to any integer, and compiled kernels do not bounds-check
+        # their gathers (simulation.KERNEL_OPTIONS). int32 indices make the
+        # compiled kernel ~25 % faster. One gather per coefficient column:
         # gathered as (N, 4) rows, the compiled step first wrote them to a
         # buffer in a serial loop over muscles; per column each gather fuses
         # into the step's vector loop (1.2x at 65 536 muscles).
         rows = row.reshape(-1).int().clamp(0, k + 1)
-        c0, c1, c2, c3 = (torch.index_select(column, 0, rows).reshape(x.shape) for column in table.unbind(1))
+        c0, c1, c2, c3 = (_lookup(column, rows).reshape(x.shape) for column in table.unbind(1))
         value = c0 + t * (c1 + t * (c2 + t * c3))
         slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
         if nonnegative:

@@ -327,8 +327,9 @@ class StepOutput(NamedTuple):
     force: Tensor  # tendon force, N
     fiber_length: Tensor  # m
     fiber_velocity: Tensor  # m/s, positive lengthening
-    # bool: Newton ended above NEWTON_TOLERANCE here (muscle_step has then
-    # solved the step on a bracket; after newton_step, the caller must).
+    # Newton ended above NEWTON_TOLERANCE here (muscle_step has then solved
+    # the step on a bracket; after newton_step, the caller must): bool from
+    # muscle_step, 1.0 or 0.0 in the inputs' dtype from newton_step.
     unconverged: Tensor
 
 
@@ -598,8 +599,13 @@ def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, acti
     """One step of ``dt`` s with all ``MAX_NEWTON_ITERATIONS`` Newton
     iterations and no branch on the data, for torch.compile;
     ``out.unconverged`` flags the entries to solve again with
-    :func:`muscle_step`. Arguments as :func:`muscle_step`."""
-    return _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, MAX_NEWTON_ITERATIONS, False)
+    :func:`muscle_step`, as 1.0 (0.0 where converged) in the inputs' dtype:
+    a compiled CPU kernel stores a vector of bools lane by lane, in a loop
+    over 64 lanes per 16 muscles (a 65 536-muscle window ran 1.2x faster
+    with float flags). Arguments as :func:`muscle_step`."""
+    new, out = _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, MAX_NEWTON_ITERATIONS,
+                                    False)
+    return new, out._replace(unconverged=out.unconverged.to(mt_length.dtype))
 
 
 def _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs):

@@ -234,7 +234,7 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
             again = bad.any(0)
             if not bool(again.any()):
                 break
-            t = start + int(bad[:, again].to(torch.uint8).argmax(0).min())
+            t = start + int(bad[:, again].argmax(0).min())
             rows = every[rows][again]
             if rows.shape[0] == 1 and n > 1:
                 # A batch of one would compile apart: a converged neighbour comes along.

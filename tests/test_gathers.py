@@ -69,3 +69,18 @@ def test_an_inductor_it_does_not_know_gets_its_own_loads(monkeypatch):
 
 def test_every_compiled_kernel_asks_for_it():
     assert KERNEL_OPTIONS["post_grad_custom_post_pass"] is HARDWARE_GATHERS
+
+
+def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
+    from aflc_gym.curves import ActiveForceLengthCurve
+
+    curve = ActiveForceLengthCurve()
+    x = torch.linspace(0.3, 2.0, 4096)  # both extrapolation rows and the table between
+    torch._dynamo.reset()
+    (value, slope), code = run_and_get_code(torch.compile(curve.value_and_slope, options=KERNEL_OPTIONS), x)
+    code = "\n".join(code)
+    assert code.count("at::vec::gather<4>") == 4  # the four coefficient columns
+    # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
+    assert "int64_t,2" not in code
+    expected = curve.value_and_slope(x)
+    assert torch.equal(value, expected[0]) and torch.equal(slope, expected[1])
