@@ -119,26 +119,50 @@ def _compiled(fn, batch_size, one=None):
     return call
 
 
+def _watched_step(carry, inputs, dt, m, model, coeffs, steps):
+    """:func:`newton_step` from ``carry`` (fiber length, length step, first
+    unconverged step, and the fiber length and length step before it) on
+    ``inputs`` (MT length, MT velocity, activation, step index): the next
+    carry and the step's force, fiber length and velocity, pennation angle
+    and tendon length. The first unconverged step is ``steps`` until one is."""
+    length, length_step, first, *saved = carry
+    mt_length, mt_velocity, activation, t = inputs
+    new, out = newton_step(MuscleState(length, length_step), mt_length, mt_velocity, activation, dt, m, model, coeffs)
+    hit = (out.unconverged > 0) & (first == steps)
+    saved = (torch.where(hit, now, before) for now, before in zip((length, length_step), saved))
+    return (*new, torch.where(hit, t, first), *saved), _outputs(out, mt_length, m)
+
+
+def _initial_carry(state: MuscleState, steps: int):
+    # scan refuses a carry that aliases another
+    return (*state, torch.full_like(state.fiber_length, steps, dtype=torch.int32), *(x.clone() for x in state))
+
+
 def _scanned_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
-    """:func:`newton_step` over the rows of (T, N) inputs, as one scan:
-    per step the force, fiber length and velocity, pennation, tendon
-    length, the state's length step and the unconverged flags, each (T, N)."""
+    """:func:`_watched_step` over the rows of (T, N) inputs, as one scan: the
+    force, fiber length and velocity, pennation angle and tendon length, each
+    (T, N), then the last carry."""
+    steps = lmt.shape[0]
+    index = torch.arange(steps, dtype=torch.int32, device=lmt.device)
+    carry, ys = scan(lambda c, x: _watched_step(c, x, dt, m, model, coeffs, steps), _initial_carry(state, steps),
+                     (lmt, vmt, act, index))
+    return (*ys, *carry)
 
-    def body(carry, inputs):
-        new, out = newton_step(MuscleState(*carry), *inputs, dt, m, model, coeffs)
-        # scan refuses an output that aliases the carry
-        return tuple(new), (*_outputs(out, inputs[0], m), new.fiber_length_step.clone(), out.unconverged)
 
-    return scan(body, tuple(state), (lmt, vmt, act))[1]
+def _parts(result):
+    """The outputs of :func:`_scanned_trial`: the five (T, N) outputs, the
+    last state, each entry's first unconverged step and the state before it."""
+    return result[:5], MuscleState(*result[5:7]), result[7], MuscleState(*result[8:])
 
 
 def _unrolled_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     """:func:`_scanned_trial` as a Python loop over the rows, which a compile unrolls."""
-    rows = []
-    for inputs in zip(lmt, vmt, act):
-        state, out = newton_step(state, *inputs, dt, m, model, coeffs)
-        rows.append((*_outputs(out, inputs[0], m), state.fiber_length_step, out.unconverged))
-    return [torch.stack(column) for column in zip(*rows)]
+    steps = lmt.shape[0]
+    carry, rows = _initial_carry(state, steps), []
+    for t, inputs in enumerate(zip(lmt, vmt, act)):
+        carry, ys = _watched_step(carry, (*inputs, t), dt, m, model, coeffs, steps)
+        rows.append(ys)
+    return (*(torch.stack(column) for column in zip(*rows)), *carry)
 
 
 # One muscle's window is unrolled into one kernel (compiled ahead of time
@@ -175,25 +199,23 @@ def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
 
 
-#: Steps per compiled scan: the most :func:`_fused_trial` computes again
-#: past an unconverged step. Large batches take shorter windows, of at most
-#: WINDOW_ENTRIES entries (a scan's outputs are fresh memory, whose first
-#: touch costs: at N = 65536, 16 steps ran 8.2e6 muscle-steps/s and 128
-#: steps 7.5e6). One muscle's window is unrolled: ONE_WINDOW steps. In
+#: Steps of one muscle's compiled window, which is unrolled. In
 #: ``long_trial_speed`` 16 ran 9.9e4 muscle-steps/s and 8 7.9e4 (before
 #: the writes were one foreach copy), against 4.9e4-5.1e4 as a scan of 128;
 #: they compiled in ~100 s and ~50 s.
-WINDOW, WINDOW_ENTRIES, ONE_WINDOW = 128, 1 << 20, 16
+ONE_WINDOW = 16
 
 
 def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
-    """The trial as compiled scans of :func:`newton_step` over windows of
-    time (unrolled, for one muscle), as :func:`_eager_trial`.
+    """The trial as compiled steps of :func:`newton_step`, as :func:`_eager_trial`:
+    for a batch one scan over the trial, whose outputs are the trial's; for
+    one muscle unrolled windows of ``ONE_WINDOW`` steps.
 
     Where an entry ends a step unconverged, that step is solved again by
-    :func:`muscle_step` (on a bracket) for the entries unconverged anywhere in
-    the window, and they scan on from there to the window's end; the others'
-    results stand, as each muscle is independent of the rest of the batch.
+    :func:`muscle_step` (on a bracket), from the state before it, and the
+    entry alone scans on from there: each muscle is independent of the rest
+    of the batch. The entries solved again are solved together, each at its
+    own step, until none is left.
     """
     if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, lmt, act, m, coeffs))):
         # It works, and matches eager to 1e-13 in float64, but its backward
@@ -201,53 +223,83 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
         raise ValueError("backend='compile' does not differentiate; use backend='eager' for gradients "
                          "(or run under torch.no_grad())")
     steps, n = lmt.shape
-    out = [torch.empty_like(lmt) for _ in range(6)]  # the trial's outputs, then the length step
+    inputs = (lmt, vmt, act)
 
     def muscles(rows):
-        """The step's (muscle tensors, model, coefficients) of entries ``rows``."""
+        """The (muscle tensors, model, coefficients) of entries ``rows``."""
         sub_m, sub_c = _subset(m, coeffs, lambda t: _pick(t, rows))
         return sub_m, model, sub_c
 
-    def before(t, rows):
-        """The state before step ``t`` of entries ``rows``."""
-        return MuscleState(*(x[rows] for x in (state if t == 0 else (out[1][t - 1], out[5][t - 1]))))
+    def put(rows, start, values):
+        """Write ``values`` (L, r), steps ``start`` on of entries ``rows``, into ``out`` as far as the trial goes."""
+        at = start + torch.arange(values[0].shape[0], device=lmt.device)[:, None]
+        inside = at < steps
+        at, rows = at[inside], rows.expand_as(inside)[inside]
+        for full, part in zip(out, values):
+            full[at, rows] = part[inside]
 
-    def solve(t, rows):
+    if n == 1:
+        out = [torch.empty_like(lmt) for _ in range(5)]
+
+        def run(state, rows, start):
+            """The muscle from step ``start`` on: its first unconverged step (``steps`` if none) and the state before."""
+            start = int(start)
+            while True:
+                end = start + ONE_WINDOW
+                values, last, first, saved = _parts(_compiled_trial(state, *(_held(x[start:end], ONE_WINDOW) for x in inputs),
+                                                                    dt, m, model, coeffs))
+                done = min(end, steps) - start
+                torch._foreach_copy_([full[start:start + done] for full in out], [part[:done] for part in values])
+                if bool(first < done):
+                    return start + first, saved
+                if end >= steps:
+                    return torch.full_like(first, steps), saved
+                state, start = last, end
+
+        first, saved = run(state, None, 0)
+    else:
+        # The first pass writes its outputs once, as the trial's: copied
+        # out of windows they cost a page fault per 4 KiB twice (at 65 536
+        # muscles x 500 steps, 1.2x-1.5x as fast without).
+        out, _, first, saved = _parts(_compiled_trial(state, *(_held(x, max(2, steps)) for x in inputs), dt, m, model, coeffs))
+        out = [y[:steps] for y in out]
+
+        def run(state, rows, start):
+            """Entries ``rows`` from steps ``start`` (per entry) on, in one
+            scan to the trial's end (held there): their first unconverged
+            steps (``steps`` if none) and the states before."""
+            k = rows.shape[0]
+            if k == 1:  # a batch of one would compile apart
+                state, rows, start = MuscleState(*(x.repeat(2) for x in state)), rows.repeat(2), start.repeat(2)
+            at = (start + torch.arange(max(2, steps - int(start.min())), device=lmt.device)[:, None]).clamp_max(steps - 1)
+            sub_m = muscles(rows)
+            values, _, first, saved = _parts(_compiled_trial(state, *(x[at, rows] for x in inputs), dt, *sub_m))
+            put(rows, start, values)
+            return (start + first).clamp_max(steps)[:k], MuscleState(*(x[:k] for x in saved))
+
+    first = first.long()
+    rows = (first < steps).nonzero()[:, 0]
+    while rows.shape[0]:
+        t = first[rows]
         sub_m = muscles(rows)
-        new, o = muscle_step(before(t, rows), lmt[t, rows], vmt[t, rows], act[t, rows], dt, *sub_m)
-        for full, part in zip(out, (*_outputs(o, lmt[t, rows], sub_m[0]), new.fiber_length_step)):
-            full[t, rows] = part
-
-    every = torch.arange(n, device=lmt.device)
-    window = ONE_WINDOW if n == 1 else max(2, min(WINDOW, WINDOW_ENTRIES // n))
-    for start in range(0, steps, window):
-        end, rows = min(start + window, steps), slice(None)  # all, without copies
-        while start < end:
-            # One muscle's unrolled window compiles for its one length, a
-            # batch's scan for any length from 2: a shorter range holds its
-            # last inputs to that length, and those steps are dropped.
-            length = window if n == 1 else max(2, end - start)
-            inputs = (_held(x[start:end, rows], length) for x in (lmt, vmt, act))
-            *values, bad = _compiled_trial(before(start, rows), *inputs, dt, *muscles(rows))
-            torch._foreach_copy_([full[start:end, rows] for full in out], [part[:end - start] for part in values])
-            bad = bad[:end - start]
-            again = bad.any(0)
-            if not bool(again.any()):
-                break
-            t = start + int(bad[:, again].argmax(0).min())
-            rows = every[rows][again]
-            if rows.shape[0] == 1 and n > 1:
-                # A batch of one would compile apart: a converged neighbour comes along.
-                rows = torch.cat([rows, (rows + 1) % n])
-            solve(t, rows)
-            start = t + 1
-    return out[:5]
+        new, o = muscle_step(MuscleState(*(x[rows] for x in saved)), *(x[t, rows] for x in inputs), dt, *sub_m)
+        put(rows, t, [y[None] for y in _outputs(o, lmt[t, rows], sub_m[0])])
+        going = t + 1 < steps
+        rows, t, new = rows[going], t[going], MuscleState(*(x[going] for x in new))
+        if not rows.shape[0]:
+            break
+        now, before = run(new, rows, t + 1)
+        first[rows] = now.long()
+        for x, y in zip(saved, before):
+            x[rows] = y
+        rows = rows[now < steps]
+    return out
 
 
 #: Trial backends: each runs a trial from its initial state and returns its
 #: force, fiber length and velocity, pennation angle and tendon length, each
-#: (T, N). "compile" runs it as compiled scans over windows of time, for one
-#: muscle unrolled windows (the first call per model, dtype and batch
+#: (T, N). "compile" runs it as one compiled scan over the trial, for one
+#: muscle as unrolled windows (the first call per model, dtype and batch
 #: structure compiles, ~20-60 s on 2 cores; later processes load it from
 #: disk: torch's cache, and for one muscle on CPU aflc-gym's).
 BACKENDS = {"eager": _eager_trial, "compile": _fused_trial}

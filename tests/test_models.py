@@ -95,7 +95,8 @@ def test_every_step_converges_under_abrupt_inputs(soleus, monkeypatch):
 
 
 def test_compiled_backend_matches_eager(soleus, monkeypatch):
-    """backend="compile" scans compiled Newton steps over windows of time.
+    """backend="compile" scans compiled Newton steps over the trial (one
+    muscle: over windows of time).
     On the abrupt trial some steps end unconverged; only those entries are
     solved again eagerly and scan on from there. It matches eager within
     the force balance both hold (5e-5 f_o; it differs by ~2e-5 f_o, as it
@@ -122,6 +123,27 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
                                rtol=0, atol=5e-5 * soleus.max_isometric_force)
     with pytest.raises(ValueError, match="does not differentiate"):
         aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
+
+
+def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, monkeypatch):
+    """In a batch where one muscle ends steps unconverged, that muscle alone
+    is solved again, at each such step, and scans on; the muscles beside it
+    keep their first pass, bit for bit what they give without it."""
+    lmt, act = (x.float()[:, 5:6] for x in _abrupt_trial(soleus, n=16, steps=300))  # muscle 5: two such steps
+    calm = torch.full((300, 2), float(soleus.reference_mt_length()), dtype=torch.float32), torch.full((300, 2), 0.3)
+    redone = []
+    solve = simulation.muscle_step
+    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    both = aflc_gym.simulate("millard", torch.cat([lmt, calm[0]], 1), torch.cat([act, calm[1]], 1), dt=DT,
+                             backend="compile")
+    assert len(redone) > 1 and set(redone) == {1}, redone  # several steps, each of the one muscle
+    redone.clear()
+    alone = aflc_gym.simulate("millard", *calm, dt=DT, backend="compile")
+    assert not redone
+    for field in ("force", "fiber_length", "fiber_velocity", "pennation_angle", "tendon_length"):
+        assert torch.equal(getattr(both, field)[:, 1:], getattr(alone, field)), field
+    eager = aflc_gym.simulate("millard", lmt, act, dt=DT)
+    torch.testing.assert_close(both.force[:, :1], eager.force, rtol=0, atol=5e-5 * soleus.max_isometric_force)
 
 
 def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
