@@ -125,6 +125,20 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
         aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
 
 
+def test_compiled_backend_matches_eager_where_many_muscles_are_solved_again(soleus):
+    """Sixteen soleus muscles on the abrupt trial, several solved again at
+    different steps, and one of them alone: every entry within the force
+    balance of eager. (Until this test, the steps scanned on from a step
+    solved again were written to a copy and lost: up to 0.8 f_o off.)"""
+    lmt, act = (x.float() for x in _abrupt_trial(soleus, n=16, steps=300))
+    fused = aflc_gym.simulate("millard", lmt, act, dt=DT, backend="compile")
+    eager = aflc_gym.simulate("millard", lmt, act, dt=DT)
+    torch.testing.assert_close(fused.force, eager.force, rtol=0, atol=5e-5 * soleus.max_isometric_force)
+    torch.testing.assert_close(fused.fiber_length, eager.fiber_length, rtol=0, atol=1e-7)
+    one = aflc_gym.simulate("millard", lmt[:, 11], act[:, 11], dt=DT, backend="compile")  # it was 0.8 f_o off alone too
+    torch.testing.assert_close(one.force, eager.force[:, 11], rtol=0, atol=5e-5 * soleus.max_isometric_force)
+
+
 def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, monkeypatch):
     """In a batch where one muscle ends steps unconverged, that muscle alone
     is solved again, at each such step, and scans on; the muscles beside it
