@@ -24,11 +24,20 @@ Two evaluation paths:
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import math
+import os
+import tempfile
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, fields
+from pathlib import Path
 
+import numpy as np
 import torch
+
+from .exported import cache_dir
 
 __all__ = [
     "ActiveForceLengthCurve",
@@ -86,6 +95,39 @@ def _remember(key, value):
     while len(_TABLES) > _TABLES_KEPT:
         _TABLES.popitem(last=False)
     return value
+
+
+#: Tables kept on disk, in ``cache_dir() / "tables"``; beyond this many
+#: (a fit that varies a curve parameter stores one per value) the oldest
+#: are removed.
+_STORED_KEPT = 256
+
+
+@functools.cache
+def _version() -> str:
+    """What a stored table depends on beyond its curve: this module's source and torch."""
+    return f"torch {torch.__version__}; curves {hashlib.sha256(Path(__file__).read_bytes()).hexdigest()}"
+
+
+def _store(path: Path, table: torch.Tensor, meta: list) -> None:
+    """Write a table beside ``path`` and rename it there (no process reads a
+    half-written file), then prune the oldest beyond ``_STORED_KEPT``. A
+    cache that cannot be written only costs the next process the build."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".npz")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, table=table.numpy(), meta=np.array(meta, dtype=np.float64))
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        stored = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime)
+        for old in stored[:-_STORED_KEPT]:
+            old.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def _lookup(column: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -243,8 +285,26 @@ class Curve:
         key = base + (torch.device(device), dtype)
         if key in _TABLES:
             return _TABLES[key]
-        table, x0, inv_h, nonneg = _TABLES[base] if base in _TABLES else _remember(base, self._build_table())
+        table, x0, inv_h, nonneg = _TABLES[base] if base in _TABLES else _remember(base, self._stored_table())
         return _remember(key, (table.to(device=device, dtype=dtype), x0, inv_h, nonneg))
+
+    def _stored_table(self) -> tuple[torch.Tensor, float, float, bool]:
+        """:meth:`_build_table`, kept on disk keyed by the curve's type and
+        parameters, the tolerances and :func:`_version`: a new process
+        loads it in about a millisecond instead of building it (0.03-0.14 s
+        a curve on this 2-core CPU)."""
+        text = (f"{_version()}\n{type(self).__module__}.{type(self).__qualname__}{dataclasses.astuple(self)!r}\n"
+                f"{self._table_value_tol!r} {self._table_slope_tol!r}")
+        path = cache_dir() / "tables" / f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.npz"
+        try:
+            with np.load(path) as f:
+                table, (x0, inv_h, nonnegative) = torch.from_numpy(f["table"]), f["meta"].tolist()
+            return table, x0, inv_h, bool(nonnegative)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # absent, or unreadable: built (again)
+            pass
+        table, x0, inv_h, nonnegative = self._build_table()
+        _store(path, table, [x0, inv_h, float(nonnegative)])
+        return table, x0, inv_h, nonnegative
 
     def value_and_slope(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Fast value and slope (d value / d x) from the Hermite table."""

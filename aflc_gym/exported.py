@@ -46,7 +46,7 @@ class _Node(NamedTuple):
 
 
 def cache_dir() -> Path:
-    """Where compiled packages are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
+    """Where compiled packages (and curve tables, :mod:`aflc_gym.curves`) are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
     return Path(os.environ.get("AFLC_GYM_CACHE") or Path.home() / ".cache" / "aflc_gym")
 
 

@@ -119,14 +119,22 @@ def _compiled(fn, batch_size, one=None):
     return call
 
 
-def _watched_step(carry, inputs, dt, m, model, coeffs, steps):
+def _drive(inputs):
+    """MT length, MT velocity and activation of a trial's (or a step's)
+    ``inputs``: (MT length, activation), and the MT velocity only for the
+    rigid tendon, the one model that reads it (None otherwise)."""
+    mt_length, activation, *velocity = inputs
+    return mt_length, velocity[0] if velocity else None, activation
+
+
+def _watched_step(carry, t, inputs, dt, m, model, coeffs, steps):
     """:func:`newton_step` from ``carry`` (fiber length, length step, first
     unconverged step, and the fiber length and length step before it) on
-    ``inputs`` (MT length, MT velocity, activation, step index): the next
-    carry and the step's force, fiber length and velocity, pennation angle
-    and tendon length. The first unconverged step is ``steps`` until one is."""
+    step ``t``'s ``inputs`` (see :func:`_drive`): the next carry and the
+    step's force, fiber length and velocity, pennation angle and tendon
+    length. The first unconverged step is ``steps`` until one is."""
     length, length_step, first, *saved = carry
-    mt_length, mt_velocity, activation, t = inputs
+    mt_length, mt_velocity, activation = _drive(inputs)
     new, out = newton_step(MuscleState(length, length_step), mt_length, mt_velocity, activation, dt, m, model, coeffs)
     hit = (out.unconverged > 0) & (first == steps)
     saved = (torch.where(hit, now, before) for now, before in zip((length, length_step), saved))
@@ -138,14 +146,14 @@ def _initial_carry(state: MuscleState, steps: int):
     return (*state, torch.full_like(state.fiber_length, steps, dtype=torch.int32), *(x.clone() for x in state))
 
 
-def _scanned_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
-    """:func:`_watched_step` over the rows of (T, N) inputs, as one scan: the
-    force, fiber length and velocity, pennation angle and tendon length, each
-    (T, N), then the last carry."""
-    steps = lmt.shape[0]
-    index = torch.arange(steps, dtype=torch.int32, device=lmt.device)
-    carry, ys = scan(lambda c, x: _watched_step(c, x, dt, m, model, coeffs, steps), _initial_carry(state, steps),
-                     (lmt, vmt, act, index))
+def _scanned_trial(state: MuscleState, inputs, dt, m, model, coeffs):
+    """:func:`_watched_step` over the rows of (T, N) ``inputs``, as one scan:
+    the force, fiber length and velocity, pennation angle and tendon length,
+    each (T, N), then the last carry."""
+    steps = inputs[0].shape[0]
+    index = torch.arange(steps, dtype=torch.int32, device=inputs[0].device)
+    carry, ys = scan(lambda c, x: _watched_step(c, x[0], x[1:], dt, m, model, coeffs, steps),
+                     _initial_carry(state, steps), (index, *inputs))
     return (*ys, *carry)
 
 
@@ -155,12 +163,12 @@ def _parts(result):
     return result[:5], MuscleState(*result[5:7]), result[7], MuscleState(*result[8:])
 
 
-def _unrolled_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+def _unrolled_trial(state: MuscleState, inputs, dt, m, model, coeffs):
     """:func:`_scanned_trial` as a Python loop over the rows, which a compile unrolls."""
-    steps = lmt.shape[0]
+    steps = inputs[0].shape[0]
     carry, rows = _initial_carry(state, steps), []
-    for t, inputs in enumerate(zip(lmt, vmt, act)):
-        carry, ys = _watched_step(carry, (*inputs, t), dt, m, model, coeffs, steps)
+    for t, step_inputs in enumerate(zip(*inputs)):
+        carry, ys = _watched_step(carry, t, step_inputs, dt, m, model, coeffs, steps)
         rows.append(ys)
     return (*(torch.stack(column) for column in zip(*rows)), *carry)
 
@@ -168,7 +176,7 @@ def _unrolled_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
 # One muscle's window is unrolled into one kernel (compiled ahead of time
 # on CPU): an iteration of a scan costs ~15 µs beyond its kernel, more than
 # a step's arithmetic at N = 1.
-_compiled_trial = _compiled(_scanned_trial, lambda state, lmt, *rest: lmt.shape[1], one=_unrolled_trial)
+_compiled_trial = _compiled(_scanned_trial, lambda state, inputs, *rest: inputs[0].shape[1], one=_unrolled_trial)
 
 
 def _held(x, length: int):
@@ -186,15 +194,16 @@ def _outputs(out, mt_length, m):
     return (*out[:3], *pennation_and_tendon_length(out.fiber_length, mt_length, m))
 
 
-def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs):
     """The trial step by step with :func:`muscle_step`: force, fiber length
     and velocity, pennation angle and tendon length, each (T, N)."""
+    lmt = inputs[0]
     # Preallocated outputs: the step's temporaries are freed and reused every
     # step, instead of each step's results landing in fresh memory; autograd
     # follows the slice assignments.
     force, fiber_length, fiber_velocity = (torch.empty_like(lmt) for _ in range(3))
     for t in range(lmt.shape[0]):
-        state, out = muscle_step(state, lmt[t], vmt[t], act[t], dt, m, model, coeffs)
+        state, out = muscle_step(state, *_drive([x[t] for x in inputs]), dt, m, model, coeffs)
         force[t], fiber_length[t], fiber_velocity[t] = out[:3]
     return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
 
@@ -206,7 +215,7 @@ def _eager_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
 ONE_WINDOW = 16
 
 
-def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
+def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
     """The trial as compiled steps of :func:`newton_step`, as :func:`_eager_trial`:
     for a batch one scan over the trial, whose outputs are the trial's; for
     one muscle unrolled windows of ``ONE_WINDOW`` steps.
@@ -217,13 +226,13 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     of the batch. The entries solved again are solved together, each at its
     own step, until none is left.
     """
-    if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, lmt, act, m, coeffs))):
+    if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, inputs, m, coeffs))):
         # It works, and matches eager to 1e-13 in float64, but its backward
         # took 12 min to compile for one model on 2 cores.
         raise ValueError("backend='compile' does not differentiate; use backend='eager' for gradients "
                          "(or run under torch.no_grad())")
+    lmt = inputs[0]
     steps, n = lmt.shape
-    inputs = (lmt, vmt, act)
 
     def muscles(rows):
         """The (muscle tensors, model, coefficients) of entries ``rows``."""
@@ -246,7 +255,7 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
             start = int(start)
             while True:
                 end = start + ONE_WINDOW
-                values, last, first, saved = _parts(_compiled_trial(state, *(_held(x[start:end], ONE_WINDOW) for x in inputs),
+                values, last, first, saved = _parts(_compiled_trial(state, tuple(_held(x[start:end], ONE_WINDOW) for x in inputs),
                                                                     dt, m, model, coeffs))
                 done = min(end, steps) - start
                 torch._foreach_copy_([full[start:start + done] for full in out], [part[:done] for part in values])
@@ -261,7 +270,7 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
         # The first pass writes its outputs once, as the trial's: copied
         # out of windows they cost a page fault per 4 KiB twice (at 65 536
         # muscles x 500 steps, 1.2x-1.5x as fast without).
-        out, _, first, saved = _parts(_compiled_trial(state, *(_held(x, max(2, steps)) for x in inputs), dt, m, model, coeffs))
+        out, _, first, saved = _parts(_compiled_trial(state, tuple(_held(x, max(2, steps)) for x in inputs), dt, m, model, coeffs))
         out = [y[:steps] for y in out]
 
         def run(state, rows, start):
@@ -273,7 +282,7 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
                 state, rows, start = MuscleState(*(x.repeat(2) for x in state)), rows.repeat(2), start.repeat(2)
             at = (start + torch.arange(max(2, steps - int(start.min())), device=lmt.device)[:, None]).clamp_max(steps - 1)
             sub_m = muscles(rows)
-            values, _, first, saved = _parts(_compiled_trial(state, *(x[at, rows] for x in inputs), dt, *sub_m))
+            values, _, first, saved = _parts(_compiled_trial(state, tuple(x[at, rows] for x in inputs), dt, *sub_m))
             put(rows, start, values)
             return (start + first).clamp_max(steps)[:k], MuscleState(*(x[:k] for x in saved))
 
@@ -281,9 +290,9 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     rows = (first < steps).nonzero()[:, 0]
     while rows.shape[0]:
         t = first[rows]
-        sub_m = muscles(rows)
-        new, o = muscle_step(MuscleState(*(x[rows] for x in saved)), *(x[t, rows] for x in inputs), dt, *sub_m)
-        put(rows, t, [y[None] for y in _outputs(o, lmt[t, rows], sub_m[0])])
+        sub_m, step_inputs = muscles(rows), [x[t, rows] for x in inputs]
+        new, o = muscle_step(MuscleState(*(x[rows] for x in saved)), *_drive(step_inputs), dt, *sub_m)
+        put(rows, t, [y[None] for y in _outputs(o, step_inputs[0], sub_m[0])])
         going = t + 1 < steps
         rows, t, new = rows[going], t[going], MuscleState(*(x[going] for x in new))
         if not rows.shape[0]:
@@ -296,12 +305,14 @@ def _fused_trial(state: MuscleState, lmt, vmt, act, dt, m, model, coeffs):
     return out
 
 
-#: Trial backends: each runs a trial from its initial state and returns its
-#: force, fiber length and velocity, pennation angle and tendon length, each
-#: (T, N). "compile" runs it as one compiled scan over the trial, for one
-#: muscle as unrolled windows (the first call per model, dtype and batch
-#: structure compiles, ~20-60 s on 2 cores; later processes load it from
-#: disk: torch's cache, and for one muscle on CPU aflc-gym's).
+#: Trial backends: each runs a trial from its initial state on its inputs
+#: (the MT length and activation, and the MT velocity for the rigid tendon,
+#: each (T, N); see :func:`_drive`) and returns its force, fiber length and
+#: velocity, pennation angle and tendon length, each (T, N). "compile" runs
+#: it as one compiled scan over the trial, for one muscle as unrolled
+#: windows (the first call per model, dtype and batch structure compiles,
+#: ~20-60 s on 2 cores; later processes load it from disk: torch's cache,
+#: and for one muscle on CPU aflc-gym's).
 BACKENDS = {"eager": _eager_trial, "compile": _fused_trial}
 
 
@@ -494,12 +505,14 @@ def simulate(
     else:
         act = torch.maximum(drive, m.minimum_activation)
 
-    vmt = _mt_velocity(lmt, dt)
+    # Differenced only where read: at 65 536 muscles x 500 steps the MT
+    # velocity costs ~0.1-0.2 s of a ~2 s compiled call.
+    inputs = (lmt, act, _mt_velocity(lmt, dt)) if mdl.tendon == "rigid" else (lmt, act)
     # From static equilibrium, a step at the same length has zero velocity and
     # zero residual, so sample 0 is the equilibrium itself.
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
-        x.reshape(shape) for x in BACKENDS[backend](state, lmt, vmt, act, dt, m, mdl, coeffs))
+        x.reshape(shape) for x in BACKENDS[backend](state, inputs, dt, m, mdl, coeffs))
     time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
 

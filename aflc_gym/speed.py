@@ -103,25 +103,43 @@ def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32)
         return steps / _time(run, repeats)
 
 
-def table_build_seconds() -> float:
-    """Seconds to build one model's four curve tables from scratch: what the
-    first ``simulate()`` of a process pays once."""
+def _default_curves():
     p = MODELS["millard"].curves_in_use(MuscleParams.cat_soleus())
+    return p.active_force_length, p.force_velocity, p.passive_force_length, p.tendon_force_length
+
+
+def table_seconds() -> tuple[float, float]:
+    """Seconds to build one model's four curve tables from scratch (what the
+    first ``simulate()`` pays where they are not on disk yet), and to load
+    them from the disk cache (what every later process pays)."""
+    curves = _default_curves()
+    for curve in curves:
+        curve._stored_table()  # on disk from here on
     start = time.perf_counter()
-    for curve in (p.active_force_length, p.force_velocity, p.passive_force_length, p.tendon_force_length):
+    for curve in curves:
         curve._build_table()
-    return time.perf_counter() - start
+    built = time.perf_counter()
+    for curve in curves:
+        curve._stored_table()
+    return built - start, time.perf_counter() - built
 
 
-def first_call_seconds() -> float:
+def first_call_seconds(empty_cache: bool) -> float:
     """Seconds a first, two-step ``simulate()`` takes in a fresh process
-    beyond its imports (curve tables and first dispatch), in a subprocess."""
+    beyond its imports (curve tables and first dispatch), in a subprocess;
+    with ``empty_cache``, one whose cache directory is new and empty (the
+    tables built, as on a new install)."""
+    import os  # noqa: PLC0415
     import subprocess  # noqa: PLC0415
     import sys  # noqa: PLC0415
+    import tempfile  # noqa: PLC0415
 
     code = ("import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
             "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)")
-    return float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
+    with tempfile.TemporaryDirectory() as empty:
+        env = {**os.environ, "AFLC_GYM_CACHE": empty} if empty_cache else None
+        return float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                                    env=env).stdout)
 
 
 def opensim_speed(steps: int, repeats: int, accuracies=OPENSIM_ACCURACIES):
@@ -222,8 +240,9 @@ def main(argv=None):
         print(f"{MUJOCO_MISSING}\nSkipping the MuJoCo comparison (as with --no-mujoco).")
         args.no_mujoco = True
 
-    build = statistics.median(table_build_seconds() for _ in range(args.repeats))
-    first = statistics.median(first_call_seconds() for _ in range(args.repeats))
+    build, load = (statistics.median(x) for x in zip(*(table_seconds() for _ in range(args.repeats))))
+    first, first_empty = (statistics.median(first_call_seconds(empty) for _ in range(args.repeats))
+                          for empty in (False, True))
     n = max(args.sizes)
     runs = {("ours", *key): run for key, run in core_runs(args.models, args.sizes, args.steps, args.backends,
                                                            devices).items()}
@@ -264,9 +283,10 @@ def main(argv=None):
 
     for device, rate in long.items():
         print(f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s")
-    print(f"\nstart-up: one model's four curve tables build in {build:.3f} s (median of {args.repeats}), "
-          f"paid once by the first simulate() of a process; a first two-step call (millard, float64, eager) "
-          f"takes {first:.3f} s beyond the imports in a fresh process (median of {args.repeats})")
+    print(f"\nstart-up (medians of {args.repeats}): one model's four curve tables build in {build:.3f} s, paid by the "
+          f"first simulate() where they are not in the disk cache yet, and load from it in {load:.4f} s; a first "
+          f"two-step call (millard, float64, eager) in a fresh process takes {first:.3f} s beyond the imports "
+          f"({first_empty:.3f} s with an empty cache)")
     if "aflc1" in args.models and "aflc2" in args.models:
         print()
         for device in devices:

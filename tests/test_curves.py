@@ -104,3 +104,43 @@ def test_fast_path_reads_inside_its_table_for_any_input(dtype):
 def test_invalid_curve_parameters_are_refused(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_tables_are_kept_on_disk_and_loaded_unchanged(tmp_path, monkeypatch):
+    monkeypatch.setenv("AFLC_GYM_CACHE", str(tmp_path))
+    curve = C.TendonForceLengthCurve(0.045, 30.0, 0.6, 0.5)
+    built = curve._stored_table()
+    assert len(list((tmp_path / "tables").glob("*.npz"))) == 1
+
+    def no_build(self):
+        raise AssertionError("built again: the stored table was not read")
+
+    monkeypatch.setattr(C.Curve, "_build_table", no_build)
+    loaded = C.TendonForceLengthCurve(0.045, 30.0, 0.6, 0.5)._stored_table()  # an equal curve, as in a new process
+    assert torch.equal(loaded[0], built[0]) and loaded[0].dtype == torch.float64
+    assert loaded[1:] == built[1:] and isinstance(loaded[3], bool)
+    with pytest.raises(AssertionError, match="built again"):  # other parameters: another table
+        C.TendonForceLengthCurve(0.045, 31.0, 0.6, 0.5)._stored_table()
+
+
+def test_an_unreadable_or_unwritable_table_cache_only_costs_a_build(tmp_path, monkeypatch):
+    curve = C.FiberForceLengthCurve(0.05, 0.6, 0.3, 3.0, 0.6)
+    expected = curve._build_table()
+    monkeypatch.setenv("AFLC_GYM_CACHE", str(tmp_path))
+    curve._stored_table()
+    (stored,) = (tmp_path / "tables").glob("*.npz")
+    stored.write_bytes(b"half a file")
+    assert torch.equal(curve._stored_table()[0], expected[0])
+    assert np.load(stored)["table"].shape == tuple(expected[0].shape)  # written again, whole
+    blocked = tmp_path / "a file, not a folder"
+    blocked.write_text("")
+    monkeypatch.setenv("AFLC_GYM_CACHE", str(blocked))
+    assert torch.equal(curve._stored_table()[0], expected[0])
+
+
+def test_the_table_cache_keeps_only_the_newest(tmp_path, monkeypatch):
+    monkeypatch.setenv("AFLC_GYM_CACHE", str(tmp_path))
+    monkeypatch.setattr(C, "_STORED_KEPT", 2)
+    for slope in (0.5, 0.6, 0.7):
+        C.ActiveForceLengthCurve(shallow_ascending_slope=slope)._stored_table()
+    assert len(list((tmp_path / "tables").glob("*.npz"))) == 2

@@ -125,6 +125,19 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
         aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
 
 
+def test_compiled_backend_runs_the_rigid_tendon(soleus):
+    """The rigid tendon reads its curves first inside the compiled scan (no
+    solve at rest) and the MT velocity, which no elastic model is given:
+    compiled, it matches eager. (Until this test, compiling it failed: its
+    tables were resolved inside the scan.)"""
+    lmt, act = (x.float() for x in _abrupt_trial(soleus, n=8, steps=200))
+    fused = aflc_gym.simulate("millard-rigid", lmt, act, dt=DT, backend="compile")
+    eager = aflc_gym.simulate("millard-rigid", lmt, act, dt=DT)
+    assert float(eager.fiber_velocity.abs().max()) > 0.01  # m/s: the MT velocity reached the step
+    for field in ("force", "fiber_length", "fiber_velocity"):
+        torch.testing.assert_close(getattr(fused, field), getattr(eager, field), rtol=1e-5, atol=1e-6 * soleus.max_isometric_force)
+
+
 def test_compiled_backend_matches_eager_where_many_muscles_are_solved_again(soleus):
     """Sixteen soleus muscles on the abrupt trial, several solved again at
     different steps, and one of them alone: every entry within the force

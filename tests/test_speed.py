@@ -139,5 +139,11 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
         env_speed._myosuite_peer(args, {})
 
 
-def test_first_call_is_timed_in_a_fresh_process():
-    assert 0 < speed.first_call_seconds() < 60
+@pytest.mark.parametrize("empty_cache", [False, True])
+def test_first_call_is_timed_in_a_fresh_process(empty_cache):
+    assert 0 < speed.first_call_seconds(empty_cache) < 60
+
+
+def test_tables_time_their_build_and_their_load():
+    build, load = speed.table_seconds()
+    assert build > 0 and load > 0
