@@ -27,8 +27,6 @@ import dataclasses
 import functools
 import hashlib
 import math
-import os
-import tempfile
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, fields
@@ -37,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .exported import cache_dir
+from .exported import cache_dir, written_beside
 
 __all__ = [
     "ActiveForceLengthCurve",
@@ -110,19 +108,11 @@ def _version() -> str:
 
 
 def _store(path: Path, table: torch.Tensor, meta: list) -> None:
-    """Write a table beside ``path`` and rename it there (no process reads a
-    half-written file), then prune the oldest beyond ``_STORED_KEPT``. A
-    cache that cannot be written only costs the next process the build."""
+    """Write a table to ``path``, then prune the oldest beyond ``_STORED_KEPT``.
+    A cache that cannot be written only costs the next process the build."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, table=table.numpy(), meta=np.array(meta, dtype=np.float64))
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        with written_beside(path) as tmp:
+            np.savez(tmp, table=table.numpy(), meta=np.array(meta, dtype=np.float64))
         stored = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime)
         for old in stored[:-_STORED_KEPT]:
             old.unlink(missing_ok=True)

@@ -17,6 +17,7 @@ package instead of compiling it.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -31,7 +32,7 @@ import torch
 import torch._inductor.cpu_vec_isa
 from torch._C._dynamo.guards import TensorGuards
 
-__all__ = ["Exported", "cache_dir"]
+__all__ = ["Exported", "cache_dir", "written_beside"]
 
 #: Stands for a tensor in the skeleton of a call's arguments.
 _TENSOR = object()
@@ -48,6 +49,22 @@ class _Node(NamedTuple):
 def cache_dir() -> Path:
     """Where compiled packages (and curve tables, :mod:`aflc_gym.curves`) are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
     return Path(os.environ.get("AFLC_GYM_CACHE") or Path.home() / ".cache" / "aflc_gym")
+
+
+@contextlib.contextmanager
+def written_beside(path: Path):
+    """A new temporary file's name beside ``path`` (its folder made if need
+    be), renamed to ``path`` when the block ends and removed if it raises:
+    no process reads a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=path.suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def _split(x, tensors: list):
@@ -202,24 +219,16 @@ class Exported:
                                         _describe(self.options)]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
         if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
             with warnings.catch_warnings():
                 # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
                 warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
                 with torch.no_grad():
                     program = torch.export.export(Module(), tuple(tensors), strict=False)
-                # Written beside its final name and renamed: no process loads a half-written package.
-                fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".pt2")
-                os.close(fd)
-                try:
+                with written_beside(path) as tmp:
                     # Planned memory: a few buffers instead of one allocation per
                     # intermediate (~150 for one env's step), 1.7x faster a call.
                     torch._inductor.aoti_compile_and_package(program, package_path=tmp,
                                                              inductor_configs={"memory_planning": True, **self.options})
-                    os.replace(tmp, path)
-                finally:
-                    if os.path.exists(tmp):
-                        os.remove(tmp)
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])

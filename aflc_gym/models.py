@@ -306,8 +306,8 @@ def muscle_tensors(params: MuscleParams, model: Model, dtype, device) -> MuscleT
     # Tables resolved here, outside any compiled code: resolving one inside a
     # compiled scan mutates the curve's cache, which the scan refuses (the
     # rigid tendon reads no curve before its first compiled step).
-    for curve in (curves.active_force_length, curves.force_velocity, curves.passive_force_length, curves.tendon_force_length):
-        curve._table(t["max_isometric_force"].device, dtype)
+    for name in MuscleParams._CURVES:
+        getattr(curves, name)._table(t["max_isometric_force"].device, dtype)
     # OpenSim: the fiber may not be shorter than the active curve's minimum
     # active length, nor so short that pennation exceeds its maximum.
     min_len = torch.clamp_min(sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length)

@@ -103,16 +103,12 @@ def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32)
         return steps / _time(run, repeats)
 
 
-def _default_curves():
-    p = MODELS["millard"].curves_in_use(MuscleParams.cat_soleus())
-    return p.active_force_length, p.force_velocity, p.passive_force_length, p.tendon_force_length
-
-
 def table_seconds() -> tuple[float, float]:
     """Seconds to build one model's four curve tables from scratch (what the
     first ``simulate()`` pays where they are not on disk yet), and to load
     them from the disk cache (what every later process pays)."""
-    curves = _default_curves()
+    p = MODELS["millard"].curves_in_use(MuscleParams.cat_soleus())
+    curves = [getattr(p, name) for name in MuscleParams._CURVES]
     for curve in curves:
         curve._stored_table()  # on disk from here on
     start = time.perf_counter()
