@@ -126,10 +126,10 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
 
 
 def test_compiled_backend_runs_the_rigid_tendon(soleus):
-    """The rigid tendon reads its curves first inside the compiled scan (no
-    solve at rest) and the MT velocity, which no elastic model is given:
-    compiled, it matches eager. (Until this test, compiling it failed: its
-    tables were resolved inside the scan.)"""
+    """The rigid tendon reads no curve before its first compiled step (no
+    solve at rest), and reads the MT velocity, which no elastic model is
+    given: compiled, it matches eager. (Until this test, compiling it
+    failed: its tables were first resolved inside the scan.)"""
     lmt, act = (x.float() for x in _abrupt_trial(soleus, n=8, steps=200))
     fused = aflc_gym.simulate("millard-rigid", lmt, act, dt=DT, backend="compile")
     eager = aflc_gym.simulate("millard-rigid", lmt, act, dt=DT)
