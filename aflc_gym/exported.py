@@ -4,9 +4,12 @@ A torch.compile call checks dynamo's guards in Python and runs AOT
 autograd's wrappers around the kernel: ~100-130 µs a call on this 2-core CPU,
 twice the kernel of one environment's control step. :class:`Exported` exports
 the function once per structure and tensor layout of its arguments
-(``torch.export``, then ``torch._inductor.aoti_compile_and_package``), and a
-call then costs a walk of the arguments, one C++ check of the tensors'
-layout (torch's own ``TensorGuards``) and the kernel.
+(``torch.export``, then ``torch._inductor.aoti_compile_and_package``), with
+its intermediate buffers on the C++ stack (so it is for small calls: one
+muscle, one env). A call then costs code generated for the arguments'
+structure, which takes their tensors out, one C++ check of the tensors'
+layout (torch's own ``TensorGuards``), the kernel, and code that puts the
+outputs together.
 
 Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 ``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
@@ -31,6 +34,8 @@ from typing import Callable, NamedTuple
 import torch
 import torch._inductor.cpu_vec_isa
 from torch._C._dynamo.guards import TensorGuards
+from torch._inductor.codegen import common as codegen
+from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
 
 __all__ = ["Exported", "cache_dir", "written_beside"]
 
@@ -67,6 +72,21 @@ def written_beside(path: Path):
             os.remove(tmp)
 
 
+@contextlib.contextmanager
+def _stack_buffers():
+    """Compiles in the block use AOTInductor's C++ wrapper that puts
+    buffers on the stack. Torch registers its CPU wrapper once a process, by
+    the config of the first compile (often a batch's torch.compile, which
+    then keeps it), so it is swapped in here and put back after."""
+    codegen.init_backend_registration()
+    before = codegen.device_codegens["cpu"]
+    codegen.device_codegens["cpu"] = dataclasses.replace(before, cpp_wrapper_codegen=CppWrapperCpuArrayRef)
+    try:
+        yield
+    finally:
+        codegen.device_codegens["cpu"] = before
+
+
 def _split(x, tensors: list):
     """The skeleton of ``x``: ``x`` with each tensor appended to ``tensors``
     and replaced by ``_TENSOR``; tuples, named tuples, lists and dicts are walked."""
@@ -80,16 +100,58 @@ def _split(x, tensors: list):
     return x
 
 
-def _fill(skeleton, tensors):
-    """The inverse of :func:`_split`: the skeleton with its tensors from the iterator ``tensors``."""
-    if skeleton is _TENSOR:
-        return next(tensors)
-    if isinstance(skeleton, _Node):
-        items = [_fill(item, tensors) for item in skeleton.items]
-        if skeleton.kind is dict:
-            return dict(zip(skeleton.keys, items))
-        return skeleton.kind(*items) if hasattr(skeleton.kind, "_fields") else skeleton.kind(items)
-    return skeleton
+def _code(skeleton, copied=frozenset()) -> tuple[Callable, Callable]:
+    """Two functions generated for ``skeleton``: ``take(x)``, the tensors of
+    ``x`` (a list) if ``x`` has the skeleton's containers and non-tensor
+    leaves (the same objects, or equal ones), else None; and
+    ``make(tensors)``, the inverse of :func:`_split`, the skeleton with its
+    tensors from the list, those at the indices ``copied`` cloned. Walking
+    the arguments and the outputs recursively cost ~35 µs each for one
+    env's step, more than its kernel."""
+    consts: dict = {}
+    checks: list[str] = []
+    taken: list[str] = []
+
+    def const(value) -> str:
+        name = f"c{len(consts)}"
+        consts[name] = value
+        return name
+
+    def visit(node, var: str) -> str:
+        """Checks of the value ``var`` appended; returns ``make``'s expression of ``node``."""
+        if node is _TENSOR:
+            taken.append(var)
+            i = len(taken) - 1
+            return f"t[{i}].clone()" if i in copied else f"t[{i}]"
+        if not isinstance(node, _Node):
+            leaf = const(node)
+            checks.append(f"if {var} is not {leaf} and {var} != {leaf}: return None")
+            return leaf
+        kind = const(node.kind)
+        checks.append(f"if type({var}) is not {kind} or len({var}) != {len(node.items)}: return None")
+        if node.kind is dict:
+            keys = const(node.keys)
+            checks.append(f"if tuple({var}) != {keys}: return None")
+            children = [f"{var}[{keys}[{i}]]" for i in range(len(node.items))]
+        else:
+            children = [f"{var}[{i}]" for i in range(len(node.items))]
+        parts = []
+        for i, (item, child) in enumerate(zip(node.items, children)):
+            name = f"{var}_{i}"
+            checks.append(f"{name} = {child}")
+            parts.append(visit(item, name))
+        if node.kind is dict:
+            return "{" + "".join(f"{keys}[{i}]: {part}, " for i, part in enumerate(parts)) + "}"
+        if hasattr(node.kind, "_fields"):
+            return f"{kind}({', '.join(parts)})"
+        return f"{kind}([{', '.join(parts)}])"
+
+    made = visit(skeleton, "x")
+    source = ("def take(x):\n" + "".join(f"    {line}\n" for line in checks) + f"    return [{', '.join(taken)}]\n"
+              f"def make(t):\n    return {made}\n")
+    namespace = dict(consts)
+    exec(source, namespace)  # noqa: S102 (code from our own skeleton, as namedtuple and dataclasses generate theirs)
+    return namespace["take"], namespace["make"]
 
 
 def _leaves(skeleton):
@@ -155,6 +217,13 @@ class _Entry(NamedTuple):
     guards: TensorGuards  # the tensors' layout
     run: Callable  # list of tensors -> list of tensors
     outputs: object  # the outputs' skeleton
+    take: Callable  # arguments -> their tensors, or None if they do not have the skeleton (see _code)
+    copied: frozenset  # the outputs that make clones
+    make: Callable  # list of tensors -> the outputs
+
+
+def _entry(skeleton, text: str, guards: TensorGuards, run: Callable, outputs, copied: frozenset) -> _Entry:
+    return _Entry(skeleton, text, guards, run, outputs, _code(skeleton)[0], copied, _code(outputs, copied)[1])
 
 
 class Exported:
@@ -173,25 +242,26 @@ class Exported:
         self._entries: list[_Entry] = []
 
     def __call__(self, *args):
-        tensors: list = []
-        skeleton = _split(args, tensors)
-        entry = self._entry(skeleton, tensors)
-        return _fill(entry.outputs, iter(entry.run(tensors)))
+        for entry in self._entries:
+            tensors = entry.take(args)
+            if tensors is not None and entry.guards.check(*tensors):
+                return entry.make(entry.run(tensors))
+        tensors = []
+        entry = self._entry(_split(args, tensors), tensors)
+        return entry.make(entry.run(tensors))
 
     def _entry(self, skeleton, tensors) -> _Entry:
-        """The entry that serves these arguments: remembered, an alias of one, or built."""
-        for entry in self._entries:
-            if entry.skeleton == skeleton and entry.guards.check(*tensors):
-                return entry
+        """The entry that serves arguments no remembered entry takes: an alias of one, or built."""
         # Equal arguments in other objects (another env's config, a reset's
-        # new parameters): the entry serves them too, with these objects in
-        # its outputs where it had its own, so that the next call (its state)
-        # takes the test above.
+        # new parameters), where equality is identity (MuscleParams): the
+        # entry serves them too, with these objects in its outputs where it
+        # had its own, so that the next call (its state) is taken.
         text = _describe(skeleton)
         for entry in self._entries:
             if entry.text == text and entry.guards.check(*tensors):
                 objects = {id(old): new for old, new in zip(_leaves(entry.skeleton), _leaves(skeleton))}
-                return self._remember(entry._replace(skeleton=skeleton, outputs=_substitute(entry.outputs, objects)))
+                return self._remember(_entry(skeleton, text, entry.guards, entry.run,
+                                             _substitute(entry.outputs, objects), entry.copied))
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
         return self._remember(self._build(skeleton, text, tensors))
@@ -202,11 +272,11 @@ class Exported:
         return entry
 
     def _build(self, skeleton, text: str, tensors) -> _Entry:
-        fn = self.fn
+        fn, make_args = self.fn, _code(skeleton)[1]
 
         def flat(*args):
             outputs: list = []
-            return _split(fn(*_fill(skeleton, iter(args))), outputs), tuple(outputs)
+            return _split(fn(*make_args(args)), outputs), tuple(outputs)
 
         class Module(torch.nn.Module):
             def forward(self, *args):
@@ -224,12 +294,27 @@ class Exported:
                 warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
                 with torch.no_grad():
                     program = torch.export.export(Module(), tuple(tensors), strict=False)
-                with written_beside(path) as tmp:
-                    # Planned memory: a few buffers instead of one allocation per
-                    # intermediate (~150 for one env's step), 1.7x faster a call.
-                    torch._inductor.aoti_compile_and_package(program, package_path=tmp,
-                                                             inductor_configs={"memory_planning": True, **self.options})
+                with written_beside(path) as tmp, _stack_buffers():
+                    # Intermediate buffers on the C++ stack: allocating them
+                    # (88 for one env's step, from pools with planned memory)
+                    # was most of a call, whose kernel is a few µs. The call
+                    # took ~30 µs against ~145 µs with planned memory, and
+                    # that against 1.7x as long without either.
+                    torch._inductor.aoti_compile_and_package(
+                        program, package_path=tmp,
+                        inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])
-        return _Entry(skeleton, text, guards, torch._inductor.aoti_load_package(str(path)).loader.run, outputs)
+        run = torch._inductor.aoti_load_package(str(path)).loader.run
+        # An output in a stack buffer comes back in a thread-local tensor
+        # that the next call overwrites (a state or an observation that a
+        # caller still holds): outputs in the same memory in two calls that
+        # is no input's are cloned. (Allocating them in the C++ wrapper
+        # instead cost as much as the clones.)
+        inputs = {t.untyped_storage().data_ptr() for t in tensors}
+        first, second = run(tensors), run(tensors)
+        copied = frozenset(i for i, (a, b) in enumerate(zip(first, second))
+                           if a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
+                           and a.untyped_storage().data_ptr() not in inputs)
+        return _entry(skeleton, text, guards, run, outputs, copied)

@@ -76,6 +76,44 @@ def test_equal_arguments_in_other_objects_take_the_fast_path(cache, monkeypatch)
     assert len(step._entries) == 2 and len(packages(cache)) == 1
 
 
+def test_outputs_a_caller_holds_stay_as_they_were(cache):
+    """The next call does not write into the last one's outputs (its kernel's buffers are on the stack)."""
+    step = Exported(advance)
+    spring, s, drive, dt = args()
+    held, force, _ = step(spring, s, drive, dt)
+    before = [t.clone() for t in (*held, force)]
+    step(spring, held, {"force": drive["force"] * 3.0}, dt)
+    for a, b in zip((*held, force), before):
+        assert torch.equal(a, b)
+    assert force.data_ptr() == drive["force"].data_ptr()  # a passed-through input is not copied
+
+
+def test_only_its_own_compiles_take_the_stack_wrapper():
+    """A batch's torch.compile later in the process keeps torch's own C++ wrapper."""
+    from torch._inductor.codegen import common
+    from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
+
+    common.init_backend_registration()
+    before = common.device_codegens["cpu"]
+    with exported._stack_buffers():
+        assert common.device_codegens["cpu"].cpp_wrapper_codegen is CppWrapperCpuArrayRef
+    assert common.device_codegens["cpu"] is before
+
+
+def test_a_remembered_call_is_not_walked(cache, monkeypatch):
+    """Generated code takes the tensors out of arguments of a remembered structure; others are walked."""
+    step = Exported(advance)
+    spring, s, drive, dt = args()
+    check(step, (spring, s, drive, dt))
+    monkeypatch.setattr(exported, "_split", lambda *a: pytest.fail("walked the arguments"))
+    check(step, (spring, State(s.x + 1.0, s.v), {"force": drive["force"] * 2.0}, dt))  # new tensors, same layout
+    with pytest.raises(pytest.fail.Exception, match="walked"):
+        step(spring, s, {"force": drive["force"], "gain": drive["force"]}, dt)  # another structure
+    with pytest.raises(pytest.fail.Exception, match="walked"):
+        step(spring, (s.x, s.v), drive, dt)  # another container
+    assert len(packages(cache)) == 1
+
+
 def test_what_shapes_the_code_compiles_anew(cache, monkeypatch):
     step = Exported(advance)
     check(step, args())

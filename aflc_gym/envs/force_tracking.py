@@ -82,12 +82,15 @@ def _actions(action, n: int, size: int, device) -> torch.Tensor:
     (the task's step clips them)."""
     tensor = isinstance(action, torch.Tensor)
     a = action if tensor else np.asarray(action, dtype=np.float32)
-    if tuple(a.shape) != (n, size) and not (size == 1 and tuple(a.shape) == (n,)):
+    if a.shape != (n, size) and not (size == 1 and a.shape == (n,)):
         raise ValueError(f"action must have shape ({n}, {size}), got {tuple(a.shape)}")
-    # An array is checked in numpy: a torch operation costs more than the check, for one env.
+    # An array is checked and shaped in numpy: for one env, a torch
+    # operation costs more than the check.
     if not (bool(torch.isfinite(a).all()) if tensor else np.isfinite(a).all()):
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
-    return (a if tensor else torch.from_numpy(a)).to(device=device, dtype=torch.float32).reshape(n, size)
+    if tensor:
+        return a.to(device=device, dtype=torch.float32).reshape(n, size)
+    return torch.from_numpy(a.reshape(n, size)).to(device)
 
 
 def _device(device) -> torch.device:
@@ -261,17 +264,20 @@ class ForceTrackingEnv(gym.Env):
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._vec.state is None:
             raise RuntimeError("call reset() before step()")
-        if int(self._vec.state.step[0]) >= self.config.episode_steps:
+        # One env's tensors are read by .item() and through numpy: indexing
+        # a tensor costs ~3-5 µs, about as much as the kernel's arithmetic.
+        if self._vec.state.step.item() >= self.config.episode_steps:
             raise RuntimeError(f"the episode ended (truncated after {self.config.episode_steps} steps); call reset()")
         size = self.action_space.shape[0]
-        if tuple(np.shape(action)) != (size,):
-            raise ValueError(f"action must have shape ({size},), got {tuple(np.shape(action))}")
-        a = _actions(np.reshape(action, (1, size)), 1, size, self._vec.device)
-        state, obs, reward, truncated = task.step(self.config, self._vec.state, a)
+        a = action if isinstance(action, torch.Tensor) else np.asarray(action, dtype=np.float32)
+        if a.shape != (size,):
+            raise ValueError(f"action must have shape ({size},), got {tuple(a.shape)}")
+        state, obs, reward, truncated = task.step(self.config, self._vec.state,
+                                                  _actions(a.reshape(1, size), 1, size, self._vec.device))
         self._vec.state = state
         if self.render_mode:
             self._history.append(record(self.config, state))
-        return obs[0].numpy(), float(reward[0]), False, bool(truncated[0]), {}
+        return obs.numpy()[0], reward.item(), False, truncated.item(), {}
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
