@@ -163,20 +163,26 @@ def _parts(result):
     return result[:5], MuscleState(*result[5:7]), result[7], MuscleState(*result[8:])
 
 
-def _unrolled_trial(state: MuscleState, inputs, dt, m, model, coeffs):
-    """:func:`_scanned_trial` as a Python loop over the rows, which a compile unrolls."""
+def _window(state, inputs, dt, m, model, coeffs):
+    """:func:`_scanned_trial` for one muscle as a Python loop over the rows,
+    which a compile unrolls, on packed tensors: from the state as one (2, 1)
+    (fiber length and length step) to the five outputs as one (5, T, 1), the
+    last state (2, 1), the first unconverged step, and the state before it
+    (2, 1): each output costs a copy per call (~5 µs; AOTInductor's come
+    back in buffers that the next call overwrites)."""
     steps = inputs[0].shape[0]
-    carry, rows = _initial_carry(state, steps), []
+    carry, rows = _initial_carry(MuscleState(*state), steps), []
     for t, step_inputs in enumerate(zip(*inputs)):
         carry, ys = _watched_step(carry, t, step_inputs, dt, m, model, coeffs, steps)
-        rows.append(ys)
-    return (*(torch.stack(column) for column in zip(*rows)), *carry)
+        rows.append(torch.stack(ys))
+    length, length_step, first, *saved = carry
+    return torch.stack(rows, 1), torch.stack((length, length_step)), first, torch.stack(saved)
 
 
 # One muscle's window is unrolled into one kernel (compiled ahead of time
 # on CPU): an iteration of a scan costs ~15 µs beyond its kernel, more than
 # a step's arithmetic at N = 1.
-_compiled_trial = _compiled(_scanned_trial, lambda state, inputs, *rest: inputs[0].shape[1], one=_unrolled_trial)
+_compiled_trial = _compiled(_scanned_trial, lambda state, inputs, *rest: inputs[0].shape[1], one=_window)
 
 
 def _held(x, length: int):
@@ -248,22 +254,24 @@ def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
             full[at, rows] = part[inside]
 
     if n == 1:
-        out = [torch.empty_like(lmt) for _ in range(5)]
+        # A window may start at any step (after a step solved again), so
+        # the inputs are held, and the outputs written, a window past the
+        # trial's end: every window is whole, its outputs one copy.
+        held = tuple(_held(x, steps + ONE_WINDOW) for x in inputs)
+        values = torch.empty(5, steps + ONE_WINDOW, 1, dtype=lmt.dtype, device=lmt.device)
+        out = list(values[:, :steps])
 
         def run(state, rows, start):
             """The muscle from step ``start`` on: its first unconverged step (``steps`` if none) and the state before."""
-            start = int(start)
+            start, state = int(start), torch.stack(tuple(state))
             while True:
                 end = start + ONE_WINDOW
-                values, last, first, saved = _parts(_compiled_trial(state, tuple(_held(x[start:end], ONE_WINDOW) for x in inputs),
-                                                                    dt, m, model, coeffs))
-                done = min(end, steps) - start
-                torch._foreach_copy_([full[start:start + done] for full in out], [part[:done] for part in values])
-                if bool(first < done):
-                    return start + first, saved
-                if end >= steps:
-                    return torch.full_like(first, steps), saved
-                state, start = last, end
+                window, state, first, saved = _compiled_trial(state, tuple(x[start:end] for x in held), dt, m, model, coeffs)
+                values.narrow(1, start, ONE_WINDOW).copy_(window)
+                first = int(first)
+                if first < min(ONE_WINDOW, steps - start) or end >= steps:
+                    return torch.tensor([min(start + first, steps)], device=lmt.device), MuscleState(*saved)
+                start = end
 
         first, saved = run(state, None, 0)
     else:

@@ -113,9 +113,9 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     for field, atol in [("force", 5e-5 * soleus.max_isometric_force), ("fiber_length", 1e-7), ("fiber_velocity", 5e-5)]:
         torch.testing.assert_close(getattr(fused, field), getattr(eager, field), rtol=0, atol=atol)  # N, m, m/s
     redone.clear()
-    # One muscle: unrolled windows, compiled ahead of time on CPU; a window
-    # cut short by a step solved again, and the trial's last, are held to
-    # the window's length.
+    # One muscle: unrolled windows, compiled ahead of time on CPU; after a
+    # step solved again a window starts there, and the inputs are held a
+    # window past the trial's end (300 steps are not whole windows).
     one = aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus, backend="compile")
     assert redone and 300 % simulation.ONE_WINDOW
     assert one.force.shape == (300,)
