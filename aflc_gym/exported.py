@@ -9,7 +9,8 @@ its intermediate buffers on the C++ stack (so it is for small calls: one
 muscle, one env). A call then costs code generated for the arguments'
 structure, which takes their tensors out, one C++ check of the tensors'
 layout (torch's own ``TensorGuards``), the kernel, and code that puts the
-outputs together.
+outputs together (an output that is an input is that input, not one the
+kernel returns).
 
 Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 ``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
@@ -100,14 +101,14 @@ def _split(x, tensors: list):
     return x
 
 
-def _code(skeleton, copied=frozenset()) -> tuple[Callable, Callable]:
+def _code(skeleton, tensor: Callable[[int], str] = "t[{}]".format) -> tuple[Callable, Callable]:
     """Two functions generated for ``skeleton``: ``take(x)``, the tensors of
     ``x`` (a list) if ``x`` has the skeleton's containers and non-tensor
-    leaves (the same objects, or equal ones), else None; and
-    ``make(tensors)``, the inverse of :func:`_split`, the skeleton with its
-    tensors from the list, those at the indices ``copied`` cloned. Walking
-    the arguments and the outputs recursively cost ~35 µs each for one
-    env's step, more than its kernel."""
+    leaves (the same objects, or equal ones), else None; and ``make(t,
+    a)``, the inverse of :func:`_split`: the skeleton with its i-th tensor
+    the expression ``tensor(i)`` of ``t`` and ``a``. Walking the arguments
+    and the outputs recursively cost ~35 µs each for one env's step, more
+    than its kernel."""
     consts: dict = {}
     checks: list[str] = []
     taken: list[str] = []
@@ -121,8 +122,7 @@ def _code(skeleton, copied=frozenset()) -> tuple[Callable, Callable]:
         """Checks of the value ``var`` appended; returns ``make``'s expression of ``node``."""
         if node is _TENSOR:
             taken.append(var)
-            i = len(taken) - 1
-            return f"t[{i}].clone()" if i in copied else f"t[{i}]"
+            return tensor(len(taken) - 1)
         if not isinstance(node, _Node):
             leaf = const(node)
             checks.append(f"if {var} is not {leaf} and {var} != {leaf}: return None")
@@ -148,10 +148,37 @@ def _code(skeleton, copied=frozenset()) -> tuple[Callable, Callable]:
 
     made = visit(skeleton, "x")
     source = ("def take(x):\n" + "".join(f"    {line}\n" for line in checks) + f"    return [{', '.join(taken)}]\n"
-              f"def make(t):\n    return {made}\n")
+              f"def make(t, a=None):\n    return {made}\n")
     namespace = dict(consts)
     exec(source, namespace)  # noqa: S102 (code from our own skeleton, as namedtuple and dataclasses generate theirs)
     return namespace["take"], namespace["make"]
+
+
+class _Outputs(NamedTuple):
+    """Where a call's output tensors come from: the kernel's outputs, or the
+    call's inputs. An output that is an input (a state's constants, passed
+    on) is taken from the call, not returned by the kernel: each output of
+    the kernel costs ~1 µs."""
+
+    sources: tuple  # per output tensor: ("input", i) or ("kernel", k)
+    copied: frozenset  # the kernel's outputs to clone
+
+    def tensor(self, j: int) -> str:
+        """``make(t, a)``'s expression of output tensor ``j``: ``t`` the kernel's outputs, ``a`` the call's inputs."""
+        kind, i = self.sources[j]
+        return f"a[{i}]" if kind == "input" else f"t[{i}].clone()" if i in self.copied else f"t[{i}]"
+
+
+def _sources(outputs, tensors) -> tuple:
+    """:attr:`_Outputs.sources` of a call's output tensors from its input ``tensors``."""
+    given, sources, k = {id(t): i for i, t in enumerate(tensors)}, [], 0
+    for out in outputs:
+        if id(out) in given:
+            sources.append(("input", given[id(out)]))
+        else:
+            sources.append(("kernel", k))
+            k += 1
+    return tuple(sources)
 
 
 def _leaves(skeleton):
@@ -215,15 +242,15 @@ class _Entry(NamedTuple):
     skeleton: object  # the arguments' skeleton (see _split)
     text: str  # its _describe
     guards: TensorGuards  # the tensors' layout
-    run: Callable  # list of tensors -> list of tensors
+    run: Callable  # list of tensors -> the kernel's outputs
     outputs: object  # the outputs' skeleton
+    sources: _Outputs  # where the outputs' tensors come from
     take: Callable  # arguments -> their tensors, or None if they do not have the skeleton (see _code)
-    copied: frozenset  # the outputs that make clones
-    make: Callable  # list of tensors -> the outputs
+    make: Callable  # (the kernel's outputs, the call's tensors) -> the outputs
 
 
-def _entry(skeleton, text: str, guards: TensorGuards, run: Callable, outputs, copied: frozenset) -> _Entry:
-    return _Entry(skeleton, text, guards, run, outputs, _code(skeleton)[0], copied, _code(outputs, copied)[1])
+def _entry(skeleton, text: str, guards: TensorGuards, run: Callable, outputs, sources: _Outputs, take=None) -> _Entry:
+    return _Entry(skeleton, text, guards, run, outputs, sources, take or _code(skeleton)[0], _code(outputs, sources.tensor)[1])
 
 
 class Exported:
@@ -245,10 +272,10 @@ class Exported:
         for entry in self._entries:
             tensors = entry.take(args)
             if tensors is not None and entry.guards.check(*tensors):
-                return entry.make(entry.run(tensors))
+                return entry.make(entry.run(tensors), tensors)
         tensors = []
         entry = self._entry(_split(args, tensors), tensors)
-        return entry.make(entry.run(tensors))
+        return entry.make(entry.run(tensors), tensors)
 
     def _entry(self, skeleton, tensors) -> _Entry:
         """The entry that serves arguments no remembered entry takes: an alias of one, or built."""
@@ -261,7 +288,7 @@ class Exported:
             if entry.text == text and entry.guards.check(*tensors):
                 objects = {id(old): new for old, new in zip(_leaves(entry.skeleton), _leaves(skeleton))}
                 return self._remember(_entry(skeleton, text, entry.guards, entry.run,
-                                             _substitute(entry.outputs, objects), entry.copied))
+                                             _substitute(entry.outputs, objects), entry.sources))
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
         return self._remember(self._build(skeleton, text, tensors))
@@ -272,18 +299,19 @@ class Exported:
         return entry
 
     def _build(self, skeleton, text: str, tensors) -> _Entry:
-        fn, make_args = self.fn, _code(skeleton)[1]
-
-        def flat(*args):
-            outputs: list = []
-            return _split(fn(*make_args(args)), outputs), tuple(outputs)
+        fn, (take, make_args) = self.fn, _code(skeleton)
+        with torch.no_grad():
+            flat: list = []
+            outputs = _split(fn(*make_args(tensors)), flat)
+        sources = _sources(flat, tensors)
+        kernel = [j for j, (kind, _) in enumerate(sources) if kind == "kernel"]
 
         class Module(torch.nn.Module):
             def forward(self, *args):
-                return flat(*args)[1]
+                flat: list = []
+                _split(fn(*make_args(args)), flat)
+                return tuple(flat[j] for j in kernel)
 
-        with torch.no_grad():
-            outputs = flat(*tensors)[0]
         layouts = [(tuple(t.shape), t.stride(), t.dtype, t.device.type) for t in tensors]
         key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
                                         _describe(self.options)]).encode())
@@ -311,10 +339,11 @@ class Exported:
         # that the next call overwrites (a state or an observation that a
         # caller still holds): outputs in the same memory in two calls that
         # is no input's are cloned. (Allocating them in the C++ wrapper
-        # instead cost as much as the clones.)
+        # instead cost as much as the clones. Packing them into one tensor
+        # per dtype, cloned once, cost more: a view costs what a clone does.)
         inputs = {t.untyped_storage().data_ptr() for t in tensors}
         first, second = run(tensors), run(tensors)
-        copied = frozenset(i for i, (a, b) in enumerate(zip(first, second))
+        copied = frozenset(k for k, (a, b) in enumerate(zip(first, second))
                            if a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
                            and a.untyped_storage().data_ptr() not in inputs)
-        return _entry(skeleton, text, guards, run, outputs, copied)
+        return _entry(skeleton, text, guards, run, outputs, _Outputs(sources, copied), take)

@@ -59,10 +59,11 @@ def _tensors(x):
 KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": HARDWARE_GATHERS}
 
 
-def _compiled(fn, batch_size, one=None):
+def _compiled(fn, batch, one=None):
     """``fn`` compiled on first call per device type, once for one muscle
-    and once for any batch (``batch_size(*args)``, N, of 2 or more);
-    ``one``, if given, serves one muscle instead of ``fn``.
+    and once for any batch (N of 2 or more; ``batch(*args)`` is a tensor
+    of the call, for its device, and N); ``one``, if given, serves one
+    muscle instead of ``fn``.
 
     Through torch.compile, every dimension of 2 or more of the tensor
     arguments is dynamic unless the code fixes it, so one compile serves
@@ -111,7 +112,8 @@ def _compiled(fn, batch_size, one=None):
         return call
 
     def call(*args):
-        key = next(_tensors(args)).device.type, batch_size(*args) > 1
+        t, n = batch(*args)
+        key = t.device.type, n > 1
         if key not in cache:
             cache[key] = compile(*key)
         return cache[key](*args)
@@ -182,7 +184,7 @@ def _window(state, inputs, dt, m, model, coeffs):
 # One muscle's window is unrolled into one kernel (compiled ahead of time
 # on CPU): an iteration of a scan costs ~15 µs beyond its kernel, more than
 # a step's arithmetic at N = 1.
-_compiled_trial = _compiled(_scanned_trial, lambda state, inputs, *rest: inputs[0].shape[1], one=_window)
+_compiled_trial = _compiled(_scanned_trial, lambda state, inputs, *rest: (inputs[0], inputs[0].shape[1]), one=_window)
 
 
 def _held(x, length: int):
@@ -310,7 +312,8 @@ def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
         for x, y in zip(saved, before):
             x[rows] = y
         rows = rows[now < steps]
-    return out
+    # One muscle's outputs are views of one buffer: saving one would save all five.
+    return out if n > 1 else [y.clone() for y in out]
 
 
 #: Trial backends: each runs a trial from its initial state on its inputs

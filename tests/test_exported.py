@@ -88,6 +88,25 @@ def test_outputs_a_caller_holds_stay_as_they_were(cache):
     assert force.data_ptr() == drive["force"].data_ptr()  # a passed-through input is not copied
 
 
+def tally(s: State, count: torch.Tensor):
+    """Outputs of three dtypes and several shapes; two of them inputs."""
+    return {"x": s.x * 2.0, "grid": s.v.reshape(1, 2) + 1.0, "count": count + 1, "moving": s.v != 0, "same": s.x,
+            "also": count}
+
+
+def test_an_input_passed_on_is_the_input_not_a_kernel_output(cache):
+    step = Exported(tally)
+    s, count = args()[1], torch.tensor([3, 4])
+    out, ref = step(s, count), tally(s, count)
+    assert out.keys() == ref.keys()
+    for key in ref:
+        assert out[key].dtype == ref[key].dtype and out[key].shape == ref[key].shape
+        torch.testing.assert_close(out[key], ref[key])
+    assert out["same"] is s.x and out["also"] is count
+    (entry,) = step._entries
+    assert len(entry.run(entry.take((s, count)))) == 4  # x, grid, count, moving
+
+
 def test_only_its_own_compiles_take_the_stack_wrapper():
     """A batch's torch.compile later in the process keeps torch's own C++ wrapper."""
     from torch._inductor.codegen import common

@@ -77,20 +77,20 @@ def _spaces(cfg: TaskConfig):
     return obs, act
 
 
-def _actions(action, n: int, size: int, device) -> torch.Tensor:
-    """(n, size) float32 actions from an (n, size) array or tensor ((n,) for size 1), checked
+def _actions(action, shapes: tuple, size: int, device) -> torch.Tensor:
+    """(n, size) float32 actions from an array or tensor of one of ``shapes``, checked
     (the task's step clips them)."""
     tensor = isinstance(action, torch.Tensor)
     a = action if tensor else np.asarray(action, dtype=np.float32)
-    if a.shape != (n, size) and not (size == 1 and a.shape == (n,)):
-        raise ValueError(f"action must have shape ({n}, {size}), got {tuple(a.shape)}")
+    if a.shape not in shapes:
+        raise ValueError(f"action must have shape {shapes[0]}, got {tuple(a.shape)}")
     # An array is checked and shaped in numpy: for one env, a torch
     # operation costs more than the check.
     if not (bool(torch.isfinite(a).all()) if tensor else np.isfinite(a).all()):
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
     if tensor:
-        return a.to(device=device, dtype=torch.float32).reshape(n, size)
-    return torch.from_numpy(a.reshape(n, size)).to(device)
+        return a.to(device=device, dtype=torch.float32).reshape(-1, size)
+    return torch.from_numpy(a.reshape(-1, size)).to(device)
 
 
 def _device(device) -> torch.device:
@@ -208,7 +208,8 @@ class ForceTrackingVectorEnv(VectorEnv):
     def step(self, actions) -> tuple:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        a = _actions(actions, self.num_envs, self.single_action_space.shape[0], self.device)
+        n, size = self.num_envs, self.single_action_space.shape[0]
+        a = _actions(actions, ((n, size), (n,)) if size == 1 else ((n, size),), size, self.device)
         state, obs, reward, truncated = task.step(self.config, self.state, a)
         infos = {}
         if self.render_mode:
@@ -268,12 +269,8 @@ class ForceTrackingEnv(gym.Env):
         # a tensor costs ~3-5 µs, about as much as the kernel's arithmetic.
         if self._vec.state.step.item() >= self.config.episode_steps:
             raise RuntimeError(f"the episode ended (truncated after {self.config.episode_steps} steps); call reset()")
-        size = self.action_space.shape[0]
-        a = action if isinstance(action, torch.Tensor) else np.asarray(action, dtype=np.float32)
-        if a.shape != (size,):
-            raise ValueError(f"action must have shape ({size},), got {tuple(a.shape)}")
-        state, obs, reward, truncated = task.step(self.config, self._vec.state,
-                                                  _actions(a.reshape(1, size), 1, size, self._vec.device))
+        a = _actions(action, (self.action_space.shape,), self.action_space.shape[0], self._vec.device)
+        state, obs, reward, truncated = task.step(self.config, self._vec.state, a)
         self._vec.state = state
         if self.render_mode:
             self._history.append(record(self.config, state))

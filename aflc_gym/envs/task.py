@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import partial
+from functools import cached_property, partial
 from typing import Callable, ClassVar, NamedTuple
 
 import torch
@@ -166,7 +166,7 @@ class TaskConfig:
     def observation_size(self) -> int:
         return 4 + self.preview_steps + len(self.drive.action_names)
 
-    @property
+    @cached_property
     def plant_spec(self) -> Plant:
         """The plant that produces the force: ``plant``, or the task's own model."""
         return self.plant or Plant(self.model, self.params, self.coefficients)
@@ -621,7 +621,7 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: to ~75 µs. A batch's physics steps stay a scan: unrolled, its vectorised
 #: kernel took 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs,
 #: against 1.0e6-1.2e6 as a scan).
-_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: action.shape[0],
+_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: (action, action.shape[0]),
                            one=partial(_step, solve=newton_step, loop=_loop))
 
 
@@ -632,7 +632,8 @@ def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     environments where a physics step did not converge take the control
     step again eagerly."""
     *result, unconverged = _compiled_step(cfg, model, s, action)
-    if not bool(unconverged.any()):
+    # One env's flag is read as it is: any() is an operation (~5 µs).
+    if not bool(unconverged if unconverged.numel() == 1 else unconverged.any()):
         return tuple(result)
     index = unconverged.nonzero()[:, 0]
     n = action.shape[0]
