@@ -119,6 +119,8 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     one = aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus, backend="compile")
     assert redone and 300 % simulation.ONE_WINDOW
     assert one.force.shape == (300,)
+    # Each output in storage of its own: saving one saves it alone.
+    assert all(getattr(one, f).untyped_storage().nbytes() == 300 * 4 for f in ("force", "fiber_length", "tendon_length"))
     torch.testing.assert_close(one.force, aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus).force,
                                rtol=0, atol=5e-5 * soleus.max_isometric_force)
     with pytest.raises(ValueError, match="does not differentiate"):
