@@ -229,6 +229,29 @@ def test_plant_and_domain_randomisation():
     assert coeffs["gamma"].shape == (64,) and coeffs["gamma"].std() > 0
 
 
+
+@pytest.mark.parametrize("config", [task.TaskConfig, task.StimulationConfig])
+@pytest.mark.parametrize("randomize", [0.0, 0.2])
+def test_a_reset_starts_where_a_fresh_solve_does(config, randomize, monkeypatch):
+    """Without randomisation every episode starts from the same rest state,
+    kept from the config's first reset (a copy each time); with it each
+    reset solves its own."""
+    import dataclasses
+
+    cfg = config(randomize=randomize, displacement_mm=4.0)
+    task.reset(cfg, torch.Generator().manual_seed(0), 4, "cpu")
+    solves = []
+    monkeypatch.setattr(task, "at_rest", lambda *a: solves.append(1) or models.at_rest(*a))
+    for seed in (1, 2, 3):
+        solves.clear()
+        kept = task.reset(cfg, torch.Generator().manual_seed(seed), 4, "cpu")
+        assert len(solves) == (1 if randomize else 0)
+        fresh = task.reset(dataclasses.replace(cfg), torch.Generator().manual_seed(seed), 4, "cpu")
+        for a, b in zip((*kept.muscle, kept.force), (*fresh.muscle, fresh.force)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        kept.muscle.fiber_length.add_(1.0)  # in place: the next episode must not see it
+
+
 def _mean_error(policy, seed=123, n=64):
     env = aflc_gym.ForceTrackingVectorEnv(n)
     obs, _ = env.reset(seed=seed)

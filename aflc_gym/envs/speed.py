@@ -133,6 +133,17 @@ def main(argv=None):
     print(f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
           f"An episode is {EPISODE_STEPS} steps, so it adds {100 * reset_s / (EPISODE_STEPS * n / rates[('native vector env, numpy', n)]):.1f} % "
           f"to eager stepping.")
+    one = gym.make("aflc_gym/ForceTracking-v0")
+    one.reset(seed=0)
+    resets = []
+    for seed in range(1, 6):
+        start = time.perf_counter()
+        one.reset(seed=seed)
+        resets.append(time.perf_counter() - start)
+    reset_one, compiled = float(np.median(resets)), ("single env, gym.make, compiled step", 1)
+    print(f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
+          + (f": {100 * reset_one / (EPISODE_STEPS / rates[compiled]):.0f} % of an episode's {EPISODE_STEPS} compiled steps."
+             if compiled in rates else "."))
     if ("single env, gym.make", 1) in rates:
         print(f"single env, gym.make: compiled step {rates[('single env, gym.make, compiled step', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
     for eager in ("native vector env, numpy", "stimulation: native vector env, numpy"):

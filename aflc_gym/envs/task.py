@@ -114,6 +114,7 @@ class TaskConfig:
     plant: Plant | None = None
     backend: str = "eager"
     _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "coefficients", dict(self.coefficients))
@@ -486,6 +487,28 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
     return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), cfg.drive_params(spread, n, device, dtype)
 
 
+def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs) -> tuple[MuscleState, torch.Tensor]:
+    """The muscle state and tendon force (N) at rest at an episode's first
+    MT length (m) and undriven activation input (:func:`~aflc_gym.models.at_rest`).
+
+    Without randomisation every episode starts from the same plant at the
+    reference length, so the solve is kept per batch size, device and
+    dtype, and served while the MT lengths and activations are equal to its
+    own: it was ~15 ms of one env's ~17 ms reset, as long as ~150 of its
+    compiled steps (an episode is 200).
+    """
+    fixed = cfg.randomize == 0 and cfg.randomize_coefficients == 0
+    key = (mt_length.shape[0], mt_length.device, mt_length.dtype)
+    kept = cfg._starts.get(key)
+    if not (fixed and kept is not None and torch.equal(kept[0], mt_length) and torch.equal(kept[1], activation)):
+        muscle, out = at_rest(mt_length, activation, m, get_model(cfg.plant_spec.model), coeffs)
+        kept = (mt_length.clone(), activation.clone(), muscle, out.force)
+        if fixed:
+            cfg._starts[key] = kept
+    # Copies: a caller may change its state in place, and the next episode must not see it.
+    return MuscleState(*(x.clone() for x in kept[2])), kept[3].clone()
+
+
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
     """N fresh episodes drawn from ``gen``: the muscle at rest, undriven and fresh."""
     t = torch.arange(cfg.episode_steps + cfg.preview_steps + 1, device=device, dtype=dtype) * cfg.control_dt
@@ -500,8 +523,8 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     # The undriven muscle's activation input and coefficients: a step of no length.
     _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
     _, rest = cfg.drive.substep(drive, action, 0.0, plant_m, plant_d)
-    muscle, out = at_rest(lmt[:, 0], rest, plant_m, get_model(cfg.plant_spec.model), rest_coeffs)
-    return TaskState(muscle, drive, out.force, action, torch.zeros(n, dtype=torch.long, device=device), target, lmt,
+    muscle, force = _start(cfg, lmt[:, 0], rest, plant_m, rest_coeffs)
+    return TaskState(muscle, drive, force, action, torch.zeros(n, dtype=torch.long, device=device), target, lmt,
                      (plant_m, plant_c, plant_d))
 
 
