@@ -229,7 +229,6 @@ def test_plant_and_domain_randomisation():
     assert coeffs["gamma"].shape == (64,) and coeffs["gamma"].std() > 0
 
 
-
 @pytest.mark.parametrize("config", [task.TaskConfig, task.StimulationConfig])
 @pytest.mark.parametrize("randomize", [0.0, 0.2])
 def test_a_reset_starts_where_a_fresh_solve_does(config, randomize, monkeypatch):
