@@ -69,6 +69,17 @@ def _rates(jobs, steps, repeats, steps_one=None):
     return {(name, n): n * count[n] / seconds[(name, n)] for name, n in jobs}, first
 
 
+def _reset_seconds(env, repeats: int) -> float:
+    """Seconds of a reset of ``env`` (median of ``repeats``), after one untimed."""
+    env.reset(seed=0)
+    seconds = []
+    for seed in range(1, repeats + 1):
+        start = time.perf_counter()
+        env.reset(seed=seed)
+        seconds.append(time.perf_counter() - start)
+    return float(np.median(seconds))
+
+
 def _steps(env, action, steps: int) -> None:
     for _ in range(steps):
         env.step(action)
@@ -125,22 +136,11 @@ def main(argv=None):
         cells = [f"{first[(name, n)]:.1f}" if (name, n) in first else "not run" for n in args.sizes]
         print(f"| {name} | " + " | ".join(cells) + " |")
     n = max(args.sizes)
-    env = ForceTrackingVectorEnv(n)
-    env.reset(seed=0)
-    start = time.perf_counter()
-    env.reset(seed=1)
-    reset_s = time.perf_counter() - start
+    reset_s = _reset_seconds(ForceTrackingVectorEnv(n), 1)
     print(f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
           f"An episode is {EPISODE_STEPS} steps, so it adds {100 * reset_s / (EPISODE_STEPS * n / rates[('native vector env, numpy', n)]):.1f} % "
           f"to eager stepping.")
-    one = gym.make("aflc_gym/ForceTracking-v0")
-    one.reset(seed=0)
-    resets = []
-    for seed in range(1, 6):
-        start = time.perf_counter()
-        one.reset(seed=seed)
-        resets.append(time.perf_counter() - start)
-    reset_one, compiled = float(np.median(resets)), ("single env, gym.make, compiled step", 1)
+    reset_one, compiled = _reset_seconds(gym.make("aflc_gym/ForceTracking-v0"), 5), ("single env, gym.make, compiled step", 1)
     print(f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
           + (f": {100 * reset_one / (EPISODE_STEPS / rates[compiled]):.0f} % of an episode's {EPISODE_STEPS} compiled steps."
              if compiled in rates else "."))
