@@ -18,6 +18,14 @@ file. Other compiles in the process get Inductor's code unchanged. The
 first compile that runs the pass installs its load into Inductor's C++
 backend, so that importing aflc-gym does not import that backend
 (0.3-0.7 s).
+
+On AVX2 a curve table's four coefficient columns are one 16-byte row per
+muscle, so the four gathers of a lookup become one row block
+(:data:`_ROW_BLOCK_AVX2`): a 128-bit load of each of the 8 lanes' rows and
+a 4 x 8 transpose, 20 instructions in place of four ``vgatherdps``, which
+were 37 % of a 65 536-muscle step's samples under ``perf``. The 500-step
+trial of ``aflc-gym speed`` at 65 536 muscles ran 1.4x as fast with it
+(2.68e7 against 1.9e7 muscle-steps/s, the same outputs to the bit).
 """
 from __future__ import annotations
 
@@ -53,12 +61,31 @@ HARDWARE_GATHERS = HardwareGathers()
 
 _INT32_MAX = 2**31 - 1
 
+#: The four coefficient columns of 8 lanes' rows ``r`` of a (rows, 4)
+#: float32 table at ``p``, as four vectors: each lane's row is one 128-bit
+#: load, rows k and k + 4 share a 256-bit register, and two rounds of
+#: unpacks and shuffles transpose the 4 x 8 block.
+_ROW_BLOCK_AVX2 = (
+    "[](const float* p, at::vec::Vectorized<int32_t> r) {"
+    " alignas(32) int32_t i[8]; r.store(i);"
+    " auto rows = [&](int k) { return _mm256_insertf128_ps(_mm256_castps128_ps256("
+    "_mm_loadu_ps(p + 4 * static_cast<int64_t>(i[k]))), _mm_loadu_ps(p + 4 * static_cast<int64_t>(i[k + 4])), 1); };"
+    " __m256 a0 = rows(0), a1 = rows(1), a2 = rows(2), a3 = rows(3);"
+    " __m256 t0 = _mm256_unpacklo_ps(a0, a1), t1 = _mm256_unpackhi_ps(a0, a1);"
+    " __m256 t2 = _mm256_unpacklo_ps(a2, a3), t3 = _mm256_unpackhi_ps(a2, a3);"
+    " return std::array<at::vec::Vectorized<float>, 4>{"
+    "_mm256_shuffle_ps(t0, t2, 0x44), _mm256_shuffle_ps(t0, t2, 0xEE),"
+    " _mm256_shuffle_ps(t1, t3, 0x44), _mm256_shuffle_ps(t1, t3, 0xEE)}; }"
+)
+
 
 def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
     """C++ for a hardware gather of float32 buffer ``name`` at ``index`` (the
-    kernel's renamed index), or None where a gather does not serve: another
-    dtype, a masked or partial vector, or offsets that might not fit int32."""
+    kernel's renamed index), or on AVX2 a column of a row block, or None
+    where neither serves: another dtype, a masked or partial vector, or
+    offsets that might not fit int32."""
     from torch._inductor.codegen.cpp_utils import cexpr_index
+    from torch._inductor.cpu_vec_isa import VecAVX2
     from torch._inductor.virtualized import V
 
     if V.graph.get_dtype(name) != torch.float32 or kernel._load_mask is not None:
@@ -83,6 +110,11 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
         return None
     # A table column's entry: ``offset + scale * row``, the row from the vector of rows.
     var = kernel.args.input(name)
+    if (type(kernel.vec_isa) is VecAVX2 and kernel.tiling_factor == 8 and scale == 4 and offset.is_Integer
+            and 0 <= int(offset) < 4 and int(numel) % 4 == 0):
+        # Inductor's CSE makes the block once per kernel, rows and table: the other three columns reuse it.
+        block = kernel.cse.generate(kernel.loads, f"{_ROW_BLOCK_AVX2}({var}, {rows})", dtype=torch.float32)
+        return f"{block}[{int(offset)}]"
     return f"at::vec::gather<4>({var} + {cexpr_index(offset)}, {rows} * at::vec::Vectorized<int32_t>({int(scale)}))"
 
 

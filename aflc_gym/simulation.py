@@ -55,7 +55,8 @@ def _tensors(x):
 #: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
 #: as fast. Those gathers are hardware gathers (:mod:`aflc_gym.gathers`):
 #: 1.1x-1.2x again for the core's window at 1000-65 536 muscles, 1.25x for
-#: the 16 384-env control step.
+#: the 16 384-env control step; on AVX2 a lookup's four are one row block,
+#: 1.4x again for 65 536 muscles, 1.3x for the 16 384-env control step.
 KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": HARDWARE_GATHERS}
 
 

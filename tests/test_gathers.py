@@ -1,7 +1,10 @@
-"""aflc_gym.gathers: hardware gathers in the compiles that ask for them, the same numbers, other compiles unchanged."""
+"""aflc_gym.gathers: hardware gathers (on AVX2 row blocks for 4-column tables) in the compiles that ask for them,
+the same numbers, other compiles unchanged."""
+from functools import partial
+
 import pytest
 import torch
-from torch._inductor.cpu_vec_isa import pick_vec_isa
+from torch._inductor.cpu_vec_isa import VecAVX2, pick_vec_isa
 from torch._inductor.utils import run_and_get_code
 
 from aflc_gym import gathers
@@ -10,27 +13,30 @@ from aflc_gym.simulation import KERNEL_OPTIONS
 
 pytestmark = pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")
 
-TABLE = torch.randn(64, 3, generator=torch.Generator().manual_seed(0))
-TABLES = {torch.float32: TABLE, torch.float64: TABLE.double()}  # constants of the graph, as the curve tables are
+ROW_BLOCKS = type(pick_vec_isa()) is VecAVX2
+TABLE = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
+# Constants of the graph, as the curve tables are: three columns (gathered everywhere) and four (row blocks on AVX2).
+TABLES = {(torch.float32, 3): TABLE[:, :3].contiguous(), (torch.float64, 3): TABLE[:, :3].double(),
+          (torch.float32, 4): TABLE}
 
 
-def lookup(x, rows):
+def lookup(x, rows, columns=3):
     """A table lookup per entry (indirect reads) and columns of an (N, 4) buffer (strided reads)."""
-    table = TABLES[x.dtype]
+    table = TABLES[x.dtype, columns]
     row = (x * 60).floor().int().clamp(0, 63)
-    c0, c1, c2 = torch.index_select(table, 0, row).unbind(-1)
-    return c0 + x * (c1 + x * c2) + rows[:, 1] * rows[:, 3]
+    c = torch.index_select(table, 0, row).unbind(-1)
+    return c[0] + x * (c[1] + x * c[2]) + (c[3] * x**3 if columns == 4 else 0) + rows[:, 1] * rows[:, 3]
 
 
-def compiled_code(options, n, dtype=torch.float32):
+def compiled_code(options, n, dtype=torch.float32, columns=3):
     torch._dynamo.reset()
     gen = torch.Generator().manual_seed(n)
     x, rows = torch.rand(n, generator=gen, dtype=dtype), torch.randn(n, 4, generator=gen, dtype=dtype)
-    fn = torch.compile(lookup, options=options)
+    fn = torch.compile(partial(lookup, columns=columns), options=options)
     torch._dynamo.maybe_mark_dynamic(x, 0)
     torch._dynamo.maybe_mark_dynamic(rows, 0)
     out, code = run_and_get_code(fn, x, rows)
-    return out, lookup(x, rows), "\n".join(code)
+    return out, lookup(x, rows, columns), "\n".join(code)
 
 
 @pytest.mark.parametrize("n", [1000, 4096])  # 1000: a partial last vector, read the stock way
@@ -39,6 +45,15 @@ def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
     out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS, "cpp_wrapper": cpp_wrapper}, n)
     # The three table coefficients; the strided columns are read the stock way.
     assert code.count("at::vec::gather<4>") == 3
+    assert torch.equal(out, expected)
+
+
+@pytest.mark.parametrize("n", [1000, 4096])
+def test_a_four_column_table_is_read_in_row_blocks_on_avx2(n):
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, n, columns=4)
+    # One block serves the four columns; a gather each elsewhere.
+    assert code.count("_mm256_shuffle_ps(t0, t2, 0x44)") == (1 if ROW_BLOCKS else 0)
+    assert code.count("at::vec::gather<4>") == (0 if ROW_BLOCKS else 4)
     assert torch.equal(out, expected)
 
 
@@ -79,7 +94,9 @@ def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
     torch._dynamo.reset()
     (value, slope), code = run_and_get_code(torch.compile(curve.value_and_slope, options=KERNEL_OPTIONS), x)
     code = "\n".join(code)
-    assert code.count("at::vec::gather<4>") == 4  # the four coefficient columns
+    # The four coefficient columns: one row block on AVX2, a gather each elsewhere.
+    assert code.count("_mm256_shuffle_ps(t0, t2, 0x44)") == (1 if ROW_BLOCKS else 0)
+    assert code.count("at::vec::gather<4>") == (0 if ROW_BLOCKS else 4)
     # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
     assert "int64_t,2" not in code
     expected = curve.value_and_slope(x)
