@@ -23,9 +23,9 @@ On AVX2 a curve table's four coefficient columns are one 16-byte row per
 muscle, so the four gathers of a lookup become one row block
 (:data:`_ROW_BLOCK_AVX2`): a 128-bit load of each of the 8 lanes' rows and
 a 4 x 8 transpose, 20 instructions in place of four ``vgatherdps``, which
-were 37 % of a 65 536-muscle step's samples under ``perf``. The 500-step
-trial of ``aflc-gym speed`` at 65 536 muscles ran 1.4x as fast with it
-(2.68e7 against 1.9e7 muscle-steps/s, the same outputs to the bit).
+were 37 % of a 65 536-muscle step's samples under ``perf``: 1.4x for the
+65 536-muscle trial of ``aflc-gym speed`` (a scratch A/B in the
+CHANGELOG), with the same outputs to the bit.
 """
 from __future__ import annotations
 
