@@ -39,6 +39,12 @@ def compiled_code(options, n, dtype=torch.float32, columns=3):
     return out, lookup(x, rows, columns), "\n".join(code)
 
 
+def assert_four_columns_read_as_one(code):
+    """One row block serves a 4-column table's lookup on AVX2; a gather per column elsewhere."""
+    assert code.count("_mm256_shuffle_ps(t0, t2, 0x44)") == (1 if ROW_BLOCKS else 0)
+    assert code.count("at::vec::gather<4>") == (0 if ROW_BLOCKS else 4)
+
+
 @pytest.mark.parametrize("n", [1000, 4096])  # 1000: a partial last vector, read the stock way
 @pytest.mark.parametrize("cpp_wrapper", [False, True])
 def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
@@ -51,9 +57,7 @@ def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
 @pytest.mark.parametrize("n", [1000, 4096])
 def test_a_four_column_table_is_read_in_row_blocks_on_avx2(n):
     out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, n, columns=4)
-    # One block serves the four columns; a gather each elsewhere.
-    assert code.count("_mm256_shuffle_ps(t0, t2, 0x44)") == (1 if ROW_BLOCKS else 0)
-    assert code.count("at::vec::gather<4>") == (0 if ROW_BLOCKS else 4)
+    assert_four_columns_read_as_one(code)
     assert torch.equal(out, expected)
 
 
@@ -94,9 +98,7 @@ def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
     torch._dynamo.reset()
     (value, slope), code = run_and_get_code(torch.compile(curve.value_and_slope, options=KERNEL_OPTIONS), x)
     code = "\n".join(code)
-    # The four coefficient columns: one row block on AVX2, a gather each elsewhere.
-    assert code.count("_mm256_shuffle_ps(t0, t2, 0x44)") == (1 if ROW_BLOCKS else 0)
-    assert code.count("at::vec::gather<4>") == (0 if ROW_BLOCKS else 4)
+    assert_four_columns_read_as_one(code)  # the four coefficient columns
     # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
     assert "int64_t,2" not in code
     expected = curve.value_and_slope(x)
