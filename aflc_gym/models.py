@@ -90,9 +90,11 @@ def _no_coupling(norm_fiber_length: Tensor, activation: Tensor, active_curve) ->
 def _optimal_length_coupling(norm_fiber_length, activation, active_curve, gamma):
     """AFLC 1 (Lloyd & Besier 2003): l_opt(a) = l_opt (1 + γ (1 − a)); f_L is
     read at l_M / l_opt(a), so the whole curve moves right as a falls."""
-    scale = 1.0 + gamma * (1.0 - activation)
-    fl, dfl = active_curve.value_and_slope(norm_fiber_length / scale)
-    return activation * fl, activation * dfl / scale
+    # A reciprocal of the activation alone: a compiled step forms it once,
+    # not in each Newton iteration's chain of dependent operations.
+    inv_scale = 1.0 / (1.0 + gamma * (1.0 - activation))
+    fl, dfl = active_curve.value_and_slope(norm_fiber_length * inv_scale)
+    return activation * fl, activation * dfl * inv_scale
 
 
 def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_shift_ratio):
@@ -338,11 +340,26 @@ class StepOutput(NamedTuple):
     unconverged: Tensor
 
 
-def _geometry(norm_len: Tensor, sin_opt: Tensor) -> tuple[Tensor, Tensor]:
-    """cos α and d cos α / d l̃ for the fixed-width pennation model."""
-    s = sin_opt / norm_len
-    cos = torch.sqrt(1.0 - s * s)
-    return cos, s * s / (norm_len * cos)
+class _Geometry(NamedTuple):
+    """The fixed-width pennation model at a normalised fiber length l̃
+    (l̃ sin α = sin α_opt)."""
+
+    along: Tensor  # l̃ cos α: the fiber's normalised length along the tendon
+    cos: Tensor  # cos α
+    inv_cos: Tensor  # 1 / cos α
+    dcos: Tensor  # d cos α / d l̃
+
+
+def _geometry(norm_len: Tensor, sin_opt: Tensor) -> _Geometry:
+    # One division, q = 1 / (l̃ · l̃ cos α), serves cos α, its reciprocal
+    # and its slope, and the tendon's length needs none: the compiled step
+    # runs this four times per muscle-step, and sin α = sin α_opt / l̃ put a
+    # division and the square root after it on the path from one Newton
+    # iterate to the next.
+    along_sq = norm_len * norm_len - sin_opt * sin_opt
+    along = torch.sqrt(along_sq)
+    q = 1.0 / (norm_len * along)
+    return _Geometry(along, along_sq * q, norm_len * norm_len * q, sin_opt * sin_opt * along * q * q)
 
 
 def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model, coeffs):
@@ -356,12 +373,12 @@ def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model,
     return force, dactive * fv + dfpe, active * dfv + beta
 
 
-def _tendon(norm_len, mt_length, m: MuscleTensors, cos):
-    """Normalised tendon length, force and d f_T / d l̃."""
+def _tendon(g: _Geometry, mt_length, m: MuscleTensors):
+    """Tendon length (m), normalised tendon force and d f_T / d l̃."""
     lopt, ls = m.optimal_fiber_length, m.tendon_slack_length
-    tendon_length = mt_length - lopt * norm_len * cos
-    ft, dft = m.curves.tendon_force_length.value_and_slope(tendon_length / ls)
-    return tendon_length, ft, -dft * (lopt / ls) / cos
+    tendon_length = mt_length - lopt * g.along
+    ft, dft = m.curves.tendon_force_length.value_and_slope(tendon_length * (1.0 / ls))
+    return tendon_length, ft, -dft * (lopt / ls) * g.inv_cos
 
 
 def _increasing_root(residual, x, a, b, ra, done, converged):
@@ -420,10 +437,10 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
     zero = torch.zeros_like(mt_length)
 
     def residual(norm):
-        cos, dcos = _geometry(norm, sin_opt)
+        g = _geometry(norm, sin_opt)
         fm, dfm_dl, _ = _fiber_force(norm, zero, activation, m, model, coeffs)
-        _, ft, dft = _tendon(norm, mt_length, m, cos)
-        return fm * cos - ft, dfm_dl * cos + fm * dcos - dft
+        _, ft, dft = _tendon(g, mt_length, m)
+        return fm * g.cos - ft, dfm_dl * g.cos + fm * g.dcos - dft
 
     eps = torch.finfo(mt_length.dtype).eps
     with torch.no_grad():
@@ -476,18 +493,17 @@ class _Step(NamedTuple):
 
     def residual(self, d):
         norm = self.ln + d
-        cos, dcos = _geometry(norm, self.m.sin_pennation_at_optimal)
+        g = _geometry(norm, self.m.sin_pennation_at_optimal)
         fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - self.last) * self.vscale, self.activation, self.m, self.model,
                                           self.coeffs)
-        _, ft, dft = _tendon(norm, self.mt_length, self.m, cos)
-        return fm * cos - ft, (dfm_dl + dfm_dv * 3.0 * self.vscale) * cos + fm * dcos - dft
+        _, ft, dft = _tendon(g, self.mt_length, self.m)
+        return fm * g.cos - ft, (dfm_dl + dfm_dv * 3.0 * self.vscale) * g.cos + fm * g.dcos - dft
 
     def output(self, d, unconverged):
         m = self.m
         lopt = m.optimal_fiber_length
         norm = self.ln + d
-        cos, _ = _geometry(norm, m.sin_pennation_at_optimal)
-        _, ft, _ = _tendon(norm, self.mt_length, m, cos)
+        _, ft, _ = _tendon(_geometry(norm, m.sin_pennation_at_optimal), self.mt_length, m)
         velocity = (3.0 * d - self.last) * (self.vscale * m.max_contraction_velocity * lopt)
         return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, unconverged)
 
@@ -576,7 +592,7 @@ def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: M
     """The fiber length follows from the MT length: nothing to iterate."""
     lopt = m.optimal_fiber_length
     norm = _rigid_norm_length(mt_length, m)
-    cos, _ = _geometry(norm, m.sin_pennation_at_optimal)
+    cos = _geometry(norm, m.sin_pennation_at_optimal).cos
     at_min = norm <= m.min_norm_fiber_length
     velocity = mt_velocity * cos
     # At the minimum length the fiber may not shorten further.

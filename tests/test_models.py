@@ -63,6 +63,28 @@ def test_newton_converges(soleus, random_trials):
         assert worst < 1e-4, f"{name}: residual {worst:.2e} f_o"
 
 
+@pytest.mark.parametrize("name", ["millard", "millard-equilibrium", "aflc1", "aflc2"])
+def test_newton_slope_is_the_residuals_derivative(name):
+    """The slope each Newton iteration divides by is the derivative of its
+    residual (autograd, float64), with a pennated fiber. Nothing else would
+    catch a wrong slope: it only slows Newton, and the bracketed solve then
+    holds every step's force balance anyway."""
+    params = aflc_gym.MuscleParams.cat_soleus(pennation_angle=0.4)
+    model, n = get_model(name), 64
+    m = muscle_tensors(params, model, torch.float64, "cpu")
+    coeffs = coupling_coefficients(name, n, torch.float64, "cpu")
+    rng = np.random.default_rng(3)
+    lmt = torch.tensor(params.reference_mt_length() + rng.uniform(-0.004, 0.004, n))
+    act = torch.tensor(rng.uniform(0.02, 1.0, n))
+    state = static_equilibrium(lmt, act, m, model, coeffs)
+    step = models._elastic(state, lmt + 2e-5, act, DT, m, model, coeffs)
+    d = torch.tensor(rng.uniform(-2e-3, 2e-3, n), requires_grad=True)
+    r, dr = step.residual(d)
+    (expected,) = torch.autograd.grad(r.sum(), d)
+    assert dr.abs().min() > 1.0  # units of f_o per unit l̃: the case has a slope to get wrong
+    torch.testing.assert_close(dr, expected, rtol=1e-9, atol=1e-9)
+
+
 def _abrupt_trial(soleus, n=64, steps=300, seed=0):
     """What an agent exploring at random does: excitation drawn anew every
     10 ms, turned into activation by the activation dynamics, with the MT
