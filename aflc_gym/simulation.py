@@ -10,7 +10,7 @@ import torch
 from torch._higher_order_ops.scan import scan
 
 from .exported import Exported
-from .gathers import HARDWARE_GATHERS
+from .codegen import KERNEL_CODEGEN
 from .models import (MuscleState, _subset, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step,
                      pennation_and_tendon_length, static_equilibrium)
 from .params import MuscleParams
@@ -53,11 +53,19 @@ def _tensors(x):
 #: table, and the task's samples at a step index it clamps to the episode,
 #: so the bounds assert Inductor adds to each gather only costs: without it
 #: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
-#: as fast. Those gathers are hardware gathers (:mod:`aflc_gym.gathers`):
+#: as fast. Those gathers are hardware gathers (:mod:`aflc_gym.codegen`):
 #: 1.1x-1.2x again for the core's window at 1000-65 536 muscles, 1.25x for
 #: the 16 384-env control step; on AVX2 a lookup's four are one row block,
 #: 1.4x again for 65 536 muscles, 1.3x for the 16 384-env control step.
-KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": HARDWARE_GATHERS}
+#: The same switch has a scan's loop body allocate only the buffers its
+#: kernels use: 1.1x for 65 536 muscles, 1.4x for 64, 1.08x-1.5x for the
+#: control step from 16 384 envs down to 64. Inductor keeps no compile of a
+#: graph with a scan in its disk cache unless the scan is marked cacheable,
+#: so every process compiled a batch's trial or control step again (40-70 s):
+#: with the mark, a later process loads it (~8 s for the control step). The
+#: key holds the scan's body: a changed body misses (tested).
+KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": KERNEL_CODEGEN,
+                  "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan": torch.__version__}}
 
 
 def _compiled(fn, batch, one=None):

@@ -1,23 +1,14 @@
-"""Hardware gathers in Inductor's CPU vector kernels, for aflc-gym's compiles only.
+"""Two changes to the C++ that Inductor generates, for aflc-gym's compiles only.
 
-Every curve lookup of the core reads four table coefficients at a row that
-differs per muscle. Inductor's CPU backend (torch 2.13) emulates such a
-vector load lane by lane: it stores the index vector to an array, makes one
-scalar load per lane into another and loads that as a vector (16 scalar
-loads per coefficient for AVX-512). ATen's ``at::vec::gather`` is the
-``vgatherdps`` instruction on AVX2 and AVX-512 (and the same lane loop
-elsewhere). With it, one 16-step window of 65 536 muscles ran 1.2x as
-fast, with bit-identical results (the two compiles in one process, calls
-interleaved; ``aflc-gym speed`` measures whole calls).
-
-The switch is :data:`HARDWARE_GATHERS`, an Inductor custom post-grad pass
-that changes no graph: set as ``post_grad_custom_post_pass`` in a compile's
-options (:data:`aflc_gym.simulation.KERNEL_OPTIONS`), it turns the gathers
-on for that compile and, through its ``uuid``, keys Inductor's cache on this
-file. Other compiles in the process get Inductor's code unchanged. The
-first compile that runs the pass installs its load into Inductor's C++
-backend, so that importing aflc-gym does not import that backend
-(0.3-0.7 s).
+**Hardware gathers.** Every curve lookup of the core reads four table
+coefficients at a row that differs per muscle. Inductor's CPU backend (torch
+2.13) emulates such a vector load lane by lane: it stores the index vector to
+an array, makes one scalar load per lane into another and loads that as a
+vector (16 scalar loads per coefficient for AVX-512). ATen's
+``at::vec::gather`` is the ``vgatherdps`` instruction on AVX2 and AVX-512
+(and the same lane loop elsewhere). With it, one 16-step window of 65 536
+muscles ran 1.2x as fast, with bit-identical results (the two compiles in one
+process, calls interleaved; ``aflc-gym speed`` measures whole calls).
 
 On AVX2 a curve table's four coefficient columns are one 16-byte row per
 muscle, so the four gathers of a lookup become one row block
@@ -26,6 +17,26 @@ a 4 x 8 transpose, 20 instructions in place of four ``vgatherdps``, which
 were 37 % of a 65 536-muscle step's samples under ``perf``: 1.4x for the
 65 536-muscle trial of ``aflc-gym speed`` (a scratch A/B in the
 CHANGELOG), with the same outputs to the bit.
+
+**A loop body allocates only the buffers it uses.** The C++ wrapper
+(``cpp_wrapper``, which aflc-gym's CPU compiles use) inlines the body of a
+``scan`` into its loop, and plans the body's allocations with the rest of the
+graph's, where only the outer graph's removed buffers are dropped: every
+intermediate that fusion removed from the body was still allocated, and freed,
+at every step (44 of the 51 allocations of a physics step of the env's
+control step). The body's removed buffers are now the outer graph's too. Its
+kernels, and so its numbers, are the same. The two compiles in one process,
+calls interleaved: the core's 500-step trial 1.43x as fast at 64 muscles,
+1.11x at 65 536; the env's control step 1.49x at 64 envs, 1.08x at 16 384
+(the CHANGELOG has the rest).
+
+The switch is :data:`KERNEL_CODEGEN`, an Inductor custom post-grad pass that
+changes no graph: set as ``post_grad_custom_post_pass`` in a compile's options
+(:data:`aflc_gym.simulation.KERNEL_OPTIONS`), it turns both changes on for that
+compile and, through its ``uuid``, keys Inductor's cache on this file. Other
+compiles in the process get Inductor's code unchanged. The first compile that
+runs the pass installs the changes into Inductor's C++ backend, so that
+importing aflc-gym does not import that backend (0.3-0.7 s).
 """
 from __future__ import annotations
 
@@ -41,23 +52,23 @@ from torch._inductor import config
 from torch._inductor.custom_graph_pass import CustomGraphPass
 from torch.utils._sympy.symbol import SymT, symbol_is_type
 
-__all__ = ["HARDWARE_GATHERS", "HardwareGathers"]
+__all__ = ["KERNEL_CODEGEN", "KernelCodegen"]
 
 
 @dataclass(frozen=True)
-class HardwareGathers(CustomGraphPass):
+class KernelCodegen(CustomGraphPass):
     """The compile's switch and cache key (see the module docstring)."""
 
     def __call__(self, graph: torch.fx.graph.Graph) -> None:
-        # The graph is unchanged: only the C++ its loads become. Inductor
-        # runs its post-grad passes before it generates code.
+        # The graph is unchanged: only the C++ it becomes. Inductor runs its
+        # post-grad passes before it generates code.
         _install()
 
     def uuid(self) -> str:
         return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
 
 
-HARDWARE_GATHERS = HardwareGathers()
+KERNEL_CODEGEN = KernelCodegen()
 
 _INT32_MAX = 2**31 - 1
 
@@ -118,20 +129,28 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
     return f"at::vec::gather<4>({var} + {cexpr_index(offset)}, {rows} * at::vec::Vectorized<int32_t>({int(scale)}))"
 
 
+def _switched_on() -> bool:
+    return isinstance(config.post_grad_custom_post_pass, KernelCodegen)
+
+
 @functools.cache
 def _install() -> None:
-    """Wrap Inductor's vector-kernel load: gathers while the switch is set, its own load otherwise."""
+    """Wrap Inductor's vector-kernel load and the C++ wrapper's inlined
+    subgraphs: the changes while the switch is set, Inductor's own code
+    otherwise."""
     from torch._inductor.codegen import cpp
+    from torch._inductor.codegen.cpp_wrapper_cpu import CppWrapperCpu
+    from torch._inductor.virtualized import V
 
     stock_load = cpp.CppVecKernel.load
 
     def load(self, name: str, index: sympy.Expr):
-        if isinstance(config.post_grad_custom_post_pass, HardwareGathers):
+        if _switched_on():
             renamed = self.rename_indexing(index)
             try:
                 line = _gather_line(self, name, renamed)
             except AttributeError as e:  # only torch 2.13 is tested; another's kernel may lack these fields
-                warnings.warn(f"aflc_gym.gathers does not know this torch's Inductor ({e}); its own loads are used",
+                warnings.warn(f"aflc_gym.codegen does not know this torch's Inductor ({e}); its own loads are used",
                               stacklevel=2)
                 line = None
             if line is not None:
@@ -141,4 +160,14 @@ def _install() -> None:
                 return csevar
         return stock_load(self, name, index)
 
+    stock_subgraph = CppWrapperCpu.codegen_subgraph
+
+    def codegen_subgraph(self, subgraph, outer_inputs, outer_outputs):
+        stock_subgraph(self, subgraph, outer_inputs, outer_outputs)
+        if _switched_on():
+            # The inlined body's allocations are planned as the outer
+            # graph's (V.graph here); a nested body's reach the top in turn.
+            V.graph.removed_buffers |= subgraph.graph.removed_buffers
+
     cpp.CppVecKernel.load = load
+    CppWrapperCpu.codegen_subgraph = codegen_subgraph

@@ -1,14 +1,17 @@
-"""aflc_gym.gathers: hardware gathers (on AVX2 row blocks for 4-column tables) in the compiles that ask for them,
-the same numbers, other compiles unchanged."""
+"""aflc_gym.codegen: in the compiles that ask for it, hardware gathers (on AVX2 row blocks for 4-column tables) and
+loop bodies that allocate only the buffers they use, with the same numbers; other compiles unchanged."""
+import re
 from functools import partial
 
 import pytest
 import torch
 from torch._inductor.cpu_vec_isa import VecAVX2, pick_vec_isa
+from torch._higher_order_ops.scan import scan
 from torch._inductor.utils import run_and_get_code
 
-from aflc_gym import gathers
-from aflc_gym.gathers import HARDWARE_GATHERS
+from aflc_gym import codegen
+from aflc_gym.codegen import KERNEL_CODEGEN
+from aflc_gym.curves import ActiveForceLengthCurve
 from aflc_gym.simulation import KERNEL_OPTIONS
 
 pytestmark = pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")
@@ -48,7 +51,7 @@ def assert_four_columns_read_as_one(code):
 @pytest.mark.parametrize("n", [1000, 4096])  # 1000: a partial last vector, read the stock way
 @pytest.mark.parametrize("cpp_wrapper", [False, True])
 def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
-    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS, "cpp_wrapper": cpp_wrapper}, n)
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": KERNEL_CODEGEN, "cpp_wrapper": cpp_wrapper}, n)
     # The three table coefficients; the strided columns are read the stock way.
     assert code.count("at::vec::gather<4>") == 3
     assert torch.equal(out, expected)
@@ -56,7 +59,7 @@ def test_the_switch_gathers_in_hardware_with_the_same_numbers(n, cpp_wrapper):
 
 @pytest.mark.parametrize("n", [1000, 4096])
 def test_a_four_column_table_is_read_in_row_blocks_on_avx2(n):
-    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, n, columns=4)
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": KERNEL_CODEGEN}, n, columns=4)
     assert_four_columns_read_as_one(code)
     assert torch.equal(out, expected)
 
@@ -68,7 +71,7 @@ def test_compiles_without_the_switch_are_stock():
 
 
 def test_float64_reads_the_stock_way():
-    out, expected, code = compiled_code({"post_grad_custom_post_pass": HARDWARE_GATHERS}, 4096, torch.float64)
+    out, expected, code = compiled_code({"post_grad_custom_post_pass": KERNEL_CODEGEN}, 4096, torch.float64)
     assert "at::vec::gather" not in code
     assert torch.equal(out, expected)
 
@@ -77,22 +80,20 @@ def test_an_inductor_it_does_not_know_gets_its_own_loads(monkeypatch):
     def other_inductor(kernel, name, index):
         raise AttributeError("'CppVecKernel' object has no attribute 'num_elems'")
 
-    monkeypatch.setattr(gathers, "_gather_line", other_inductor)
+    monkeypatch.setattr(codegen, "_gather_line", other_inductor)
     with pytest.warns(UserWarning, match="does not know this torch's Inductor"):
         # Compiled afresh: a cached compile would generate no code.
-        options = {"post_grad_custom_post_pass": HARDWARE_GATHERS, "fx_graph_cache": False}
+        options = {"post_grad_custom_post_pass": KERNEL_CODEGEN, "fx_graph_cache": False}
         out, expected, code = compiled_code(options, 4096)
     assert "at::vec::gather" not in code
     assert torch.equal(out, expected)
 
 
 def test_every_compiled_kernel_asks_for_it():
-    assert KERNEL_OPTIONS["post_grad_custom_post_pass"] is HARDWARE_GATHERS
+    assert KERNEL_OPTIONS["post_grad_custom_post_pass"] is KERNEL_CODEGEN
 
 
 def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
-    from aflc_gym.curves import ActiveForceLengthCurve
-
     curve = ActiveForceLengthCurve()
     x = torch.linspace(0.3, 2.0, 4096)  # both extrapolation rows and the table between
     torch._dynamo.reset()
@@ -103,3 +104,66 @@ def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
     assert "int64_t,2" not in code
     expected = curve.value_and_slope(x)
     assert torch.equal(value, expected[0]) and torch.equal(slope, expected[1])
+
+
+CURVE = ActiveForceLengthCurve()
+
+
+def newton_like(carry, x):
+    """A scan body whose intermediates Inductor makes buffers (each read many times), then fuses away."""
+    (a,) = carry
+    for _ in range(3):
+        value, slope = CURVE.value_and_slope(a)
+        s = value * slope + x
+        a = (a + 0.01 * (s.sin() + s.cos() + s * s + s.exp().clamp_max(2.0) + s.abs())).clamp(0.3, 2.0)
+    return [a.clone()], a * 2.0
+
+
+def unused_allocations(code: str) -> list[str]:
+    """Buffers the C++ wrapper allocates and never names again (their handle's declaration and RAII wrapper aside)."""
+    names = re.findall(r"aoti_torch_empty_strided\([^;]*&(\w+)_handle\)\);", code)
+    return [name for name in names if len(re.findall(rf"\b{name}\b", code)) == 1]
+
+
+def compiled_loop(options):
+    torch._dynamo.reset()
+    gen = torch.Generator().manual_seed(0)
+    a, xs = 0.5 + torch.rand(1000, generator=gen), torch.rand(5, 1000, generator=gen)
+    CURVE.value_and_slope(a)  # its table is built, or read from disk, outside the compile
+    fn = torch.compile(lambda a, xs: scan(newton_like, [a], xs), fullgraph=True,
+                       options={**options, "cpp_wrapper": True, "fx_graph_cache": False})
+    (carry, ys), code = run_and_get_code(fn, a, xs)
+    return carry[0], ys, "\n".join(code)
+
+
+def test_a_loop_body_allocates_only_the_buffers_it_uses():
+    carry, ys, code = compiled_loop({"post_grad_custom_post_pass": KERNEL_CODEGEN})
+    assert "while (1)" in code and unused_allocations(code) == []
+    # Inductor's own code (torch 2.13) allocates fused-away buffers at every step, with the same numbers.
+    stock_carry, stock_ys, stock_code = compiled_loop({})
+    assert unused_allocations(stock_code)
+    assert torch.equal(carry, stock_carry) and torch.equal(ys, stock_ys)
+
+
+def test_a_scan_is_cached_on_disk_keyed_on_its_body():
+    """Inductor bypasses its FX graph cache for a graph with a scan unless told otherwise (torch 2.13):
+    KERNEL_OPTIONS tells it, and a changed loop body must miss."""
+    from torch._dynamo.utils import counters
+
+    def compiled_scan(k):
+        def body(carry, x):
+            return [carry[0] * k + x], carry[0] + x
+
+        torch._dynamo.reset()
+        fn = torch.compile(lambda a, xs: scan(body, [a], xs), fullgraph=True, options={**KERNEL_OPTIONS, "cpp_wrapper": True})
+        a, xs = torch.ones(8), torch.ones(3, 8)
+        hits = counters["inductor"]["fxgraph_cache_hit"]
+        (carry, ys) = fn(a, xs)
+        expected = scan(body, [a], xs)
+        assert torch.equal(carry[0], expected[0][0]) and torch.equal(ys, expected[1])
+        return counters["inductor"]["fxgraph_cache_hit"] - hits
+
+    k = 1.0 + torch.rand(()).item()  # a body no earlier run has cached
+    assert compiled_scan(k) == 0
+    assert compiled_scan(k + 1.0) == 0
+    assert compiled_scan(k) == 1
