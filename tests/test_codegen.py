@@ -5,8 +5,8 @@ from functools import partial
 
 import pytest
 import torch
-from torch._inductor.cpu_vec_isa import VecAVX2, pick_vec_isa
 from torch._higher_order_ops.scan import scan
+from torch._inductor.cpu_vec_isa import VecAVX2, pick_vec_isa
 from torch._inductor.utils import run_and_get_code
 
 from aflc_gym import codegen
@@ -21,6 +21,7 @@ TABLE = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
 # Constants of the graph, as the curve tables are: three columns (gathered everywhere) and four (row blocks on AVX2).
 TABLES = {(torch.float32, 3): TABLE[:, :3].contiguous(), (torch.float64, 3): TABLE[:, :3].double(),
           (torch.float32, 4): TABLE}
+CURVE = ActiveForceLengthCurve()
 
 
 def lookup(x, rows, columns=3):
@@ -94,19 +95,15 @@ def test_every_compiled_kernel_asks_for_it():
 
 
 def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
-    curve = ActiveForceLengthCurve()
     x = torch.linspace(0.3, 2.0, 4096)  # both extrapolation rows and the table between
     torch._dynamo.reset()
-    (value, slope), code = run_and_get_code(torch.compile(curve.value_and_slope, options=KERNEL_OPTIONS), x)
+    (value, slope), code = run_and_get_code(torch.compile(CURVE.value_and_slope, options=KERNEL_OPTIONS), x)
     code = "\n".join(code)
     assert_four_columns_read_as_one(code)  # the four coefficient columns
     # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
     assert "int64_t,2" not in code
-    expected = curve.value_and_slope(x)
+    expected = CURVE.value_and_slope(x)
     assert torch.equal(value, expected[0]) and torch.equal(slope, expected[1])
-
-
-CURVE = ActiveForceLengthCurve()
 
 
 def newton_like(carry, x):
