@@ -1,5 +1,6 @@
 """aflc_gym.codegen: in the compiles that ask for it, hardware gathers (on AVX2 row blocks for 4-column tables) and
 loop bodies that allocate only the buffers they use, with the same numbers; other compiles unchanged."""
+import random
 import re
 from functools import partial
 
@@ -160,7 +161,8 @@ def test_a_scan_is_cached_on_disk_keyed_on_its_body():
         assert torch.equal(carry[0], expected[0][0]) and torch.equal(ys, expected[1])
         return counters["inductor"]["fxgraph_cache_hit"] - hits
 
-    k = 1.0 + torch.rand(()).item()  # a body no earlier run has cached
+    # A body no earlier run has cached: drawn from the OS, since earlier tests seed torch's and Python's generators.
+    k = 1.0 + random.SystemRandom().random()
     assert compiled_scan(k) == 0
     assert compiled_scan(k + 1.0) == 0
     assert compiled_scan(k) == 1
