@@ -374,11 +374,10 @@ def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model,
 
 
 def _tendon(g: _Geometry, mt_length, m: MuscleTensors):
-    """Tendon length (m), normalised tendon force and d f_T / d l̃."""
+    """Normalised tendon force and d f_T / d l̃."""
     lopt, ls = m.optimal_fiber_length, m.tendon_slack_length
-    tendon_length = mt_length - lopt * g.along
-    ft, dft = m.curves.tendon_force_length.value_and_slope(tendon_length * (1.0 / ls))
-    return tendon_length, ft, -dft * (lopt / ls) * g.inv_cos
+    ft, dft = m.curves.tendon_force_length.value_and_slope((mt_length - lopt * g.along) * (1.0 / ls))
+    return ft, -dft * (lopt / ls) * g.inv_cos
 
 
 def _increasing_root(residual, x, a, b, ra, done, converged):
@@ -439,7 +438,7 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
     def residual(norm):
         g = _geometry(norm, sin_opt)
         fm, dfm_dl, _ = _fiber_force(norm, zero, activation, m, model, coeffs)
-        _, ft, dft = _tendon(g, mt_length, m)
+        ft, dft = _tendon(g, mt_length, m)
         return fm * g.cos - ft, dfm_dl * g.cos + fm * g.dcos - dft
 
     eps = torch.finfo(mt_length.dtype).eps
@@ -496,14 +495,14 @@ class _Step(NamedTuple):
         g = _geometry(norm, self.m.sin_pennation_at_optimal)
         fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - self.last) * self.vscale, self.activation, self.m, self.model,
                                           self.coeffs)
-        _, ft, dft = _tendon(g, self.mt_length, self.m)
+        ft, dft = _tendon(g, self.mt_length, self.m)
         return fm * g.cos - ft, (dfm_dl + dfm_dv * 3.0 * self.vscale) * g.cos + fm * g.dcos - dft
 
     def output(self, d, unconverged):
         m = self.m
         lopt = m.optimal_fiber_length
         norm = self.ln + d
-        _, ft, _ = _tendon(_geometry(norm, m.sin_pennation_at_optimal), self.mt_length, m)
+        ft, _ = _tendon(_geometry(norm, m.sin_pennation_at_optimal), self.mt_length, m)
         velocity = (3.0 * d - self.last) * (self.vscale * m.max_contraction_velocity * lopt)
         return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, unconverged)
 

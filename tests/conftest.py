@@ -21,6 +21,15 @@ def random_trials(soleus):
     return np.stack([t[0] for t in trials], 1), np.stack([t[1] for t in trials], 1)
 
 
+def pytest_collection_modifyitems(items):
+    # Under pytest-xdist (the README's test command), the tests on a local
+    # Ray cluster share one worker: two clusters at once would each start
+    # nodes on the same two cores.
+    for item in items:
+        if "cluster" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("ray"))
+
+
 @pytest.fixture(scope="module")
 def cluster():
     """A local two-node Ray cluster (1 CPU each), this process connected as its driver."""
