@@ -204,8 +204,9 @@ class Curve:
             step = u - err / dxu
             # Inclusive bounds: a converged step may land on a bracket end.
             u = torch.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+        else:  # u moved after the last dx/du: the slope needs its own
+            _, dxu = _bernstein5(u, px)
         yu, dyu = _bernstein5(u, py)
-        _, dxu = _bernstein5(u, px)
         slope = dyu / dxu
         x0, x1 = self._x_knots[0], self._x_knots[-1]
         y0, y1 = self._py[0, 0], self._py[-1, 5]

@@ -25,9 +25,11 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import logging
 import os
 import platform
 import tempfile
+import time
 import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -39,6 +41,8 @@ from torch._inductor.codegen import common as codegen
 from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
 
 __all__ = ["Exported", "cache_dir", "written_beside"]
+
+_log = logging.getLogger(__name__)
 
 #: Stands for a tensor in the skeleton of a call's arguments.
 _TENSOR = object()
@@ -317,6 +321,16 @@ class Exported:
                                         _describe(self.options)]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
         if not path.exists():
+            # A compile takes minutes and prints nothing of its own: at a
+            # level Python's default handler shows, so that a first step
+            # that seems to hang says why (silenced through logging).
+            target = getattr(fn, "func", fn)
+            name = f"{target.__module__}.{target.__qualname__}"
+            _log.warning("aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
+                         "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
+                         "kept in %s for later processes",
+                         name, path.parent)
+            start = time.perf_counter()
             with warnings.catch_warnings():
                 # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
                 warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
@@ -331,6 +345,7 @@ class Exported:
                     torch._inductor.aoti_compile_and_package(
                         program, package_path=tmp,
                         inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
+            _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])

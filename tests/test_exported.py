@@ -51,16 +51,24 @@ def cache(tmp_path, monkeypatch):
     return tmp_path
 
 
-def test_matches_the_function_and_reuses_its_package(cache, monkeypatch):
+def test_matches_the_function_and_reuses_its_package(cache, monkeypatch, caplog):
     step = Exported(advance)
-    check(step, args())
+    with caplog.at_level("WARNING", logger="aflc_gym"):
+        check(step, args())
+    # A compile takes minutes for an env's step: it says so, where, and that it is once.
+    [record] = [r for r in caplog.records if r.name.startswith("aflc_gym")]
+    assert f"compiling {__name__}.advance ahead of time" in record.getMessage()
+    assert str(cache / "aoti") in record.getMessage()
     assert len(packages(cache)) == 1
     # Equal arguments in new objects (a reset's) take the same package, in
     # this process and in a fresh one (a new Exported), without compiling.
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package",
                         lambda *a, **k: pytest.fail("compiled again instead of loading the package"))
-    check(step, args())
-    check(Exported(advance), args())
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="aflc_gym"):
+        check(step, args())
+        check(Exported(advance), args())
+    assert not [r for r in caplog.records if r.name.startswith("aflc_gym")]  # loading says nothing
     assert len(packages(cache)) == 1
 
 
