@@ -97,13 +97,15 @@ def test_every_compiled_kernel_asks_for_it():
 
 def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
     x = torch.linspace(0.3, 2.0, 4096)  # both extrapolation rows and the table between
+    # Eager first, which resolves the table as muscle_tensors does before any
+    # compiled step: compiled first, Dynamo traced its disk cache's lookup.
+    expected = CURVE.value_and_slope(x)
     torch._dynamo.reset()
     (value, slope), code = run_and_get_code(torch.compile(CURVE.value_and_slope, options=KERNEL_OPTIONS), x)
     code = "\n".join(code)
     assert_four_columns_read_as_one(code)  # the four coefficient columns
     # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
     assert "int64_t,2" not in code
-    expected = CURVE.value_and_slope(x)
     assert torch.equal(value, expected[0]) and torch.equal(slope, expected[1])
 
 
