@@ -324,8 +324,7 @@ class Exported:
             # A compile takes minutes and prints nothing of its own: at a
             # level Python's default handler shows, so that a first step
             # that seems to hang says why (silenced through logging).
-            target = getattr(fn, "func", fn)
-            name = f"{target.__module__}.{target.__qualname__}"
+            name = _describe(getattr(fn, "func", fn))
             _log.warning("aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
                          "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
                          "kept in %s for later processes",

@@ -52,11 +52,12 @@ def cache(tmp_path, monkeypatch):
 
 
 def test_matches_the_function_and_reuses_its_package(cache, monkeypatch, caplog):
+    ours = lambda: [r for r in caplog.records if r.name.startswith("aflc_gym")]  # noqa: E731
     step = Exported(advance)
     with caplog.at_level("WARNING", logger="aflc_gym"):
         check(step, args())
     # A compile takes minutes for an env's step: it says so, where, and that it is once.
-    [record] = [r for r in caplog.records if r.name.startswith("aflc_gym")]
+    [record] = ours()
     assert f"compiling {__name__}.advance ahead of time" in record.getMessage()
     assert str(cache / "aoti") in record.getMessage()
     assert len(packages(cache)) == 1
@@ -68,7 +69,7 @@ def test_matches_the_function_and_reuses_its_package(cache, monkeypatch, caplog)
     with caplog.at_level("WARNING", logger="aflc_gym"):
         check(step, args())
         check(Exported(advance), args())
-    assert not [r for r in caplog.records if r.name.startswith("aflc_gym")]  # loading says nothing
+    assert not ours()  # loading says nothing
     assert len(packages(cache)) == 1
 
 
