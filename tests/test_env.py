@@ -5,6 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from torch.utils import _pytree as pytree
 
 import aflc_gym
 from aflc_gym import models
@@ -166,6 +167,10 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
     a, b = (observations(env, 3, actions) for env in (eager, fused))
     assert reruns and all(n < 16 for n in reruns)  # only the unconverged environments ran again
     np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    # The scan carries the stimulation bins bin-major; the state comes back in
+    # the layout it went in, which the next step's compiled graph expects.
+    state, *_ = task.step(fused.config, fused.state, torch.as_tensor(actions[0]))
+    assert all(t.is_contiguous() for t in pytree.tree_leaves(state) if isinstance(t, torch.Tensor))
     assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
 
 

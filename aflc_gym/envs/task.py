@@ -572,16 +572,28 @@ def _loop(body, carry, xs):
     return carry, [torch.stack(column) for column in zip(*ys)]
 
 
+def _same(t):
+    return t
+
+
+def _bins_major(t):
+    """``t``, if an (N, G) tensor, stored as (G, N) (same shape and values):
+    a sum over a batch's G bins then runs across environments in vector lanes."""
+    return t.T.contiguous().T if isinstance(t, torch.Tensor) and t.dim() == 2 else t
+
+
 def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-                  substeps: int, dt: float, solve: Callable, loop: Callable):
+                  substeps: int, dt: float, solve: Callable, loop: Callable, layout: Callable = _same):
     """One control step of physics: ``substeps`` physics steps of ``dt`` s,
     each solved by ``solve``, looped by ``loop`` (``scan``'s contract), with
     the action (N, action size) held and the MT length (m) moving linearly
-    from ``l0`` to ``l1``. Returns the muscle state, the drive state, the
-    tendon force (N) and which environments were unconverged in a step."""
+    from ``l0`` to ``l1``; the physics steps see the drive's per-bin tensors
+    in ``layout``. Returns the muscle state, the drive state, the tendon
+    force (N) and which environments were unconverged in a step."""
     velocity = (l1 - l0) / (substeps * dt)
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
+    coeffs = {key: layout(value) for key, value in coeffs.items()}
 
     # scan carries a flat list of tensors
     carry, spec = pytree.tree_flatten((muscle, drive_state))
@@ -589,10 +601,11 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
     def body(carry, length):
         muscle, drive_state, out = physics_step(*pytree.tree_unflatten(carry, spec), action, length, velocity, m, coeffs,
                                                 drive_params, model, drive, dt, solve)
-        return pytree.tree_leaves((muscle, drive_state)), (out.force, out.unconverged)
+        return [layout(t) for t in pytree.tree_leaves((muscle, drive_state))], (out.force, out.unconverged)
 
-    carry, (force, unconverged) = loop(body, carry, lengths)
-    muscle, drive_state = pytree.tree_unflatten(carry, spec)
+    carry, (force, unconverged) = loop(body, [layout(t) for t in carry], lengths)
+    # the state keeps one layout, so that a compiled step is not compiled again for another
+    muscle, drive_state = pytree.tree_unflatten([t.contiguous() for t in carry], spec)
     return muscle, drive_state, force[-1], unconverged.any(0)
 
 
@@ -607,7 +620,8 @@ def _scan(body, carry, xs):
     return scan(fresh, carry, xs)
 
 
-def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Callable, loop: Callable):
+def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Callable, loop: Callable,
+          layout: Callable = _same):
     """:func:`step` with the physics of :func:`_control_step` by ``solve``
     and ``loop``; also returns which environments were unconverged in a
     physics step."""
@@ -619,7 +633,7 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Cal
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
     muscle, drive_state, force, unconverged = _control_step(s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
-                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, solve, loop)
+                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, solve, loop, layout)
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
     error = (force - target).abs() / cfg.params.max_isometric_force
     reward = -error - cfg.effort_weight * cfg.drive.effort(action)
@@ -643,8 +657,11 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: kept on disk), which took its call from ~180-250 µs through torch.compile
 #: to ~75 µs. A batch's physics steps stay a scan: unrolled, its vectorised
 #: kernel took 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs,
-#: against 1.0e6-1.2e6 as a scan).
-_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan), lambda cfg, model, s, action: (action, action.shape[0]),
+#: against 1.0e6-1.2e6 as a scan). A batch's scan carries the stimulation
+#: drive's bins bin-major (:func:`_bins_major`; 1.3x-1.7x at 16 384 envs);
+#: one env's unrolled steps ran slower so, and keep the rows.
+_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan, layout=_bins_major),
+                           lambda cfg, model, s, action: (action, action.shape[0]),
                            one=partial(_step, solve=newton_step, loop=_loop))
 
 
