@@ -658,8 +658,8 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: to ~75 µs. A batch's physics steps stay a scan: unrolled, its vectorised
 #: kernel took 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs,
 #: against 1.0e6-1.2e6 as a scan). A batch's scan carries the stimulation
-#: drive's bins bin-major (:func:`_bins_major`; 1.3x-1.7x at 16 384 envs);
-#: one env's unrolled steps ran slower so, and keep the rows.
+#: drive's bins bin-major (:func:`_bins_major`; a median 1.38x at 16 384
+#: envs); one env's unrolled steps keep the rows, as they ran slower so.
 _compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan, layout=_bins_major),
                            lambda cfg, model, s, action: (action, action.shape[0]),
                            one=partial(_step, solve=newton_step, loop=_loop))
