@@ -17,7 +17,8 @@ Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 function and its non-tensor arguments (functions by qualified name), the
 tensors' shapes, strides, dtypes and devices, the torch version, the CPU's
 vector ISA and a hash of this package's source. A later process loads the
-package instead of compiling it.
+package instead of compiling it; processes that need it at once take turns
+(one compiles, the others wait and load it).
 """
 from __future__ import annotations
 
@@ -34,7 +35,9 @@ import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+import filelock
 import torch
+import torch._inductor.codecache
 import torch._inductor.cpu_vec_isa
 from torch._C._dynamo.guards import TensorGuards
 from torch._inductor.codegen import common as codegen
@@ -90,6 +93,29 @@ def _stack_buffers():
         yield
     finally:
         codegen.device_codegens["cpu"] = before
+
+
+@contextlib.contextmanager
+def _alone(key: str):
+    """The block run by one process at a time for ``key``, of those sharing Inductor's cache.
+
+    Inductor writes a compile's files into its cache by the code's hash,
+    and rewrites a package's metadata outside its own lock: of two processes
+    compiling the same code at once (two test workers, two Ray workers), one
+    could package the file the other had just emptied to rewrite it. The
+    later one waits, then loads the package made, where the two share
+    aflc-gym's cache.
+    """
+    lock = filelock.FileLock(os.path.join(torch._inductor.codecache.get_lock_dir(), f"aflc_gym-{key}.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except filelock.Timeout:
+        _log.warning("aflc-gym: waiting for another process compiling the same code (%s)", lock.lock_file)
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def _split(x, tensors: list):
@@ -320,35 +346,12 @@ class Exported:
         key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
                                         _describe(self.options)]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
-        if not path.exists():
-            # A compile takes minutes and prints nothing of its own: at a
-            # level Python's default handler shows, so that a first step
-            # that seems to hang says why (silenced through logging).
-            name = _describe(getattr(fn, "func", fn))
-            _log.warning("aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
-                         "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
-                         "kept in %s for later processes",
-                         name, path.parent)
-            start = time.perf_counter()
-            with warnings.catch_warnings():
-                # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
-                warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
-                with torch.no_grad():
-                    program = torch.export.export(Module(), tuple(tensors), strict=False)
-                with written_beside(path) as tmp, _stack_buffers():
-                    # Intermediate buffers on the C++ stack: allocating them
-                    # (88 for one env's step, from pools with planned memory)
-                    # was most of a call, whose kernel is a few µs. The call
-                    # took ~30 µs against ~145 µs with planned memory, and
-                    # that against 1.7x as long without either.
-                    torch._inductor.aoti_compile_and_package(
-                        program, package_path=tmp,
-                        inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
-            _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)
+        with _alone(key.hexdigest()):
+            package = torch._inductor.aoti_load_package(str(path)) if path.exists() else self._compile(Module(), tensors, path)
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])
-        run = torch._inductor.aoti_load_package(str(path)).loader.run
+        run = package.loader.run
         # An output in a stack buffer comes back in a thread-local tensor
         # that the next call overwrites (a state or an observation that a
         # caller still holds): outputs in the same memory in two calls that
@@ -361,3 +364,35 @@ class Exported:
                            if a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
                            and a.untyped_storage().data_ptr() not in inputs)
         return _entry(skeleton, text, guards, run, outputs, _Outputs(sources, copied), take)
+
+    def _compile(self, module: torch.nn.Module, tensors, path: Path):
+        """``module`` exported for ``tensors``, compiled, packaged at ``path`` and loaded."""
+        # A compile takes minutes and prints nothing of its own: at a
+        # level Python's default handler shows, so that a first step
+        # that seems to hang says why (silenced through logging).
+        name = _describe(getattr(self.fn, "func", self.fn))
+        _log.warning("aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
+                     "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
+                     "kept in %s for later processes",
+                     name, path.parent)
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
+            warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+            with torch.no_grad():
+                program = torch.export.export(module, tuple(tensors), strict=False)
+            with written_beside(path) as tmp:
+                with _stack_buffers():
+                    # Intermediate buffers on the C++ stack: allocating them
+                    # (88 for one env's step, from pools with planned memory)
+                    # was most of a call, whose kernel is a few µs. The call
+                    # took ~30 µs against ~145 µs with planned memory, and
+                    # that against 1.7x as long without either.
+                    torch._inductor.aoti_compile_and_package(
+                        program, package_path=tmp,
+                        inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
+                # Loaded before it is put in place: a package that does not
+                # load is not kept for later processes.
+                package = torch._inductor.aoti_load_package(tmp)
+        _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)
+        return package

@@ -1,5 +1,8 @@
 """aflc_gym.exported: a function compiled ahead of time, its disk cache, and what makes it compile again."""
+import subprocess
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import pytest
@@ -83,6 +86,47 @@ def test_equal_arguments_in_other_objects_take_the_fast_path(cache, monkeypatch)
     for call_args in (first, second, first):
         check(step, call_args)
     assert len(step._entries) == 2 and len(packages(cache)) == 1
+
+
+def test_a_package_that_does_not_load_is_not_kept(cache, monkeypatch):
+    """A package that fails to load (CI once made one with an empty metadata file) is not left for later processes."""
+    load = torch._inductor.aoti_load_package
+
+    def fails(path):
+        raise RuntimeError("parse error: attempting to parse an empty input")
+
+    monkeypatch.setattr(torch._inductor, "aoti_load_package", fails)
+    with pytest.raises(RuntimeError, match="empty input"):
+        Exported(advance)(*args())
+    assert not list((cache / "aoti").iterdir())
+    monkeypatch.setattr(torch._inductor, "aoti_load_package", load)
+    check(Exported(advance), args())
+    assert len(packages(cache)) == 1
+
+
+CHILD = """
+import logging, sys
+sys.path.insert(0, {tests!r})
+from test_exported import advance, args
+from aflc_gym.exported import Exported
+logging.basicConfig(format="%(name)s: %(message)s")
+print(Exported(advance)(*args())[0].x.tolist())
+"""
+
+
+def test_processes_compiling_the_same_code_take_turns(cache):
+    """Two processes that need the same package at once: one compiles it, the other waits and loads it.
+    (Compiling the same code at once, Inductor's shared files could be packaged half-rewritten.)"""
+    code = CHILD.format(tests=str(Path(__file__).parent))
+    children = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                for _ in range(2)]
+    results = [child.communicate(timeout=600) for child in children]
+    assert [child.returncode for child in children] == [0, 0], results
+    expected = advance(*args())[0].x.tolist()
+    assert [eval(out) for out, _ in results] == [expected, expected]
+    log = "".join(err for _, err in results)
+    assert log.count("aflc_gym.exported: aflc-gym: compiling") == 1, log
+    assert len(packages(cache)) == 1
 
 
 def test_outputs_a_caller_holds_stay_as_they_were(cache):
