@@ -92,6 +92,20 @@ def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
             for d in devices for b in backends for m in models for n in sizes}
 
 
+def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
+    """``{("millard", device, backend, n): call}``: as :func:`core_runs`, but
+    each muscle on a random trial of its own. The table's trial drives every
+    muscle alike, so that an eager step iterates Newton as often as one
+    muscle needs (it stops once no entry needs more); here, in most steps,
+    some muscle needs more. (A compiled step runs every iteration.)"""
+    rng = np.random.default_rng(1)
+    reference = MuscleParams.cat_soleus().reference_mt_length()
+    lmt, act = (np.stack(x, axis=1) for x in zip(*(random_trial(rng, steps, DT, reference, 0.004) for _ in range(n))))
+    inputs = {d: tuple(torch.tensor(x, dtype=dtype, device=d) for x in (lmt, act)) for d in devices}
+    return {("millard", d, b, n): torch.no_grad()(partial(simulate, "millard", *inputs[d], dt=DT, backend=b))
+            for d in devices for b in backends}
+
+
 def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32) -> float:
     """Muscle-steps/s of one muscle, ``millard``, compile backend, over a
     trial of ``steps`` steps: the per-step rate, without the per-call costs
@@ -242,6 +256,8 @@ def main(argv=None):
     n = max(args.sizes)
     runs = {("ours", *key): run for key, run in core_runs(args.models, args.sizes, args.steps, args.backends,
                                                            devices).items()}
+    if "millard" in args.models:
+        runs.update({("mixed", *key): run for key, run in mixed_runs(n, args.steps, args.backends, devices).items()})
     if not args.no_mujoco:
         runs.update({("mujoco", k): run for k, run in mujoco_runs(n, args.steps).items()})
     first_s, seconds = rounds(runs, args.repeats, "core speed and MuJoCo" if not args.no_mujoco else "core speed")
@@ -265,6 +281,12 @@ def main(argv=None):
         table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
+    mixed = {key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == "mixed"}
+    if mixed:
+        print(f"\nmillard, N={n}, each muscle on a random trial of its own (the table drives every muscle with the same "
+              "trial: an eager batch then iterates Newton as often as one muscle does), muscle-steps/s:")
+        for (device, backend), rate in mixed.items():
+            print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the same trial's)")
     compiled = [row for row in rows if row[2] == "compile"]
     if compiled:
         print("\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "

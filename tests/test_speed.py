@@ -68,11 +68,21 @@ def test_speed_prints_the_peers_side_by_side(capsys):
     speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager"])
     out = capsys.readouterr().out
     assert "| millard | cpu | eager |" in out
+    assert "N=16, each muscle on a random trial of its own" in out and "- cpu, eager:" in out
     if oracle.available():
         assert "integrated in one Manager.integrate call" in out and "x OpenSim at matched accuracy" in out
         assert "stopping at every sample instead" in out
     if speed._mujoco_available():
         assert "| 16 | 1 |" in out and "MuJoCo's best layout" in out
+
+
+def test_mixed_runs_give_each_muscle_its_own_trial():
+    (key, run), = speed.mixed_runs(3, 20, ["eager"], ["cpu"]).items()
+    assert key == ("millard", "cpu", "eager", 3)
+    _, lmt, act = run.__wrapped__.args  # a partial under torch.no_grad
+    assert lmt.shape == act.shape == (20, 3)
+    assert not any(lmt[:, i].equal(lmt[:, j]) or act[:, i].equal(act[:, j]) for i, j in ((0, 1), (0, 2), (1, 2)))
+    assert run().force.shape == (20, 3)
 
 
 def test_speed_refuses_cuda_without_cuda():
