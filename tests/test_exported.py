@@ -1,4 +1,5 @@
 """aflc_gym.exported: a function compiled ahead of time, its disk cache, and what makes it compile again."""
+import ast
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -123,7 +124,7 @@ def test_processes_compiling_the_same_code_take_turns(cache):
     results = [child.communicate(timeout=600) for child in children]
     assert [child.returncode for child in children] == [0, 0], results
     expected = advance(*args())[0].x.tolist()
-    assert [eval(out) for out, _ in results] == [expected, expected]
+    assert [ast.literal_eval(out) for out, _ in results] == [expected, expected]
     log = "".join(err for _, err in results)
     assert log.count("aflc_gym.exported: aflc-gym: compiling") == 1, log
     assert len(packages(cache)) == 1

@@ -121,9 +121,11 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     muscle: over windows of time).
     On the abrupt trial some steps end unconverged; only those entries are
     solved again eagerly and scan on from there. It matches eager within
-    the force balance both hold (5e-5 f_o; it differs by ~2e-5 f_o, as it
-    takes all Newton iterations where eager stops once converged), for a
-    batch of different muscles and for one muscle."""
+    the force balance both hold (5e-5 f_o; it differs by ~2e-5 f_o), for a
+    batch of different muscles and for one muscle. Their arithmetic differs,
+    not their iterations: both stop updating an entry once it has converged,
+    the compiled step by a mask and eager by a mask and, once no entry is
+    left, a break."""
     lmt, act = (x.float() for x in _abrupt_trial(soleus, n=6, steps=300))
     params = soleus.replace(optimal_fiber_length=torch.linspace(0.036, 0.040, 6), max_contraction_velocity=np.linspace(4, 6, 6))
     eager = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params)
