@@ -61,7 +61,8 @@ def test_matches_the_function_and_reuses_its_package(cache, monkeypatch, caplog)
     with caplog.at_level("WARNING", logger="aflc_gym"):
         check(step, args())
     # A compile takes minutes for an env's step: it says so, where, and that it is once.
-    [record] = ours()
+    # (It may first say that it waits: another test worker compiling the same code holds the lock.)
+    [record] = [r for r in ours() if "waiting for another process" not in r.getMessage()]
     assert f"compiling {__name__}.advance ahead of time" in record.getMessage()
     assert str(cache / "aoti") in record.getMessage()
     assert len(packages(cache)) == 1
