@@ -346,12 +346,14 @@ class Exported:
         key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
                                         _describe(self.options)]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
-        with _alone(key.hexdigest()):
-            package = torch._inductor.aoti_load_package(str(path)) if path.exists() else self._compile(Module(), tensors, path)
+        if not path.exists():
+            with _alone(key.hexdigest()):
+                if not path.exists():  # not made by a process this one waited for
+                    self._compile(Module(), tensors, path)
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])
-        run = package.loader.run
+        run = torch._inductor.aoti_load_package(str(path)).loader.run
         # An output in a stack buffer comes back in a thread-local tensor
         # that the next call overwrites (a state or an observation that a
         # caller still holds): outputs in the same memory in two calls that
@@ -365,8 +367,8 @@ class Exported:
                            and a.untyped_storage().data_ptr() not in inputs)
         return _entry(skeleton, text, guards, run, outputs, _Outputs(sources, copied), take)
 
-    def _compile(self, module: torch.nn.Module, tensors, path: Path):
-        """``module`` exported for ``tensors``, compiled, packaged at ``path`` and loaded."""
+    def _compile(self, module: torch.nn.Module, tensors, path: Path) -> None:
+        """``module`` exported for ``tensors``, compiled and packaged at ``path``."""
         # A compile takes minutes and prints nothing of its own: at a
         # level Python's default handler shows, so that a first step
         # that seems to hang says why (silenced through logging).
@@ -393,6 +395,5 @@ class Exported:
                         inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
                 # Loaded before it is put in place: a package that does not
                 # load is not kept for later processes.
-                package = torch._inductor.aoti_load_package(tmp)
+                torch._inductor.aoti_load_package(tmp)
         _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)
-        return package
