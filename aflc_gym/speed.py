@@ -10,7 +10,14 @@ run, two peers, each in its fastest honest mode:
   1e-9 run is no larger than ours is the matched one.
 - MuJoCo's muscle actuator through ``mujoco.rollout`` (optional, ``pip install
   mujoco``), over batch layouts (muscles per model × models per rollout), on
-  all of torch's threads.
+  all of torch's threads, writing into one state buffer that every call
+  reuses.
+
+``millard`` at the largest N on the CPU is also timed in a child process
+whose allocator keeps freed memory for the next call (:data:`KEPT_MEMORY`,
+glibc): a batch's outputs are then written into memory the process already
+holds, not into new pages that the OS faults in and zeroes as they are
+first written, as MuJoCo's reused buffer is.
 
 What a step includes differs, and the output says so: ours is an elastic
 tendon, pennation and OpenSim's curves in float32 with the MT length given;
@@ -21,6 +28,7 @@ rigid tendon, no pennation and its own simpler curves.
 from __future__ import annotations
 
 import argparse
+import platform
 import statistics
 import time
 from functools import partial
@@ -104,6 +112,39 @@ def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
     inputs = {d: tuple(torch.tensor(x, dtype=dtype, device=d) for x in (lmt, act)) for d in devices}
     return {("millard", d, b, n): torch.no_grad()(partial(simulate, "millard", *inputs[d], dt=DT, backend=b))
             for d in devices for b in backends}
+
+
+#: glibc settings under which freed memory stays in the process for the next
+#: allocation: blocks up to 1 GiB come from the heap, not from a new mapping
+#: each, and up to 4 GiB of freed heap is kept. A batch's trial returns six
+#: (T, N) tensors (~790 MB at 65 536 muscles x 500 steps), each above the
+#: most (32 MiB) to which glibc's adaptive threshold rises, so by default
+#: each call maps new memory, which the OS faults in and zeroes page by page
+#: as the kernel first writes it. Both must be set before the process
+#: starts: the mapping threshold alone changed nothing in a scratch A/B at
+#: 65 536 muscles (freed blocks go back to the OS), the trim threshold alone
+#: turns the adaptive threshold off and made the call 1.6x slower.
+KEPT_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**32)}
+
+
+def kept_memory_speed(n: int, steps: int, repeats: int, backends) -> dict:
+    """``{backend: muscle-steps/s}`` of ``millard`` at N = ``n`` on the CPU, as
+    :func:`core_runs`, in a child process started with :data:`KEPT_MEMORY`
+    (glibc only): each call's outputs reuse the memory the last call's
+    freed. A first call, then the median of ``repeats``, each round over
+    the backends in turn."""
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    code = ("import json; from aflc_gym import speed; "
+            f"runs = speed.core_runs(['millard'], [{n}], {steps}, {list(backends)!r}, ['cpu']); "
+            f"_, s = speed.rounds(runs, {repeats}, 'kept memory'); "
+            f"print(json.dumps({{key[2]: {n * steps} / sec for key, sec in s.items()}}))")
+    done = subprocess.run([sys.executable, "-c", code], check=True, stdout=subprocess.PIPE, text=True,
+                          env={**os.environ, **KEPT_MEMORY})
+    return json.loads(done.stdout.splitlines()[-1])
 
 
 def long_trial_speed(steps: int, repeats: int, device: str, dtype=torch.float32) -> float:
@@ -194,7 +235,10 @@ def mujoco_runs(n: int, steps: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
     models of that many muscles, driven by the speed trial's activation as
     excitation, on torch's thread count of ``MjData`` and rollout's
     persistent thread pool (the caller shuts it down:
-    ``mujoco.rollout.shutdown_persistent_pool()``)."""
+    ``mujoco.rollout.shutdown_persistent_pool()``), into one state buffer
+    that every call overwrites: rollout's fastest mode (1.03x-1.07x at
+    65 536 muscles than a new ~790 MB of states a call, whose pages the OS
+    must first give and zero)."""
     import mujoco  # noqa: PLC0415 - optional peer
     from mujoco import rollout  # noqa: PLC0415
 
@@ -209,7 +253,8 @@ def mujoco_runs(n: int, steps: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
         batch = n // k
         initial = np.tile(state, (batch, 1))
         control = np.ascontiguousarray(np.broadcast_to(act[None, :, None], (batch, steps, k)))
-        runs[k] = partial(rollout.rollout, model, data, initial, control, persistent_pool=True)
+        states = np.empty((batch, steps, state.size))
+        runs[k] = partial(rollout.rollout, model, data, initial, control, state=states, persistent_pool=True)
     return runs
 
 
@@ -268,6 +313,8 @@ def main(argv=None):
     rows = [(*key[1:], key[4] * args.steps / sec, first_s[key]) for key, sec in seconds.items() if key[0] == "ours"]
     mj = None if args.no_mujoco else [(key[1], n // key[1], n * args.steps / sec) for key, sec in seconds.items()
                                       if key[0] == "mujoco"]
+    kept = (kept_memory_speed(n, args.steps, args.repeats, args.backends)
+            if "millard" in args.models and "cpu" in devices and platform.libc_ver()[0] == "glibc" else {})
     long = ({d: long_trial_speed(args.long_steps, args.repeats, d) for d in devices}
             if "compile" in args.backends and args.long_steps else {})
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
@@ -287,6 +334,12 @@ def main(argv=None):
               "trial: an eager batch then iterates Newton as often as one muscle does), muscle-steps/s:")
         for (device, backend), rate in mixed.items():
             print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the same trial's)")
+    if kept:
+        print(f"\nmillard, N={n}, cpu, in a process whose allocator keeps the memory a call frees for the next call's "
+              f"outputs ({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process "
+              "after the rounds above, muscle-steps/s:")
+        for backend, rate in kept.items():
+            print(f"- cpu, {backend}: {rate:.3g} ({rate / table[('millard', 'cpu', backend)][n]:.2f}x the table's)")
     compiled = [row for row in rows if row[2] == "compile"]
     if compiled:
         print("\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
@@ -313,6 +366,7 @@ def main(argv=None):
                 print(f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
 
     ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
+    ours.update({("cpu", f"{b}, freed memory kept"): rate for b, rate in kept.items()})
     if osim is not None and ours:
         sweep, our_rms, per_sample = osim
         trial_s = args.steps * DT
@@ -341,7 +395,8 @@ def main(argv=None):
         best = max(mj, key=lambda row: row[2])
         print(f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
               f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
-              "rigid tendon, no pennation; rollout writes the full state every step), median of "
+              "rigid tendon, no pennation; rollout writes the full state every step, into one buffer that every call reuses), "
+              "median of "
               f"{args.repeats}, timed in the same rounds as ours:\n")
         print("| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
         for k, batch, rate in mj:

@@ -1,4 +1,6 @@
 """The speed command's peers (issue 11): OpenSim in one integrate call, MuJoCo's muscle actuator."""
+import platform
+
 import numpy as np
 import pytest
 
@@ -41,6 +43,8 @@ def test_mujoco_layouts_step_every_muscle():
     for k, run in runs.items():
         state, _ = run()
         assert run.args[0].nu == k and state.shape[:2] == (32 // k, 10)  # models x steps
+        # Every call writes the same buffer, as a loop reusing it would.
+        assert state is run.keywords["state"]
     rollout.shutdown_persistent_pool()
 
 
@@ -69,11 +73,17 @@ def test_speed_prints_the_peers_side_by_side(capsys):
     out = capsys.readouterr().out
     assert "| millard | cpu | eager |" in out
     assert "N=16, each muscle on a random trial of its own" in out and "- cpu, eager:" in out
+    if platform.libc_ver()[0] == "glibc":
+        assert "N=16, cpu, in a process whose allocator keeps the memory a call frees" in out
+        assert "MALLOC_MMAP_THRESHOLD_=1073741824 MALLOC_TRIM_THRESHOLD_=4294967296" in out
+        assert out.count("- cpu, eager:") == 2 and "x the table's)" in out
     if oracle.available():
         assert "integrated in one Manager.integrate call" in out and "x OpenSim at matched accuracy" in out
         assert "stopping at every sample instead" in out
     if speed._mujoco_available():
         assert "| 16 | 1 |" in out and "MuJoCo's best layout" in out
+        if platform.libc_ver()[0] == "glibc":
+            assert "cpu, eager, freed memory kept:" in out
 
 
 def test_mixed_runs_give_each_muscle_its_own_trial():
