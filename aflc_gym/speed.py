@@ -236,9 +236,9 @@ def mujoco_runs(n: int, steps: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
     excitation, on torch's thread count of ``MjData`` and rollout's
     persistent thread pool (the caller shuts it down:
     ``mujoco.rollout.shutdown_persistent_pool()``), into one state buffer
-    that every call overwrites: rollout's fastest mode (1.03x-1.07x at
-    65 536 muscles than a new ~790 MB of states a call, whose pages the OS
-    must first give and zero)."""
+    that every call overwrites: rollout's fastest mode (at 65 536 muscles,
+    1.02x-1.07x as fast as new states each call, ~790 MB whose pages the
+    OS must first map and zero)."""
     import mujoco  # noqa: PLC0415 - optional peer
     from mujoco import rollout  # noqa: PLC0415
 
