@@ -16,8 +16,8 @@ run, two peers, each in its fastest honest mode:
 ``millard`` at the largest N on the CPU is also timed in a child process
 whose allocator keeps freed memory for the next call (:data:`KEPT_MEMORY`,
 glibc): a batch's outputs are then written into memory the process already
-holds, not into new pages that the OS faults in and zeroes as they are
-first written, as MuJoCo's reused buffer is.
+holds, as MuJoCo's are into its reused buffer, not into new pages that the
+OS faults in and zeroes as they are first written.
 
 What a step includes differs, and the output says so: ours is an elastic
 tendon, pennation and OpenSim's curves in float32 with the MT length given;
@@ -130,7 +130,7 @@ KEPT_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": s
 def kept_memory_speed(n: int, steps: int, repeats: int, backends) -> dict:
     """``{backend: muscle-steps/s}`` of ``millard`` at N = ``n`` on the CPU, as
     :func:`core_runs`, in a child process started with :data:`KEPT_MEMORY`
-    (glibc only): each call's outputs reuse the memory the last call's
+    (glibc only): each call's outputs reuse the memory the last call
     freed. A first call, then the median of ``repeats``, each round over
     the backends in turn."""
     import json  # noqa: PLC0415
