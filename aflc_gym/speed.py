@@ -28,8 +28,13 @@ rigid tendon, no pennation and its own simpler curves.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from functools import partial
 
@@ -120,7 +125,7 @@ def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
 #: (T, N) tensors (~790 MB at 65 536 muscles x 500 steps), each above the
 #: most (32 MiB) to which glibc's adaptive threshold rises, so by default
 #: each call maps new memory, which the OS faults in and zeroes page by page
-#: as the kernel first writes it. Both must be set before the process
+#: as the compiled step first writes it. Both must be set before the process
 #: starts: the mapping threshold alone changed nothing in a scratch A/B at
 #: 65 536 muscles (freed blocks go back to the OS), the trim threshold alone
 #: turns the adaptive threshold off and made the call 1.6x slower.
@@ -133,11 +138,6 @@ def kept_memory_speed(n: int, steps: int, repeats: int, backends) -> dict:
     (glibc only): each call's outputs reuse the memory the last call
     freed. A first call, then the median of ``repeats``, each round over
     the backends in turn."""
-    import json  # noqa: PLC0415
-    import os  # noqa: PLC0415
-    import subprocess  # noqa: PLC0415
-    import sys  # noqa: PLC0415
-
     code = ("import json; from aflc_gym import speed; "
             f"runs = speed.core_runs(['millard'], [{n}], {steps}, {list(backends)!r}, ['cpu']); "
             f"_, s = speed.rounds(runs, {repeats}, 'kept memory'); "
@@ -180,11 +180,6 @@ def first_call_seconds(empty_cache: bool) -> float:
     beyond its imports (curve tables and first dispatch), in a subprocess;
     with ``empty_cache``, one whose cache directory is new and empty (the
     tables built, as on a new install)."""
-    import os  # noqa: PLC0415
-    import subprocess  # noqa: PLC0415
-    import sys  # noqa: PLC0415
-    import tempfile  # noqa: PLC0415
-
     code = ("import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
             "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)")
     with tempfile.TemporaryDirectory() as empty:
