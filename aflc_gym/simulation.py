@@ -211,18 +211,24 @@ def _outputs(out, mt_length, m):
     return (*out[:3], *pennation_and_tendon_length(out.fiber_length, mt_length, m))
 
 
-def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs):
+def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     """The trial step by step with :func:`muscle_step`: force, fiber length
-    and velocity, pennation angle and tendon length, each (T, N)."""
+    and velocity, pennation angle and tendon length, each (T, N), written
+    into ``into`` (five such tensors) if given."""
     lmt = inputs[0]
     # Preallocated outputs: the step's temporaries are freed and reused every
     # step, instead of each step's results landing in fresh memory; autograd
     # follows the slice assignments.
-    force, fiber_length, fiber_velocity = (torch.empty_like(lmt) for _ in range(3))
+    force, fiber_length, fiber_velocity = into[:3] if into else (torch.empty_like(lmt) for _ in range(3))
     for t in range(lmt.shape[0]):
         state, out = muscle_step(state, *_drive([x[t] for x in inputs]), dt, m, model, coeffs)
         force[t], fiber_length[t], fiber_velocity[t] = out[:3]
-    return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
+    geometry = pennation_and_tendon_length(fiber_length, lmt, m)
+    if into:
+        for full, part in zip(into[3:], geometry):
+            full.copy_(part)
+        return into
+    return force, fiber_length, fiber_velocity, *geometry
 
 
 #: Steps of one muscle's compiled window, which is unrolled. In
@@ -231,11 +237,21 @@ def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs):
 #: they compiled in ~100 s and ~50 s.
 ONE_WINDOW = 16
 
+#: Bytes of one output of a window of a batch's trial written into given
+#: outputs (``into``): windows this small reuse the memory the one before
+#: freed (glibc maps new memory for blocks above a threshold that rises to
+#: 32 MiB at most). In a scratch A/B at 65 536 muscles x 500 steps (16-step
+#: windows) they ran 1.2x as fast as one scan into new outputs, and windows
+#: copied into new outputs 0.94x: the copy is paid, the page faults are not.
+WINDOW_BYTES = 4 << 20
 
-def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
+
+def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     """The trial as compiled steps of :func:`newton_step`, as :func:`_eager_trial`:
-    for a batch one scan over the trial, whose outputs are the trial's; for
-    one muscle unrolled windows of ``ONE_WINDOW`` steps.
+    for a batch one scan over the trial, whose outputs are the trial's, or,
+    writing into ``into``, scans over windows of ``WINDOW_BYTES`` per
+    output, each copied there; for one muscle unrolled windows of
+    ``ONE_WINDOW`` steps.
 
     Where an entry ends a step unconverged, that step is solved again by
     :func:`muscle_step` (on a bracket), from the state before it, and the
@@ -286,11 +302,24 @@ def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
 
         first, saved = run(state, None, 0)
     else:
-        # The first pass writes its outputs once, as the trial's: copied
-        # out of windows they cost a page fault per 4 KiB twice (at 65 536
-        # muscles x 500 steps, 1.2x-1.5x as fast without).
-        out, _, first, saved = _parts(_compiled_trial(state, tuple(_held(x, max(2, steps)) for x in inputs), dt, m, model, coeffs))
-        out = [y[:steps] for y in out]
+        # Without ``into``, the first pass writes its outputs once, as the
+        # trial's: copied out of windows they cost a page fault per 4 KiB
+        # twice (at 65 536 muscles x 500 steps, 1.2x-1.5x as fast without).
+        window = steps if into is None else max(2, WINDOW_BYTES // (n * lmt.element_size()))
+        out, first, saved = into, torch.full((n,), steps, dtype=torch.int32, device=lmt.device), state
+        for start in range(0, steps, window):
+            end = min(start + window, steps)
+            # A window of one step is held to two: a size of 1 would compile apart.
+            values, state, at, before = _parts(_compiled_trial(
+                state, tuple(_held(x[start:end], max(2, end - start)) for x in inputs), dt, m, model, coeffs))
+            if into is None:
+                out = [y[:steps] for y in values]
+            else:
+                for full, part in zip(into, values):
+                    full[start:end] = part[:end - start]
+            hit = (first == steps) & (at < end - start)
+            first = torch.where(hit, at + start, first)
+            saved = MuscleState(*(torch.where(hit, y, x) for x, y in zip(saved, before)))
 
         def run(state, rows, start):
             """Entries ``rows`` from steps ``start`` (per entry) on, in one
@@ -321,14 +350,21 @@ def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs):
         for x, y in zip(saved, before):
             x[rows] = y
         rows = rows[now < steps]
+    if n > 1:
+        return out
+    if into:
+        for full, part in zip(into, out):
+            full.copy_(part)
+        return into
     # One muscle's outputs are views of one buffer: saving one would save all five.
-    return out if n > 1 else [y.clone() for y in out]
+    return [y.clone() for y in out]
 
 
 #: Trial backends: each runs a trial from its initial state on its inputs
 #: (the MT length and activation, and the MT velocity for the rigid tendon,
 #: each (T, N); see :func:`_drive`) and returns its force, fiber length and
-#: velocity, pennation angle and tendon length, each (T, N). "compile" runs
+#: velocity, pennation angle and tendon length, each (T, N), or writes
+#: them into its last argument (five such tensors) if given. "compile" runs
 #: it as one compiled scan over the trial, for one muscle as unrolled
 #: windows (the first call per model, dtype and batch structure compiles,
 #: ~20-60 s on 2 cores; later processes load it from disk: torch's cache,
@@ -442,6 +478,7 @@ def simulate(
     dt: float,
     params: MuscleParams | None = None,
     backend: str = "eager",
+    out: Trajectory | None = None,
     **coupling,
 ) -> Trajectory:
     """Simulate a batch of musculotendon units driven by a prescribed MT length.
@@ -460,6 +497,13 @@ def simulate(
         backend: a key of :data:`BACKENDS`: "eager", or "compile" (compiled
             scans over time; compiles on first use, and refuses inputs that
             require grad).
+        out: a :class:`Trajectory` to write the result into and return, such
+            as an earlier call's on inputs of the same shape, dtype and
+            device: each field contiguous, in memory of its own (not the
+            inputs'). The call then takes no new memory for its outputs,
+            which at 65 536 muscles x 500 steps with ``backend="compile"``
+            ran ~1.2x as fast on a 2-core CPU (``aflc-gym speed`` prints it).
+            Every field is overwritten.
         **coupling: the model's coupling coefficients, floats or (N,) tensors:
             ``gamma`` for aflc1; ``gamma`` and ``slack_shift_ratio`` for aflc2;
             defaults and ranges in ``MODELS[model].coupling.coefficients``.
@@ -488,6 +532,7 @@ def simulate(
     like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
     lmt, lmt_min, _ = _as_tensor("lmt", lmt, like)
     drive, drive_min, drive_max = _as_tensor(drive_name, drive, lmt)
+    lmt_in, drive_in = lmt, drive
     if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
     if drive_min < 0 or drive_max > 1:
@@ -514,16 +559,23 @@ def simulate(
     shape = (lmt.shape[0], batch or 1) if batched else (lmt.shape[0],)
     lmt, drive = lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1), drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1)
 
-    m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)
     steps = shape[0]
+    if out is not None:
+        _check_out(out, shape, lmt, (lmt_in, drive_in))
+    m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)
     if drive_name == "excitation":
         acts = [torch.maximum(drive[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(lmt[0])]
         for t in range(1, steps):
             # OpenSim interpolates the excitation linearly between samples.
             acts.append(activation_step(acts[-1], 0.5 * (drive[t - 1] + drive[t]), dt, m))
         act = torch.stack(acts)
-    else:
+        if out is not None:
+            act = out.activation.view(steps, -1).copy_(act)
+    elif out is None:
         act = torch.maximum(drive, m.minimum_activation)
+    else:
+        # In place, not maximum(out=), which autograd refuses.
+        act = out.activation.view(steps, -1).copy_(drive).clamp_(min=m.minimum_activation)
 
     # Differenced only where read: at 65 536 muscles x 500 steps the MT
     # velocity costs ~0.1-0.2 s of a ~2 s compiled call.
@@ -531,10 +583,35 @@ def simulate(
     # From static equilibrium, a step at the same length has zero velocity and
     # zero residual, so sample 0 is the equilibrium itself.
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
+    time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
+    if out is not None:
+        into = [x.view(steps, -1) for x in (out.force, out.fiber_length, out.fiber_velocity, out.pennation_angle,
+                                            out.tendon_length)]
+        BACKENDS[backend](state, inputs, dt, m, mdl, coeffs, into)
+        out.time.copy_(time)
+        return out
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
         x.reshape(shape) for x in BACKENDS[backend](state, inputs, dt, m, mdl, coeffs))
-    time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
+
+
+def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:
+    """Refuse an ``out=`` that :func:`simulate` cannot write its result of
+    ``shape`` (and ``like``'s dtype and device) into."""
+    if not isinstance(out, Trajectory):
+        raise TypeError(f"out must be a Trajectory (such as an earlier simulate() result), got {type(out).__name__}")
+    storages = {x.untyped_storage().data_ptr() for x in inputs}
+    for name, x in zip(Trajectory._fields, out):
+        want = shape[:1] if name == "time" else shape
+        if not isinstance(x, torch.Tensor) or x.shape != want or x.dtype != like.dtype or x.device != like.device:
+            got = f"{tuple(x.shape)} {x.dtype} on {x.device}" if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ValueError(f"out.{name} must be a {like.dtype} tensor of shape {want} on {like.device}, "
+                             f"as this call returns; got {got}")
+        if not x.is_contiguous():
+            raise ValueError(f"out.{name} must be contiguous")
+        if x.untyped_storage().data_ptr() in storages:
+            raise ValueError(f"out.{name} shares memory with another field of out or with an input")
+        storages.add(x.untyped_storage().data_ptr())
 
 
 def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = None, **coupling) -> Equilibrium:

@@ -119,6 +119,23 @@ def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
             for d in devices for b in backends}
 
 
+def reused_runs(n: int, steps: int, backends, devices) -> dict:
+    """As :func:`core_runs` for ``millard`` at N = ``n``, but each call writes
+    into the :class:`~aflc_gym.Trajectory` of the call before
+    (``simulate(out=)``), so it takes no new memory for its outputs, as
+    MuJoCo's rollout writes into one buffer that every call reuses."""
+    def reusing(call):
+        out = None
+
+        def run():
+            nonlocal out
+            out = call(out=out)
+            return out
+        return run
+
+    return {key: reusing(call) for key, call in core_runs(["millard"], [n], steps, backends, devices).items()}
+
+
 #: glibc settings under which freed memory stays in the process for the next
 #: allocation: blocks up to 1 GiB come from the heap, not from a new mapping
 #: each, and up to 4 GiB of freed heap is kept. A batch's trial returns six
@@ -298,6 +315,7 @@ def main(argv=None):
                                                            devices).items()}
     if "millard" in args.models:
         runs.update({("mixed", *key): run for key, run in mixed_runs(n, args.steps, args.backends, devices).items()})
+        runs.update({("reused", *key): run for key, run in reused_runs(n, args.steps, args.backends, devices).items()})
     if not args.no_mujoco:
         runs.update({("mujoco", k): run for k, run in mujoco_runs(n, args.steps).items()})
     first_s, seconds = rounds(runs, args.repeats, "core speed and MuJoCo" if not args.no_mujoco else "core speed")
@@ -329,6 +347,12 @@ def main(argv=None):
               "trial: an eager batch then iterates Newton as often as one muscle does), muscle-steps/s:")
         for (device, backend), rate in mixed.items():
             print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the same trial's)")
+    reused = {key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == "reused"}
+    if reused:
+        print(f"\nmillard, N={n}, each call writing into the Trajectory of the call before (simulate(out=...)): "
+              "no new memory for the outputs, as MuJoCo's rollout below; timed in the same rounds, muscle-steps/s:")
+        for (device, backend), rate in reused.items():
+            print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the table's)")
     if kept:
         print(f"\nmillard, N={n}, cpu, in a process whose allocator keeps the memory a call frees for the next call's "
               f"outputs ({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process "
@@ -361,6 +385,7 @@ def main(argv=None):
                 print(f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
 
     ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
+    ours.update({(d, f"{b}, out="): rate for (d, b), rate in reused.items()})
     ours.update({("cpu", f"{b}, freed memory kept"): rate for b, rate in kept.items()})
     if osim is not None and ours:
         sweep, our_rms, per_sample = osim

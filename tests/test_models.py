@@ -199,6 +199,53 @@ def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, mon
     torch.testing.assert_close(both.force[:, :1], eager.force, rtol=0, atol=5e-5 * soleus.max_isometric_force)
 
 
+def test_out_is_written_in_place_bit_for_bit(soleus, monkeypatch):
+    """simulate(out=) writes the result into the Trajectory given, in its
+    own memory, and returns it: bit for bit the result without it, for
+    each backend, a batch and one muscle. A batch compiled into ``out``
+    scans windows of time (here 7 steps, crossing the steps solved again:
+    each entry's first unconverged step is counted across windows)."""
+    monkeypatch.setattr(simulation, "WINDOW_BYTES", 16 * 4 * 7)
+    lmt, act = (x.float() for x in _abrupt_trial(soleus, n=16, steps=300))
+    redone = []
+    solve = simulation.muscle_step
+    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    for backend in ("compile", "eager"):
+        for trial in ((lmt, act), (lmt[:, 11], act[:, 11])):  # muscle 11 alone is solved again too
+            want = aflc_gym.simulate("millard", *trial, dt=DT, backend=backend)
+            out = aflc_gym.Trajectory(*(torch.full_like(x, math.nan) for x in want))
+            where = [x.data_ptr() for x in out]
+            redone.clear()
+            got = aflc_gym.simulate("millard", *trial, dt=DT, backend=backend, out=out)
+            assert got is out and [x.data_ptr() for x in got] == where
+            assert redone or backend == "eager"
+            for field in aflc_gym.Trajectory._fields:
+                assert torch.equal(getattr(got, field), getattr(want, field)), (backend, trial[0].shape, field)
+
+
+def test_out_carries_gradients_and_refuses_what_it_cannot_hold(soleus):
+    lmt, act = (x[:60] for x in _abrupt_trial(soleus, n=3, steps=60))
+    gamma = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+    want = aflc_gym.simulate("aflc1", lmt, act, dt=DT, gamma=gamma)
+    out = aflc_gym.Trajectory(*(torch.zeros_like(x) for x in want))
+    got = aflc_gym.simulate("aflc1", lmt, act, dt=DT, gamma=gamma, out=out)
+    (g_out,) = torch.autograd.grad(got.force.sum(), gamma)
+    (g_new,) = torch.autograd.grad(want.force.sum(), gamma)
+    assert g_out == g_new != 0
+
+    fresh = aflc_gym.simulate("millard", lmt, act, dt=DT)
+    for bad, match in [(fresh._replace(force=fresh.force[:, :2]), r"out.force must be a torch.float64 tensor of shape \(60, 3\)"),
+                       (fresh._replace(tendon_length=fresh.tendon_length.float()), "out.tendon_length must be a torch.float64"),
+                       (fresh._replace(time=fresh.time[:59]), r"out.time .* shape \(60,\)"),
+                       (fresh._replace(fiber_length=fresh.fiber_length.t().contiguous().t()), "out.fiber_length must be contiguous"),
+                       (fresh._replace(fiber_velocity=fresh.force), "out.fiber_velocity shares memory"),
+                       (fresh._replace(activation=act), "out.activation shares memory")]:
+        with pytest.raises(ValueError, match=match):
+            aflc_gym.simulate("millard", lmt, act, dt=DT, out=bad)
+    with pytest.raises(TypeError, match="out must be a Trajectory"):
+        aflc_gym.simulate("millard", lmt, act, dt=DT, out=tuple(fresh))
+
+
 def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
     """Gradients through the steps that needed the bracketed solve match
     finite differences (the implicit-function derivative)."""

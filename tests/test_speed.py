@@ -73,17 +73,28 @@ def test_speed_prints_the_peers_side_by_side(capsys):
     out = capsys.readouterr().out
     assert "| millard | cpu | eager |" in out
     assert "N=16, each muscle on a random trial of its own" in out and "- cpu, eager:" in out
+    assert "N=16, each call writing into the Trajectory of the call before (simulate(out=...))" in out
+    assert "x the table's)" in out
     if platform.libc_ver()[0] == "glibc":
         assert "N=16, cpu, in a process whose allocator keeps the memory a call frees" in out
         assert "MALLOC_MMAP_THRESHOLD_=1073741824 MALLOC_TRIM_THRESHOLD_=4294967296" in out
-        assert out.count("- cpu, eager:") == 2 and "x the table's)" in out
+    assert out.count("- cpu, eager:") == 2 + (platform.libc_ver()[0] == "glibc")
     if oracle.available():
         assert "integrated in one Manager.integrate call" in out and "x OpenSim at matched accuracy" in out
         assert "stopping at every sample instead" in out
     if speed._mujoco_available():
         assert "| 16 | 1 |" in out and "MuJoCo's best layout" in out
+        assert "cpu, eager, out=:" in out
         if platform.libc_ver()[0] == "glibc":
             assert "cpu, eager, freed memory kept:" in out
+
+
+def test_reused_runs_write_into_the_last_calls_trajectory():
+    (key, run), = speed.reused_runs(3, 20, ["eager"], ["cpu"]).items()
+    assert key == ("millard", "cpu", "eager", 3)
+    first = run()
+    where = first.force.data_ptr()
+    assert run() is first and first.force.data_ptr() == where and first.force.shape == (20, 3)
 
 
 def test_mixed_runs_give_each_muscle_its_own_trial():
