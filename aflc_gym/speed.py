@@ -341,24 +341,23 @@ def main(argv=None):
         table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
         print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
-    mixed = {key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == "mixed"}
-    if mixed:
-        print(f"\nmillard, N={n}, each muscle on a random trial of its own (the table drives every muscle with the same "
-              "trial: an eager batch then iterates Newton as often as one muscle does), muscle-steps/s:")
-        for (device, backend), rate in mixed.items():
-            print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the same trial's)")
-    reused = {key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == "reused"}
-    if reused:
-        print(f"\nmillard, N={n}, each call writing into the Trajectory of the call before (simulate(out=...)): "
-              "no new memory for the outputs, as MuJoCo's rollout below; timed in the same rounds, muscle-steps/s:")
-        for (device, backend), rate in reused.items():
-            print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x the table's)")
-    if kept:
-        print(f"\nmillard, N={n}, cpu, in a process whose allocator keeps the memory a call frees for the next call's "
-              f"outputs ({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process "
-              "after the rounds above, muscle-steps/s:")
-        for backend, rate in kept.items():
-            print(f"- cpu, {backend}: {rate:.3g} ({rate / table[('millard', 'cpu', backend)][n]:.2f}x the table's)")
+
+    def variant(what: str, rates: dict, versus: str):
+        """Print ``millard``'s ``rates`` (``{(device, backend): muscle-steps/s}``) at N = n beside the table's."""
+        if rates:
+            print(f"\nmillard, N={n}, {what}, muscle-steps/s:")
+            for (device, backend), rate in rates.items():
+                print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x {versus})")
+
+    mixed, reused = ({key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == tag}
+                     for tag in ("mixed", "reused"))
+    variant("each muscle on a random trial of its own (the table drives every muscle with the same trial: an eager "
+            "batch then iterates Newton as often as one muscle does)", mixed, "the same trial's")
+    variant("each call writing into the Trajectory of the call before (simulate(out=...)): no new memory for the "
+            "outputs, as MuJoCo's rollout below; timed in the same rounds", reused, "the table's")
+    variant(f"cpu, in a process whose allocator keeps the memory a call frees for the next call's outputs "
+            f"({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process after the "
+            "rounds above", {("cpu", b): rate for b, rate in kept.items()}, "the table's")
     compiled = [row for row in rows if row[2] == "compile"]
     if compiled:
         print("\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
