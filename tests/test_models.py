@@ -224,7 +224,7 @@ def test_out_is_written_in_place_bit_for_bit(soleus, monkeypatch):
 
 
 def test_out_carries_gradients_and_refuses_what_it_cannot_hold(soleus):
-    lmt, act = (x[:60] for x in _abrupt_trial(soleus, n=3, steps=60))
+    lmt, act = _abrupt_trial(soleus, n=3, steps=60)
     gamma = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
     want = aflc_gym.simulate("aflc1", lmt, act, dt=DT, gamma=gamma)
     out = aflc_gym.Trajectory(*(torch.zeros_like(x) for x in want))
