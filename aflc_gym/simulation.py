@@ -213,8 +213,8 @@ def _outputs(out, mt_length, m):
 
 def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     """The trial step by step with :func:`muscle_step`: force, fiber length
-    and velocity, pennation angle and tendon length, each (T, N), written
-    into ``into`` (five such tensors) if given."""
+    and velocity, pennation angle and tendon length, each (T, N), the
+    first three written into ``into`` (five such tensors) if given."""
     lmt = inputs[0]
     # Preallocated outputs: the step's temporaries are freed and reused every
     # step, instead of each step's results landing in fresh memory; autograd
@@ -223,12 +223,7 @@ def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     for t in range(lmt.shape[0]):
         state, out = muscle_step(state, *_drive([x[t] for x in inputs]), dt, m, model, coeffs)
         force[t], fiber_length[t], fiber_velocity[t] = out[:3]
-    geometry = pennation_and_tendon_length(fiber_length, lmt, m)
-    if into:
-        for full, part in zip(into[3:], geometry):
-            full.copy_(part)
-        return into
-    return force, fiber_length, fiber_velocity, *geometry
+    return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
 
 
 #: Steps of one muscle's compiled window, which is unrolled. In
@@ -350,21 +345,16 @@ def _fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
         for x, y in zip(saved, before):
             x[rows] = y
         rows = rows[now < steps]
-    if n > 1:
-        return out
-    if into:
-        for full, part in zip(into, out):
-            full.copy_(part)
-        return into
-    # One muscle's outputs are views of one buffer: saving one would save all five.
-    return [y.clone() for y in out]
+    # One muscle's outputs are views of one buffer: saving one would save all
+    # five (with ``into`` they are copied there).
+    return out if n > 1 or into else [y.clone() for y in out]
 
 
 #: Trial backends: each runs a trial from its initial state on its inputs
 #: (the MT length and activation, and the MT velocity for the rigid tendon,
 #: each (T, N); see :func:`_drive`) and returns its force, fiber length and
-#: velocity, pennation angle and tendon length, each (T, N), or writes
-#: them into its last argument (five such tensors) if given. "compile" runs
+#: velocity, pennation angle and tendon length, each (T, N), writing into its
+#: last argument (five such tensors), if given, those it can. "compile" runs
 #: it as one compiled scan over the trial, for one muscle as unrolled
 #: windows (the first call per model, dtype and batch structure compiles,
 #: ~20-60 s on 2 cores; later processes load it from disk: torch's cache,
@@ -532,7 +522,6 @@ def simulate(
     like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
     lmt, lmt_min, _ = _as_tensor("lmt", lmt, like)
     drive, drive_min, drive_max = _as_tensor(drive_name, drive, lmt)
-    lmt_in, drive_in = lmt, drive
     if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
     if drive_min < 0 or drive_max > 1:
@@ -561,7 +550,8 @@ def simulate(
 
     steps = shape[0]
     if out is not None:
-        _check_out(out, shape, lmt, (lmt_in, drive_in))
+        # lmt and drive are views of the inputs here, in their storage.
+        _check_out(out, shape, lmt, (lmt, drive))
     m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)
     if drive_name == "excitation":
         acts = [torch.maximum(drive[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(lmt[0])]
@@ -587,7 +577,9 @@ def simulate(
     if out is not None:
         into = [x.view(steps, -1) for x in (out.force, out.fiber_length, out.fiber_velocity, out.pennation_angle,
                                             out.tendon_length)]
-        BACKENDS[backend](state, inputs, dt, m, mdl, coeffs, into)
+        for full, part in zip(into, BACKENDS[backend](state, inputs, dt, m, mdl, coeffs, into)):
+            if part is not full:
+                full.copy_(part)
         out.time.copy_(time)
         return out
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
@@ -609,9 +601,10 @@ def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:
                              f"as this call returns; got {got}")
         if not x.is_contiguous():
             raise ValueError(f"out.{name} must be contiguous")
-        if x.untyped_storage().data_ptr() in storages:
+        storage = x.untyped_storage().data_ptr()
+        if storage in storages:
             raise ValueError(f"out.{name} shares memory with another field of out or with an input")
-        storages.add(x.untyped_storage().data_ptr())
+        storages.add(storage)
 
 
 def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = None, **coupling) -> Equilibrium:
