@@ -32,7 +32,7 @@ calls interleaved: the core's 500-step trial 1.43x as fast at 64 muscles,
 
 The switch is :data:`KERNEL_CODEGEN`, an Inductor custom post-grad pass that
 changes no graph: set as ``post_grad_custom_post_pass`` in a compile's options
-(:data:`aflc_gym.simulation.KERNEL_OPTIONS`), it turns both changes on for that
+(:data:`aflc_gym.compiled.KERNEL_OPTIONS`), it turns both changes on for that
 compile and, through its ``uuid``, keys Inductor's cache on this file. Other
 compiles in the process get Inductor's code unchanged. The first compile that
 runs the pass installs the changes into Inductor's C++ backend, so that

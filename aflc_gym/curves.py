@@ -31,13 +31,17 @@ import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from .exported import cache_dir, written_beside
+from .cache import cache_dir, written_beside
 
 __all__ = [
+    "CurveBank",
+    "curve_bank",
+    "read_curves",
     "ActiveForceLengthCurve",
     "ForceVelocityCurve",
     "FiberForceLengthCurve",
@@ -120,18 +124,6 @@ def _store(path: Path, table: torch.Tensor, meta: list) -> None:
         pass
 
 
-def _lookup(column: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """``column[rows]`` for int32 ``rows`` in range. Eager, an index_select
-    (~3x faster than advanced indexing on CPU, ~2 µs a call against an
-    embedding's ~4.5). Compiled, an embedding: Inductor wraps the indices of
-    an index_select as if they could be negative, with 64-bit vector
-    compares and blends at every lookup, and an embedding's not (a
-    65 536-muscle window ran 1.085x faster without them)."""
-    if torch.compiler.is_compiling():
-        return torch.nn.functional.embedding(rows, column[:, None])
-    return torch.index_select(column, 0, rows)
-
-
 class Curve:
     """A smooth segmented curve: quintic Bezier corners, linear beyond the ends.
 
@@ -153,6 +145,7 @@ class Curve:
         object.__setattr__(self, "_py", pts[..., 1])
         object.__setattr__(self, "_x_knots", torch.cat([self._px[:, 0], self._px[-1:, 5]]))
         object.__setattr__(self, "_resolved", {})
+        object.__setattr__(self, "_banks", {})
 
     def _validate(self):
         """Subclasses raise ValueError for parameters outside the valid range."""
@@ -299,25 +292,15 @@ class Curve:
 
     def value_and_slope(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Fast value and slope (d value / d x) from the Hermite table."""
-        table, x0, inv_h, nonnegative = self._table(x.device, x.dtype)
-        u = (x - x0) * inv_h
-        k = table.shape[0] - 2
-        row = u.detach().floor().clamp(-1, k) + 1
-        t = u - (row - 1)
-        # Clamped again as integers: a NaN (a diverged Newton iterate)
-        # converts to any integer, and compiled kernels do not bounds-check
-        # their gathers (simulation.KERNEL_OPTIONS). int32 indices make the
-        # compiled kernel ~25 % faster. One gather per coefficient column:
-        # gathered as (N, 4) rows, the compiled step first wrote them to a
-        # buffer in a serial loop over muscles; per column each gather fuses
-        # into the step's vector loop (1.2x at 65 536 muscles).
-        rows = row.reshape(-1).int().clamp(0, k + 1)
-        c0, c1, c2, c3 = (_lookup(column, rows).reshape(x.shape) for column in table.unbind(1))
-        value = c0 + t * (c1 + t * (c2 + t * c3))
-        slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
-        if nonnegative:
-            value = value.clamp_min(0.0)
+        (value,), (slope,) = read_curves(self._bank(x.device, x.dtype), (x,))
         return value, slope
+
+    def _bank(self, device, dtype) -> "CurveBank":
+        """This curve's table alone as a :class:`CurveBank`, kept on the curve."""
+        key = (device, dtype)
+        if key not in self._banks:
+            self._banks[key] = curve_bank((self,), device, dtype)
+        return self._banks[key]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """Fast value at ``x`` (tensor in, same-shape tensor out)."""
@@ -486,6 +469,112 @@ class TendonForceLengthCurve(Curve):
         xctrl = xfoot + 0.5 * (xtoe_mid - xfoot)
         yctrl = dtoe_mid * (xctrl - xfoot)
         return [(1.0, 0.0, 0.0, xctrl, yctrl, dtoe_mid, c), (xctrl, yctrl, dtoe_mid, xtoe, ftoe, kiso, c)]
+
+
+# --------------------------------------------------------------------------
+# Several curves read by one lookup
+# --------------------------------------------------------------------------
+
+
+class CurveBank(NamedTuple):
+    """The Hermite tables of several curves end to end, so that one lookup
+    (:func:`read_curves`) serves them all: a muscle step reads its four
+    curves with one gather instead of four, each of ~15 small operations.
+
+    Built by :func:`curve_bank` in one dtype and on one device. Row ``r`` of
+    curve ``i`` is row ``base[i] - 1 + r`` of the bank, where ``r`` runs
+    from 0 (the left linear row) to ``k + 1`` (the right one) for a curve of
+    ``k`` intervals; between them, interval ``r - 1``.
+    """
+
+    rows: torch.Tensor  # (R, 7): c0..c3 of each row in local t, then the slope's c1/h, 2 c2/h, 3 c3/h
+    coefficients: torch.Tensor  # (R, 4): c0..c3 alone, which compiled code gathers column by column
+    scale: torch.Tensor  # (C, 1): 1/h of each curve, per unit of its input
+    shift: torch.Tensor  # (C, 1): -x0/h, so that u = x/h - x0/h counts intervals from the first knot
+    first: torch.Tensor  # (C, 1): -1, the interval index of the left linear row
+    last: torch.Tensor  # (C, 1): k, that of the right linear row
+    base: torch.Tensor  # (C, 1): the bank row of each curve's interval 0
+    least: torch.Tensor  # (C, 1): 0 for a curve that is >= 0 everywhere, -inf for the others
+    layout: tuple  # per curve (bank row of interval 0, x0, 1/h, k, nonnegative) as Python numbers
+
+
+def curve_bank(curves, device, dtype) -> CurveBank:
+    """The :class:`CurveBank` of ``curves`` (a sequence of :class:`Curve`) in ``dtype`` on ``device``.
+
+    Built from each curve's float64 table (on disk after the first build) and
+    kept with the tables, keyed by the curves' parameters."""
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{type(curves[0]).__name__}: input dtype {dtype} is not supported; "
+                        f"curves are evaluated in float32 or float64 (convert with .float() or .double())")
+    key = ("bank", tuple((type(c), dataclasses.astuple(c)) for c in curves), torch.device(device), dtype)
+    if key in _TABLES:
+        return _TABLES[key]
+    tables, layout, start = [], [], 0
+    for curve in curves:
+        table, x0, inv_h, nonnegative = curve._table("cpu", torch.float64)
+        k = table.shape[0] - 2
+        slope = torch.stack([table[:, 1], 2 * table[:, 2], 3 * table[:, 3]], 1) * inv_h
+        tables.append(torch.cat([table, slope], 1))
+        layout.append((start + 1, x0, inv_h, k, nonnegative))
+        start += k + 2
+    rows = torch.cat(tables)
+    column = lambda values: torch.tensor(values, dtype=torch.float64)[:, None]  # noqa: E731
+    bank = CurveBank(rows, rows[:, :4].contiguous(), column([s[2] for s in layout]),
+                     column([-s[1] * s[2] for s in layout]), column([-1.0] * len(layout)),
+                     column([float(s[3]) for s in layout]), column([float(s[0]) for s in layout]),
+                     column([0.0 if s[4] else -math.inf for s in layout]), tuple(layout))
+    bank = bank._replace(**{f: getattr(bank, f).to(device=device, dtype=dtype) for f in CurveBank._fields[:-1]})
+    return _remember(key, bank)
+
+
+def read_curves(bank: CurveBank, xs) -> tuple[tuple, tuple]:
+    """Values and slopes of the bank's curves, curve ``i`` at ``xs[i]``
+    (tensors of shapes that broadcast, normalised inputs): ``(values,
+    slopes)``, each a tuple of tensors of the broadcast shape. Differentiable.
+
+    Eager, the inputs are stacked and read by one gather of whole rows.
+    Compiled, each curve is read on its own, a gather per coefficient
+    column: fused into the step's loop, and the rows of one curve are a
+    fixed block of the table."""
+    if torch.compiler.is_compiling():
+        read = [_read_one(bank.coefficients, spec, x) for spec, x in zip(bank.layout, xs)]
+        return tuple(v for v, _ in read), tuple(s for _, s in read)
+    if len({x.shape for x in xs}) > 1:
+        xs = torch.broadcast_tensors(*xs)
+    x = torch.stack(xs)
+    shape = x.shape
+    if x.dim() != 2:
+        x = x.reshape(shape[0], -1)
+    u = torch.addcmul(bank.shift, x, bank.scale)
+    cell = u.detach().floor().clamp(bank.first, bank.last)
+    t = u - cell
+    # A NaN (a diverged Newton iterate) converts to some integer: clamped into the bank.
+    row = cell.add(bank.base).long().clamp(0, bank.rows.shape[0] - 1)
+    c0, c1, c2, c3, s1, s2, s3 = bank.rows[row].unbind(-1)
+    value = torch.maximum(torch.addcmul(c0, t, torch.addcmul(c1, t, torch.addcmul(c2, t, c3))), bank.least)
+    slope = torch.addcmul(s1, t, torch.addcmul(s2, t, s3))
+    if len(shape) != 2:
+        value, slope = value.reshape(shape), slope.reshape(shape)
+    return value.unbind(0), slope.unbind(0)
+
+
+def _read_one(coefficients: torch.Tensor, spec: tuple, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One curve of a bank at ``x``, for compiled code: the layout's numbers
+    are constants of the kernel, and each coefficient is an embedding of
+    one column at int32 rows (Inductor wraps an index_select's indices as if
+    they could be negative, with 64-bit compares at every lookup, and an
+    embedding's not; int32 rows make the kernel ~25 % faster)."""
+    start, x0, inv_h, k, nonnegative = spec
+    u = (x - x0) * inv_h
+    cell = u.detach().floor().clamp(-1, k)
+    t = u - cell
+    # Clamped again as integers: compiled gathers are not bounds-checked.
+    rows = (cell + start).reshape(-1).int().clamp(start - 1, start + k)
+    c0, c1, c2, c3 = (torch.nn.functional.embedding(rows, column[:, None]).reshape(x.shape)
+                      for column in coefficients.unbind(1))
+    value = c0 + t * (c1 + t * (c2 + t * c3))
+    slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
+    return (value.clamp_min(0.0) if nonnegative else value), slope
 
 
 _DEFAULTS = {

@@ -38,6 +38,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
+from .curves import CurveBank, curve_bank, read_curves
 from .params import MuscleParams
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "MuscleTensors",
     "StepOutput",
     "muscle_tensors",
+    "active_force",
     "static_equilibrium",
     "at_rest",
     "muscle_step",
@@ -77,24 +79,24 @@ NEWTON_TOLERANCE = 1e-3
 
 
 # --------------------------------------------------------------------------
-# Couplings: (l̃, activation) -> activation × active force-length, and d/dl̃
+# Couplings: where the active force-length curve is read, and what scales it
 # --------------------------------------------------------------------------
+#
+# A coupling maps (l̃, activation) to (x, dx/dl̃, s, ds/dl̃): the active
+# force-length term is s · f_L(x). None stands for dx = 1 and ds = 0, so
+# that the plain Hill model costs no operation for them.
 
 
-def _no_coupling(norm_fiber_length: Tensor, activation: Tensor, active_curve) -> tuple[Tensor, Tensor]:
+def _no_coupling(norm_fiber_length: Tensor, activation: Tensor, active_curve):
     """Millard: linear scaling, a f_L(l̃)."""
-    fl, dfl = active_curve.value_and_slope(norm_fiber_length)
-    return activation * fl, activation * dfl
+    return norm_fiber_length, None, activation, None
 
 
 def _optimal_length_coupling(norm_fiber_length, activation, active_curve, gamma):
     """AFLC 1 (Lloyd & Besier 2003): l_opt(a) = l_opt (1 + γ (1 − a)); f_L is
     read at l_M / l_opt(a), so the whole curve moves right as a falls."""
-    # A reciprocal of the activation alone: a compiled step forms it once,
-    # not in each Newton iteration's chain of dependent operations.
-    inv_scale = 1.0 / (1.0 + gamma * (1.0 - activation))
-    fl, dfl = active_curve.value_and_slope(norm_fiber_length * inv_scale)
-    return activation * fl, activation * dfl * inv_scale
+    inv_scale = torch.reciprocal(1.0 + gamma * (1.0 - activation))
+    return norm_fiber_length * inv_scale, inv_scale, activation, None
 
 
 def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_shift_ratio):
@@ -119,8 +121,7 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     ascending = (1.0 - x0) / (optimum - slack)
     descending = (x3 - 1.0) / (x3 - optimum)
     slope = torch.where(norm_fiber_length < optimum, ascending, descending)
-    fl, dfl = active_curve.value_and_slope(1.0 + (norm_fiber_length - optimum) * slope)
-    return activation * fl, activation * dfl * slope
+    return 1.0 + (norm_fiber_length - optimum) * slope, slope, activation, None
 
 
 def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta, recruitment):
@@ -137,7 +138,6 @@ def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta
     per group of motor units, shape (N, G), and recruitment as each group's
     share of the muscle's fresh fibers, (N, G); the active state is their sum.
     """
-    fl, dfl = active_curve.value_and_slope(norm_fiber_length)
     length = norm_fiber_length.clamp(max=k - 0.05)  # ρ is singular at l̃ = k
     rho = c_eta * (k - 1.0) * length / (k - length)
     # d ln ρ / d l̃
@@ -152,7 +152,7 @@ def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta
     q = (qg * weight).sum(-1)
     dq = ((1.0 - qg) * (qg - q0_g) * weight).sum(-1) * (nu / (1.0 - q0) * dlog_rho)
     dq = torch.where(norm_fiber_length < k - 0.05, dq, torch.zeros_like(dq))
-    return q * fl, dq * fl + q * dfl
+    return norm_fiber_length, None, q, dq
 
 
 @dataclass(frozen=True)
@@ -160,9 +160,10 @@ class Coupling:
     """How activation couples to force-length.
 
     ``fn(norm_fiber_length, activation, active_curve, **coefficients)`` gives
-    the active force-length term a·f_L as the model couples it, and its
-    derivative with respect to ``norm_fiber_length``. ``coefficients`` maps
-    each keyword to (default, valid range, meaning).
+    ``(x, dx, s, ds)``: the active force-length term is s · f_L(x), with x
+    and s functions of l̃ (their slopes dx/dl̃ and ds/dl̃, None for 1 and 0).
+    :func:`active_force` evaluates it. ``coefficients`` maps each keyword to
+    (default, valid range, meaning).
     """
 
     fn: Callable
@@ -288,8 +289,17 @@ class MuscleTensors(NamedTuple):
     activation_time_constant: Tensor  # s
     deactivation_time_constant: Tensor  # s
     minimum_activation: Tensor  # 1
+    max_fiber_velocity: Tensor  # m/s: v_max l_opt
+    neg_sin_sq: Tensor  # -sin² α_opt: (l̃ cos α)² = l̃² - sin² α_opt
+    neg_fiber_over_tendon: Tensor  # -l_opt / l_s: d l̃_T / d(l̃ cos α)
+    inv_tendon_slack_length: Tensor  # 1/m
+    neg_half_inv_vmax: Tensor  # -1 / (2 v_max), s/l_opt: BDF2's velocity scale, times dt
     curves: MuscleParams  # the curves in use (numeric fields unused)
+    bank: CurveBank  # their tables, read together: active force-length, force-velocity, passive, tendon
 
+
+#: The fields of :class:`MuscleTensors` that are not per-muscle tensors.
+_SHARED_FIELDS = ("curves", "bank")
 
 #: Each parameter set's curves in use, per model rule (params are frozen):
 #: the same objects at every reset let a compiled single env
@@ -305,18 +315,17 @@ def muscle_tensors(params: MuscleParams, model: Model, dtype, device) -> MuscleT
     if model.curves_in_use not in rules:
         rules[model.curves_in_use] = model.curves_in_use(params)
     curves = rules[model.curves_in_use]
-    # Tables resolved here, outside any compiled code: resolving one inside a
-    # compiled scan mutates the curve's cache, which the scan refuses (the
-    # rigid tendon reads no curve before its first compiled step).
-    for name in MuscleParams._CURVES:
-        getattr(curves, name)._table(t["max_isometric_force"].device, dtype)
+    # Built here, outside any compiled code: building one inside a compiled
+    # scan mutates the cache, which the scan refuses.
+    bank = curve_bank([getattr(curves, name) for name in MuscleParams._CURVES], t["max_isometric_force"].device, dtype)
     # OpenSim: the fiber may not be shorter than the active curve's minimum
     # active length, nor so short that pennation exceeds its maximum.
     min_len = torch.clamp_min(sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length)
+    lopt, ls, vmax = t["optimal_fiber_length"], t["tendon_slack_length"], t["max_contraction_velocity"]
     return MuscleTensors(
-        t["max_isometric_force"], t["optimal_fiber_length"], t["tendon_slack_length"], sin_opt,
-        t["max_contraction_velocity"], min_len, t["activation_time_constant"], t["deactivation_time_constant"],
-        t["minimum_activation"], curves,
+        t["max_isometric_force"], lopt, ls, sin_opt, vmax, min_len, t["activation_time_constant"],
+        t["deactivation_time_constant"], t["minimum_activation"], vmax * lopt, -sin_opt * sin_opt, -lopt / ls,
+        1.0 / ls, -0.5 / vmax, curves, bank,
     )
 
 
@@ -340,44 +349,110 @@ class StepOutput(NamedTuple):
     unconverged: Tensor
 
 
-class _Geometry(NamedTuple):
-    """The fixed-width pennation model at a normalised fiber length l̃
-    (l̃ sin α = sin α_opt)."""
-
-    along: Tensor  # l̃ cos α: the fiber's normalised length along the tendon
-    cos: Tensor  # cos α
-    inv_cos: Tensor  # 1 / cos α
-    dcos: Tensor  # d cos α / d l̃
-
-
-def _geometry(norm_len: Tensor, sin_opt: Tensor) -> _Geometry:
-    # One division, q = 1 / (l̃ · l̃ cos α), serves cos α, its reciprocal
-    # and its slope, and the tendon's length needs none: the compiled step
-    # runs this four times per muscle-step, and sin α = sin α_opt / l̃ put a
-    # division and the square root after it on the path from one Newton
-    # iterate to the next.
-    along_sq = norm_len * norm_len - sin_opt * sin_opt
-    along = torch.sqrt(along_sq)
-    q = 1.0 / (norm_len * along)
-    return _Geometry(along, along_sq * q, norm_len * norm_len * q, sin_opt * sin_opt * along * q * q)
+def active_force(norm_fiber_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> tuple[Tensor, Tensor]:
+    """The active force-length term of ``model`` (units of f_o) as it couples
+    activation, and its derivative with respect to the normalised fiber length."""
+    x, dx, scale, dscale = model.coupling.fn(norm_fiber_length, activation, m.curves.active_force_length, **coeffs)
+    fl, dfl = m.curves.active_force_length.value_and_slope(x)
+    slope = scale * dfl * (1.0 if dx is None else dx)
+    return scale * fl, slope if dscale is None else slope + dscale * fl
 
 
-def _fiber_force(norm_len, norm_vel, activation, m: MuscleTensors, model: Model, coeffs):
-    """Normalised fiber force and its partial derivatives in l̃ and ṽ."""
-    c = m.curves
-    active, dactive = model.coupling.fn(norm_len, activation, c.active_force_length, **coeffs)
-    fv, dfv = c.force_velocity.value_and_slope(norm_vel)
-    fpe, dfpe = c.passive_force_length.value_and_slope(norm_len)
-    beta = model.fiber_damping
-    force = active * fv + fpe + beta * norm_vel
-    return force, dactive * fv + dfpe, active * dfv + beta
+class _Eval(NamedTuple):
+    """The residual of an elastic step at a fiber length increment, with what the step reports from it."""
+
+    r: Tensor  # fiber force along the tendon minus tendon force, units of f_o
+    dr: Tensor  # d r / d d
+    tendon_force: Tensor  # units of f_o
+    tendon_slope: Tensor  # d tendon_force / d d
+    through_velocity: Tensor  # the part of dr that comes through the fiber velocity
 
 
-def _tendon(g: _Geometry, mt_length, m: MuscleTensors):
-    """Normalised tendon force and d f_T / d l̃."""
-    lopt, ls = m.optimal_fiber_length, m.tendon_slack_length
-    ft, dft = m.curves.tendon_force_length.value_and_slope((mt_length - lopt * g.along) * (1.0 / ls))
-    return ft, -dft * (lopt / ls) * g.inv_cos
+class _Step(NamedTuple):
+    """The BDF2 residual of one elastic step as a function of the fiber
+    length increment d = l̃ − l̃ₙ: Newton runs on d, not on l̃, so that BDF2's
+    velocity (3 d − dₙ) / (2 dt v_max) is formed from small numbers at full
+    relative precision instead of a difference of three nearly equal lengths
+    (which costs ~1e-4 f_o in float32). Every field that depends only on
+    the step, not on d, is formed once, before the iterations."""
+
+    ln: Tensor  # l̃ₙ
+    last: Tensor  # dₙ
+    v0: Tensor  # -dₙ / (2 dt v_max): ṽ = v0 + v1 d
+    v1: Tensor  # 3 / (2 dt v_max)
+    low: Tensor  # the smallest d: the fiber at its minimum length
+    tendon0: Tensor  # l_MT / l_s: l̃_T = tendon0 − (l_opt / l_s) l̃ cos α
+    mt_length: Tensor  # m
+    activation: Tensor
+    m: MuscleTensors
+    model: Model
+    coeffs: dict
+
+    def evaluate(self, d) -> _Eval:
+        m, model = self.m, self.model
+        norm = self.ln + d
+        along = torch.addcmul(m.neg_sin_sq, norm, norm).sqrt()  # l̃ cos α
+        velocity = torch.addcmul(self.v0, d, self.v1)
+        tendon = torch.addcmul(self.tendon0, along, m.neg_fiber_over_tendon)
+        x, dx, scale, dscale = model.coupling.fn(norm, self.activation, m.curves.active_force_length, **self.coeffs)
+        (fl, fv, fpe, ft), (dfl, dfv, dfpe, dft) = read_curves(m.bank, (x, velocity, norm, tendon))
+        active = scale * fl
+        dactive = scale * dfl if dx is None else scale * dfl * dx
+        if dscale is not None:
+            dactive = torch.addcmul(dactive, dscale, fl)
+        fiber = torch.addcmul(fpe, active, fv)
+        per_velocity = active * dfv  # d fiber / d ṽ
+        if model.fiber_damping:
+            fiber = fiber.add(velocity, alpha=model.fiber_damping)
+            per_velocity = per_velocity.add(model.fiber_damping)
+        cos = along / norm
+        through_velocity = per_velocity * self.v1 * cos
+        neg_dcos = m.neg_sin_sq / (norm * along * norm)  # d cos α / d l̃ = sin² α_opt / (l̃² · l̃ cos α)
+        tendon_slope = dft * m.neg_fiber_over_tendon / cos  # d l̃_T / d l̃ = -(l_opt / l_s) / cos α
+        dr = torch.addcmul(torch.addcmul(through_velocity, torch.addcmul(dfpe, dactive, fv), cos), fiber, neg_dcos,
+                           value=-1.0) - tendon_slope
+        return _Eval(fiber * cos - ft, dr, ft, tendon_slope, through_velocity)
+
+    def residual(self, d) -> tuple[Tensor, Tensor]:
+        """The residual and its derivative in d."""
+        e = self.evaluate(d)
+        return e.r, e.dr
+
+    def update(self, d, e: _Eval) -> tuple[Tensor, Tensor]:
+        """The Newton update from ``d``, kept above ``low``, and the tendon
+        force there to first order in the update (its error, ~½ f_T'' Δd²,
+        is ~1e-7 f_o where Newton has converged)."""
+        new = torch.maximum(d - e.r / e.dr, self.low)
+        return new, torch.addcmul(e.tendon_force, e.tendon_slope, new - d)
+
+    def output(self, d, tendon_force, unconverged) -> tuple[MuscleState, StepOutput]:
+        m = self.m
+        lopt = m.optimal_fiber_length
+        fiber_length = (self.ln + d) * lopt
+        velocity = torch.addcmul(self.v0, d, self.v1) * m.max_fiber_velocity
+        return (MuscleState(fiber_length, d * lopt),
+                StepOutput(tendon_force * m.max_isometric_force, fiber_length, velocity, unconverged))
+
+    def subset(self, pick: Callable) -> "_Step":
+        """The step of part of the batch, each per-entry tensor taken by ``pick``."""
+        m, coeffs = _subset(self.m, self.coeffs, pick)
+        return self._replace(**{f: pick(getattr(self, f)) for f in self._fields[:8]}, m=m, coeffs=coeffs)
+
+
+def _elastic(state: MuscleState, mt_length, activation, dt, m: MuscleTensors, model: Model, coeffs) -> _Step:
+    lopt = m.optimal_fiber_length
+    ln = state.fiber_length / lopt
+    last = state.fiber_length_step / lopt
+    scale = m.neg_half_inv_vmax / dt  # -1 / (2 dt v_max)
+    return _Step(ln, last, last * scale, scale * -3.0, m.min_norm_fiber_length - ln,
+                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
+
+
+def _at_rest(mt_length, activation, m: MuscleTensors, model: Model, coeffs) -> _Step:
+    """The residual of the fiber at rest (ṽ = 0) as a :class:`_Step` whose increment d is l̃ itself."""
+    zero = torch.zeros_like(mt_length)
+    return _Step(zero, zero, zero, zero, m.min_norm_fiber_length * torch.ones_like(mt_length),
+                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
 
 
 def _increasing_root(residual, x, a, b, ra, done, converged):
@@ -423,38 +498,38 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
     return x
 
 
+def _implicit(p: _Step, d: Tensor, fixed: Tensor | None = None) -> tuple[Tensor, _Eval]:
+    """``d``, a root of ``p``'s residual found without autograd, with the
+    gradient of the implicit function theorem, dd/dθ = −(∂r/∂θ)/(∂r/∂d),
+    and the residual's evaluation there (with autograd). Its value is
+    ``d`` itself, so that results do not depend on whether gradients are
+    taken. Where ``fixed`` (the fiber held at its minimum length), d is
+    ``p.low``, with its gradient."""
+    e = p.evaluate(d)
+    dr = e.dr.detach()
+    solved = d + (e.r.detach() - e.r) / torch.where(dr == 0, torch.ones_like(dr), dr)
+    return solved if fixed is None else torch.where(fixed, p.low, solved), e
+
+
 def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> MuscleState:
     """Fiber length at rest (ṽ = 0) where fiber and tendon forces balance, as
     OpenSim's ``equilibrateMuscles`` for a musculotendon at rest."""
-    lopt, sin_opt = m.optimal_fiber_length, m.sin_pennation_at_optimal
-    lo = m.min_norm_fiber_length * torch.ones_like(mt_length)
+    lopt = m.optimal_fiber_length
     if model.tendon == "rigid":
         norm = _rigid_norm_length(mt_length, m)
         return MuscleState(norm * lopt, torch.zeros_like(norm))
+    p = _at_rest(mt_length, activation, m, model, coeffs)
     # Tendon exactly slack: the residual is >= 0 there.
     hi = _rigid_norm_length(mt_length, m)
-    zero = torch.zeros_like(mt_length)
-
-    def residual(norm):
-        g = _geometry(norm, sin_opt)
-        fm, dfm_dl, _ = _fiber_force(norm, zero, activation, m, model, coeffs)
-        ft, dft = _tendon(g, mt_length, m)
-        return fm * g.cos - ft, dfm_dl * g.cos + fm * g.dcos - dft
-
     eps = torch.finfo(mt_length.dtype).eps
     with torch.no_grad():
-        r_lo = residual(lo)[0]
+        r_lo = p.evaluate(p.low).r
         at_slack = r_lo >= 0
-        norm = _increasing_root(residual, hi, lo, hi, r_lo, at_slack,
+        norm = _increasing_root(p.residual, hi, p.low, hi, r_lo, at_slack,
                                 lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= max(1e-13, 4 * eps) * b))
-        norm = torch.where(at_slack, lo, norm)
-    # One Newton step with autograd from the solution: its value is the
-    # solution (r = 0 there) and its derivative the implicit-function one,
-    # dl/dθ = −(∂r/∂θ)/(∂r/∂l). At the minimum length the fiber length is fixed.
-    r, dr = residual(norm)
-    r = torch.where(at_slack, torch.zeros_like(r), r)
-    dr = torch.where(at_slack | (dr == 0), torch.ones_like(dr), dr)
-    norm = torch.where(at_slack, lo, norm - r / dr)
+        norm = torch.where(at_slack, p.low, norm)
+    if torch.is_grad_enabled():
+        norm = _implicit(p, norm, at_slack)[0]
     return MuscleState(norm * lopt, torch.zeros_like(norm))
 
 
@@ -473,63 +548,57 @@ def _rigid_norm_length(mt_length, m: MuscleTensors):
     return torch.sqrt(along * along + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
 
 
-class _Step(NamedTuple):
-    """The BDF2 residual of one elastic step as a function of the fiber
-    length increment d = l̃ − l̃ₙ: Newton runs on d, not on l̃, so that BDF2's
-    velocity (3 d − dₙ) / (2 dt v_max) is formed from small numbers at full
-    relative precision instead of a difference of three nearly equal lengths
-    (which costs ~1e-4 f_o in float32)."""
-
-    ln: Tensor  # l̃ₙ
-    last: Tensor  # dₙ
-    vscale: Tensor  # 1 / (2 dt v_max)
-    low: Tensor  # the smallest d: the fiber at its minimum length
-    mt_length: Tensor
-    activation: Tensor
-    m: MuscleTensors
-    model: Model
-    coeffs: dict
-
-    def residual(self, d):
-        norm = self.ln + d
-        g = _geometry(norm, self.m.sin_pennation_at_optimal)
-        fm, dfm_dl, dfm_dv = _fiber_force(norm, (3.0 * d - self.last) * self.vscale, self.activation, self.m, self.model,
-                                          self.coeffs)
-        ft, dft = _tendon(g, self.mt_length, self.m)
-        return fm * g.cos - ft, (dfm_dl + dfm_dv * 3.0 * self.vscale) * g.cos + fm * g.dcos - dft
-
-    def output(self, d, unconverged):
-        m = self.m
-        lopt = m.optimal_fiber_length
-        norm = self.ln + d
-        ft, _ = _tendon(_geometry(norm, m.sin_pennation_at_optimal), self.mt_length, m)
-        velocity = (3.0 * d - self.last) * (self.vscale * m.max_contraction_velocity * lopt)
-        return MuscleState(norm * lopt, d * lopt), StepOutput(ft * m.max_isometric_force, norm * lopt, velocity, unconverged)
-
-
-def _elastic(state: MuscleState, mt_length, activation, dt, m: MuscleTensors, model: Model, coeffs) -> _Step:
-    lopt = m.optimal_fiber_length
-    ln = state.fiber_length / lopt
-    return _Step(ln, state.fiber_length_step / lopt, 1.0 / (2.0 * dt * m.max_contraction_velocity),
-                 m.min_norm_fiber_length - ln, mt_length, activation, m, model, coeffs)
-
-
-def _elastic_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs,
-                  iterations: int, adaptive: bool):
-    """``iterations`` Newton updates, or fewer if ``adaptive`` and every entry
-    has converged; an entry stops once converged, so that its result does not
-    depend on the rest of the batch."""
-    p = _elastic(state, mt_length, activation, dt, m, model, coeffs)
-    d = p.last.clamp_min(p.low)
-    active = torch.ones_like(d, dtype=torch.bool)
+def _newton(p: _Step, iterations: int, adaptive: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """``iterations`` Newton updates from the linear predictor, or fewer if
+    ``adaptive`` and every entry has converged: the increment, the tendon
+    force there (units of f_o), and the entries still unconverged. An entry
+    stops once converged, so that its result does not depend on the rest of
+    the batch."""
+    d = torch.maximum(p.last, p.low)
+    active = force = None
     for k in range(iterations):
-        r, dr = p.residual(d)
-        d = torch.where(active, (d - r / dr).clamp_min(p.low), d)
+        e = p.evaluate(d)
+        new, new_force = p.update(d, e)
+        if active is None:
+            d, force = new, new_force
+        else:
+            d, force = torch.where(active, new, d), torch.where(active, new_force, force)
         if k + 1 >= NEWTON_ITERATIONS:
-            active = active & ~(r.abs() <= NEWTON_TOLERANCE)  # NaN stays active
+            going = (e.r.abs() <= NEWTON_TOLERANCE).logical_not_()  # NaN goes on
+            active = going if active is None else active & going
             if adaptive and not bool(active.any()):
                 break
-    return p.output(d, active)
+    return d, force, active
+
+
+def _bracketed(p: _Step, d: Tensor, force: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve the entries ``mask`` of an elastic step on the bracket from the
+    minimum fiber length to the length at which the tendon is slack and the
+    fiber is not shortening (there the residual is >= 0), from Newton's
+    last iterate ``d``; without autograd. Returns ``d`` and ``force`` with
+    those entries solved."""
+    pick = lambda t: _select(t, mask)  # noqa: E731
+    sub = p.subset(pick)
+    eps = torch.finfo(sub.ln.dtype).eps
+    hi = torch.maximum(_rigid_norm_length(sub.mt_length, sub.m) - sub.ln, sub.last / 3.0)
+    r_low = sub.evaluate(sub.low).r
+    at_min = r_low >= 0
+    newton = pick(d)
+    # From Newton's last iterate: the root is usually near.
+    start = torch.where(torch.isfinite(newton), torch.minimum(torch.maximum(newton, sub.low), hi), hi)
+    solved = _increasing_root(sub.residual, start, sub.low, hi, r_low, at_min,
+                              lambda r, a, b: (r.abs() <= NEWTON_TOLERANCE**2) | (b - a <= 4 * eps * sub.ln))
+    # One Newton update from there squares the residual (to ~1e-11 f_o).
+    solved = torch.where(at_min, sub.low, solved)
+    new, new_force = sub.update(solved, sub.evaluate(solved))
+    new = torch.where(at_min, sub.low, new)
+
+    def put(full, part):
+        full = full.clone()
+        full[mask] = part
+        return full
+
+    return put(d, new), put(force, new_force)
 
 
 def _select(t, mask: Tensor):
@@ -546,58 +615,23 @@ def _select(t, mask: Tensor):
 def _subset(m: MuscleTensors, coeffs: dict, pick: Callable) -> tuple[MuscleTensors, dict]:
     """The muscle tensors and coupling coefficients of part of the batch,
     each tensor taken by ``pick``."""
-    return (m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f != "curves"}),
+    return (m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f not in _SHARED_FIELDS}),
             {k: pick(v) for k, v in coeffs.items()})
 
 
-def _bracketed_step(state: MuscleState, new: MuscleState, out: StepOutput, mt_length, activation, dt, m: MuscleTensors,
-                    model: Model, coeffs):
-    """Solve the unconverged entries of an elastic step, on the
-    bracket from the minimum fiber length to the length at which the tendon
-    is slack and the fiber is not shortening (there the residual is >= 0)."""
-    mask = out.unconverged
-    pick = lambda t: _select(t, mask)  # noqa: E731
-    sub, sub_coeffs = _subset(m, coeffs, pick)
-    newton = pick(new.fiber_length_step) / sub.optimal_fiber_length
-    p = _elastic(MuscleState(pick(state.fiber_length), pick(state.fiber_length_step)), pick(mt_length), pick(activation),
-                 dt, sub, model, sub_coeffs)
-    eps = torch.finfo(p.ln.dtype).eps
-    with torch.no_grad():
-        hi = torch.maximum(_rigid_norm_length(p.mt_length, sub) - p.ln, p.last / 3.0)
-        r_low = p.residual(p.low)[0]
-        at_min = r_low >= 0
-        # From Newton's last iterate: the root is usually near.
-        start = torch.where(torch.isfinite(newton), torch.minimum(torch.maximum(newton, p.low), hi), hi)
-        d = _increasing_root(p.residual, start, p.low, hi, r_low, at_min,
-                             lambda r, a, b: (r.abs() <= NEWTON_TOLERANCE**2) | (b - a <= 4 * eps * p.ln))
-    # One Newton step with autograd from there squares the residual (to
-    # ~1e-11 f_o) and gives the implicit-function gradient, as in
-    # static_equilibrium.
-    r, dr = p.residual(d)
-    d = torch.where(at_min, p.low, d - torch.where(at_min, torch.zeros_like(r), r) / torch.where(at_min, torch.ones_like(dr), dr))
-    solved_state, solved = p.output(d, torch.ones_like(at_min))
-
-    def put(full, part):
-        full = full.clone()
-        full[mask] = part
-        return full
-
-    return (MuscleState(put(new.fiber_length, solved_state.fiber_length), put(new.fiber_length_step, solved_state.fiber_length_step)),
-            StepOutput(*(put(a, b) for a, b in zip(out[:3], solved[:3])), out.unconverged))
-
-
-def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs,
-                iterations: int, adaptive: bool):
+def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
     """The fiber length follows from the MT length: nothing to iterate."""
     lopt = m.optimal_fiber_length
     norm = _rigid_norm_length(mt_length, m)
-    cos = _geometry(norm, m.sin_pennation_at_optimal).cos
+    cos = torch.addcmul(m.neg_sin_sq, norm, norm).sqrt() / norm
     at_min = norm <= m.min_norm_fiber_length
     velocity = mt_velocity * cos
     # At the minimum length the fiber may not shorten further.
     velocity = torch.where(at_min, velocity.clamp_min(0.0), velocity)
-    fm, _, _ = _fiber_force(norm, velocity / (m.max_contraction_velocity * lopt), activation, m, model, coeffs)
-    force = (fm * cos).clamp_min(0.0) * m.max_isometric_force
+    x, _, scale, _ = model.coupling.fn(norm, activation, m.curves.active_force_length, **coeffs)
+    (fl, fv, fpe, _), _ = read_curves(m.bank, (x, velocity / m.max_fiber_velocity, norm, norm))
+    fiber = torch.addcmul(fpe, scale * fl, fv)
+    force = (fiber * cos).clamp_min(0.0) * m.max_isometric_force
     return (MuscleState(norm * lopt, norm * lopt - state.fiber_length),
             StepOutput(force, norm * lopt, velocity, torch.zeros_like(at_min)))
 
@@ -611,9 +645,6 @@ def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: Musc
     return torch.asin(sin), mt_length - fiber_length * torch.sqrt(1.0 - sin * sin)
 
 
-_STEPS = {"elastic": _elastic_step, "rigid": _rigid_step}
-
-
 def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
                 m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
     """One step of ``dt`` s with all ``MAX_NEWTON_ITERATIONS`` Newton
@@ -623,31 +654,41 @@ def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, acti
     a compiled CPU kernel stores a vector of bools lane by lane, in a loop
     over 64 lanes per 16 muscles (a 65 536-muscle window ran 1.2x faster
     with float flags). Arguments as :func:`muscle_step`."""
-    new, out = _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs, MAX_NEWTON_ITERATIONS,
-                                    False)
-    return new, out._replace(unconverged=out.unconverged.to(mt_length.dtype))
-
-
-def _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs):
-    if not bool(out.unconverged.any()):
-        return new, out
-    return _bracketed_step(state, new, out, mt_length, activation, dt, m, model, coeffs)
+    if model.tendon == "rigid":
+        new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+        return new, out._replace(unconverged=out.unconverged.to(mt_length.dtype))
+    p = _elastic(state, mt_length, activation, dt, m, model, coeffs)
+    d, force, active = _newton(p, MAX_NEWTON_ITERATIONS, False)
+    return p.output(d, force, active.to(mt_length.dtype))
 
 
 def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
                 m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
     """Advance one batch of muscles by ``dt`` seconds.
 
-    ``mt_length`` (m), ``mt_velocity`` (m/s) and ``activation`` (in
-    [minimum_activation, 1]) are the inputs at the end of the step. The
-    elastic step's force balance holds to ~1e-5 f_o: Newton,
-    ``NEWTON_ITERATIONS`` times and on while any entry needs it, up to
-    ``MAX_NEWTON_ITERATIONS``, then a bracketed solve where it has not
-    converged.
+    ``mt_length`` (m), ``mt_velocity`` (m/s, read by the rigid tendon alone)
+    and ``activation`` (in [minimum_activation, 1]) are the inputs at the
+    end of the step. The elastic step's force balance holds to ~1e-5 f_o:
+    Newton, ``NEWTON_ITERATIONS`` times and on while any entry needs it, up
+    to ``MAX_NEWTON_ITERATIONS``, then a bracketed solve where it has not
+    converged. The iterations run without autograd; where grad mode is on,
+    the solution carries the gradient of the implicit function theorem
+    (exact for the solved step, and one residual's worth of graph).
     """
-    new, out = _STEPS[model.tendon](state, mt_length, mt_velocity, activation, dt, m, model, coeffs,
-                                    MAX_NEWTON_ITERATIONS, True)
-    return _solve_unconverged(state, new, out, mt_length, activation, dt, m, model, coeffs)
+    if model.tendon == "rigid":
+        return _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+    p = _elastic(state, mt_length, activation, dt, m, model, coeffs)
+    differentiable = torch.is_grad_enabled()
+    with torch.no_grad():
+        d, force, active = _newton(p, MAX_NEWTON_ITERATIONS, True)
+        unconverged = bool(active.any())
+        if unconverged:
+            d, force = _bracketed(p, d, force, active)
+    if differentiable:
+        d, e = _implicit(p, d, d <= p.low)
+        # The force keeps its value; its gradient is the tendon force's at d.
+        force = force + (e.tendon_force - e.tendon_force.detach()) + e.tendon_slope.detach() * (d - d.detach())
+    return p.output(d, force, active if unconverged else torch.zeros_like(active))
 
 
 def activation_step(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors) -> Tensor:

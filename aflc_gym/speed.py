@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -278,6 +279,57 @@ def _mujoco_available() -> bool:
     return True
 
 
+#: Times ``simulate`` for a tree given on the command line, in a process of its
+#: own: the same calls for this tree and a baseline (any commit whose
+#: ``simulate(model, lmt, activation, dt=...)`` takes (T, N) inputs).
+_BASELINE_CHILD = """
+import json, sys, time
+import numpy as np, torch
+tree, config = sys.argv[1], json.loads(sys.argv[2])
+sys.path.insert(0, tree)
+import aflc_gym
+assert aflc_gym.__file__.startswith(tree), aflc_gym.__file__
+from aflc_gym.trials import random_trial
+lmt, act = random_trial(np.random.default_rng(0), config["steps"], 1e-3,
+                        aflc_gym.MuscleParams.cat_soleus().reference_mt_length(), 0.004)
+rates = {}
+for model in config["models"]:
+    for n in config["sizes"]:
+        x = [torch.tensor(v, dtype=torch.float32)[:, None].expand(len(v), n).contiguous() for v in (lmt, act)]
+        with torch.no_grad():
+            aflc_gym.simulate(model, *x, dt=1e-3)
+            start = time.perf_counter()
+            aflc_gym.simulate(model, *x, dt=1e-3)
+        rates[f"{model} {n}"] = n * config["steps"] / (time.perf_counter() - start)
+print(json.dumps(rates))
+"""
+
+
+def baseline_speed(ref: str, models, sizes, steps: int, repeats: int) -> dict:
+    """Eager ``simulate`` muscle-steps/s of this source tree and of git
+    commit ``ref`` (checked out into a temporary worktree), with default
+    arguments: ``{(model, N): (ours, baseline)}``, medians of ``repeats``
+    rounds, each round one fresh process per tree, one after the other."""
+    root = Path(__file__).resolve().parents[1]
+    if subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}"],
+                      capture_output=True).returncode:
+        raise SystemExit(f"aflc-gym speed: --baseline {ref!r} is not a commit of the git checkout at {root}")
+    config = json.dumps({"models": list(models), "sizes": list(sizes), "steps": steps})
+    with tempfile.TemporaryDirectory(prefix="aflc-gym-baseline-") as tmp:
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "--quiet", tmp, ref], check=True)
+        try:
+            rates: dict = {"ours": [], "baseline": []}
+            for _ in tqdm(range(repeats), desc=f"this tree and {ref}, alternating", unit="round"):
+                for side, tree in (("ours", root), ("baseline", Path(tmp))):
+                    out = subprocess.run([sys.executable, "-c", _BASELINE_CHILD, str(tree), config], capture_output=True,
+                                         text=True, check=True).stdout
+                    rates[side].append(json.loads(out.strip().splitlines()[-1]))
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", tmp], capture_output=True)
+    return {(m, n): tuple(statistics.median(r[f"{m} {n}"] for r in rates[side]) for side in ("ours", "baseline"))
+            for m in models for n in sizes}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="aflc-gym speed", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -294,9 +346,21 @@ def main(argv=None):
                     help="steps of the long one-muscle trial timed with the compile backend (0: skip; default: 10000)")
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
     ap.add_argument("--no-mujoco", action="store_true", help="skip the MuJoCo comparison")
+    ap.add_argument("--baseline", metavar="REF",
+                    help="instead, time the default (eager) simulate of this tree against git commit REF, each in "
+                         "fresh processes, rounds alternating, and print both and their ratio")
     args = ap.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
         ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
+    if args.baseline:
+        print(f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
+              f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
+              f"{torch.get_num_threads()} threads)\n")
+        print(f"| model | N | this tree | {args.baseline} | ratio |\n|---|---|---|---|---|")
+        for (m, n), (ours, base) in baseline_speed(args.baseline, args.models, args.sizes, args.steps,
+                                                   args.repeats).items():
+            print(f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
+        return
     devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     if "cuda" in devices and not torch.cuda.is_available():
         ap.error("--devices cuda: this torch build sees no CUDA device")

@@ -24,10 +24,11 @@ def random_trials(soleus):
 def pytest_collection_modifyitems(items):
     # Under pytest-xdist (the README's test command), the tests on a local
     # Ray cluster share one worker: two clusters at once would each start
-    # nodes on the same two cores.
+    # nodes on the same two cores. Starting Ray is slow.
     for item in items:
         if "cluster" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("ray"))
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="module")

@@ -61,6 +61,7 @@ def test_open_loop_baselines():
     assert hold(baselines.Zero()) > 0.2
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_evaluate_on_a_tiny_suite(tmp_path):
     rows = evaluate.evaluate([baselines.PID(), baselines.Zero()], seeds=(7,), episodes=2, out=tmp_path,
                              plants={"default": None}, displacements=(0.0, 8.0), targets=("sine",))
@@ -77,6 +78,7 @@ def test_evaluate_on_a_tiny_suite(tmp_path):
     assert "| pid |" in evaluate.table(rows)
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     run = tmp_path / "run"
     train.main(TINY + ["--env", "stimulation", "--total_timesteps", "256", "--out", str(run)])
@@ -95,6 +97,7 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     assert "| stim-pid |" in evaluate.stimulation_table(rows)
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     flags = ["--num_envs", "8", "--n_steps", "16", "--batch_size", "64", "--n_epochs", "1", "--checkpoint_every", "128",
              "--physics_backend", "eager", "--net_arch", "16", "16", "--out", str(tmp_path)]
@@ -130,6 +133,7 @@ def _progress(out):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_resume_appends_logs_and_records_episodes(tmp_path):
     out = ["--out", str(tmp_path)]
     train.main(TINY + out + ["--total_timesteps", "512"])
@@ -171,6 +175,7 @@ def test_env_device_reaches_the_env():
     assert env.venv.venv.env.device == torch.device("cpu")
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path, monkeypatch):
     real = train.Training._on_step
 
@@ -219,6 +224,7 @@ def test_baselines_help_does_not_start_the_grid_search(capsys):
     assert info.value.code == 0 and "--episodes" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # trains or evaluates
 def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, capsys, monkeypatch):
     import matplotlib.figure
 

@@ -13,9 +13,10 @@ from torch._inductor.utils import run_and_get_code
 from aflc_gym import codegen
 from aflc_gym.codegen import KERNEL_CODEGEN
 from aflc_gym.curves import ActiveForceLengthCurve
-from aflc_gym.simulation import KERNEL_OPTIONS
+from aflc_gym.compiled import KERNEL_OPTIONS
 
-pytestmark = pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")]  # slow: compiles
 
 ROW_BLOCKS = type(pick_vec_isa()) is VecAVX2
 TABLE = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
@@ -106,7 +107,9 @@ def test_a_compiled_curve_lookup_gathers_its_rows_unwrapped():
     assert_four_columns_read_as_one(code)  # the four coefficient columns
     # Rows are never negative: an index_select's lowering would wrap them anyway, in 64-bit vectors.
     assert "int64_t,2" not in code
-    assert torch.equal(value, expected[0]) and torch.equal(slope, expected[1])
+    # Eager reads the slope from columns scaled by 1/h ahead of time, compiled code scales it after: rounding apart.
+    torch.testing.assert_close(value, expected[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(slope, expected[1], rtol=1e-5, atol=1e-5)
 
 
 def newton_like(carry, x):

@@ -152,6 +152,7 @@ def test_constructor_type_errors():
 
 
 @pytest.mark.parametrize("vector_env", [aflc_gym.ForceTrackingVectorEnv, aflc_gym.StimulationTrackingVectorEnv])
+@pytest.mark.slow  # compiles
 def test_compiled_step_matches_eager(vector_env, monkeypatch):
     # Two Newton iterations in the graph, not all of them, leave some
     # environments unconverged under random actions, so the eager rerun of
@@ -175,6 +176,7 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
 
 
 @pytest.mark.parametrize("env_class", [aflc_gym.ForceTrackingEnv, aflc_gym.StimulationTrackingEnv])
+@pytest.mark.slow  # compiles
 def test_compiled_single_env_matches_eager(env_class):
     """One environment compiles apart from a batch (ahead of time, its
     physics steps unrolled, not a scan), and matches eager within the force
@@ -267,6 +269,7 @@ def _mean_error(policy, seed=123, n=64):
     return float(np.mean(errors))
 
 
+@pytest.mark.slow  # trains
 def test_short_ppo_run_learns():
     from stable_baselines3 import PPO
 

@@ -31,5 +31,6 @@ def test_fit_example_recovers_the_synthetic_truth():
     assert gamma == pytest.approx(0.3, abs=0.02) and a1 == pytest.approx(0.2, abs=0.01) and a2 == pytest.approx(0.6, abs=0.01)
 
 
+@pytest.mark.slow  # trains
 def test_training_example_runs():
     assert "before" in run("train_batched.py", "2048")

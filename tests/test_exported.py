@@ -12,8 +12,9 @@ import torch
 from aflc_gym import exported
 from aflc_gym.exported import Exported
 
+
 # torch 2.13 warns of its own LeafSpec use while packaging; Exported keeps it from its callers.
-pytestmark = pytest.mark.filterwarnings("error:.*LeafSpec:FutureWarning")
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("error:.*LeafSpec:FutureWarning")]  # slow: compiles
 
 
 class State(NamedTuple):

@@ -43,6 +43,7 @@ def test_shipped_data_are_found_through_the_package():
     assert manifest["synthetic"] is True and len(recordings) == 18
 
 
+@pytest.mark.slow  # builds a wheel
 def test_wheel_runs_the_benchmark_outside_the_source_tree(tmp_path):
     """Build a wheel, install it with --no-deps into a fresh venv on top of the
     tested stack, and run the main job from an unrelated folder."""
@@ -129,6 +130,7 @@ def test_pipeline_with_a_single_moving_trial_matches_the_batch():
 
 
 @pytest.mark.skipif(not oracle.available(), reason="needs opensim==4.6")
+@pytest.mark.slow  # an OpenSim sweep
 def test_accuracy_with_one_trial_reports_the_same_order_as_with_two(capsys):
     cells = {}
     for n in (1, 2):
@@ -142,6 +144,7 @@ def test_accuracy_with_one_trial_reports_the_same_order_as_with_two(capsys):
 # -- 3. OpenSim is optional ----------------------------------------------------
 
 
+@pytest.mark.slow  # an OpenSim sweep
 def test_without_opensim_accuracy_says_what_to_install_and_speed_falls_back(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "opensim", None)  # import opensim now raises ImportError
     assert not oracle.available()

@@ -49,7 +49,7 @@ def _worst_imbalance(name, lmt, act, params, dt):
         lt = out.fiber_length / m.optimal_fiber_length
         cos = torch.sqrt(1 - (m.sin_pennation_at_optimal / lt) ** 2)
         v = out.fiber_velocity / (m.max_contraction_velocity * m.optimal_fiber_length)
-        active, _ = model.coupling.fn(lt, act[t], m.curves.active_force_length, **coeffs)
+        active, _ = models.active_force(lt, act[t], m, model, coeffs)
         fm = active * m.curves.force_velocity(v) + m.curves.passive_force_length(lt) + model.fiber_damping * v
         worst = max(worst, float((fm * cos - out.force / m.max_isometric_force).abs().max()))
     return worst
@@ -116,6 +116,7 @@ def test_every_step_converges_under_abrupt_inputs(soleus, monkeypatch):
     assert _worst_imbalance("millard", lmt, act, soleus, DT) > 0.05  # the case is a hard one
 
 
+@pytest.mark.slow  # compiles
 def test_compiled_backend_matches_eager(soleus, monkeypatch):
     """backend="compile" scans compiled Newton steps over the trial (one
     muscle: over windows of time).
@@ -128,10 +129,12 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     left, a break."""
     lmt, act = (x.float() for x in _abrupt_trial(soleus, n=6, steps=300))
     params = soleus.replace(optimal_fiber_length=torch.linspace(0.036, 0.040, 6), max_contraction_velocity=np.linspace(4, 6, 6))
+    from aflc_gym import compiled
+
     eager = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params)
     redone = []
-    solve = simulation.muscle_step
-    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    solve = compiled.muscle_step
+    monkeypatch.setattr(compiled, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
     fused = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params, backend="compile")
     assert redone and max(redone) < 6, redone  # some steps were solved again, never the whole batch
     for field, atol in [("force", 5e-5 * soleus.max_isometric_force), ("fiber_length", 1e-7), ("fiber_velocity", 5e-5)]:
@@ -141,7 +144,7 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     # step solved again a window starts there, and the inputs are held a
     # window past the trial's end (300 steps are not whole windows).
     one = aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus, backend="compile")
-    assert redone and 300 % simulation.ONE_WINDOW
+    assert redone and 300 % compiled.ONE_WINDOW
     assert one.force.shape == (300,)
     # Each output in storage of its own: saving one saves it alone.
     assert all(getattr(one, f).untyped_storage().nbytes() == 300 * 4 for f in ("force", "fiber_length", "tendon_length"))
@@ -151,6 +154,7 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
         aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
 
 
+@pytest.mark.slow  # compiles
 def test_compiled_backend_runs_the_rigid_tendon(soleus):
     """The rigid tendon reads no curve before its first compiled step (no
     solve at rest), and reads the MT velocity, which no elastic model is
@@ -164,6 +168,7 @@ def test_compiled_backend_runs_the_rigid_tendon(soleus):
         torch.testing.assert_close(getattr(fused, field), getattr(eager, field), rtol=1e-5, atol=1e-6 * soleus.max_isometric_force)
 
 
+@pytest.mark.slow  # compiles
 def test_compiled_backend_matches_eager_where_many_muscles_are_solved_again(soleus):
     """Sixteen soleus muscles on the abrupt trial, several solved again at
     different steps, and one of them alone: every entry within the force
@@ -178,15 +183,18 @@ def test_compiled_backend_matches_eager_where_many_muscles_are_solved_again(sole
     torch.testing.assert_close(one.force, eager.force[:, 11], rtol=0, atol=5e-5 * soleus.max_isometric_force)
 
 
+@pytest.mark.slow  # compiles
 def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, monkeypatch):
     """In a batch where one muscle ends steps unconverged, that muscle alone
     is solved again, at each such step, and scans on; the muscles beside it
     keep their first pass, bit for bit what they give without it."""
     lmt, act = (x.float()[:, 5:6] for x in _abrupt_trial(soleus, n=16, steps=300))  # muscle 5: two such steps
     calm = torch.full((300, 2), float(soleus.reference_mt_length()), dtype=torch.float32), torch.full((300, 2), 0.3)
+    from aflc_gym import compiled
+
     redone = []
-    solve = simulation.muscle_step
-    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    solve = compiled.muscle_step
+    monkeypatch.setattr(compiled, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
     both = aflc_gym.simulate("millard", torch.cat([lmt, calm[0]], 1), torch.cat([act, calm[1]], 1), dt=DT,
                              backend="compile")
     assert len(redone) > 1 and set(redone) == {1}, redone  # several steps, each of the one muscle
@@ -199,17 +207,20 @@ def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, mon
     torch.testing.assert_close(both.force[:, :1], eager.force, rtol=0, atol=5e-5 * soleus.max_isometric_force)
 
 
+@pytest.mark.slow  # compiles
 def test_out_is_written_in_place_bit_for_bit(soleus, monkeypatch):
     """simulate(out=) writes the result into the Trajectory given, in its
     own memory, and returns it: bit for bit the result without it, for
     each backend, a batch and one muscle. A batch compiled into ``out``
     scans windows of time (here 7 steps, crossing the steps solved again:
     each entry's first unconverged step is counted across windows)."""
-    monkeypatch.setattr(simulation, "WINDOW_BYTES", 16 * 4 * 7)
+    from aflc_gym import compiled
+
+    monkeypatch.setattr(compiled, "WINDOW_BYTES", 16 * 4 * 7)
     lmt, act = (x.float() for x in _abrupt_trial(soleus, n=16, steps=300))
     redone = []
-    solve = simulation.muscle_step
-    monkeypatch.setattr(simulation, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
+    solve = compiled.muscle_step
+    monkeypatch.setattr(compiled, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
     for backend in ("compile", "eager"):
         for trial in ((lmt, act), (lmt[:, 11], act[:, 11])):  # muscle 11 alone is solved again too
             want = aflc_gym.simulate("millard", *trial, dt=DT, backend=backend)
@@ -248,10 +259,12 @@ def test_out_carries_gradients_and_refuses_what_it_cannot_hold(soleus):
 
 def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
     """Gradients through the steps that needed the bracketed solve match
-    finite differences (the implicit-function derivative)."""
+    finite differences (the implicit-function derivative), step by step
+    (the windowed solve's are tested in test_solver)."""
+    monkeypatch.setattr(simulation, "windowed", lambda n: False)
     bracketed = []
-    solve = models._bracketed_step
-    monkeypatch.setattr(models, "_bracketed_step", lambda *a: bracketed.append(1) or solve(*a))
+    solve = models._bracketed
+    monkeypatch.setattr(models, "_bracketed", lambda *a: bracketed.append(1) or solve(*a))
     lmt, act = _abrupt_trial(soleus, n=8, steps=120)
     gamma = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
     loss = lambda g: aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, gamma=g).force.sum()  # noqa: E731
@@ -272,11 +285,11 @@ def test_aflc_with_zero_coupling_is_millard(model, coeffs, soleus, random_trials
 
 
 def _coupled_active_curve(model, a, x, **coeffs):
-    m = get_model(model)
-    curve = m.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    mdl = get_model(model)
+    m = muscle_tensors(aflc_gym.MuscleParams.cat_soleus(), mdl, torch.float64, "cpu")
     coeffs = {k: torch.tensor(v, dtype=torch.float64) for k, v in coeffs.items()}
-    active, _ = m.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
-    return active / a, curve
+    active, _ = models.active_force(x, torch.tensor(a, dtype=torch.float64), m, mdl, coeffs)
+    return active / a, m.curves.active_force_length
 
 
 @pytest.mark.parametrize("model", ["aflc1", "aflc2"])
@@ -329,7 +342,8 @@ def test_batch_of_different_muscles_equals_single_calls(model):
     for i in range(n):
         one = params.replace(**{f: getattr(params, f)[i].item() for f in ["max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "pennation_angle", "max_contraction_velocity"]})
         single = aflc_gym.simulate(model, lmt[:, i], act[:, i], dt=DT, params=one, **{k: v[i].item() for k, v in coeffs.items()})
-        torch.testing.assert_close(batch.force[:, i], single.force, rtol=1e-12, atol=1e-10)
+        # Each muscle's steps are solved alone, to the window's tolerance (1e-7 f_o).
+        torch.testing.assert_close(batch.force[:, i], single.force, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("model", list(MODELS))
@@ -388,23 +402,24 @@ def test_gradients_reach_parameters_coefficients_and_inputs(soleus, random_trial
 
 @pytest.mark.parametrize("model", list(MODELS))
 def test_coupling_slopes_match_autograd(model):
-    """Newton's Jacobian uses each coupling's analytic d(a f_L)/d l̃."""
+    """Newton's Jacobian uses each coupling's analytic slopes of where f_L is read and what scales it."""
     mdl = get_model(model)
-    curve = mdl.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    m = muscle_tensors(aflc_gym.MuscleParams.cat_soleus(), mdl, torch.float64, "cpu")
     coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
     x = torch.linspace(0.5, 1.75, 301, dtype=torch.float64, requires_grad=True)
     for a in (0.05, 0.4, 1.0):
-        value, slope = mdl.coupling.fn(x, torch.tensor(a, dtype=torch.float64), curve, **coeffs)
+        value, slope = models.active_force(x, torch.tensor(a, dtype=torch.float64), m, mdl, coeffs)
         (grad,) = torch.autograd.grad(value.sum(), x)
         torch.testing.assert_close(slope, grad, atol=1e-9, rtol=1e-9)
 
 
 def test_hatze_coupling_moves_the_optimum_right_at_low_calcium():
     mdl = get_model("hatze")
-    curve = mdl.curves_in_use(aflc_gym.MuscleParams.cat_soleus()).active_force_length
+    m = muscle_tensors(aflc_gym.MuscleParams.cat_soleus(), mdl, torch.float64, "cpu")
     coeffs = coupling_coefficients("hatze", None, torch.float64, "cpu")
     x = torch.linspace(0.5, 1.75, 12501, dtype=torch.float64)
-    peaks = [x[mdl.coupling.fn(x, torch.tensor(g, dtype=torch.float64), curve, **coeffs)[0].argmax()].item() for g in (0.05, 0.15, 1.0)]
+    peaks = [x[models.active_force(x, torch.tensor(g, dtype=torch.float64), m, mdl, coeffs)[0].argmax()].item()
+             for g in (0.05, 0.15, 1.0)]
     assert peaks[0] > peaks[1] > peaks[2] >= 1.0
 
 

@@ -8,6 +8,8 @@ import aflc_gym
 from aflc_gym import fit as F
 from aflc_gym import population
 
+
+
 P = aflc_gym.MuscleParams.cat_soleus()
 L0 = P.reference_mt_length()
 GAMMAS = (0.2, 0.6, 1.2)

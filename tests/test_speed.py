@@ -26,6 +26,7 @@ def test_opensim_in_one_call_reports_its_own_steps_and_agrees_with_the_per_sampl
 
 
 @needs_opensim
+@pytest.mark.slow  # times peers, or compiles
 def test_opensim_sweep_gets_more_accurate_as_the_accuracy_tightens():
     rows, ours, per_sample = speed.opensim_speed(100, 1, accuracies=(1e-3, 1e-8))
     (_, _, loose), (_, _, tight) = rows
@@ -68,6 +69,7 @@ def test_mujoco_muscles_respond_to_the_excitation():
     assert abs(data.actuator_force[1]) > 10 * abs(data.actuator_force[0])
 
 
+@pytest.mark.slow  # times peers, or compiles
 def test_speed_prints_the_peers_side_by_side(capsys):
     speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager"])
     out = capsys.readouterr().out
@@ -115,6 +117,7 @@ def test_speed_refuses_cuda_without_cuda():
         speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco"])
 
 
+@pytest.mark.slow  # times peers, or compiles
 def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode():
     import gymnasium as gym
 
@@ -145,6 +148,7 @@ def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode
             env_speed.main([flag, str(env_speed.EPISODE_STEPS + 1)])
 
 
+@pytest.mark.slow  # times peers, or compiles
 def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside_ours(tmp_path, capsys):
     import argparse
     import json
@@ -171,6 +175,7 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
 
 
 @pytest.mark.parametrize("empty_cache", [False, True])
+@pytest.mark.slow  # times peers, or compiles
 def test_first_call_is_timed_in_a_fresh_process(empty_cache):
     assert 0 < speed.first_call_seconds(empty_cache) < 60
 
@@ -178,3 +183,12 @@ def test_first_call_is_timed_in_a_fresh_process(empty_cache):
 def test_tables_time_their_build_and_their_load():
     build, load = speed.table_seconds()
     assert build > 0 and load > 0
+
+
+@pytest.mark.slow  # two fresh processes and a git worktree
+def test_baseline_times_this_tree_and_a_commit_in_processes_of_their_own(capsys):
+    rates = speed.baseline_speed("HEAD", ["millard"], [1, 3], steps=20, repeats=1)
+    assert set(rates) == {("millard", 1), ("millard", 3)}
+    assert all(ours > 0 and base > 0 for ours, base in rates.values())
+    with pytest.raises(SystemExit, match="not a commit"):
+        speed.baseline_speed("no-such-ref", ["millard"], [1], steps=20, repeats=1)

@@ -14,6 +14,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "agents"))
 
 import sweep  # noqa: E402
 
+pytestmark = pytest.mark.slow  # starts Ray
+
+
 #: A few seconds of PPO per trial: episodes of 200 steps finish, so a score is logged.
 TINY = ["total_timesteps=1024", "num_envs=4", "n_steps=16", "batch_size=32", "n_epochs=1", "physics_backend=eager",
         "checkpoint_every=256"]

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..models import get_model, muscle_tensors
+from ..models import active_force, get_model, muscle_tensors
 from ..params import MuscleParams
 from ..simulation import coupling_coefficients, simulate
 from .dataset import DataError, Recording
@@ -60,7 +60,7 @@ def inverse_activation(model: str, force, mt_length, params: MuscleParams, **coe
     norm = torch.sqrt(along**2 + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
     cos = torch.sqrt(1.0 - (m.sin_pennation_at_optimal / norm) ** 2)
     need = ft / cos - c.passive_force_length(norm)
-    active = lambda a: mdl.coupling.fn(norm, a, c.active_force_length, **coeffs)[0]  # noqa: E731
+    active = lambda a: active_force(norm, a, m, mdl, coeffs)[0]  # noqa: E731
     return _bisect(active, torch.zeros_like(need), torch.ones_like(need), need, rounds=50)
 
 

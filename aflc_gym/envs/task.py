@@ -42,6 +42,7 @@ length, so every target is reachable by a fresh muscle.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property, partial
@@ -49,12 +50,11 @@ from typing import Callable, ClassVar, NamedTuple
 
 import torch
 import torch.utils._pytree as pytree
-from torch._higher_order_ops.scan import scan
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
 from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step
 from ..params import MuscleParams
-from ..simulation import _compiled, as_seconds, coupling_coefficients
+from ..simulation import as_seconds, coupling_coefficients
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -509,6 +509,7 @@ def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m
     return MuscleState(*(x.clone() for x in kept[2])), kept[3].clone()
 
 
+@torch.no_grad()
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
     """N fresh episodes drawn from ``gen``: the muscle at rest, undriven and fresh."""
     t = torch.arange(cfg.episode_steps + cfg.preview_steps + 1, device=device, dtype=dtype) * cfg.control_dt
@@ -612,6 +613,7 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
 def _scan(body, carry, xs):
     """``scan``, with the carry copied: it may not alias its input, and a
     drive keeps some of its fields."""
+    from torch._higher_order_ops.scan import scan
 
     def fresh(carry, x):
         carry, y = body(carry, x)
@@ -660,9 +662,13 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 #: against 1.0e6-1.2e6 as a scan). A batch's scan carries the stimulation
 #: drive's bins bin-major (:func:`_bins_major`; a median 1.38x at 16 384
 #: envs); one env's unrolled steps keep the rows, as they ran slower so.
-_compiled_step = _compiled(partial(_step, solve=newton_step, loop=_scan, layout=_bins_major),
-                           lambda cfg, model, s, action: (action, action.shape[0]),
-                           one=partial(_step, solve=newton_step, loop=_loop))
+@functools.cache
+def _compiled_step():
+    from ..compiled import compiled
+
+    return compiled(partial(_step, solve=newton_step, loop=_scan, layout=_bins_major),
+                    lambda cfg, model, s, action: (action, action.shape[0]),
+                    one=partial(_step, solve=newton_step, loop=_loop))
 
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
@@ -671,7 +677,7 @@ def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
     environments where a physics step did not converge take the control
     step again eagerly."""
-    *result, unconverged = _compiled_step(cfg, model, s, action)
+    *result, unconverged = _compiled_step()(cfg, model, s, action)
     # One env's flag is read as it is: any() is an operation (~5 µs).
     if not bool(unconverged if unconverged.numel() == 1 else unconverged.any()):
         return tuple(result)
@@ -695,9 +701,10 @@ def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState
     Returns the new state, its observation (N, observation_size), the
     reward (N,) and ``truncated`` (N,) bool. A state at the end of its
     episode (``step == cfg.episode_steps``; the envs reset it first) repeats
-    its last control step.
+    its last control step. The task is not differentiable: it runs without autograd.
     """
-    return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
+    with torch.no_grad():
+        return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
 
 
 def _map(fn, n: int, *states):

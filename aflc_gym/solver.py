@@ -1,0 +1,212 @@
+"""A prescribed trial's implicit steps solved together, a window of steps at a time.
+
+Step n's residual R_n (:class:`aflc_gym.models._Step`) depends on its own
+fiber length increment d_n, on the fiber length before it, l̃_n = l̃_start +
+Σ_{k<n} d_k, and on BDF2's history d_{n−1}. Given a trial's MT lengths and
+activations, the steps of a window are one system of equations, whose
+Jacobian is lower triangular with a structure that Newton can use: with
+a_n = ∂R_n/∂d_n and q_n its part through the fiber velocity,
+
+    a_n δ_n + (a_n − q_n) S_{n−1} − (q_n / 3) δ_{n−1} = −R_n,   S_n = Σ_{k≤n} δ_k,
+
+a linear recurrence in (δ_n, S_n) with 2 x 2 coefficients, solved for the
+whole window by a doubling scan (log₂ W rounds). One Newton iteration is
+then a few dozen tensor operations over the whole window instead of a few
+dozen per step. Where each operation costs its overhead and not its
+arithmetic (small batches on a CPU), a trial runs about an order of
+magnitude faster than step by step (``aflc-gym speed`` measures both).
+
+It solves the same equations as :func:`~aflc_gym.models.muscle_step`, to a
+tighter tolerance (``TOLERANCE``). Each muscle has its own front: the first
+row of the window it has not solved. Rows before a muscle's front are
+fixed; the window moves on past the rows every muscle has solved. Where
+Newton stalls on a muscle's front row (across the knee of f_V, as it can
+step by step), that row starts again from the step before it, as
+``muscle_step``'s Newton does, and if it stalls again ``muscle_step``
+(Newton, then a bracketed solve) takes it: every step is solved.
+
+Gradients: the window is solved without autograd, then one Newton step of
+its whole system with autograd gives the implicit-function gradient,
+dD/dθ = −J⁻¹ ∂R/∂θ, with the value unchanged (a fiber held at its
+minimum length has that length's gradient).
+"""
+from __future__ import annotations
+
+import torch
+
+from .models import MuscleState, _select, _Step, _subset, muscle_step
+
+__all__ = ["windowed", "windowed_trial"]
+
+#: Steps × muscles of one window at most: the solve pays off where
+#: operations cost their overhead, not their arithmetic.
+WINDOW_ELEMENTS = 2048
+#: The shortest and longest window, in steps.
+WINDOW_STEPS = (16, 128)
+#: Largest residual (units of f_o) of a solved row. The steps of
+#: :func:`~aflc_gym.models.muscle_step` hold ~1e-5.
+TOLERANCE = 1e-7
+#: Newton stalls on a front row where an iteration leaves its residual
+#: above SLOWER times the least it had, or after TRIES iterations on it.
+SLOWER = 0.5
+TRIES = 8
+
+
+def windowed(n: int) -> bool:
+    """Whether a batch of ``n`` muscles is solved a window at a time (else step by step)."""
+    return n * WINDOW_STEPS[0] <= WINDOW_ELEMENTS
+
+
+def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+    """δ of the window's linear recurrence δ_n = ρ_n + (w_n − 1) S_{n−1} + (w_n / 3) δ_{n−1},
+    S_n = S_{n−1} + δ_n, from δ = S = 0 before the window; ``coefficient`` is w = q / a, (W, N).
+
+    z_n = A_n z_{n−1} + (ρ_n, ρ_n) for z = (δ, S), composed over strides 1,
+    2, 4, ...: each 2 x 2 product as four elementwise tensors, which ran ~3x
+    faster than a batched matmul of W·N tiny matrices."""
+    a = c = coefficient / 3.0
+    b, d = coefficient - 1.0, coefficient
+    z0 = z1 = rho
+    steps, stride = rho.shape[0], 1
+    while stride < steps:
+        def composed(x, y, px, py):
+            """x·px + y·py on the rows from ``stride`` on, the rows before kept."""
+            return torch.cat([x[:stride], torch.addcmul(x[stride:] * px, y[stride:], py)])
+
+        p0, p1 = z0[:-stride], z1[:-stride]
+        z0, z1 = (torch.cat([z[:stride], torch.addcmul(torch.addcmul(z[stride:], x[stride:], p0), y[stride:], p1)])
+                  for z, x, y in ((z0, a, b), (z1, c, d)))
+        if 2 * stride < steps:
+            pa, pb, pc, pd = a[:-stride], b[:-stride], c[:-stride], d[:-stride]
+            a, b, c, d = composed(a, b, pa, pc), composed(a, b, pb, pd), composed(c, d, pa, pc), composed(c, d, pb, pd)
+        stride *= 2
+    return z0
+
+
+def _window_step(start: torch.Tensor, last: torch.Tensor, increments: torch.Tensor, mt_length, activation, dt, m, model,
+                 coeffs) -> _Step:
+    """The steps of a window with the given fiber length increments (W, N), from
+    the normalised fiber length ``start`` and increment ``last`` before it (N,)."""
+    before = torch.cat([last[None], increments[:-1]])
+    ln = start + torch.cat([torch.zeros_like(start)[None], torch.cumsum(increments[:-1], 0)])
+    scale = m.neg_half_inv_vmax / dt
+    return _Step(ln, before, before * scale, (scale * -3.0).expand_as(ln), m.min_norm_fiber_length - ln,
+                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
+
+
+def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool):
+    """An elastic-tendon trial (``inputs``: MT length and activation, (T, N))
+    from ``state``: the tendon force (N), and the normalised fiber length
+    increments and fiber lengths of its steps, each (T, N)."""
+    mt_length, activation = inputs
+    steps, n = mt_length.shape
+    lopt = m.optimal_fiber_length
+    start, last = state.fiber_length / lopt, state.fiber_length_step / lopt
+    width = min(steps, max(WINDOW_STEPS[0], min(WINDOW_STEPS[1], WINDOW_ELEMENTS // n)))
+    rows = torch.arange(width, device=mt_length.device)[:, None]
+    columns = torch.arange(n, device=mt_length.device)
+    forces, increments, lengths, at = [], [], [], 0
+    with torch.no_grad():
+        d = last.detach().expand(width, n).clone()
+        force = torch.zeros_like(d)
+        front = torch.zeros(n, dtype=torch.long, device=d.device)  # per muscle, in rows of the window
+        best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
+        stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
+        tries = torch.zeros(n, dtype=torch.long, device=d.device)  # iterations since the front moved
+    while at < steps:
+        end = at + d.shape[0]
+        with torch.no_grad():
+            here = rows[:d.shape[0]]
+            p = _window_step(start.detach(), last.detach(), d, mt_length[at:end], activation[at:end], dt, m, model,
+                             coeffs)
+            e = p.evaluate(d)
+            fixed = here < front
+            open_ = ~((e.r.abs() <= TOLERANCE) & (d > p.low)) & ~fixed  # NaN is open
+            solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])
+            newly = (here < solved) & ~fixed
+            force = torch.where(newly, e.tendon_force, force)
+            fixed = here < solved
+            going = solved < d.shape[0]
+            if bool(going.any()):
+                w = torch.where(fixed, 0.0, e.through_velocity / e.dr)
+                delta = _solve(w, torch.where(fixed, 0.0, -e.r / e.dr))
+                guess = torch.where(fixed, d, torch.maximum(d + delta, p.low))
+                # Newton on each muscle's front row: progress, or a stall.
+                at_front = solved.clamp(max=d.shape[0] - 1)
+                size = e.r.abs()[at_front, columns]
+                moved = solved > front
+                best = torch.where(moved, torch.inf, best)
+                stalled &= ~moved
+                tries = torch.where(moved, 0, tries + 1)
+                progress = (size > TOLERANCE) & (size <= SLOWER * best) & (tries < TRIES)
+                again = going & ~progress & ~stalled  # from the step before, as muscle_step starts
+                alone = going & ~progress & stalled
+                previous = torch.where(at_front > 0, d[(at_front - 1).clamp(min=0), columns], last.detach())
+                # The rows after it were moved by Newton's steps on it: they start again too.
+                guess = torch.where(again & (here >= at_front), previous, guess)
+                best = torch.where(progress, size, best)
+                stalled = (stalled | again) & ~progress
+                d = guess
+            else:
+                alone = going
+        if bool(alone.any()):
+            # Newton cycles on these muscles' front rows: muscle_step solves each alone.
+            index = alone.nonzero()[:, 0]
+            row = solved[index]
+            pick = lambda t: _select(t, alone)  # noqa: E731
+            before = torch.cumsum(torch.cat([torch.zeros_like(d[:1]), d]), 0)[row, index]
+            prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
+            with torch.no_grad():
+                sub_m, sub_coeffs = _subset(m, coeffs, pick)
+                new, out = muscle_step(MuscleState((pick(start) + before) * sub_m.optimal_fiber_length,
+                                                   prior * sub_m.optimal_fiber_length),
+                                       mt_length[at + row, index], None, activation[at + row, index], dt, sub_m, model,
+                                       sub_coeffs)
+                d[row, index] = new.fiber_length_step / sub_m.optimal_fiber_length
+                force[row, index] = out.force / sub_m.max_isometric_force
+                solved[index] += 1
+                stalled[index] = False
+                best[index] = torch.inf
+                tries[index] = 0
+        front = solved
+        k = int(front.min())
+        if not k:
+            continue
+        # The fiber lengths as the window formed them, on which its rows kept
+        # the minimum length (a sum over the whole trial would round apart).
+        done, done_force = d[:k], force[:k]
+        done_length = p.ln[:k] + done
+        if differentiable:
+            done, done_force, done_length = _with_gradient(start, last, done, mt_length[at:at + k],
+                                                           activation[at:at + k], dt, m, model, coeffs)
+        forces.append(done_force)
+        increments.append(done)
+        lengths.append(done_length)
+        start, last, at = done_length[-1], done[-1], at + k
+        with torch.no_grad():
+            room = min(width, steps - at) - (d.shape[0] - k)
+            d = torch.cat([d[k:], d[-1:].expand(max(room, 0), n)]) if d.shape[0] > k else last.detach().expand(room, n).clone()
+            force = torch.cat([force[k:], torch.zeros_like(d[:max(room, 0)])]) if force.shape[0] > k else torch.zeros_like(d)
+            front = front - k
+    return torch.cat(forces) * m.max_isometric_force, torch.cat(increments), torch.cat(lengths)
+
+
+def _with_gradient(start, last, d, mt_length, activation, dt, m, model, coeffs):
+    """The window's increments ``d``, tendon force and normalised fiber
+    lengths with the gradient of the implicit function theorem (their
+    values unchanged): one Newton step of the window's system, its residual
+    taken with autograd at ``d``."""
+    d = d.detach()
+    p = _window_step(start, last, d, mt_length, activation, dt, m, model, coeffs)
+    e = p.evaluate(d)
+    dr = e.dr.detach()
+    # A fiber held at its minimum length: the row is d = low, whose
+    # derivative in the fiber length before it is -1 (w = 0).
+    held = d <= p.low.detach()
+    w = torch.where(held, 0.0, e.through_velocity.detach() / dr)
+    rho = torch.where(held, p.low - p.low.detach(), (e.r.detach() - e.r) / dr)
+    delta = _solve(w, rho)
+    # A step's fiber length, and with it its tendon force, moves with every increment up to it.
+    moved = torch.cumsum(delta, 0)
+    length = (p.ln + d).detach() + (start - start.detach()) + moved
+    return d + delta, e.tendon_force + e.tendon_slope.detach() * moved, length
