@@ -421,9 +421,10 @@ class _Step(NamedTuple):
     def update(self, d, e: _Eval) -> tuple[Tensor, Tensor]:
         """The Newton update from ``d``, kept above ``low``, and the tendon
         force there to first order in the update (its error, ~½ f_T'' Δd²,
-        is ~1e-7 f_o where Newton has converged)."""
+        is ~1e-7 f_o where Newton has converged), never below zero (the
+        first order would cross it at a tendon going slack)."""
         new = torch.maximum(d - e.r / e.dr, self.low)
-        return new, torch.addcmul(e.tendon_force, e.tendon_slope, new - d)
+        return new, torch.addcmul(e.tendon_force, e.tendon_slope, new - d).clamp_min(0.0)
 
     def output(self, d, tendon_force, unconverged) -> tuple[MuscleState, StepOutput]:
         m = self.m

@@ -43,9 +43,14 @@ __all__ = ["windowed", "windowed_trial"]
 WINDOW_ELEMENTS = 2048
 #: The shortest and longest window, in steps.
 WINDOW_STEPS = (16, 128)
-#: Largest residual (units of f_o) of a solved row. The steps of
-#: :func:`~aflc_gym.models.muscle_step` hold ~1e-5.
-TOLERANCE = 1e-7
+#: A row is solved once its residual (units of f_o) is below this; one more
+#: Newton update then leaves ~10 × its square, ~1e-7 (the steps of
+#: :func:`~aflc_gym.models.muscle_step` stop at 1e-3 before their last update).
+TOLERANCE = 1e-4
+#: ... and once that update moves its fiber length by at most this (units of
+#: l_opt): where the residual hardly depends on it (undamped, inactive),
+#: a small residual is not yet a small error.
+STEP = 1e-6
 #: Newton stalls on a front row where an iteration leaves its residual
 #: above SLOWER times the least it had, or after TRIES iterations on it.
 SLOWER = 0.5
@@ -108,7 +113,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
     forces, increments, lengths, at = [], [], [], 0
     with torch.no_grad():
         d = last.detach().expand(width, n).clone()
-        force = torch.zeros_like(d)
+        force, length = torch.zeros_like(d), torch.zeros_like(d)  # of the rows solved
         front = torch.zeros(n, dtype=torch.long, device=d.device)  # per muscle, in rows of the window
         best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
         stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
@@ -121,34 +126,38 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                              coeffs)
             e = p.evaluate(d)
             fixed = here < front
-            open_ = ~((e.r.abs() <= TOLERANCE) & (d > p.low)) & ~fixed  # NaN is open
+            # One Newton update of every row not fixed before: the last of the rows
+            # solved now, which squares their residuals, and the next of the others.
+            delta = _solve(torch.where(fixed, 0.0, e.through_velocity / e.dr), torch.where(fixed, 0.0, -e.r / e.dr))
+            moved = torch.cumsum(delta, 0)  # each row's fiber length moves by every update up to it
+            updated = p.ln + d + moved
+            # Solved: a small residual and update, the fiber above its minimum length after it (NaN is not).
+            good = (e.r.abs() <= TOLERANCE) & (delta.abs() <= STEP) & (updated >= m.min_norm_fiber_length) & (d > p.low)
+            open_ = ~good & ~fixed
             solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])
             newly = (here < solved) & ~fixed
-            force = torch.where(newly, e.tendon_force, force)
-            fixed = here < solved
             going = solved < d.shape[0]
+            guess = torch.where(fixed, d, torch.where(newly, d + delta, torch.maximum(d + delta, p.low)))
+            force = torch.where(newly, torch.addcmul(e.tendon_force, e.tendon_slope, moved).clamp_min(0.0), force)
+            length = torch.where(newly, updated, length)
+            alone = going
             if bool(going.any()):
-                w = torch.where(fixed, 0.0, e.through_velocity / e.dr)
-                delta = _solve(w, torch.where(fixed, 0.0, -e.r / e.dr))
-                guess = torch.where(fixed, d, torch.maximum(d + delta, p.low))
                 # Newton on each muscle's front row: progress, or a stall.
                 at_front = solved.clamp(max=d.shape[0] - 1)
                 size = e.r.abs()[at_front, columns]
-                moved = solved > front
-                best = torch.where(moved, torch.inf, best)
-                stalled &= ~moved
-                tries = torch.where(moved, 0, tries + 1)
+                advanced = solved > front
+                best = torch.where(advanced, torch.inf, best)
+                stalled &= ~advanced
+                tries = torch.where(advanced, 0, tries + 1)
                 progress = (size > TOLERANCE) & (size <= SLOWER * best) & (tries < TRIES)
                 again = going & ~progress & ~stalled  # from the step before, as muscle_step starts
                 alone = going & ~progress & stalled
-                previous = torch.where(at_front > 0, d[(at_front - 1).clamp(min=0), columns], last.detach())
+                previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())
                 # The rows after it were moved by Newton's steps on it: they start again too.
                 guess = torch.where(again & (here >= at_front), previous, guess)
                 best = torch.where(progress, size, best)
                 stalled = (stalled | again) & ~progress
-                d = guess
-            else:
-                alone = going
+            d = guess
         if bool(alone.any()):
             # Newton cycles on these muscles' front rows: muscle_step solves each alone.
             index = alone.nonzero()[:, 0]
@@ -164,6 +173,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                                        sub_coeffs)
                 d[row, index] = new.fiber_length_step / sub_m.optimal_fiber_length
                 force[row, index] = out.force / sub_m.max_isometric_force
+                length[row, index] = new.fiber_length / sub_m.optimal_fiber_length
                 solved[index] += 1
                 stalled[index] = False
                 best[index] = torch.inf
@@ -174,11 +184,11 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             continue
         # The fiber lengths as the window formed them, on which its rows kept
         # the minimum length (a sum over the whole trial would round apart).
-        done, done_force = d[:k], force[:k]
-        done_length = p.ln[:k] + done
+        done, done_force, done_length = d[:k], force[:k], length[:k]
         if differentiable:
-            done, done_force, done_length = _with_gradient(start, last, done, mt_length[at:at + k],
-                                                           activation[at:at + k], dt, m, model, coeffs)
+            done, done_force, done_length = _with_gradient(start, last, done, done_force, done_length,
+                                                           mt_length[at:at + k], activation[at:at + k], dt, m, model,
+                                                           coeffs)
         forces.append(done_force)
         increments.append(done)
         lengths.append(done_length)
@@ -186,12 +196,13 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         with torch.no_grad():
             room = min(width, steps - at) - (d.shape[0] - k)
             d = torch.cat([d[k:], d[-1:].expand(max(room, 0), n)]) if d.shape[0] > k else last.detach().expand(room, n).clone()
-            force = torch.cat([force[k:], torch.zeros_like(d[:max(room, 0)])]) if force.shape[0] > k else torch.zeros_like(d)
+            force, length = (torch.cat([x[k:], torch.zeros_like(d[:max(room, 0)])]) if x.shape[0] > k else
+                             torch.zeros_like(d) for x in (force, length))
             front = front - k
     return torch.cat(forces) * m.max_isometric_force, torch.cat(increments), torch.cat(lengths)
 
 
-def _with_gradient(start, last, d, mt_length, activation, dt, m, model, coeffs):
+def _with_gradient(start, last, d, force, length, mt_length, activation, dt, m, model, coeffs):
     """The window's increments ``d``, tendon force and normalised fiber
     lengths with the gradient of the implicit function theorem (their
     values unchanged): one Newton step of the window's system, its residual
@@ -206,7 +217,6 @@ def _with_gradient(start, last, d, mt_length, activation, dt, m, model, coeffs):
     w = torch.where(held, 0.0, e.through_velocity.detach() / dr)
     rho = torch.where(held, p.low - p.low.detach(), (e.r.detach() - e.r) / dr)
     delta = _solve(w, rho)
-    # A step's fiber length, and with it its tendon force, moves with every increment up to it.
     moved = torch.cumsum(delta, 0)
-    length = (p.ln + d).detach() + (start - start.detach()) + moved
-    return d + delta, e.tendon_force + e.tendon_slope.detach() * moved, length
+    return (d + delta, force + (e.tendon_force - e.tendon_force.detach()) + e.tendon_slope.detach() * moved,
+            length + (start - start.detach()) + moved)
