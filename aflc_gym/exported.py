@@ -29,7 +29,6 @@ import hashlib
 import logging
 import os
 import platform
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -42,6 +41,8 @@ import torch._inductor.cpu_vec_isa
 from torch._C._dynamo.guards import TensorGuards
 from torch._inductor.codegen import common as codegen
 from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
+
+from .cache import cache_dir, written_beside
 
 __all__ = ["Exported", "cache_dir", "written_beside"]
 
@@ -57,27 +58,6 @@ class _Node(NamedTuple):
     kind: type
     keys: tuple | None
     items: tuple
-
-
-def cache_dir() -> Path:
-    """Where compiled packages (and curve tables, :mod:`aflc_gym.curves`) are kept: ``$AFLC_GYM_CACHE``, or ``~/.cache/aflc_gym``."""
-    return Path(os.environ.get("AFLC_GYM_CACHE") or Path.home() / ".cache" / "aflc_gym")
-
-
-@contextlib.contextmanager
-def written_beside(path: Path):
-    """A new temporary file's name beside ``path`` (its folder made if need
-    be), renamed to ``path`` when the block ends and removed if it raises:
-    no process reads a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=path.suffix)
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 @contextlib.contextmanager
