@@ -117,6 +117,7 @@ def test_every_step_converges_under_abrupt_inputs(soleus, monkeypatch):
 
 
 @pytest.mark.slow  # compiles
+@pytest.mark.xdist_group("one-muscle-compile")  # one worker compiles the one-muscle package, the others load it
 def test_compiled_backend_matches_eager(soleus, monkeypatch):
     """backend="compile" scans compiled Newton steps over the trial (one
     muscle: over windows of time).
@@ -169,6 +170,7 @@ def test_compiled_backend_runs_the_rigid_tendon(soleus):
 
 
 @pytest.mark.slow  # compiles
+@pytest.mark.xdist_group("one-muscle-compile")  # one worker compiles the one-muscle package, the others load it
 def test_compiled_backend_matches_eager_where_many_muscles_are_solved_again(soleus):
     """Sixteen soleus muscles on the abrupt trial, several solved again at
     different steps, and one of them alone: every entry within the force
@@ -208,6 +210,7 @@ def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, mon
 
 
 @pytest.mark.slow  # compiles
+@pytest.mark.xdist_group("one-muscle-compile")  # one worker compiles the one-muscle package, the others load it
 def test_out_is_written_in_place_bit_for_bit(soleus, monkeypatch):
     """simulate(out=) writes the result into the Trajectory given, in its
     own memory, and returns it: bit for bit the result without it, for

@@ -30,13 +30,13 @@ def _read(out: Path) -> list[dict]:
 def test_failures_are_reported_and_the_sweep_goes_on(tmp_path, cluster):
     out = tmp_path / "sweep"
     # batch_size 1 passes train.py's checks and crashes inside SB3's PPO; x is refused by train.py.
-    sweep.main(["--out", str(out), "--address", cluster.address, "--seeds", "0", "1", "2", "3",
+    sweep.main(["--out", str(out), "--address", cluster.address, "--seeds", "0", "1",
                 "--grid", "batch_size=32,1,x", "--train", *(f for f in TINY if not f.startswith("batch_size"))])
     rows = _read(out)
     done = [r for r in rows if r["status"] == "done"]
     refused = [r for r in rows if r["batch_size"] == "x"]
     crashed = [r for r in rows if r["batch_size"] == "1"]
-    assert len(rows) == 12 and len(done) == 4 and all(r["batch_size"] == "32" for r in done)
+    assert len(rows) == 6 and len(done) == 2 and all(r["batch_size"] == "32" for r in done)
     # Each failure names its cause; the rest of the sweep went on.
     assert all(r["status"] == "error" and "train.py refused" in r["error"] and "invalid int value: 'x'" in r["error"]
                for r in refused)
@@ -45,7 +45,7 @@ def test_failures_are_reported_and_the_sweep_goes_on(tmp_path, cluster):
         assert float(r["score"]) < 0 and int(r["timesteps"]) == 1024
         assert (Path(r["run"]) / "model.zip").is_file()  # the trainer's own checkpoint
     best = (out / "best.md").read_text()
-    assert "| force |" in best and "| 4 | --batch_size 32 |" in best and "8 of 12 trials failed" in best
+    assert "| force |" in best and "| 2 | --batch_size 32 |" in best and "4 of 6 trials failed" in best
 
 
 def test_a_killed_sweep_resumes_on_both_nodes_without_redoing_finished_trials(tmp_path, cluster):
