@@ -290,8 +290,13 @@ class Curve:
         _store(path, table, [x0, inv_h, float(nonnegative)])
         return table, x0, inv_h, nonnegative
 
-    def value_and_slope(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fast value and slope (d value / d x) from the Hermite table."""
+    def value_and_slope(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fast value and slope (d value / d x) from the Hermite table, as
+        tensors of ``x``'s shape. ``x`` is a float32 or float64 tensor, or a
+        number or NumPy array (float32 arrays stay float32, the rest become
+        float64)."""
+        if not isinstance(x, torch.Tensor):
+            x = torch.as_tensor(x) if isinstance(x, np.ndarray) and x.dtype == np.float32 else torch.as_tensor(x).double()
         (value,), (slope,) = read_curves(self._bank(x.device, x.dtype), (x,))
         return value, slope
 
@@ -302,8 +307,8 @@ class Curve:
             self._banks[key] = curve_bank((self,), device, dtype)
         return self._banks[key]
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """Fast value at ``x`` (tensor in, same-shape tensor out)."""
+    def __call__(self, x) -> torch.Tensor:
+        """Fast value at ``x`` (as :meth:`value_and_slope`)."""
         return self.value_and_slope(x)[0]
 
     def __repr__(self):

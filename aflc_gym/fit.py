@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,9 +45,9 @@ import torch
 
 from .models import get_model
 from .params import MuscleParams
-from .simulation import as_seconds, equilibrium, simulate
+from .simulation import as_seconds, coupling_coefficients, equilibrium, simulate
 
-__all__ = ["Trial", "FitResult", "fit", "passive_force", "CURVE_ALIASES"]
+__all__ = ["Trial", "FitResult", "fit", "check", "passive_force", "CURVE_ALIASES"]
 
 #: OpenSim's parameter names where this package spells them differently.
 CURVE_ALIASES = {
@@ -126,6 +127,7 @@ class FitResult:
     coefficients: dict  # the fitted coupling coefficients (floats)
     cost_per_restart: np.ndarray  # 0.5 Σ w r² per restart at its end
     iterations: int
+    converged: bool  # every restart stalled before max_iterations (else fit warned)
 
     def rows(self) -> list[tuple[str, float, float, bool]]:
         """(quantity, value, standard error, on a bound) per fitted number;
@@ -190,8 +192,24 @@ def _slots(model: str, free: dict, groups: list, params: MuscleParams) -> list[_
         else:
             valid = sorted(numeric | set(spec) | {"activation", "length_offset"})
             raise ValueError(f"unknown free quantity {quantity!r}; valid: {', '.join(valid)}, or CURVE.PARAMETER")
+        for end in (lo, hi):
+            try:
+                _check_value(model, params, kind, key, end)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"free[{quantity!r}]: bound {end:g} is not a valid value: {e}") from None
         out.append(_Slot(quantity, kind, key, lo, hi, start))
     return out
+
+
+def _check_value(model: str, params: MuscleParams, kind: str, key, value: float) -> None:
+    """Raise what the muscle's own checks raise for ``value`` of a free
+    quantity. (A curve parameter's valid range depends on the curve's other
+    parameters, free too, so its bounds are not checked alone: restarts on
+    invalid curves are dropped instead.)"""
+    if kind == "param":
+        params.replace(**{key: value})
+    elif kind == "coefficient":
+        coupling_coefficients(model, None, torch.float64, "cpu", **{key: value})
 
 
 class _Problem:
@@ -374,6 +392,28 @@ def _groups(trials) -> list:
     return list(seen)
 
 
+def check(model: str, free: dict, *, params: MuscleParams | None = None, restarts: int = 16, **_) -> None:
+    """Raise what :func:`fit` raises for these arguments whatever the trials,
+    without fitting: an unknown model or free quantity, a bound outside its
+    quantity's valid range, ``restarts`` below 1. (``fit`` then checks the
+    trials themselves.)"""
+    _arguments(model, free, params, restarts, [])
+
+
+def _arguments(model, free, params, restarts, trials) -> tuple[MuscleParams, list]:
+    get_model(model)
+    if not free:
+        raise ValueError("nothing to fit: free is empty")
+    if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 1:
+        raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
+    params = MuscleParams.cat_soleus() if params is None else params
+    if not isinstance(params, MuscleParams):
+        raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
+    if params.batch_size() is not None:
+        raise ValueError("fit takes a single muscle (float fields); restarts make the batch")
+    return params, _slots(model, free, _groups(trials), params)
+
+
 def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | None = None,
         coefficients: dict | None = None, restarts: int = 16, seed: int = 0, max_iterations: int = 60,
         tolerance: float = 1e-10, progress=None) -> FitResult:
@@ -389,16 +429,8 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         raise ValueError("fit needs at least one trial")
     if not all(isinstance(t, Trial) for t in trials):
         raise TypeError("trials must be aflc_gym.fit.Trial objects")
-    if not free:
-        raise ValueError("nothing to fit: free is empty")
-    if restarts < 1:
-        raise ValueError(f"restarts must be at least 1, got {restarts}")
-    params = MuscleParams.cat_soleus() if params is None else params
-    if params.batch_size() is not None:
-        raise ValueError("fit takes a single muscle (float fields); restarts make the batch")
+    params, slots = _arguments(model, free, params, restarts, trials)
     coefficients = dict(coefficients or {})
-    groups = _groups(trials)
-    slots = _slots(model, free, groups, params)
     problem = _Problem(model, trials, slots, params, {k: v for k, v in coefficients.items() if k not in free})
 
     lo = torch.tensor([s.lower for s in slots], dtype=torch.float64)
@@ -430,7 +462,7 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     cost0 = cost.clone()
     lam = torch.full((R,), 1e-3, dtype=torch.float64)
     eps = 1e-6 * (hi - lo)
-    iterations = 0
+    iterations, converged = 0, False
     for iterations in range(1, max_iterations + 1):
         # Restarts without a valid prediction stay where they are.
         valid = torch.isfinite(cost)[:, None]
@@ -461,7 +493,11 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         # rejected ones only raise lambda (at its cap of 1e8 the step is ~0).
         exact = cost <= 1e-24 * cost0  # noise-free data, fitted to round-off
         if bool(((better & (change < tolerance)) | (~better & (lam >= 1e8)) | exact).all()):
+            converged = True
             break
+    if not converged:
+        warnings.warn(f"fit stopped at max_iterations={max_iterations} before every restart converged; "
+                      f"raise max_iterations or check FitResult.converged", stacklevel=2)
 
     best = int(torch.argmin(cost))
     xb = x[best:best + 1]
@@ -511,4 +547,4 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     fitted = params.replace(**fitted_fields, **{c: dataclasses.replace(getattr(params, c), **kw) for c, kw in curves.items()})
     coeffs = {**{k: float(v) for k, v in problem.coefficients.items()},
               **{s.key: values[s.quantity] for s in slots if s.kind == "coefficient"}}
-    return FitResult(values, errors, rmse, per_trial, bound, predicted, fitted, coeffs, cost.numpy(), iterations)
+    return FitResult(values, errors, rmse, per_trial, bound, predicted, fitted, coeffs, cost.numpy(), iterations, converged)

@@ -28,6 +28,15 @@ _RANGES = {
     "maximum_pennation_angle": (0.0, math.pi / 2, True, True, "rad"),
 }
 
+# Upper bounds on lengths no muscle reaches (the longest fibers, in the human
+# sartorius, are ~0.5 m): above them a value is taken to be in the wrong unit.
+_PLAUSIBLE_LENGTHS_M = {"optimal_fiber_length": 1.0, "tendon_slack_length": 2.0}
+
+
+def _curve_key(curve) -> tuple:
+    """A curve's type and parameters: what makes two curves the same."""
+    return (type(curve), dataclasses.astuple(curve))
+
 
 @dataclass(eq=False, frozen=True)
 class MuscleParams:
@@ -44,6 +53,7 @@ class MuscleParams:
     :data:`aflc_gym.MODELS`).
 
     Frozen, as the curves are: :meth:`replace` makes a changed copy.
+    Compares by value, so a preset saved and loaded equals the original.
 
     Fields:
         max_isometric_force: f_o, N.
@@ -106,6 +116,34 @@ class MuscleParams:
         for name, cls in self._CURVES.items():
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"{name} must be a {cls.__name__}")
+        self.batch_size()  # the fields' batch sizes agree
+        # A length in mm passes every range above and gives forces 1e3-1e5x too large.
+        for name, most in _PLAUSIBLE_LENGTHS_M.items():
+            longest = float(torch.as_tensor(getattr(self, name)).max())
+            if longest > most:
+                raise ValueError(f"{name} is {longest:g} m, over {most:g} m: lengths are in metres "
+                                 f"(a length in mm is that number / 1000, e.g. {longest / 1000:g} m)")
+
+    def __eq__(self, other) -> bool:
+        """Equal values: numeric fields (a float equals only a float, a
+        tensor a tensor of the same shape and values) and curves."""
+        if type(other) is not type(self):
+            return NotImplemented
+        for name in _RANGES:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, torch.Tensor) != isinstance(b, torch.Tensor):
+                return False
+            if isinstance(a, torch.Tensor):
+                if a.shape != b.shape or not torch.equal(a.detach().cpu().double(), b.detach().cpu().double()):
+                    return False
+            elif a != b:
+                return False
+        return all(_curve_key(getattr(self, name)) == _curve_key(getattr(other, name)) for name in self._CURVES)
+
+    def __hash__(self) -> int:
+        # Tensor fields hash by shape only (their values may change in place); equal objects hash equal.
+        return hash(tuple(tuple(v.shape) if isinstance(v, torch.Tensor) else v for v in
+                          (getattr(self, n) for n in _RANGES)) + tuple(_curve_key(getattr(self, n)) for n in self._CURVES))
 
     @classmethod
     def cat_soleus(cls, **overrides) -> "MuscleParams":

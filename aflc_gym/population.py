@@ -41,6 +41,7 @@ import torch
 from tqdm import tqdm
 
 from . import fit as fitting
+from .cache import written_beside
 from .cli import writable_dir
 from .params import MuscleParams
 
@@ -167,6 +168,7 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         raise ValueError("fit_many needs at least one data set")
     if not isinstance(cpus_per_task, int) or cpus_per_task < 1:
         raise ValueError(f"cpus_per_task must be a positive integer, got {cpus_per_task!r}")
+    fitting.check(model, free, **fit_kwargs)  # before Ray starts: a typo costs no cluster, and no result file
     with ray_session(address):
         task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
         # Workers do not share the driver's working directory: pass absolute paths.
@@ -217,10 +219,16 @@ def main(argv=None):
     except ImportError:
         raise SystemExit(RAY_MISSING) from None
     out = writable_dir(args.out)
-    params = MuscleParams.load(args.params) if args.params else None
-    rows = fit_many(args.data, args.model, dict(args.free), address=args.address, cpus_per_task=args.cpus_per_task,
-                    restarts=args.restarts, params=params)
-    with open(out / "fit_many.csv", "w", newline="") as f:
+    try:
+        params = MuscleParams.load(args.params) if args.params else None
+        rows = fit_many(args.data, args.model, dict(args.free), address=args.address, cpus_per_task=args.cpus_per_task,
+                        restarts=args.restarts, params=params)
+    except (OSError, TypeError, ValueError) as e:  # the arguments, checked before Ray starts
+        raise SystemExit(f"aflc-gym fit-many: {e}") from None
+    # A run with a failed data set does not replace an earlier result.
+    failed = any(r["error"] for r in rows)
+    path = out / ("fit_many.failed.csv" if failed and (out / "fit_many.csv").exists() else "fit_many.csv")
+    with written_beside(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=OUTPUT_COLUMNS)
         w.writeheader()
         w.writerows(rows)
@@ -234,7 +242,8 @@ def main(argv=None):
         fitted = ", ".join(f"{r['quantity']} {r['value']:.4g} ± {r['standard_error']:.2g}" for r in mine)
         bound = ", ".join(r["quantity"] for r in mine if r["on_bound"]) or "-"
         print(f"| {folder} | {mine[0]['rmse_n']:.3g} | {fitted} | {bound} | |")
-    print(f"\nwrote {out / 'fit_many.csv'}")
+    print(f"\nwrote {path}" + (f" (a data set failed: {out / 'fit_many.csv'} is kept as it was)"
+                                if path.name != "fit_many.csv" else ""))
     return 0 if not any(r["error"] for r in rows) else 1
 
 

@@ -152,6 +152,17 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> tuple[torch.Tensor, float,
     return t, lo, hi
 
 
+def _check_lengths(lmt_min: float, lmt_max: float, params: MuscleParams) -> None:
+    """Refuse MT lengths that are not positive, or so long (100x the longest
+    muscle's l_opt + l_s) that they must be in another unit than metres."""
+    if lmt_min <= 0:
+        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).max())
+    if lmt_max > 100 * rest:
+        raise ValueError(f"lmt reaches {lmt_max:g} m, over 100x the muscle's l_opt + l_s: lengths are in metres "
+                         f"(were they in mm? {lmt_max:g} mm is {lmt_max / 1000:g} m)")
+
+
 def _mt_velocity(lmt: torch.Tensor, dt: float) -> torch.Tensor:
     """MT velocity (m/s) of (T, N) MT lengths sampled every ``dt`` s: zero
     at the first sample (the trial starts at rest), central differences
@@ -211,15 +222,15 @@ def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **c
 
 def simulate(
     model: str,
-    lmt,
-    activation=None,
-    excitation=None,
+    lmt: torch.Tensor | np.ndarray,
+    activation: torch.Tensor | np.ndarray | None = None,
+    excitation: torch.Tensor | np.ndarray | None = None,
     *,
     dt: float,
     params: MuscleParams | None = None,
     backend: str = "eager",
     out: Trajectory | None = None,
-    **coupling,
+    **coupling: float | torch.Tensor,
 ) -> Trajectory:
     """Simulate a batch of musculotendon units driven by a prescribed MT length.
 
@@ -272,10 +283,9 @@ def simulate(
     drive_name = "activation" if activation is not None else "excitation"
     drive = activation if activation is not None else excitation
     like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
-    lmt, lmt_min, _ = _as_tensor("lmt", lmt, like)
+    lmt, lmt_min, lmt_max = _as_tensor("lmt", lmt, like)
     drive, drive_min, drive_max = _as_tensor(drive_name, drive, lmt)
-    if lmt_min <= 0:
-        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    _check_lengths(lmt_min, lmt_max, params)
     if drive_min < 0 or drive_max > 1:
         raise ValueError(f"{drive_name} must be in [0, 1]")
     if drive.shape[0] != lmt.shape[0]:
@@ -287,11 +297,18 @@ def simulate(
         sizes.add(pn)
     sizes.discard(1)
     if len(sizes) > 1:
+        transposed = pn is not None and any(t.dim() == 2 and t.shape[0] == pn for t in (lmt, drive))
         raise ValueError(
             f"batch sizes do not match: lmt {tuple(lmt.shape)}, {drive_name} {tuple(drive.shape)}, params N={pn}"
+            + ("; trials are (T, N), time first: transpose them (.T)" if transposed else "")
         )
     batch = sizes.pop() if sizes else None
     coeffs = coupling_coefficients(model, batch, lmt.dtype, lmt.device, **coupling)
+    if batch is None and lmt.dim() == drive.dim() == 1 and lmt.shape[0] > 1:
+        per_step = [name for name, c in coeffs.items() if c.dim() == 1 and c.shape[0] == lmt.shape[0]]
+        if per_step:
+            raise ValueError(f"{per_step[0]} has shape ({lmt.shape[0]},), the trial's length T: coefficients are per "
+                             f"muscle, not per step; to run {lmt.shape[0]} muscles on this trial, pass lmt of shape (T, 1)")
     batched = lmt.dim() == 2 or drive.dim() == 2 or pn is not None or any(c.dim() == 1 for c in coeffs.values())
     for c in coeffs.values():
         if c.dim() == 1 and c.shape[0] > 1:
@@ -374,10 +391,9 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     if not isinstance(params, MuscleParams):
         raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
     like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
-    L, lmt_min, _ = _to_tensor("lmt", lmt, like)
+    L, lmt_min, lmt_max = _to_tensor("lmt", lmt, like)
     A, act_min, act_max = _to_tensor("activation", activation, L)
-    if lmt_min <= 0:
-        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    _check_lengths(lmt_min, lmt_max, params)
     if act_min < 0 or act_max > 1:
         raise ValueError("activation must be in [0, 1]")
     pn = params.batch_size()

@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import json
 import re
 import time
 from dataclasses import dataclass, field
@@ -43,6 +45,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import fit as fitting
+from .cache import written_beside
 from .cli import writable_dir
 from .models import get_model
 from .params import MuscleParams
@@ -654,18 +657,36 @@ def main(argv=None):
                     help="folder for validate.csv and the figures (default: results/validate)")
     ap.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS), default=list(EXPERIMENTS),
                     help="experiments to run (default: all)")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the experiments an earlier run in --out finished (experiments/NAME.json), run the rest")
     args = ap.parse_args(argv)
     out = writable_dir(args.out)
     start = time.perf_counter()
-    results = []
-    with tqdm(total=sum(FITS[name] for name in args.experiments), desc="validate", unit="fit") as bar:
+    kept = out / "experiments"
+    results = {}
+    if args.resume:
+        for name in args.experiments:
+            if (kept / f"{name}.json").is_file():
+                results[name] = Experiment(**json.loads((kept / f"{name}.json").read_text()))
+        if results:
+            print(f"--resume: kept {', '.join(results)} from {kept}")
+    todo = [name for name in args.experiments if name not in results]
+    with tqdm(total=sum(FITS[name] for name in todo), desc="validate", unit="fit") as bar:
         def done(label):
             bar.set_postfix_str(label)
             bar.update(1)
 
-        for name in args.experiments:
-            results.append(EXPERIMENTS[name](out, progress=done))
-    with open(out / "validate.csv", "w", newline="") as f:
+        for name in todo:
+            try:
+                results[name] = EXPERIMENTS[name](out, progress=done)
+            except KeyboardInterrupt:
+                raise SystemExit(f"\ninterrupted: {len(results)} finished experiment(s) kept in {kept}; "
+                                 f"run again with --resume to run the rest") from None
+            # Each finished experiment is kept, so an interrupted run loses only the one it was in.
+            with written_beside(kept / f"{name}.json") as tmp:
+                Path(tmp).write_text(json.dumps(dataclasses.asdict(results[name]), default=float))
+    results = [results[name] for name in args.experiments]
+    with written_beside(out / "validate.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["experiment", "model", "quantity", "measured", "predicted", "error"])
         for exp in results:

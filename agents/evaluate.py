@@ -46,7 +46,7 @@ from aflc_gym.curves import TendonForceLengthCurve  # noqa: E402
 from aflc_gym.envs import Plant  # noqa: E402
 from aflc_gym.cli import writable_dir  # noqa: E402
 from aflc_gym.envs.force_tracking import record  # noqa: E402
-from aflc_gym.envs.task import TARGET_KINDS  # noqa: E402
+from aflc_gym.envs.task import TARGET_KINDS, TaskConfig  # noqa: E402
 
 import baselines  # noqa: E402
 
@@ -256,6 +256,16 @@ def main(argv=None):
         ap.error("--episodes must be positive")
     if not args.checkpoint and args.no_baselines:
         ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
+    if min(args.seeds) < 0:
+        ap.error(f"--seeds must be non-negative integers, got {min(args.seeds)}")
+    for path in args.checkpoint:
+        missing = [f for f in ("args.json", "model.zip", "vecnormalize.pkl") if not (path / f).is_file()]
+        if missing:
+            ap.error(f"--checkpoint {path}: not a run folder of agents/train.py (no {', '.join(missing)})")
+    try:
+        TaskConfig(displacement_mm=tuple(args.displacements))
+    except ValueError as e:
+        ap.error(f"--displacements: {e}")
     writable_dir(args.out)
     torch.set_num_threads(2)
     learned = [Learned(p) for p in args.checkpoint]

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import pickle
 import shutil
@@ -136,9 +137,18 @@ def parse(argv=None) -> Args:
     problems = [p for p in (_check_device("device", args.device), _check_device("env_device", args.env_device)) if p]
     if args.algo not in ("ppo", "sac"):
         problems.append(f"--algo must be ppo or sac, got {args.algo!r}")
-    for name in ("total_timesteps", "num_envs", "checkpoint_every"):
+    for name in ("total_timesteps", "num_envs", "checkpoint_every", "n_steps", "batch_size", "n_epochs", "buffer_size",
+                 "sac_batch_size", "train_freq", "gradient_steps"):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be positive, got {getattr(args, name)}")
+    for name, lo, hi, lo_open in (("learning_rate", 0, math.inf, True), ("gamma", 0, 1, True), ("gae_lambda", 0, 1, False),
+                                  ("clip_range", 0, math.inf, True), ("ent_coef", 0, math.inf, False),
+                                  ("learning_starts", 0, math.inf, False)):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi):
+            problems.append(f"--{name} must be in {'(' if lo_open else '['}{lo}, {hi}{']' if math.isfinite(hi) else ')'}, got {v}")
+    if not args.net_arch or min(args.net_arch) < 1:
+        problems.append(f"--net_arch needs positive layer sizes, got {' '.join(map(str, args.net_arch))}")
     if args.env not in VECTOR_ENVS:
         problems.append(f"--env must be one of {', '.join(VECTOR_ENVS)}, got {args.env!r}")
     else:
@@ -268,6 +278,10 @@ class Training(BaseCallback):
             self.next_save += self.every
         return not self.stop
 
+    def _on_training_end(self) -> None:
+        self.bar.n = self.model.num_timesteps  # the bar ends where training did, at 100 %
+        self.bar.refresh()
+
 
 def main(argv=None) -> Path:
     args = parse(argv)
@@ -287,7 +301,13 @@ def main(argv=None) -> Path:
     model.set_logger(Logger(str(logs), [ResumableCSV(logs / "progress.csv", rollout), make_output_format("tensorboard", str(logs))]))
 
     start, t0 = model.num_timesteps, time.perf_counter()
-    with tqdm(total=args.total_timesteps, initial=start, desc=f"{args.algo} training", unit="step") as bar:
+    total = args.total_timesteps
+    if rollout and total > start and (total - start) % rollout:
+        # PPO learns in whole rollouts: say so before the wait, not after it.
+        total = start + math.ceil((total - start) / rollout) * rollout
+        print(f"--total_timesteps {args.total_timesteps}: PPO trains whole rollouts of --n_steps x --num_envs = "
+              f"{rollout} steps, so this run trains to {total}")
+    with tqdm(total=total, initial=start, desc=f"{args.algo} training", unit="step") as bar:
         callback = Training(bar, env, out, args.checkpoint_every)
 
         def interrupt(signum, frame):

@@ -67,6 +67,15 @@ def test_fit_many_command_writes_its_table(tmp_path, cluster, capsys):
     assert code == 0 and f"| {folder} |" in out and "| gamma 0.5 ±" in out
     header = (tmp_path / "out" / "fit_many.csv").read_text().splitlines()[0]
     assert header == ",".join(population.OUTPUT_COLUMNS)
+    # A run with a data set that fails does not replace that result: it writes beside it.
+    good = (tmp_path / "out" / "fit_many.csv").read_bytes()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "trials.csv").write_text("not,a,header\n")
+    code = population.main(["--data", str(folder), str(broken), "--free", "gamma=0:3", "activation=0:1",
+                            "max_isometric_force=5:80", "--restarts", "2", "--out", str(tmp_path / "out")])
+    assert code == 1 and (tmp_path / "out" / "fit_many.csv").read_bytes() == good
+    assert "header" in (tmp_path / "out" / "fit_many.failed.csv").read_text()
 
 
 def test_without_ray_fit_many_says_what_to_install(monkeypatch, tmp_path):

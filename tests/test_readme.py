@@ -1,6 +1,11 @@
-"""The README's two opening commands stay true: CI runs the test command verbatim."""
+"""The README stays true: its two opening commands (CI runs the test command verbatim), its examples, and an API reference that covers every public name."""
+import inspect
 import pathlib
 import re
+import subprocess
+import sys
+
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -23,3 +28,29 @@ def test_readme_main_job_is_a_real_command():
     from aflc_gym.cli import _COMMANDS
 
     assert command[1] in _COMMANDS
+
+
+def _python_blocks():
+    return re.findall(r"```python\n(.+?)\n```", (ROOT / "README.md").read_text(), flags=re.S)
+
+
+@pytest.mark.parametrize("block", _python_blocks(), ids=lambda b: b.splitlines()[0][:40])
+def test_readme_examples_run(block, tmp_path):
+    run = subprocess.run([sys.executable, "-c", block], cwd=tmp_path, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+
+
+def test_the_api_reference_covers_every_public_name_with_a_docstring():
+    import aflc_gym
+    import aflc_gym.envs
+    import aflc_gym.fit
+
+    api = (ROOT / "docs" / "api.md").read_text()
+    listed = set(re.findall(r"^        - (\w+)$", api, flags=re.M))
+    assert "::: aflc_gym.fit" in api and "::: aflc_gym.envs" in api and "::: aflc_gym.curves" in api
+    assert set(aflc_gym.__all__) <= listed | set(aflc_gym.envs.__all__) | {"curves"}
+    for module in (aflc_gym, aflc_gym.fit, aflc_gym.envs):
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                assert obj.__doc__ and obj.__doc__.strip(), f"{module.__name__}.{name} has no docstring"

@@ -55,6 +55,8 @@ env is made (a CUDA device without CUDA raises ``ValueError`` there).
 """
 from __future__ import annotations
 
+import dataclasses
+import difflib
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -93,12 +95,26 @@ def _actions(action, shapes: tuple, size: int, device) -> torch.Tensor:
     return torch.from_numpy(a.reshape(-1, size)).to(device)
 
 
+def _config(env: str, config_class, task_kwargs: dict):
+    """``config_class(**task_kwargs)``, an unknown keyword named with the
+    closest valid one."""
+    valid = [f.name for f in dataclasses.fields(config_class) if f.init]
+    for key in task_kwargs:
+        if key not in valid:
+            close = difflib.get_close_matches(key, valid, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise TypeError(f"{env}: unknown keyword {key!r}; {hint}valid keywords: {', '.join(valid)}")
+    return config_class(**task_kwargs)
+
+
 def _device(device) -> torch.device:
     """The env's torch device, checked now rather than at the first reset."""
     try:
         d = torch.device(device)
     except (RuntimeError, TypeError):
         raise ValueError(f"device {device!r} is not a torch device (e.g. 'cpu', 'cuda', 'cuda:1')") from None
+    if d.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r}: the environments run on 'cpu' or 'cuda' (e.g. 'cuda:1'), not {d.type}")
     if d.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r}: CUDA is not available (torch {torch.__version__} "
                          f"{'has no CUDA support' if torch.version.cuda is None else 'finds no GPU'})")
@@ -174,10 +190,7 @@ class ForceTrackingVectorEnv(VectorEnv):
             raise ValueError(f"output must be one of {', '.join(_OUTPUTS)}, got {output!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        try:
-            self.config = self.config_class(**task_kwargs)
-        except TypeError as e:
-            raise TypeError(f"{type(self).__name__}: {e}") from None
+        self.config = _config(type(self).__name__, self.config_class, task_kwargs)
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.device = _device(device)
@@ -248,6 +261,7 @@ class ForceTrackingEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        _config(type(self).__name__, self.vector_class.config_class, task_kwargs)
         self._vec = self.vector_class(1, **task_kwargs)
         self.config = self._vec.config
         self.observation_space = self._vec.single_observation_space
@@ -305,10 +319,15 @@ class StimulationTrackingEnv(ForceTrackingEnv):
 def make_sb3_vec_env(num_envs: int, task: str = "force", **kwargs) -> "SB3VecEnv":
     """A stable-baselines3 ``VecEnv`` backed by one batched vector env of
     ``task``: "force" (ForceTracking) or "stimulation" (StimulationTracking)."""
-    from .sb3 import SB3VecEnv
-
     if task not in VECTOR_ENVS:
         raise ValueError(f"task must be one of {', '.join(VECTOR_ENVS)}, got {task!r}")
+    try:
+        from .sb3 import SB3VecEnv  # noqa: PLC0415 - optional extra
+    except ModuleNotFoundError as e:
+        if (e.name or "").partition(".")[0] != "stable_baselines3":
+            raise
+        raise ModuleNotFoundError("make_sb3_vec_env needs stable-baselines3; install it with: "
+                                  "pip install 'aflc-gym[rl]' (or pip install stable-baselines3)") from None
     return SB3VecEnv(VECTOR_ENVS[task](num_envs, output="numpy", **kwargs))
 
 

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import subprocess
 import time
 from functools import partial
@@ -100,6 +102,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not (1 <= args.steps <= EPISODE_STEPS and 1 <= args.steps_one <= EPISODE_STEPS) or args.repeats < 1 or min(args.sizes) < 1:
         ap.error(f"--steps and --steps-one must be 1 to {EPISODE_STEPS} (one force-tracking episode), --repeats and --sizes positive")
+    if args.myosuite_python and not (shutil.which(args.myosuite_python) or os.access(args.myosuite_python, os.X_OK)):
+        ap.error(f"--myosuite-python {args.myosuite_python}: no such executable (the python of a venv with MyoSuite)")
 
     variants = {
         "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),

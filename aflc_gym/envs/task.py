@@ -80,7 +80,11 @@ class Plant:
     coefficients: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        get_model(self.model)
+        if not isinstance(self.params, MuscleParams):
+            raise TypeError(f"Plant params must be a MuscleParams, got {type(self.params).__name__}")
         object.__setattr__(self, "coefficients", dict(self.coefficients))  # the caller's dict may change
+        coupling_coefficients(self.model, self.params.batch_size(), torch.float64, "cpu", **self.coefficients)
 
 
 def _check_number(name, v, lo, hi):
