@@ -119,7 +119,7 @@ class MuscleParams:
         self.batch_size()  # the fields' batch sizes agree
         # A length in mm passes every range above and gives forces 1e3-1e5x too large.
         for name, most in _PLAUSIBLE_LENGTHS_M.items():
-            longest = float(torch.as_tensor(getattr(self, name)).max())
+            longest = float(torch.as_tensor(getattr(self, name)).detach().max())
             if longest > most:
                 raise ValueError(f"{name} is {longest:g} m, over {most:g} m: lengths are in metres "
                                  f"(a length in mm is that number / 1000, e.g. {longest / 1000:g} m)")

@@ -157,7 +157,7 @@ def _check_lengths(lmt_min: float, lmt_max: float, params: MuscleParams) -> None
     muscle's l_opt + l_s) that they must be in another unit than metres."""
     if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
-    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).max())
+    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).detach().max())
     if lmt_max > 100 * rest:
         raise ValueError(f"lmt reaches {lmt_max:g} m, over 100x the muscle's l_opt + l_s: lengths are in metres "
                          f"(were they in mm? {lmt_max:g} mm is {lmt_max / 1000:g} m)")

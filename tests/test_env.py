@@ -147,7 +147,7 @@ def test_constructor_type_errors():
         aflc_gym.ForceTrackingVectorEnv(0)
     with pytest.raises(ValueError, match="output"):
         aflc_gym.ForceTrackingVectorEnv(2, output="jax")
-    with pytest.raises(TypeError, match="unexpected keyword argument 'gamma'"):
+    with pytest.raises(TypeError, match="ForceTrackingVectorEnv: unknown keyword 'gamma'; valid keywords: model, params"):
         aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
 
 

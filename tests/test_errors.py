@@ -124,7 +124,9 @@ def test_env_speed_checks_the_myosuite_interpreter_first(capsys):
 
 
 def test_make_sb3_vec_env_without_sb3_says_what_to_install(monkeypatch):
-    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    # As if never installed, even where an earlier test imported it.
+    for name in [n for n in sys.modules if n.split(".")[0] == "stable_baselines3"] + ["stable_baselines3"]:
+        monkeypatch.setitem(sys.modules, name, None)
     monkeypatch.delitem(sys.modules, "aflc_gym.envs.sb3", raising=False)
     with pytest.raises(ModuleNotFoundError, match=r"pip install 'aflc-gym\[rl\]'"):
         aflc_gym.envs.make_sb3_vec_env(2)
