@@ -244,7 +244,7 @@ def main(argv=None):
         print(f"| {folder} | {mine[0]['rmse_n']:.3g} | {fitted} | {bound} | |")
     print(f"\nwrote {path}" + (f" (a data set failed: {out / 'fit_many.csv'} is kept as it was)"
                                 if path.name != "fit_many.csv" else ""))
-    return 0 if not any(r["error"] for r in rows) else 1
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

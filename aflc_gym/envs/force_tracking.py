@@ -95,16 +95,14 @@ def _actions(action, shapes: tuple, size: int, device) -> torch.Tensor:
     return torch.from_numpy(a.reshape(-1, size)).to(device)
 
 
-def _config(env: str, config_class, task_kwargs: dict):
-    """``config_class(**task_kwargs)``, an unknown keyword named with the
-    closest valid one."""
+def _check_keywords(env: str, config_class, task_kwargs: dict) -> None:
+    """Refuse a keyword ``config_class`` does not take, naming the closest valid one."""
     valid = [f.name for f in dataclasses.fields(config_class) if f.init]
     for key in task_kwargs:
         if key not in valid:
             close = difflib.get_close_matches(key, valid, n=1)
             hint = f"did you mean {close[0]!r}? " if close else ""
             raise TypeError(f"{env}: unknown keyword {key!r}; {hint}valid keywords: {', '.join(valid)}")
-    return config_class(**task_kwargs)
 
 
 def _device(device) -> torch.device:
@@ -190,7 +188,8 @@ class ForceTrackingVectorEnv(VectorEnv):
             raise ValueError(f"output must be one of {', '.join(_OUTPUTS)}, got {output!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.config = _config(type(self).__name__, self.config_class, task_kwargs)
+        _check_keywords(type(self).__name__, self.config_class, task_kwargs)
+        self.config = self.config_class(**task_kwargs)
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.device = _device(device)
@@ -261,7 +260,7 @@ class ForceTrackingEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        _config(type(self).__name__, self.vector_class.config_class, task_kwargs)
+        _check_keywords(type(self).__name__, self.vector_class.config_class, task_kwargs)
         self._vec = self.vector_class(1, **task_kwargs)
         self.config = self._vec.config
         self.observation_space = self._vec.single_observation_space
