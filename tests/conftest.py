@@ -1,7 +1,19 @@
-import numpy as np
-import pytest
+import os
 
-import aflc_gym
+# pytest-xdist workers share the cores: torch's default of one thread per core
+# in every worker oversubscribes them, and its threads then wait on each other
+# (two workers with 2 threads each ran a tetanic refit 11x slower than with 1).
+# Set before torch is imported, so that subprocesses of the tests inherit it.
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+import aflc_gym  # noqa: E402
+
+torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
 
 DT = 1e-3
 
