@@ -60,32 +60,44 @@ def _outputs(out, mt_length, m):
     return (*out[:3], *pennation_and_tendon_length(out.fiber_length, mt_length, m))
 
 
+def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool):
+    """A trial's steps from ``state`` (``inputs``: MT length and activation,
+    and the MT velocity for the rigid tendon, each (T, N)): the muscle state
+    after its last step, and its force (N), fiber length (m) and velocity
+    (m/s), each (T, N). The rigid tendon is solved at every step at once, an
+    elastic tendon a window of steps at a time (:mod:`aflc_gym.solver`) or,
+    for large batches, step by step (:func:`muscle_step`). With
+    ``differentiable``, gradients flow to the inputs, parameters and
+    coefficients; the caller sets the grad mode."""
+    lmt = inputs[0]
+    if model.tendon == "rigid":
+        new, out = _rigid_step(state, *_drive(inputs), dt, m, model, coeffs)
+        length = new.fiber_length
+        before = torch.cat([state.fiber_length[None], length[:-1]])
+        return MuscleState(length[-1], (length - before)[-1]), *out[:3]
+    if windowed(lmt.shape[1]):
+        force, increments, lengths = windowed_trial(state, inputs, dt, m, model, coeffs, differentiable)
+        lopt = m.optimal_fiber_length
+        before = torch.cat([(state.fiber_length_step / lopt)[None], increments[:-1]])
+        fiber_velocity = (3.0 * increments - before) * (m.max_fiber_velocity * (m.neg_half_inv_vmax / -dt))
+        return MuscleState(lengths[-1] * lopt, increments[-1] * lopt), force, lengths * lopt, fiber_velocity
+    rows = ([], [], [])
+    for step_inputs in zip(*(x.unbind(0) for x in inputs)):
+        state, out = muscle_step(state, *_drive(step_inputs), dt, m, model, coeffs)
+        for row, y in zip(rows, out):
+            row.append(y)
+    return state, *(torch.stack(row) for row in rows)
+
+
 def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     """The trial's force, fiber length and velocity, pennation angle and
-    tendon length, each (T, N), the first three written into ``into`` (five
-    such tensors) if given: the rigid tendon at every step at once, an
-    elastic tendon a window of steps at a time (:mod:`aflc_gym.solver`) or,
-    for large batches, step by step (:func:`muscle_step`). Without autograd
+    tendon length, each (T, N), by :func:`solve_trial`, the first three
+    written into ``into`` (five such tensors) if given. Without autograd
     unless a tensor of the call requires grad."""
     lmt = inputs[0]
     differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, inputs, m, coeffs)))
     with contextlib.nullcontext() if differentiable else torch.no_grad():
-        if model.tendon == "rigid":
-            _, out = _rigid_step(state, *_drive(inputs), dt, m, model, coeffs)
-            force, fiber_length, fiber_velocity = out[:3]
-        elif windowed(lmt.shape[1]):
-            force, increments, lengths = windowed_trial(state, inputs, dt, m, model, coeffs, differentiable)
-            lopt = m.optimal_fiber_length
-            fiber_length = lengths * lopt
-            before = torch.cat([(state.fiber_length_step / lopt)[None], increments[:-1]])
-            fiber_velocity = (3.0 * increments - before) * (m.max_fiber_velocity * (m.neg_half_inv_vmax / -dt))
-        else:
-            rows = ([], [], [])
-            for step_inputs in zip(*(x.unbind(0) for x in inputs)):
-                state, out = muscle_step(state, *_drive(step_inputs), dt, m, model, coeffs)
-                for row, y in zip(rows, out):
-                    row.append(y)
-            force, fiber_length, fiber_velocity = (torch.stack(row) for row in rows)
+        _, force, fiber_length, fiber_velocity = solve_trial(state, inputs, dt, m, model, coeffs, differentiable)
         if into:
             for full, part in zip(into, (force, fiber_length, fiber_velocity)):
                 full.copy_(part)

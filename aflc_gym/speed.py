@@ -305,29 +305,40 @@ print(json.dumps(rates))
 """
 
 
-def baseline_speed(ref: str, models, sizes, steps: int, repeats: int) -> dict:
-    """Eager ``simulate`` muscle-steps/s of this source tree and of git
-    commit ``ref`` (checked out into a temporary worktree), with default
-    arguments: ``{(model, N): (ours, baseline)}``, medians of ``repeats``
-    rounds, each round one fresh process per tree, one after the other."""
+def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str) -> tuple[dict, dict]:
+    """Run the Python source ``child`` (argv: a source tree, then ``config``
+    as JSON; its last stdout line a JSON object of rates) for this source
+    tree and for git commit ``ref`` (checked out into a temporary worktree):
+    ``repeats`` rounds, each one fresh process per tree, one after the other.
+    Returns the medians of every rate, ``(ours, baseline)``."""
     root = Path(__file__).resolve().parents[1]
     if subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}"],
                       capture_output=True).returncode:
-        raise SystemExit(f"aflc-gym speed: --baseline {ref!r} is not a commit of the git checkout at {root}")
-    config = json.dumps({"models": list(models), "sizes": list(sizes), "steps": steps})
+        raise SystemExit(f"{prog}: --baseline {ref!r} is not a commit of the git checkout at {root}")
     with tempfile.TemporaryDirectory(prefix="aflc-gym-baseline-") as tmp:
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "--quiet", tmp, ref], check=True)
         try:
             rates: dict = {"ours": [], "baseline": []}
             for _ in tqdm(range(repeats), desc=f"this tree and {ref}, alternating", unit="round"):
                 for side, tree in (("ours", root), ("baseline", Path(tmp))):
-                    out = subprocess.run([sys.executable, "-c", _BASELINE_CHILD, str(tree), config], capture_output=True,
-                                         text=True, check=True).stdout
-                    rates[side].append(json.loads(out.strip().splitlines()[-1]))
+                    run = subprocess.run([sys.executable, "-c", child, str(tree), json.dumps(config)],
+                                         capture_output=True, text=True)
+                    if run.returncode:
+                        raise SystemExit(f"{prog}: timing the {side} tree failed:\n{run.stderr[-2000:]}")
+                    rates[side].append(json.loads(run.stdout.strip().splitlines()[-1]))
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", tmp], capture_output=True)
-    return {(m, n): tuple(statistics.median(r[f"{m} {n}"] for r in rates[side]) for side in ("ours", "baseline"))
-            for m in models for n in sizes}
+    return tuple({key: statistics.median(r[key] for r in rates[side]) for key in rates[side][0]}
+                 for side in ("ours", "baseline"))
+
+
+def baseline_speed(ref: str, models, sizes, steps: int, repeats: int) -> dict:
+    """Eager ``simulate`` muscle-steps/s of this source tree and of git
+    commit ``ref`` with default arguments (:func:`against_baseline`):
+    ``{(model, N): (ours, baseline)}``."""
+    ours, base = against_baseline(ref, _BASELINE_CHILD, {"models": list(models), "sizes": list(sizes), "steps": steps},
+                                  repeats, "aflc-gym speed")
+    return {(m, n): (ours[f"{m} {n}"], base[f"{m} {n}"]) for m in models for n in sizes}
 
 
 def main(argv=None):

@@ -41,7 +41,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..speed import rounds
+from ..speed import against_baseline, rounds
 from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
 from .task import TaskConfig
 
@@ -69,6 +69,54 @@ def _rates(jobs, steps, repeats, steps_one=None):
         runs[(name, n)] = partial(_steps, env, action, count[n])
     first, seconds = rounds(runs, repeats, "env speed", before=resets)
     return {(name, n): n * count[n] / seconds[(name, n)] for name, n in jobs}, first
+
+
+#: Times the default (eager) envs of a source tree given on the command line,
+#: in a process of its own: the same calls for this tree and a baseline (any
+#: commit with both tasks' envs). "ready" is the process's first step after
+#: ``import aflc_gym``: what a user waits for before the first step returns.
+_BASELINE_CHILD = """
+import json, sys, time
+start = time.perf_counter()
+tree, config = sys.argv[1], json.loads(sys.argv[2])
+sys.path.insert(0, tree)
+import numpy as np, gymnasium as gym
+import aflc_gym
+assert aflc_gym.__file__.startswith(tree), aflc_gym.__file__
+from aflc_gym.envs import ForceTrackingVectorEnv, StimulationTrackingVectorEnv
+rates = {}
+def timed(key, env, n, steps):
+    env.reset(seed=0)
+    shape = (n, env.action_space.shape[-1]) if n > 1 else env.action_space.shape
+    action = np.full(shape, 0.4, np.float32)
+    env.step(action)
+    if key == "single env, gym.make":
+        rates["ready, s"] = time.perf_counter() - start
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(action)
+    rates[key] = n * steps / (time.perf_counter() - t)
+timed("single env, gym.make", gym.make("aflc_gym/ForceTracking-v0"), 1, config["steps_one"])
+timed("stimulation: single env, gym.make", gym.make("aflc_gym/StimulationTracking-v0"), 1, config["steps_one"])
+for n in config["sizes"]:
+    timed(f"native vector env, numpy, num_envs={n}", ForceTrackingVectorEnv(n), n, config["steps"])
+    timed(f"stimulation: native vector env, numpy, num_envs={n}", StimulationTrackingVectorEnv(n), n, config["steps"])
+print(json.dumps(rates))
+"""
+
+
+def _against_baseline(args) -> None:
+    """Print the default envs' env-steps/s of this tree and of ``args.baseline``, and MyoSuite's if asked."""
+    config = {"sizes": [n for n in args.sizes if n > 1], "steps": args.steps, "steps_one": args.steps_one}
+    ours, base = against_baseline(args.baseline, _BASELINE_CHILD, config, args.repeats, "aflc-gym env-speed")
+    print(f"\ndefault (eager) envs, env-steps per second, median of {args.repeats} rounds, each a fresh process per tree "
+          f"({args.steps_one} steps of one env, {args.steps} of a batch; torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads); ready: seconds from the start of a fresh process to its first step's return\n")
+    print(f"| environment | this tree | {args.baseline} | ratio |\n|---|---|---|---|")
+    for key in ours:
+        print(f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
+    if args.myosuite_python:
+        _myosuite_peer(args, {("single env, gym.make", 1): ours["single env, gym.make"]})
 
 
 def _reset_seconds(env, repeats: int) -> float:
@@ -99,11 +147,16 @@ def main(argv=None):
                     help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step")
     ap.add_argument("--myosuite-python", metavar="PYTHON",
                     help="interpreter of a virtual environment with MyoSuite, to time it as a peer (see above)")
+    ap.add_argument("--baseline", metavar="REF",
+                    help="instead, time the default (eager) envs of this tree against git commit REF, each in fresh "
+                         "processes, rounds alternating, and print both and their ratio (and MyoSuite's, if given)")
     args = ap.parse_args(argv)
     if not (1 <= args.steps <= EPISODE_STEPS and 1 <= args.steps_one <= EPISODE_STEPS) or args.repeats < 1 or min(args.sizes) < 1:
         ap.error(f"--steps and --steps-one must be 1 to {EPISODE_STEPS} (one force-tracking episode), --repeats and --sizes positive")
     if args.myosuite_python and not (shutil.which(args.myosuite_python) or os.access(args.myosuite_python, os.X_OK)):
         ap.error(f"--myosuite-python {args.myosuite_python}: no such executable (the python of a venv with MyoSuite)")
+    if args.baseline:
+        return _against_baseline(args)
 
     variants = {
         "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),

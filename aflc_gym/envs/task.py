@@ -49,12 +49,11 @@ from functools import cached_property, partial
 from typing import Callable, ClassVar, NamedTuple
 
 import torch
-import torch.utils._pytree as pytree
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import MuscleState, activation_step, at_rest, get_model, muscle_step, muscle_tensors, newton_step
+from ..models import MuscleState, activation_step, at_rest, get_model, muscle_tensors, newton_step
 from ..params import MuscleParams
-from ..simulation import as_seconds, coupling_coefficients
+from ..simulation import as_seconds, coupling_coefficients, solve_trial
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -556,20 +555,8 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
     return obs.float()
 
 
-def physics_step(muscle: MuscleState, drive_state, action, mt_length, mt_velocity, m, coeffs, drive_params, model,
-                 drive: Drive, dt: float, solve: Callable = muscle_step):
-    """One physics step of ``dt`` s: the drive, then the muscle at MT length
-    ``mt_length`` (m) and velocity ``mt_velocity`` (m/s), by ``solve`` (a
-    step function of :mod:`aflc_gym.models`). Returns the muscle state, the
-    drive state and the step's :class:`~aflc_gym.models.StepOutput`."""
-    drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
-    muscle, out = solve(muscle, mt_length, mt_velocity, a, dt, m, model, coeffs)
-    return muscle, drive_state, out
-
-
 def _loop(body, carry, xs):
-    """:func:`~torch._higher_order_ops.scan.scan` as a Python loop, so that
-    eager steps may branch on the data (and compiled, the steps unroll)."""
+    """:func:`~torch._higher_order_ops.scan.scan` as a Python loop (compiled, the steps unroll)."""
     ys = []
     for x in xs:
         carry, y = body(carry, x)
@@ -587,36 +574,60 @@ def _bins_major(t):
     return t.T.contiguous().T if isinstance(t, torch.Tensor) and t.dim() == 2 else t
 
 
+def _eager_muscle(muscle: MuscleState, inputs, dt, m, model, coeffs):
+    """The muscle over a control step's physics steps, ``inputs`` as
+    :func:`~aflc_gym.simulation.solve_trial`'s, solved as ``simulate`` solves a
+    trial: the muscle state, the force (N) of the last step, and no
+    unconverged step (every step is solved)."""
+    muscle, force, *_ = solve_trial(muscle, inputs, dt, m, model, coeffs, False)
+    return muscle, force[-1], torch.zeros_like(force[-1], dtype=torch.bool)
+
+
+def _stepped_muscle(loop: Callable, layout: Callable = _same):
+    """The muscle over a control step's physics steps, each a
+    :func:`~aflc_gym.models.newton_step` (no branch on the data), looped by
+    ``loop`` (``scan``'s contract), the coefficients in ``layout``; also
+    returns which environments were unconverged in a step."""
+    def muscle_over(muscle: MuscleState, inputs, dt, m, model, coeffs):
+        lengths, activations, *velocity = inputs
+        velocity = velocity[0][0] if velocity else None  # one MT velocity over the control step
+        coeffs = {key: layout(value) for key, value in coeffs.items()}
+
+        def body(carry, x):
+            new, out = newton_step(MuscleState(*carry), x[0], velocity, x[1], dt, m, model, coeffs)
+            return list(new), (out.force, out.unconverged)
+
+        # the state keeps one layout, so that a compiled step is not compiled again for another
+        carry, (force, unconverged) = loop(body, list(muscle), torch.stack([lengths, activations], 1))
+        return MuscleState(*(t.contiguous() for t in carry)), force[-1], unconverged.any(0)
+
+    return muscle_over
+
+
 def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-                  substeps: int, dt: float, solve: Callable, loop: Callable, layout: Callable = _same):
-    """One control step of physics: ``substeps`` physics steps of ``dt`` s,
-    each solved by ``solve``, looped by ``loop`` (``scan``'s contract), with
-    the action (N, action size) held and the MT length (m) moving linearly
-    from ``l0`` to ``l1``; the physics steps see the drive's per-bin tensors
-    in ``layout``. Returns the muscle state, the drive state, the tendon
-    force (N) and which environments were unconverged in a step."""
-    velocity = (l1 - l0) / (substeps * dt)
+                  substeps: int, dt: float, muscle_over: Callable):
+    """One control step of physics: ``substeps`` physics steps of ``dt`` s
+    with the action (N, action size) held and the MT length (m) moving
+    linearly from ``l0`` to ``l1``. The drive does not depend on the muscle,
+    so its steps run first and the muscle's by ``muscle_over``
+    (:func:`_eager_muscle` or :func:`_stepped_muscle`). Returns the muscle
+    state, the drive state, the tendon force (N) and which environments
+    were unconverged in a step."""
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
-    coeffs = {key: layout(value) for key, value in coeffs.items()}
-
-    # scan carries a flat list of tensors
-    carry, spec = pytree.tree_flatten((muscle, drive_state))
-
-    def body(carry, length):
-        muscle, drive_state, out = physics_step(*pytree.tree_unflatten(carry, spec), action, length, velocity, m, coeffs,
-                                                drive_params, model, drive, dt, solve)
-        return [layout(t) for t in pytree.tree_leaves((muscle, drive_state))], (out.force, out.unconverged)
-
-    carry, (force, unconverged) = loop(body, [layout(t) for t in carry], lengths)
-    # the state keeps one layout, so that a compiled step is not compiled again for another
-    muscle, drive_state = pytree.tree_unflatten([t.contiguous() for t in carry], spec)
-    return muscle, drive_state, force[-1], unconverged.any(0)
+    activations = []
+    for _ in range(substeps):
+        drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
+        activations.append(a)
+    inputs = (lengths, torch.stack(activations))
+    if model.tendon == "rigid":  # simulate's inputs: the MT velocity only where it is read
+        inputs += (((l1 - l0) / (substeps * dt)).expand(substeps, -1),)
+    muscle, force, unconverged = muscle_over(muscle, inputs, dt, m, model, coeffs)
+    return muscle, drive_state, force, unconverged
 
 
 def _scan(body, carry, xs):
-    """``scan``, with the carry copied: it may not alias its input, and a
-    drive keeps some of its fields."""
+    """``scan``, with the carry copied: it may not alias its input."""
     from torch._higher_order_ops.scan import scan
 
     def fresh(carry, x):
@@ -626,10 +637,9 @@ def _scan(body, carry, xs):
     return scan(fresh, carry, xs)
 
 
-def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Callable, loop: Callable,
-          layout: Callable = _same):
-    """:func:`step` with the physics of :func:`_control_step` by ``solve``
-    and ``loop``; also returns which environments were unconverged in a
+def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, muscle_over: Callable):
+    """:func:`step` with the muscle of :func:`_control_step` by
+    ``muscle_over``; also returns which environments were unconverged in a
     physics step."""
     action = action.clamp(0.0, 1.0)
     m, coeffs, drive_params = s.plant
@@ -639,7 +649,7 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Cal
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
     muscle, drive_state, force, unconverged = _control_step(s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
-                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, solve, loop, layout)
+                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, muscle_over)
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
     error = (force - target).abs() / cfg.params.max_isometric_force
     reward = -error - cfg.effort_weight * cfg.drive.effort(action)
@@ -648,10 +658,9 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, solve: Cal
 
 
 def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
-    """:func:`_step` as eager operations: a Python loop over
-    :func:`~aflc_gym.models.muscle_step`, which solves an unconverged step
-    on a bracket."""
-    return _step(cfg, model, s, action, muscle_step, _loop)[:4]
+    """:func:`_step` as eager operations, the muscle solved as ``simulate``
+    solves a trial (:func:`_eager_muscle`)."""
+    return _step(cfg, model, s, action, _eager_muscle)[:4]
 
 
 #: The compiled control step. One environment's physics steps are unrolled
@@ -670,9 +679,9 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 def _compiled_step():
     from ..compiled import compiled
 
-    return compiled(partial(_step, solve=newton_step, loop=_scan, layout=_bins_major),
+    return compiled(partial(_step, muscle_over=_stepped_muscle(_scan, _bins_major)),
                     lambda cfg, model, s, action: (action, action.shape[0]),
-                    one=partial(_step, solve=newton_step, loop=_loop))
+                    one=partial(_step, muscle_over=_stepped_muscle(_loop)))
 
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
