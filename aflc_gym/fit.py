@@ -22,13 +22,13 @@ Free quantities, each with bounds ``(lower, upper)`` or ``(lower, upper, start)`
 - ``length_offset`` (m), added to every trial's MT length.
 
 The fit is a projected Levenberg-Marquardt on the weighted force residuals:
-the gradient of the cost comes from autograd through the simulation, the
-Gauss-Newton curvature JᵀJ and the standard errors from a Jacobian of
-central differences in which every restart and every perturbation run in one
-batched call. All restarts (the given start, then scrambled Sobol points inside
+the gradient of the cost Jᵀr, the Gauss-Newton curvature JᵀJ and the
+standard errors come from a Jacobian J of central differences in which every
+restart and every perturbation run in one batched call (Jᵀr is the gradient
+autograd through the simulation gives, to ~1e-11 in a fit's result, without
+a backward pass). All restarts (the given start, then scrambled Sobol points inside
 the bounds) and all trials run batched. Curve parameters are baked into tables
-shared by a batch, so each distinct curve setting gets its own call, and
-their gradient comes from the Jacobian. Standard errors are
+shared by a batch, so each distinct curve setting gets its own call. Standard errors are
 sqrt(diag(s² (JᵀJ)⁻¹)) at the optimum, s² the weighted residual variance,
 for quantities not on a bound. A quantity within 1e-6 of its range of a
 bound is reported in ``on_bound``.
@@ -365,18 +365,6 @@ class _Problem:
         width = (torch.diagonal(up, dim1=1, dim2=2) - torch.diagonal(down, dim1=1, dim2=2))  # (R, P)
         return ((r[:, 0] - r[:, 1]) / width[:, :, None]).transpose(1, 2)
 
-    def gradient(self, x: torch.Tensor, J: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        """(R, P) d cost / d x, cost = ½ Σ r²: by autograd through the
-        simulation, except for curve parameters (from the Jacobian)."""
-        from_jacobian = torch.einsum("rnp,rn->rp", J, r)
-        curve = torch.tensor([s.kind == "curve" for s in self.slots])
-        if bool(curve.all()):
-            return from_jacobian
-        x = x.detach().clone().requires_grad_()
-        residual = self.residual(x)
-        (g,) = torch.autograd.grad(0.5 * (residual * residual).sum(), x)
-        return torch.where(curve, from_jacobian, g)
-
 
 def passive_force(model: str, lmt, params: MuscleParams, **coupling) -> torch.Tensor:
     """Tendon force (N) of the unstimulated muscle at rest: activation 0, the
@@ -467,7 +455,7 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         # Restarts without a valid prediction stay where they are.
         valid = torch.isfinite(cost)[:, None]
         J = torch.where(valid[..., None], problem.jacobian(x), 0.0)
-        g = torch.where(valid, problem.gradient(x, J, torch.where(valid, r, 0.0)), 0.0)
+        g = torch.einsum("rnp,rn->rp", J, torch.where(valid, r, 0.0))
         H = torch.einsum("rnp,rnq->rpq", J, J)
         # Quantities on a bound whose gradient pushes outward stay there this step.
         held = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))

@@ -9,8 +9,8 @@ a_n = ∂R_n/∂d_n and q_n its part through the fiber velocity,
 
     a_n δ_n + (a_n − q_n) S_{n−1} − (q_n / 3) δ_{n−1} = −R_n,   S_n = Σ_{k≤n} δ_k,
 
-a linear recurrence in (δ_n, S_n) with 2 x 2 coefficients, solved for the
-whole window by a doubling scan (log₂ W rounds). One Newton iteration is
+divided by a_n, a unit lower-triangular system in δ, solved for the whole window by one
+batched triangular solve. One Newton iteration is
 then a few dozen tensor operations over the whole window instead of a few
 dozen per step. Where each operation costs its overhead and not its
 arithmetic (small batches on a CPU), a trial runs about an order of
@@ -32,6 +32,8 @@ minimum length has that length's gradient).
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from .models import MuscleState, _select, _Step, _subset, muscle_step
@@ -41,16 +43,20 @@ __all__ = ["windowed", "windowed_trial"]
 #: Steps × muscles of one window at most: the solve pays off where
 #: operations cost their overhead, not their arithmetic.
 WINDOW_ELEMENTS = 2048
-#: The shortest and longest window, in steps.
-WINDOW_STEPS = (16, 128)
-#: A row is solved once its residual (units of f_o) is below this; one more
-#: Newton update then leaves ~10 × its square, ~1e-7 (the steps of
-#: :func:`~aflc_gym.models.muscle_step` stop at 1e-3 before their last update).
-TOLERANCE = 1e-4
+#: The shortest and longest window, in steps: a window's triangular system
+#: grows with the square of its steps.
+WINDOW_STEPS = (16, 64)
+#: A row is solved once its residual (units of f_o) is below this, per
+#: dtype; one more Newton update then leaves ~10 × its square (the steps of
+#: :func:`~aflc_gym.models.muscle_step` stop at 1e-3 before their last
+#: update). In float64 a trial is smooth in its parameters to ~1e-14, as a
+#: fit's finite differences need: at the float32 tolerance a fit's cost
+#: wandered at ~1e-8 and took 3x the iterations.
+TOLERANCE = {torch.float32: 1e-4, torch.float64: 1e-8}
 #: ... and once that update moves its fiber length by at most this (units of
 #: l_opt): where the residual hardly depends on it (undamped, inactive),
 #: a small residual is not yet a small error.
-STEP = 1e-6
+STEP = {torch.float32: 1e-6, torch.float64: 1e-10}
 #: Newton stalls on a front row where an iteration leaves its residual
 #: above SLOWER times the least it had, or after TRIES iterations on it.
 SLOWER = 0.5
@@ -62,30 +68,25 @@ def windowed(n: int) -> bool:
     return n * WINDOW_STEPS[0] <= WINDOW_ELEMENTS
 
 
+@functools.lru_cache(maxsize=64)
+def _patterns(steps: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(steps, steps) ones below the diagonal, and ones on the subdiagonal alone."""
+    before = torch.ones(steps, steps, dtype=dtype, device=device).tril(-1)
+    return before, before - before.tril(-2)
+
+
 def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     """δ of the window's linear recurrence δ_n = ρ_n + (w_n − 1) S_{n−1} + (w_n / 3) δ_{n−1},
     S_n = S_{n−1} + δ_n, from δ = S = 0 before the window; ``coefficient`` is w = q / a, (W, N).
 
-    z_n = A_n z_{n−1} + (ρ_n, ρ_n) for z = (δ, S), composed over strides 1,
-    2, 4, ...: each 2 x 2 product as four elementwise tensors, which ran ~3x
-    faster than a batched matmul of W·N tiny matrices."""
-    a = c = coefficient / 3.0
-    b, d = coefficient - 1.0, coefficient
-    z0 = z1 = rho
-    steps, stride = rho.shape[0], 1
-    while stride < steps:
-        def composed(x, y, px, py):
-            """x·px + y·py on the rows from ``stride`` on, the rows before kept."""
-            return torch.cat([x[:stride], torch.addcmul(x[stride:] * px, y[stride:], py)])
-
-        p0, p1 = z0[:-stride], z1[:-stride]
-        z0, z1 = (torch.cat([z[:stride], torch.addcmul(torch.addcmul(z[stride:], x[stride:], p0), y[stride:], p1)])
-                  for z, x, y in ((z0, a, b), (z1, c, d)))
-        if 2 * stride < steps:
-            pa, pb, pc, pd = a[:-stride], b[:-stride], c[:-stride], d[:-stride]
-            a, b, c, d = composed(a, b, pa, pc), composed(a, b, pb, pd), composed(c, d, pa, pc), composed(c, d, pb, pd)
-        stride *= 2
-    return z0
+    The recurrence is a unit lower-triangular system per muscle: row n has
+    1 − w_n in the columns before n − 1 and 1 − 4 w_n / 3 in column n − 1,
+    solved by one batched triangular solve (a few operations, where a
+    doubling scan took a dozen per round)."""
+    before, previous = _patterns(rho.shape[0], rho.dtype, rho.device)
+    w = coefficient.T[:, :, None]
+    system = torch.addcmul(before * (1.0 - w), previous, w, value=-1.0 / 3.0)
+    return torch.linalg.solve_triangular(system, rho.T[:, :, None], upper=False, unitriangular=True)[:, :, 0].T
 
 
 def _window_step(start: torch.Tensor, last: torch.Tensor, increments: torch.Tensor, mt_length, activation, dt, m, model,
@@ -108,6 +109,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
     lopt = m.optimal_fiber_length
     start, last = state.fiber_length / lopt, state.fiber_length_step / lopt
     width = min(steps, max(WINDOW_STEPS[0], min(WINDOW_STEPS[1], WINDOW_ELEMENTS // n)))
+    tolerance, step = TOLERANCE[mt_length.dtype], STEP[mt_length.dtype]
     rows = torch.arange(width, device=mt_length.device)[:, None]
     columns = torch.arange(n, device=mt_length.device)
     forces, increments, lengths, at = [], [], [], 0
@@ -132,7 +134,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             moved = torch.cumsum(delta, 0)  # each row's fiber length moves by every update up to it
             updated = p.ln + d + moved
             # Solved: a small residual and update, the fiber above its minimum length after it (NaN is not).
-            good = (e.r.abs() <= TOLERANCE) & (delta.abs() <= STEP) & (updated >= m.min_norm_fiber_length) & (d > p.low)
+            good = (e.r.abs() <= tolerance) & (delta.abs() <= step) & (updated >= m.min_norm_fiber_length) & (d > p.low)
             open_ = ~good & ~fixed
             solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])
             newly = (here < solved) & ~fixed
@@ -149,7 +151,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 best = torch.where(advanced, torch.inf, best)
                 stalled &= ~advanced
                 tries = torch.where(advanced, 0, tries + 1)
-                progress = (size > TOLERANCE) & (size <= SLOWER * best) & (tries < TRIES)
+                progress = (size > tolerance) & (size <= SLOWER * best) & (tries < TRIES)
                 again = going & ~progress & ~stalled  # from the step before, as muscle_step starts
                 alone = going & ~progress & stalled
                 previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())

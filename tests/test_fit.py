@@ -132,14 +132,19 @@ def test_fit_reports_a_quantity_that_ends_on_a_bound():
     assert "| gamma | 0.2 | nan | yes |" in res.table()
 
 
-def test_fit_gradient_and_jacobian_agree_with_finite_differences():
+def test_fit_gradient_from_the_jacobian_agrees_with_autograd_and_finite_differences():
+    """The fit's gradient is Jᵀr, J by small central differences: the
+    gradient autograd gives through the model, and large-step differences of the cost."""
     trials = _static_trials()
     slots = F._slots("aflc1", {"gamma": (0, 3), "activation": (0, 1), "max_isometric_force": (5, 80)}, F._groups(trials), P)
     problem = F._Problem("aflc1", trials, slots, P, {})
     x = torch.tensor([[0.3, 0.25, 0.45, 0.8, 25.0], [0.5, 0.1, 0.6, 0.95, 35.0]], dtype=torch.float64)
     J = problem.jacobian(x)
     r = problem.residual(x).detach()
-    g = problem.gradient(x, J, r)
+    g = torch.einsum("rnp,rn->rp", J, r)
+    z = x.clone().requires_grad_()
+    (through_model,) = torch.autograd.grad(0.5 * (problem.residual(z) ** 2).sum(), z)
+    torch.testing.assert_close(g, through_model, rtol=1e-5, atol=1e-6)
     # A few independent large-step central differences of the cost.
     cost = lambda z: 0.5 * (problem.residual(z) ** 2).sum(1)  # noqa: E731
     for j, h in enumerate([1e-4, 1e-5, 1e-5, 1e-5, 1e-3]):
@@ -147,7 +152,6 @@ def test_fit_gradient_and_jacobian_agree_with_finite_differences():
         e[:, j] = h
         fd = (cost(x + e) - cost(x - e)) / (2 * h)
         torch.testing.assert_close(g[:, j], fd, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(torch.einsum("rnp,rn->rp", J, r), g, rtol=1e-5, atol=1e-6)
 
 
 def test_fit_time_series_with_an_offset_and_a_curve_parameter():
