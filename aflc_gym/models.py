@@ -55,6 +55,7 @@ __all__ = [
     "muscle_step",
     "newton_step",
     "activation_step",
+    "activation_steps",
     "pennation_and_tendon_length",
 ]
 
@@ -701,12 +702,29 @@ def activation_step(activation: Tensor, excitation: Tensor, dt: float, m: Muscle
     midpoint activation (one predictor with τ at the start): stable at any
     dt, within 0.002 of OpenSim's activation on step excitations at 1 kHz.
     """
+    return activation_steps(activation, excitation, dt, m, 1)[0]
+
+
+def activation_steps(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors, steps: int) -> Tensor:
+    """``steps`` steps of :func:`activation_step` with ``excitation`` held
+    over them: the activation at the end of each, (steps, N).
+
+    The activation relaxes towards u and does not cross it, so every step's
+    τ takes the branch of the first: with b = a + 1/3, dt/τ = c b^p, where
+    c and p = ∓1 are set once; each step is then a dozen operations.
+    """
     u = torch.maximum(excitation.clamp(max=1.0), m.minimum_activation)
     a = torch.maximum(activation.clamp(max=1.0), m.minimum_activation)
-
-    def tau(act):
-        k = 0.5 + 1.5 * act
-        return torch.where(u > a, m.activation_time_constant * k, m.deactivation_time_constant / k)
-
-    predicted = u + (a - u) * torch.exp(-dt / tau(a))
-    return u + (a - u) * torch.exp(-dt / tau(0.5 * (a + predicted)))
+    rising = u > a
+    # 0.5 + 1.5 a = 1.5 b: τ_act 1.5 b while rising, τ_deact / (1.5 b) while falling.
+    c = torch.where(rising, -dt / (1.5 * m.activation_time_constant), -1.5 * dt / m.deactivation_time_constant)
+    p = torch.where(rising, -1.0, 1.0)
+    half_u = 0.5 * u + 1.0 / 3.0  # the midpoint's b is half_u + a / 2 + (a − u) e / 2
+    out = []
+    for _ in range(steps):
+        diff = a - u
+        e = torch.exp(c * torch.pow(a + 1.0 / 3.0, p))
+        mid = torch.addcmul(torch.add(half_u, a, alpha=0.5), diff, e, value=0.5)
+        a = torch.addcmul(u, diff, torch.exp(c * torch.pow(mid, p)))
+        out.append(a)
+    return torch.stack(out)

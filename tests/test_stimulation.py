@@ -119,10 +119,10 @@ def test_pulses_honour_any_rate_within_one_pulse(rate_hz):
     state, _ = task._stimulation_control(state, action, {}, p, cfg.control_dt)
     pulses, calcium = 0, []
     for _ in range(round(seconds / dt)):
-        new, g = task._stimulation_substep(state, action, dt, None, p)
+        new = task._stimulation_substep(state, action, dt, p)
         pulses += int(new.phase[0] < state.phase[0])
         state = new
-        calcium.append(float(g[0, 0]))
+        calcium.append(float(new.calcium[0, 0]))
     assert abs(pulses - rate_hz * seconds) <= 1
     # Calcium stays in [0, 1] and rises with every pulse.
     assert 0 < min(calcium[len(calcium) // 2:]) and max(calcium) < 1

@@ -51,7 +51,7 @@ from typing import Callable, ClassVar, NamedTuple
 import torch
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import MuscleState, activation_step, at_rest, get_model, muscle_tensors, newton_step
+from ..models import MuscleState, activation_steps, at_rest, get_model, muscle_tensors, newton_step
 from ..params import MuscleParams
 from ..simulation import as_seconds, coupling_coefficients, solve_trial
 
@@ -305,9 +305,9 @@ def _excitation_control(state, action, coeffs, p, control_dt):
     return state, coeffs
 
 
-def _excitation_substep(activation, action, dt, m, p):
-    a = activation_step(activation, action[:, 0], dt, m)
-    return a, a
+def _excitation_steps(activation, action, dt, m, p, substeps):
+    a = activation_steps(activation, action[:, 0], dt, m, substeps)
+    return a[-1], a
 
 
 def _stimulation_initial(m, n, device, dtype):
@@ -335,7 +335,17 @@ def _stimulation_control(state: PulseState, action, coeffs, p: PulseParams, cont
     return state._replace(excited=excited, targeted=now > 0, fitness=fitness), coeffs
 
 
-def _stimulation_substep(state: PulseState, action, dt, m, p: PulseParams):
+def _stimulation_steps(state: PulseState, action, dt, m, p: PulseParams, substeps):
+    """The pulse train over a control step: the state, and the calcium of each bin at the end
+    of each physics step, (substeps, N, RECRUITMENT_BINS)."""
+    calcium = []
+    for _ in range(substeps):
+        state = _stimulation_substep(state, action, dt, p)
+        calcium.append(state.calcium)
+    return state, torch.stack(calcium)
+
+
+def _stimulation_substep(state: PulseState, action, dt, p: PulseParams) -> PulseState:
     rate = action[:, 0] * p.max_rate
     phase = state.phase + rate * dt
     pulse = (phase >= 1.0) & (rate > 0)
@@ -353,7 +363,7 @@ def _stimulation_substep(state: PulseState, action, dt, m, p: PulseParams):
     g = state.calcium * decay + (torch.exp(-k * (dt - on)) - decay)
     g = torch.where(hit, g + 1.0 - torch.exp(-k * (dt - torch.maximum(on, at))), g)
     left = torch.where(hit, torch.maximum(state.release_left, at + p.release), state.release_left) - dt
-    return state._replace(phase=phase, release_left=left.clamp_min(0.0), calcium=g), g
+    return state._replace(phase=phase, release_left=left.clamp_min(0.0), calcium=g)
 
 
 @dataclass(frozen=True)
@@ -364,8 +374,9 @@ class Drive:
     - ``control(state, action, coeffs, drive_params, control_dt)``: once per
       control step, before the physics sub-steps: the state and the coupling
       coefficients the muscle uses over the step;
-    - ``substep(state, action, dt, m, drive_params)``: once per physics step:
-      the state and the muscle model's activation input at its end;
+    - ``steps(state, action, dt, m, drive_params, substeps)``: the physics
+      steps of a control step, which do not depend on the muscle: the state
+      and the muscle model's activation input at the end of each, (substeps, N);
     - ``effort(action)``: (N,) cost of the action in the reward.
     """
 
@@ -374,16 +385,16 @@ class Drive:
     sets: tuple  # coupling coefficients the drive sets every step
     initial: Callable
     control: Callable
-    substep: Callable
+    steps: Callable
     effort: Callable
 
 
 DRIVES = {
     "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
-                        _excitation_initial, _excitation_control, _excitation_substep,
+                        _excitation_initial, _excitation_control, _excitation_steps,
                         lambda action: action[:, 0] * action[:, 0]),
     "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
-                         _stimulation_initial, _stimulation_control, _stimulation_substep,
+                         _stimulation_initial, _stimulation_control, _stimulation_steps,
                          lambda action: action[:, 0] * action[:, 1]),
 }
 
@@ -526,8 +537,8 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     drive = cfg.drive.initial(plant_m, n, device, dtype)
     # The undriven muscle's activation input and coefficients: a step of no length.
     _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
-    _, rest = cfg.drive.substep(drive, action, 0.0, plant_m, plant_d)
-    muscle, force = _start(cfg, lmt[:, 0], rest, plant_m, rest_coeffs)
+    _, rest = cfg.drive.steps(drive, action, 0.0, plant_m, plant_d, 1)
+    muscle, force = _start(cfg, lmt[:, 0], rest[0], plant_m, rest_coeffs)
     return TaskState(muscle, drive, force, action, torch.zeros(n, dtype=torch.long, device=device), target, lmt,
                      (plant_m, plant_c, plant_d))
 
@@ -615,11 +626,8 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
     were unconverged in a step."""
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
-    activations = []
-    for _ in range(substeps):
-        drive_state, a = drive.substep(drive_state, action, dt, m, drive_params)
-        activations.append(a)
-    inputs = (lengths, torch.stack(activations))
+    drive_state, activations = drive.steps(drive_state, action, dt, m, drive_params, substeps)
+    inputs = (lengths, activations)
     if model.tendon == "rigid":  # simulate's inputs: the MT velocity only where it is read
         inputs += (((l1 - l0) / (substeps * dt)).expand(substeps, -1),)
     muscle, force, unconverged = muscle_over(muscle, inputs, dt, m, model, coeffs)
