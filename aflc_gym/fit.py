@@ -27,7 +27,10 @@ standard errors come from a Jacobian J of central differences in which every
 restart and every perturbation run in one batched call (Jᵀr is the gradient
 autograd through the simulation gives, to ~1e-11 in a fit's result, without
 a backward pass). All restarts (the given start, then scrambled Sobol points inside
-the bounds) and all trials run batched. Curve parameters are baked into tables
+the bounds) and all trials run batched; a restart iterates until it stalls
+(accepted steps gain under ``tolerance`` of its cost, or rejected ones have
+raised λ to its cap), then leaves the batch, so that its path does not depend
+on the others. Curve parameters are baked into tables
 shared by a batch, so each distinct curve setting gets its own call. Standard errors are
 sqrt(diag(s² (JᵀJ)⁻¹)) at the optimum, s² the weighted residual variance,
 for quantities not on a bound. A quantity within 1e-6 of its range of a
@@ -450,37 +453,41 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     cost0 = cost.clone()
     lam = torch.full((R,), 1e-3, dtype=torch.float64)
     eps = 1e-6 * (hi - lo)
+    # A restart iterates until it stalls (accepted steps gain almost nothing,
+    # or rejected ones only raise lambda: at its cap of 1e8 the step is ~0),
+    # then drops out of the batch: each restart's path is its own. A restart
+    # without a valid prediction does not start.
+    running = torch.isfinite(cost)
     iterations, converged = 0, False
     for iterations in range(1, max_iterations + 1):
-        # Restarts without a valid prediction stay where they are.
-        valid = torch.isfinite(cost)[:, None]
-        J = torch.where(valid[..., None], problem.jacobian(x), 0.0)
-        g = torch.einsum("rnp,rn->rp", J, torch.where(valid, r, 0.0))
+        k = running.nonzero()[:, 0]
+        xk, rk, ck, lk = x[k], r[k], cost[k], lam[k]
+        J = problem.jacobian(xk)
+        g = torch.einsum("rnp,rn->rp", J, rk)
         H = torch.einsum("rnp,rnq->rpq", J, J)
         # Quantities on a bound whose gradient pushes outward stay there this step.
-        held = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
+        held = ((xk <= lo + eps) & (g > 0)) | ((xk >= hi - eps) & (g < 0))
         keep = (~held).double()
         Hm = H * keep[:, :, None] * keep[:, None, :]
         diag = torch.diagonal(Hm, dim1=1, dim2=2).clamp_min(1e-12 * torch.diagonal(H, dim1=1, dim2=2).amax(1, keepdim=True).clamp_min(1e-300))
-        A = Hm + torch.diag_embed(lam[:, None] * diag + (1 - keep))
-        # A restart with no valid prediction has a zero system: no step.
+        A = Hm + torch.diag_embed(lk[:, None] * diag + (1 - keep))
+        # A perturbation without a valid prediction leaves NaN in J: no step.
         step = torch.nan_to_num(torch.linalg.solve(A, -(g * keep)[..., None])[..., 0], nan=0.0, posinf=0.0, neginf=0.0)
-        trial_x = torch.minimum(torch.maximum(x + step, lo), hi)
+        trial_x = torch.minimum(torch.maximum(xk + step, lo), hi)
         with torch.no_grad():
             trial_r = problem.residual(trial_x)
         trial_cost = torch.nan_to_num(0.5 * (trial_r * trial_r).sum(1), nan=math.inf)
-        better = trial_cost < cost
-        change = torch.where(better, (cost - trial_cost) / cost.clamp_min(1e-300), torch.zeros_like(cost))
-        x = torch.where(better[:, None], trial_x, x)
-        r = torch.where(better[:, None], trial_r, r)
-        cost = torch.where(better, trial_cost, cost)
-        lam = torch.where(better, (lam / 3).clamp_min(1e-12), (lam * 4).clamp_max(1e8))
+        better = trial_cost < ck
+        change = torch.where(better, (ck - trial_cost) / ck.clamp_min(1e-300), torch.zeros_like(ck))
+        x[k] = torch.where(better[:, None], trial_x, xk)
+        r[k] = torch.where(better[:, None], trial_r, rk)
+        cost[k] = torch.where(better, trial_cost, ck)
+        lam[k] = lk = torch.where(better, (lk / 3).clamp_min(1e-12), (lk * 4).clamp_max(1e8))
         if progress is not None:
             progress(iterations, float(cost.min()))
-        # Done when every restart stalls: accepted steps gain almost nothing, and
-        # rejected ones only raise lambda (at its cap of 1e8 the step is ~0).
-        exact = cost <= 1e-24 * cost0  # noise-free data, fitted to round-off
-        if bool(((better & (change < tolerance)) | (~better & (lam >= 1e8)) | exact).all()):
+        exact = cost[k] <= 1e-24 * cost0[k]  # noise-free data, fitted to round-off
+        running[k] = ~((better & (change < tolerance)) | (~better & (lk >= 1e8)) | exact)
+        if not bool(running.any()):
             converged = True
             break
     if not converged:

@@ -81,8 +81,7 @@ def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
 
     The recurrence is a unit lower-triangular system per muscle: row n has
     1 − w_n in the columns before n − 1 and 1 − 4 w_n / 3 in column n − 1,
-    solved by one batched triangular solve (a few operations, where a
-    doubling scan took a dozen per round)."""
+    solved by one batched triangular solve: a few operations for the whole window."""
     before, previous = _patterns(rho.shape[0], rho.dtype, rho.device)
     w = coefficient.T[:, :, None]
     system = torch.addcmul(before * (1.0 - w), previous, w, value=-1.0 / 3.0)

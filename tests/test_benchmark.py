@@ -57,6 +57,9 @@ def _edit(path, line, fn):
         (lambda p: _edit(p, 12, lambda s: ",".join(s.split(",")[:2]) + ",nan," + s.split(",")[3]), r"line 12, column 'force_n': nan is not finite"),
         (lambda p: _edit(p, 5, lambda s: "0.0035," + ",".join(s.split(",")[1:])), r"line 5, column 'time_s': sampling is not uniform"),
         (lambda p: _edit(p, 20, lambda s: ",".join(s.split(",")[:3]) + ",2"), r"line 20, column 'stimulus': must be 0 or 1"),
+        # A length in mm (the whole trial would be; one line is enough to refuse).
+        (lambda p: _edit(p, 15, lambda s: ",".join([s.split(",")[0], f"{float(s.split(',')[1]) * 1000:.6f}", *s.split(",")[2:]])),
+         r"line 15, column 'mt_length_m': 65.5\d* is over 100x the muscle's l_opt \+ l_s .* lengths are in metres \(were they in mm"),
     ],
 )
 def test_loader_rejects_bad_files_naming_file_line_and_column(tmp_path, corrupt, match):

@@ -124,6 +124,19 @@ def test_fit_standard_errors_follow_the_noise():
     assert res.rmse == pytest.approx(0.05, rel=0.4)
 
 
+def test_each_restart_converges_on_its_own_path():
+    """A restart leaves the batch when it stalls; the given start (restart 0)
+    ends where it ends alone, and the best of a batch is its least cost."""
+    rng = np.random.default_rng(3)
+    trials = [dataclasses.replace(t, force=t.force + rng.normal(0, 0.05, len(t.force))) for t in _static_trials()]
+    free = {"gamma": (0, 3, 0.02), "activation": (0, 1, 0.8), "max_isometric_force": (5, 80, 10)}
+    alone = F.fit("aflc1", trials, free, restarts=1)
+    batch = F.fit("aflc1", trials, free, restarts=6)
+    assert alone.converged and batch.converged
+    assert batch.cost_per_restart[0] == pytest.approx(alone.cost_per_restart[0], rel=1e-12)
+    assert 0.5 * batch.rmse ** 2 * sum(len(t.force) for t in trials) == pytest.approx(batch.cost_per_restart.min(), rel=1e-9)
+
+
 def test_fit_reports_a_quantity_that_ends_on_a_bound():
     trials = _static_trials(gamma=0.4)
     res = F.fit("aflc1", trials, {"gamma": (0, 0.2), "activation": (0, 1), "max_isometric_force": (5, 80)}, restarts=4)

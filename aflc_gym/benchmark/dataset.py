@@ -134,7 +134,8 @@ def load(directory) -> tuple[dict, list[Recording]]:
         raise DataError(f"{mpath}: 'synthetic' must be true or false, got {manifest['synthetic']!r}")
     if not isinstance(manifest["trials"], list) or not manifest["trials"]:
         raise DataError(f"{mpath}: 'trials' must be a non-empty list of trial objects, got {type(manifest['trials']).__name__}")
-    muscle_params(manifest, mpath)
+    muscle = muscle_params(manifest, mpath)
+    rest = muscle.optimal_fiber_length + muscle.tendon_slack_length  # m
     recordings = []
     for k, entry in enumerate(manifest["trials"]):
         where = f"{mpath}: trials[{k}]"
@@ -159,6 +160,11 @@ def load(directory) -> tuple[dict, list[Recording]]:
         if not path.is_file():
             raise DataError(f"{path}: listed in the manifest (trials[{k}].file) but is not a file")
         data = _read_csv(path)
+        longest = int(np.argmax(data[:, 1]))
+        if data[longest, 1] > 100 * rest:
+            v = data[longest, 1]
+            raise DataError(f"{path}, line {longest + 2}, column 'mt_length_m': {v:g} is over 100x the muscle's "
+                            f"l_opt + l_s ({rest:g} m): lengths are in metres (were they in mm? {v:g} mm is {v / 1000:g} m)")
         recordings.append(Recording(Path(entry["file"]).stem, numbers["displacement_mm"], entry["stimulation"],
                                     numbers["rate_hz"], *data.T))
     return manifest, recordings
