@@ -5,11 +5,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from torch.utils import _pytree as pytree
 
 import aflc_gym
 from aflc_gym import models
-from aflc_gym.envs import Plant, task
+from aflc_gym.envs import Plant, StimulationConfig, TaskConfig, task
+from aflc_gym.simulation import _tensors
 
 SHORT = dict(episode_steps=6)
 
@@ -171,7 +171,7 @@ def test_compiled_step_matches_eager(vector_env, monkeypatch):
     # The scan carries the stimulation bins bin-major; the state comes back in
     # the layout it went in, which the next step's compiled graph expects.
     state, *_ = task.step(fused.config, fused.state, torch.as_tensor(actions[0]))
-    assert all(t.is_contiguous() for t in pytree.tree_leaves(state) if isinstance(t, torch.Tensor))
+    assert all(t.is_contiguous() for t in _tensors(state))
     assert not np.allclose(a[1], a[3])  # the force moved: the comparison is not of constants
 
 
@@ -296,3 +296,21 @@ def test_configs_and_parameters_are_frozen():
             setattr(obj, name, value)
     assert cfg.params.replace(max_isometric_force=30.0).max_isometric_force == 30.0
     assert dataclasses.replace(cfg, effort_weight=1.0).effort_weight == 1.0
+
+
+@pytest.mark.parametrize("env_class,config_class", [
+    (aflc_gym.ForceTrackingEnv, TaskConfig), (aflc_gym.ForceTrackingVectorEnv, TaskConfig),
+    (aflc_gym.StimulationTrackingEnv, StimulationConfig),
+    (aflc_gym.StimulationTrackingVectorEnv, StimulationConfig),
+])
+def test_env_signatures_show_the_task_keywords(env_class, config_class):
+    """help() and IDEs show every task keyword with its default, not **task_kwargs."""
+    import dataclasses
+    import inspect
+
+    parameters = inspect.signature(env_class).parameters
+    assert "task_kwargs" not in parameters and "render_mode" in parameters
+    for f in dataclasses.fields(config_class):
+        if f.init:
+            assert parameters[f.name].kind is inspect.Parameter.KEYWORD_ONLY
+    assert parameters["model"].default == config_class().model

@@ -68,6 +68,22 @@ def test_a_bad_argument_raises_one_line_naming_it(call, error, message):
     assert "\n" not in str(e.value)
 
 
+def test_no_bad_argument_starts_a_compiler_or_ray():
+    """Every case above, in a fresh process: none imports torch's compiler or Ray before it refuses."""
+    code = (
+        "import sys; sys.path.insert(0, 'tests'); import test_errors as t\n"
+        "for case, call, error, message in t.CASES:\n"
+        "    try: call()\n"
+        "    except error: pass\n"
+        "    else: raise SystemExit(case + ': did not raise')\n"
+        "print(sorted({m.split('.')[0] + '.' + m.split('.')[1] if m.startswith('torch.') else m.split('.')[0]\n"
+        "              for m in sys.modules if m.startswith(('torch._dynamo', 'torch._inductor', 'ray'))}))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().splitlines()[-1] == "[]"
+
+
 def _data_set(folder: Path) -> Path:
     population.save_trials(folder, TRIALS)
     return folder

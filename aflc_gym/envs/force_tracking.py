@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -331,3 +332,18 @@ def make_sb3_vec_env(num_envs: int, task: str = "force", **kwargs) -> "SB3VecEnv
 
 
 VECTOR_ENVS = {"force": ForceTrackingVectorEnv, "stimulation": StimulationTrackingVectorEnv}
+
+
+def _keywords_in_signature(env_class, config_class) -> None:
+    """Show ``config_class``'s fields as ``env_class``'s keywords in its
+    signature (``help()``, ``inspect.signature``, IDEs), after its own arguments."""
+    own = list(inspect.signature(env_class.__init__).parameters.values())[1:]
+    task = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=f.type,
+                              default=f.default_factory() if f.default is dataclasses.MISSING else f.default)
+            for f in dataclasses.fields(config_class) if f.init]
+    env_class.__signature__ = inspect.Signature([p for p in own if p.kind is not p.VAR_KEYWORD] + task)
+
+
+for _env, _config in ((ForceTrackingVectorEnv, TaskConfig), (ForceTrackingEnv, TaskConfig),
+                      (StimulationTrackingVectorEnv, StimulationConfig), (StimulationTrackingEnv, StimulationConfig)):
+    _keywords_in_signature(_env, _config)
