@@ -289,6 +289,8 @@ GRIDS = {
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)")
     ap.add_argument("--episodes", type=int, default=16, help="episodes per grid point and training seed (default: 16)")
     ap.add_argument("--displacements", nargs="+", type=float, default=[0.0, 1.0, 8.0],
                     help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
@@ -298,7 +300,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
-    torch.set_num_threads(2)
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads must be a positive integer, got {args.threads}")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     env_kwargs = {"displacement_mm": tuple(args.displacements), "backend": args.backend}
     print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs, "on", args.env)
     grids = GRIDS[args.env]

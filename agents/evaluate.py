@@ -99,7 +99,7 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                                                     backend=backend)
                         bar.update()
                         sq.append(((f - t) ** 2).mean())
-                        eff.append((u**2).mean())
+                        eff.append(u.mean())  # rollout's effort is already u²
                         if plant_name == next(iter(plants)) and seed == seeds[0]:
                             examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", f[:, 0], t[:, 0]))
                 rows.append(("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
@@ -241,6 +241,8 @@ def main(argv=None):
     ap.add_argument("--env", nargs="+", choices=["force", "stimulation"], default=["force", "stimulation"],
                     help="tasks to evaluate (default: both)")
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)")
     ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
     ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=list(PLANTS), help="plants (default: all)")
     ap.add_argument("--displacements", nargs="+", type=float, default=list(DISPLACEMENTS),
@@ -256,6 +258,8 @@ def main(argv=None):
         ap.error("--episodes must be positive")
     if not args.checkpoint and args.no_baselines:
         ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads must be a positive integer, got {args.threads}")
     if min(args.seeds) < 0:
         ap.error(f"--seeds must be non-negative integers, got {min(args.seeds)}")
     for path in args.checkpoint:
@@ -267,7 +271,8 @@ def main(argv=None):
     except ValueError as e:
         ap.error(f"--displacements: {e}")
     writable_dir(args.out)
-    torch.set_num_threads(2)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     learned = [Learned(p) for p in args.checkpoint]
     rows = []
     if "force" in args.env:

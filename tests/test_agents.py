@@ -61,6 +61,13 @@ def test_open_loop_baselines():
     assert hold(baselines.Zero()) > 0.2
 
 
+def test_force_effort_is_the_mean_squared_excitation(tmp_path):
+    """A constant excitation u has effort u² (once, not squared again)."""
+    rows = evaluate.evaluate([baselines.Constant(0.4)], seeds=(7,), episodes=1, out=tmp_path, plants={"default": None},
+                             displacements=(0.0,), targets=("step",), backend="eager")
+    assert rows[0][-1] == pytest.approx(0.16, rel=1e-6)
+
+
 @pytest.mark.slow  # trains or evaluates
 def test_evaluate_on_a_tiny_suite(tmp_path):
     rows = evaluate.evaluate([baselines.PID(), baselines.Zero()], seeds=(7,), episodes=2, out=tmp_path,

@@ -118,6 +118,7 @@ COMMANDS = [
     ("train.py --gamma 2", ["agents/train.py", "--gamma", "2"], r"--gamma must be in \(0, 1\]"),
     ("evaluate.py --checkpoint /nonexist", ["agents/evaluate.py", "--checkpoint", "/nonexist"], "not a run folder"),
     ("evaluate.py --seeds -1", ["agents/evaluate.py", "--seeds", "-1"], "--seeds must be non-negative"),
+    ("evaluate.py --threads 0", ["agents/evaluate.py", "--threads", "0"], "--threads must be a positive integer"),
     ("evaluate.py --displacements 50", ["agents/evaluate.py", "--displacements", "50"], r"--displacements: .*\[0, 20\] mm"),
 ]
 
