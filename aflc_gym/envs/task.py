@@ -567,9 +567,10 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
 
 
 def _loop(body, carry, xs):
-    """:func:`~torch._higher_order_ops.scan.scan` as a Python loop (compiled, the steps unroll)."""
+    """:func:`~torch._higher_order_ops.scan.scan` as a Python loop over a
+    list of tensors ``xs`` (compiled, the steps unroll)."""
     ys = []
-    for x in xs:
+    for x in zip(*(t.unbind(0) for t in xs)):
         carry, y = body(carry, x)
         ys.append(y)
     return carry, [torch.stack(column) for column in zip(*ys)]
@@ -609,7 +610,7 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
             return list(new), (out.force, out.unconverged)
 
         # the state keeps one layout, so that a compiled step is not compiled again for another
-        carry, (force, unconverged) = loop(body, list(muscle), torch.stack([lengths, activations], 1))
+        carry, (force, unconverged) = loop(body, list(muscle), [lengths, activations])
         return MuscleState(*(t.contiguous() for t in carry)), force[-1], unconverged.any(0)
 
     return muscle_over
