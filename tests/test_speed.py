@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from aflc_gym import oracle, speed
+from aflc_gym.envs import speed as env_speed
 from aflc_gym.params import MuscleParams
 
 L0 = MuscleParams.cat_soleus().reference_mt_length()
@@ -121,7 +122,6 @@ def test_speed_refuses_cuda_without_cuda():
 def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode():
     import gymnasium as gym
 
-    from aflc_gym.envs import speed as env_speed
     from aflc_gym.envs.force_tracking import ForceTrackingVectorEnv
 
     steps = {}
@@ -154,7 +154,6 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     import json
     import stat
 
-    from aflc_gym.envs import speed as env_speed
 
     # A stand-in interpreter: MyoSuite lives in its own venv, absent here.
     fake = tmp_path / "python"
@@ -192,3 +191,15 @@ def test_baseline_times_this_tree_and_a_commit_in_processes_of_their_own(capsys)
     assert all(ours > 0 and base > 0 for ours, base in rates.values())
     with pytest.raises(SystemExit, match="not a commit"):
         speed.baseline_speed("no-such-ref", ["millard"], [1], steps=20, repeats=1)
+
+
+@pytest.mark.slow  # times fresh processes of two trees
+def test_baseline_runs_this_tree_beside_a_commit(capsys):
+    """speed and env-speed --baseline: one row per configuration, both trees timed, and their ratio."""
+    speed.main(["--baseline", "HEAD", "--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1"])
+    env_speed.main(["--baseline", "HEAD", "--sizes", "1", "2", "--steps", "2", "--steps-one", "2", "--repeats", "1"])
+    out = capsys.readouterr().out
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and line.endswith("x |")]
+    assert [r[0] for r in rows] == ["| millard", "| ready, s", "| single env, gym.make", "| stimulation: single env, gym.make",
+                                    "| native vector env, numpy, num_envs=2", "| stimulation: native vector env, numpy, num_envs=2"]
+    assert all(float(r[-2]) > 0 and float(r[-3]) > 0 for r in rows)
