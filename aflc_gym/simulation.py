@@ -73,8 +73,8 @@ def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable
     if model.tendon == "rigid":
         new, out = _rigid_step(state, *_drive(inputs), dt, m, model, coeffs)
         length = new.fiber_length
-        before = torch.cat([state.fiber_length[None], length[:-1]])
-        return MuscleState(length[-1], (length - before)[-1]), *out[:3]
+        before = length[-2] if length.shape[0] > 1 else state.fiber_length
+        return MuscleState(length[-1], length[-1] - before), *out[:3]
     if windowed(lmt.shape[1]):
         force, increments, lengths = windowed_trial(state, inputs, dt, m, model, coeffs, differentiable)
         lopt = m.optimal_fiber_length
@@ -164,15 +164,23 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> tuple[torch.Tensor, float,
     return t, lo, hi
 
 
+def unit_hint(longest: float, params: MuscleParams) -> str | None:
+    """Why an MT length of ``longest`` m cannot be in metres (100x the
+    longest muscle's l_opt + l_s or more, as lengths in mm are), or None."""
+    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).detach().max())
+    if longest <= 100 * rest:
+        return None
+    return (f"over 100x the muscle's l_opt + l_s ({rest:g} m): lengths are in metres "
+            f"(were they in mm? {longest:g} mm is {longest / 1000:g} m)")
+
+
 def _check_lengths(lmt_min: float, lmt_max: float, params: MuscleParams) -> None:
-    """Refuse MT lengths that are not positive, or so long (100x the longest
-    muscle's l_opt + l_s) that they must be in another unit than metres."""
+    """Refuse MT lengths that are not positive, or that :func:`unit_hint` says are not in metres."""
     if lmt_min <= 0:
         raise ValueError("lmt must be positive (musculotendon length in metres)")
-    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).detach().max())
-    if lmt_max > 100 * rest:
-        raise ValueError(f"lmt reaches {lmt_max:g} m, over 100x the muscle's l_opt + l_s: lengths are in metres "
-                         f"(were they in mm? {lmt_max:g} mm is {lmt_max / 1000:g} m)")
+    hint = unit_hint(lmt_max, params)
+    if hint:
+        raise ValueError(f"lmt reaches {lmt_max:g} m, {hint}")
 
 
 def _mt_velocity(lmt: torch.Tensor, dt: float) -> torch.Tensor:

@@ -287,10 +287,24 @@ GRIDS = {
 }
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_threads_argument(ap) -> None:
+    """The scripts' ``--threads`` option (:func:`use_threads`)."""
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)")
+
+
+def use_threads(ap, threads: int | None) -> None:
+    """Set torch's threads to ``--threads`` if given (one-line error below 1); else leave torch's own."""
+    if threads is None:
+        return
+    if threads < 1:
+        ap.error(f"--threads must be a positive integer, got {threads}")
+    torch.set_num_threads(threads)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_threads_argument(ap)
     ap.add_argument("--episodes", type=int, default=16, help="episodes per grid point and training seed (default: 16)")
     ap.add_argument("--displacements", nargs="+", type=float, default=[0.0, 1.0, 8.0],
                     help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
@@ -300,10 +314,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
-    if args.threads is not None and args.threads < 1:
-        ap.error(f"--threads must be a positive integer, got {args.threads}")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    use_threads(ap, args.threads)
     env_kwargs = {"displacement_mm": tuple(args.displacements), "backend": args.backend}
     print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs, "on", args.env)
     grids = GRIDS[args.env]

@@ -35,7 +35,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -241,8 +240,7 @@ def main(argv=None):
     ap.add_argument("--env", nargs="+", choices=["force", "stimulation"], default=["force", "stimulation"],
                     help="tasks to evaluate (default: both)")
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)")
+    baselines.add_threads_argument(ap)
     ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
     ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=list(PLANTS), help="plants (default: all)")
     ap.add_argument("--displacements", nargs="+", type=float, default=list(DISPLACEMENTS),
@@ -258,8 +256,7 @@ def main(argv=None):
         ap.error("--episodes must be positive")
     if not args.checkpoint and args.no_baselines:
         ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
-    if args.threads is not None and args.threads < 1:
-        ap.error(f"--threads must be a positive integer, got {args.threads}")
+    baselines.use_threads(ap, args.threads)
     if min(args.seeds) < 0:
         ap.error(f"--seeds must be non-negative integers, got {min(args.seeds)}")
     for path in args.checkpoint:
@@ -271,8 +268,6 @@ def main(argv=None):
     except ValueError as e:
         ap.error(f"--displacements: {e}")
     writable_dir(args.out)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
     learned = [Learned(p) for p in args.checkpoint]
     rows = []
     if "force" in args.env:

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..data import folder as data_folder
 from ..params import MuscleParams
+from ..simulation import unit_hint
 
 COLUMNS = ("time_s", "mt_length_m", "force_n", "stimulus")
 _FORMATS = ("{:.3f}", "{:.9f}", "{:.6f}", "{:d}")
@@ -135,7 +136,6 @@ def load(directory) -> tuple[dict, list[Recording]]:
     if not isinstance(manifest["trials"], list) or not manifest["trials"]:
         raise DataError(f"{mpath}: 'trials' must be a non-empty list of trial objects, got {type(manifest['trials']).__name__}")
     muscle = muscle_params(manifest, mpath)
-    rest = muscle.optimal_fiber_length + muscle.tendon_slack_length  # m
     recordings = []
     for k, entry in enumerate(manifest["trials"]):
         where = f"{mpath}: trials[{k}]"
@@ -161,10 +161,9 @@ def load(directory) -> tuple[dict, list[Recording]]:
             raise DataError(f"{path}: listed in the manifest (trials[{k}].file) but is not a file")
         data = _read_csv(path)
         longest = int(np.argmax(data[:, 1]))
-        if data[longest, 1] > 100 * rest:
-            v = data[longest, 1]
-            raise DataError(f"{path}, line {longest + 2}, column 'mt_length_m': {v:g} is over 100x the muscle's "
-                            f"l_opt + l_s ({rest:g} m): lengths are in metres (were they in mm? {v:g} mm is {v / 1000:g} m)")
+        hint = unit_hint(float(data[longest, 1]), muscle)
+        if hint:
+            raise DataError(f"{path}, line {longest + 2}, column 'mt_length_m': {data[longest, 1]:g} is {hint}")
         recordings.append(Recording(Path(entry["file"]).stem, numbers["displacement_mm"], entry["stimulation"],
                                     numbers["rate_hz"], *data.T))
     return manifest, recordings
