@@ -14,6 +14,7 @@ _COMMANDS = {
     "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
     "validate": ("aflc_gym.validate", "the models against real cat-soleus measurements (fits, tables, figures)"),
     "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
+    "warmup": ("aflc_gym.warmup", "compile, once, the compiled env steps a configuration uses (backend='compile')"),
 }
 
 

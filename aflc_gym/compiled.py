@@ -4,6 +4,8 @@ Imported only when that backend is selected: it loads torch's compiler.
 """
 from __future__ import annotations
 
+import logging
+
 import torch
 from torch._higher_order_ops.scan import scan
 
@@ -11,6 +13,8 @@ from .codegen import KERNEL_CODEGEN
 from .exported import Exported
 from .models import MuscleState, _subset, muscle_step, newton_step
 from .simulation import _drive, _outputs, _tensors
+
+_log = logging.getLogger(__name__)
 
 #: Inductor options of every compiled kernel. Their gathers read curve-table
 #: rows that :meth:`~aflc_gym.curves.Curve.value_and_slope` clamps into the
@@ -64,7 +68,13 @@ def compiled(fn, batch, one=None):
             # 16 384-env step serial (1.7x slower), so loops over a batch
             # are always parallel.
             options["cpp.min_chunk_size"] = 1
-        compiled = torch.compile(fn if batched or one is None else one, fullgraph=True, options=options)
+        target = fn if batched or one is None else one
+        compiled = torch.compile(target, fullgraph=True, options=options)
+        # The first call compiles for minutes and prints nothing of its own.
+        _log.warning("aflc-gym: compiling %s for %s on %s with torch.compile at its first call per model and dtype "
+                     "(~1 min on 2 cores; seconds from torch's disk cache in later processes)",
+                     getattr(target, "__qualname__", getattr(getattr(target, "func", None), "__qualname__", target)),
+                     "batches" if batched else "one muscle", device)
 
         def call(*args):
             for t in _tensors(args):

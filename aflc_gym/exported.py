@@ -15,10 +15,14 @@ kernel returns).
 Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 ``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
 function and its non-tensor arguments (functions by qualified name), the
-tensors' shapes, strides, dtypes and devices, the torch version, the CPU's
-vector ISA and a hash of this package's source. A later process loads the
-package instead of compiling it; processes that need it at once take turns
-(one compiles, the others wait and load it).
+tensors' shapes, strides, dtypes and devices, the torch version and the
+CPU's vector ISA; beside each package, the hashes of the source files that
+its export ran (this package's and the caller's, not torch's or the standard
+library's). A later process loads the package while those files are
+unchanged, and compiles it again, in its place, once one changed: an edit
+elsewhere (the CLI, the docs) keeps it. Processes that need it at once take
+turns (one compiles, the others wait and load it). A package not loaded for
+``KEEP_DAYS`` days is removed when another is compiled.
 """
 from __future__ import annotations
 
@@ -26,9 +30,13 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import json
 import logging
 import os
 import platform
+import site
+import sys
+import sysconfig
 import time
 import warnings
 from pathlib import Path
@@ -234,13 +242,63 @@ def _describe(x) -> str:
 
 @functools.cache
 def _environment() -> str:
-    """What the compiled code depends on beyond the call: torch, the CPU and this package's source."""
-    source = hashlib.sha256()
-    root = Path(__file__).parent
-    for path in sorted(root.rglob("*.py")):
-        source.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    """What the compiled code depends on beyond the call and its source: torch and the CPU."""
     isa = torch._inductor.cpu_vec_isa.pick_vec_isa()
-    return f"torch {torch.__version__}; {platform.machine()} {isa}; source {source.hexdigest()}"
+    return f"torch {torch.__version__}; {platform.machine()} {isa}"
+
+
+#: Days a package is kept on disk after it was last loaded.
+KEEP_DAYS = 30
+_PACKAGE = str(Path(__file__).parent)
+#: Installed libraries (torch among them, wherever it is) and the standard library: not the traced code.
+_LIBRARIES = tuple(sorted({*(sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")),
+                           *site.getsitepackages(), site.getusersitepackages(), str(Path(torch.__file__).parent)}))
+
+
+def _traced_source(filename: str) -> bool:
+    return filename.startswith(_PACKAGE) or (not filename.startswith(_LIBRARIES) and os.path.isfile(filename))
+
+
+@contextlib.contextmanager
+def _sources_run(files: set):
+    """The source files (see :func:`_traced_source`) of the functions this
+    thread calls in the block, added to ``files``."""
+    seen: set = set()
+
+    def hook(frame, event, arg):
+        if event == "call":
+            seen.add(frame.f_code.co_filename)
+
+    before = sys.getprofile()
+    sys.setprofile(hook)
+    try:
+        yield
+    finally:
+        sys.setprofile(before)
+        files.update(f for f in seen if _traced_source(f))
+
+
+def _hashes(files) -> dict:
+    return {f: hashlib.sha256(Path(f).read_bytes()).hexdigest() if os.path.isfile(f) else None for f in sorted(files)}
+
+
+def _current(path: Path) -> bool:
+    """Whether the package at ``path`` exists and its manifest's source files are unchanged."""
+    try:
+        traced = json.loads(path.with_suffix(".json").read_text())["traced"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return path.exists() and _hashes(traced) == traced
+
+
+def _prune(folder: Path) -> None:
+    """Remove the packages (and manifests) of ``folder`` not loaded for ``KEEP_DAYS`` days."""
+    old = time.time() - KEEP_DAYS * 86400
+    for package in folder.glob("*.pt2"):
+        with contextlib.suppress(OSError):
+            if package.stat().st_mtime < old:
+                package.with_suffix(".json").unlink(missing_ok=True)
+                package.unlink()
 
 
 #: Argument sets an :class:`Exported` remembers: a few envs' configs, or a
@@ -323,13 +381,18 @@ class Exported:
                 return tuple(flat[j] for j in kernel)
 
         layouts = [(tuple(t.shape), t.stride(), t.dtype, t.device.type) for t in tensors]
+        # A custom Inductor pass among the options runs in the compile, not in
+        # the export: its uuid() (Inductor's own cache key of it) keys the package.
+        passes = [v.uuid() for v in self.options.values() if callable(getattr(v, "uuid", None))]
         key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
-                                        _describe(self.options)]).encode())
+                                        _describe(self.options), *passes]).encode())
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
-        if not path.exists():
+        if not _current(path):
             with _alone(key.hexdigest()):
-                if not path.exists():  # not made by a process this one waited for
+                if not _current(path):  # not made by a process this one waited for
                     self._compile(Module(), tensors, path)
+        with contextlib.suppress(OSError):  # a cache this process may not write is still read
+            os.utime(path)  # loaded now: kept KEEP_DAYS more
         # Every size and stride given, so none is dynamic (None would be).
         guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
                               dynamic_dims_strides=[list(t.stride()) for t in tensors])
@@ -361,7 +424,8 @@ class Exported:
         with warnings.catch_warnings():
             # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
             warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
-            with torch.no_grad():
+            traced: set = set()
+            with torch.no_grad(), _sources_run(traced):
                 program = torch.export.export(module, tuple(tensors), strict=False)
             with written_beside(path) as tmp:
                 with _stack_buffers():
@@ -376,4 +440,8 @@ class Exported:
                 # Loaded before it is put in place: a package that does not
                 # load is not kept for later processes.
                 torch._inductor.aoti_load_package(tmp)
+            # The package is in place before its manifest: a manifest found is a package's.
+            with written_beside(path.with_suffix(".json")) as tmp:
+                Path(tmp).write_text(json.dumps({"environment": _environment(), "traced": _hashes(traced)}, indent=1))
+        _prune(path.parent)
         _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)

@@ -81,7 +81,8 @@ class Learned:
 
 
 def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
-             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND):
+             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND, **task):
+    """The force suite's rows, and episode plots; ``task``: further ForceTracking keywords."""
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
     rows, examples = [], {}
@@ -95,7 +96,7 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                     for seed in seeds:
                         bar.set_postfix_str(f"{c.name}, {plant_name}, {d:g} mm, {kind}, seed {seed}")
                         f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d, plant=plant,
-                                                    backend=backend)
+                                                    backend=backend, **task)
                         bar.update()
                         sq.append(((f - t) ** 2).mean())
                         eff.append(u.mean())  # rollout's effort is already u²
@@ -232,6 +233,16 @@ def stimulation_table(rows) -> str:
     return "\n".join(lines)
 
 
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"not JSON ({e}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object of env keywords, got {text!r}")
+    return value
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", nargs="*", type=Path, default=CHECKPOINTS,
@@ -242,11 +253,14 @@ def main(argv=None):
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
     baselines.add_threads_argument(ap)
     ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
-    ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=list(PLANTS), help="plants (default: all)")
+    ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=None,
+                    help="plants of the force suite (default: all; the stimulation suite has its default plant alone)")
     ap.add_argument("--displacements", nargs="+", type=float, default=list(DISPLACEMENTS),
                     help="MT length displacements, mm (default: 0 1 8)")
-    ap.add_argument("--targets", nargs="+", choices=TARGET_KINDS, default=list(TARGET_KINDS),
-                    help="target kinds (default: all)")
+    ap.add_argument("--targets", nargs="+", choices=TARGET_KINDS, default=None,
+                    help="target kinds of the force suite (default: all; the stimulation suite mixes all in each batch)")
+    ap.add_argument("--env-kwargs", type=_json_object, default={}, metavar="JSON",
+                    help='further env keywords for every task evaluated, as a JSON object, e.g. \'{"fatigue_rate": 0.01}\'')
     ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default=BACKEND,
                     help=f"physics backend (default: {BACKEND}; compiling takes ~1 min per plant on 2 cores, eager is faster for small runs)")
     ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
@@ -263,10 +277,25 @@ def main(argv=None):
         missing = [f for f in ("args.json", "model.zip", "vecnormalize.pkl") if not (path / f).is_file()]
         if missing:
             ap.error(f"--checkpoint {path}: not a run folder of agents/train.py (no {', '.join(missing)})")
+    if args.env == ["stimulation"]:
+        given = [flag for flag, value in (("--plants", args.plants), ("--targets", args.targets)) if value is not None]
+        if given:
+            ap.error(f"{' and '.join(given)}: the stimulation suite has one plant and mixes every target kind; "
+                     "these apply to --env force")
+    args.plants = args.plants or list(PLANTS)
+    args.targets = args.targets or list(TARGET_KINDS)
     try:
         TaskConfig(displacement_mm=tuple(args.displacements))
     except ValueError as e:
         ap.error(f"--displacements: {e}")
+    fixed = sorted({"displacement_mm", "backend", "plant", "targets"} & set(args.env_kwargs))
+    if fixed:
+        ap.error(f"--env-kwargs: {', '.join(fixed)}: set by the suite (--displacements, --backend, --plants, --targets)")
+    for env in args.env:
+        try:  # the env's own checks: a typo names the closest keyword
+            (aflc_gym.StimulationTrackingEnv if env == "stimulation" else aflc_gym.ForceTrackingEnv)(**args.env_kwargs)
+        except (TypeError, ValueError) as e:
+            ap.error(f"--env-kwargs for --env {env}: {e}")
     writable_dir(args.out)
     learned = [Learned(p) for p in args.checkpoint]
     rows = []
@@ -275,13 +304,13 @@ def main(argv=None):
         if not args.no_baselines:
             controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
         rows += evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
-                         tuple(args.displacements), tuple(args.targets), args.backend)
+                         tuple(args.displacements), tuple(args.targets), args.backend, **args.env_kwargs)
     if "stimulation" in args.env:
         controllers = [c for c in learned if c.env == "stimulation"]
         if not args.no_baselines:
             controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
         rows += evaluate_stimulation(controllers, tuple(args.seeds), args.episodes, args.out, tuple(args.displacements),
-                                     args.backend)
+                                     args.backend, **args.env_kwargs)
     write_csv(rows, args.out)
     if "force" in args.env:
         print("\nForceTracking-v0: RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")

@@ -239,9 +239,13 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     real = matplotlib.figure.Figure.savefig
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
                         lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1])
+    rollout, calls = baselines.rollout, []
+    monkeypatch.setattr(baselines, "rollout", lambda *a, **k: (calls.append(k), rollout(*a, **k))[1])
     rows = evaluate.main(["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "millard-variant",
-                          "--displacements", "1", "--targets", "sine", "--backend", "eager", "--out", str(tmp_path)])
+                          "--displacements", "1", "--targets", "sine", "--backend", "eager", "--out", str(tmp_path),
+                          "--env-kwargs", '{"episode_steps": 60, "effort_weight": 0.02}'])
     assert {(e, p, d) for e, _, p, d, *_ in rows} == {("force", "millard-variant", 1.0)}
+    assert calls and all(k["episode_steps"] == 60 and k["effort_weight"] == 0.02 for k in calls)  # --env-kwargs reach the env
     assert len(rows) == 4  # the four baselines
     err = capsys.readouterr().err
     assert "evaluate" in err and "4/4" in err  # the progress bar

@@ -134,3 +134,23 @@ def test_pipeline_on_a_small_case():
     own = {m: e for d, s, r, m, src, e, _ in res.rmse if src == "own" and r == 10.0}
     paper = {m: e for d, s, r, m, src, e, _ in res.rmse if src == "millard" and r == 10.0}
     assert own["aflc1"] < paper["aflc1"]  # a model's own inverse fits its own data better
+
+
+@pytest.mark.parametrize("model", pipeline.MODELS)
+def test_inverse_activation_round_trips_through_the_static_equilibrium_and_clips_to_0_1(model):
+    """Forces (N) across the range a muscle can hold at rest, and beyond it: the activation found holds the force
+    in static equilibrium to round-off; a force above what full activation holds gives 1, none gives 0."""
+    params = aflc_gym.MuscleParams.cat_soleus()
+    rng = np.random.default_rng(3)
+    lmt = torch.tensor(params.reference_mt_length() + rng.uniform(-0.004, 0.004, 400))
+    mdl = get_model(model)
+    m = muscle_tensors(params, mdl, torch.float64, "cpu")
+    coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
+    rest = lambda a: muscle_step(static_equilibrium(lmt, a, m, mdl, coeffs), lmt, torch.zeros_like(lmt), a, 1e-3,  # noqa: E731
+                                 m, mdl, coeffs)[1].force
+    lo, hi = rest(torch.zeros_like(lmt)), rest(torch.ones_like(lmt))
+    force = lo + torch.tensor(rng.uniform(0.0, 1.0, 400)) * (hi - lo)
+    a = pipeline.inverse_activation(model, force, lmt, params)
+    torch.testing.assert_close(rest(a), force, rtol=0, atol=1e-9)
+    assert torch.equal(pipeline.inverse_activation(model, hi + 1.0, lmt, params), torch.ones_like(lmt))
+    assert torch.equal(pipeline.inverse_activation(model, torch.zeros_like(lmt), lmt, params), torch.zeros_like(lmt))

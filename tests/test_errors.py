@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym import MuscleParams, fit, population, validate
+from aflc_gym import MuscleParams, fit, population, validate, warmup
 from aflc_gym.curves import ActiveForceLengthCurve
 from aflc_gym.envs import Plant
 from aflc_gym.envs import speed as env_speed
@@ -51,6 +51,12 @@ CASES = [
     ("simulate: an (N, T) trial for N muscles",
      _simulate(np.full((3, 5), L0), params=SOLEUS.replace(max_isometric_force=torch.full((3,), 22.0))), ValueError,
      r"trials are \(T, N\), time first: transpose"),
+    ("warmup: a model the task does not take", lambda: warmup.plan(["stimulation"], [1], ["aflc1"]), ValueError,
+     "model must be one of hatze for this task, got 'aflc1'"),
+    ("warmup: num_envs 0", lambda: warmup.plan(["force"], [1, 0], []), ValueError,
+     "--num-envs must be positive integers, got 0"),
+    ("warmup: an unknown task", lambda: warmup.plan(["forc"], [1], []), ValueError,
+     "--tasks must be among force, stimulation, got 'forc'"),
     ("Plant: an unknown model", lambda: Plant("foo", SOLEUS), ValueError, "unknown model 'foo'"),
     ("Plant: an unknown coefficient", lambda: Plant("aflc1", SOLEUS, {"gama": 0.1}), TypeError, "no coefficient gama"),
     ("env: a keyword typo", lambda: gym.make("aflc_gym/ForceTracking-v0", displacment_mm=4), TypeError,
@@ -120,6 +126,17 @@ COMMANDS = [
     ("evaluate.py --seeds -1", ["agents/evaluate.py", "--seeds", "-1"], "--seeds must be non-negative"),
     ("evaluate.py --threads 0", ["agents/evaluate.py", "--threads", "0"], "--threads must be a positive integer"),
     ("evaluate.py --displacements 50", ["agents/evaluate.py", "--displacements", "50"], r"--displacements: .*\[0, 20\] mm"),
+    ("evaluate.py --plants with --env stimulation", ["agents/evaluate.py", "--env", "stimulation", "--plants", "default"],
+     "--plants: the stimulation suite has one plant"),
+    ("evaluate.py --targets with --env stimulation", ["agents/evaluate.py", "--env", "stimulation", "--targets", "step"],
+     "--targets: the stimulation suite .* mixes every target kind"),
+    ("evaluate.py --env-kwargs typo", ["agents/evaluate.py", "--env", "stimulation", "--env-kwargs", '{"fatigue_rat": 1}'],
+     "--env-kwargs for --env stimulation: .*unknown keyword 'fatigue_rat'; did you mean 'fatigue_rate'"),
+    ("evaluate.py --env-kwargs a force keyword for both tasks", ["agents/evaluate.py", "--env-kwargs", '{"fatigue_rate": 0.01}'],
+     "--env-kwargs for --env force: .*unknown keyword 'fatigue_rate'"),
+    ("evaluate.py --env-kwargs not an object", ["agents/evaluate.py", "--env-kwargs", "[1]"], "must be a JSON object"),
+    ("evaluate.py --env-kwargs the suite's own", ["agents/evaluate.py", "--env-kwargs", '{"backend": "eager"}'],
+     "--env-kwargs: backend: set by the suite"),
 ]
 
 

@@ -1,7 +1,10 @@
 """aflc_gym.exported: a function compiled ahead of time, its disk cache, and what makes it compile again."""
 import ast
+import json
+import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -198,10 +201,52 @@ def test_what_shapes_the_code_compiles_anew(cache, monkeypatch):
     check(step, (Spring(4.0), State(s.x[:1], s.v[:1]), {"force": torch.tensor([0.3])}, 0.01))  # a shape
     check(step, (*args()[:3], 0.02))  # a number
     assert len(packages(cache)) == 5
-    # A new torch, CPU or package source is another key.
+    # One not loaded for KEEP_DAYS days is removed at the next compile.
+    old = packages(cache)[0]
+    stale = time.time() - (exported.KEEP_DAYS + 1) * 86400
+    os.utime(old, (stale, stale))
+    # A new torch or CPU is another key.
     monkeypatch.setattr(exported, "_environment", lambda: "another torch")
     check(Exported(advance), args())
-    assert len(packages(cache)) == 6
+    assert len(packages(cache)) == 5 and old not in packages(cache) and not old.with_suffix(".json").exists()
+
+
+TRACED = """
+import torch
+import unused  # noqa: F401 - imported, not run by the export
+from helper import scale
+
+def step(x: torch.Tensor):
+    return scale(x) + 1.0
+"""
+
+
+def test_an_edit_of_the_traced_source_compiles_anew_in_place_and_others_keep_it(cache, monkeypatch):
+    """The package's manifest lists the source files its export ran: those changed, it is compiled again,
+    in its place; another file changed (one the export did not run), it is loaded."""
+    code = cache / "code"
+    code.mkdir()
+    (code / "traced.py").write_text(TRACED)
+    (code / "helper.py").write_text("def scale(x):\n    return 2.0 * x\n")
+    (code / "unused.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(code))
+    import traced
+
+    x = torch.tensor([1.0, 2.0])
+    assert Exported(traced.step)(x).tolist() == [3.0, 5.0]
+    [package] = packages(cache)
+    listed = json.loads(package.with_suffix(".json").read_text())["traced"]
+    assert {str(code / "traced.py"), str(code / "helper.py"), exported.__file__} <= set(listed)
+    assert not any(name.startswith(str(Path(torch.__file__).parent)) or name == str(code / "unused.py") for name in listed)
+    compiles = []
+    compile_ = torch._inductor.aoti_compile_and_package
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", lambda *a, **k: compiles.append(1) or compile_(*a, **k))
+    (code / "unused.py").write_text("X = 2\n")
+    Exported(traced.step)(x)
+    assert not compiles
+    (code / "helper.py").write_text("def scale(x):\n    return 2.0 * x  # edited\n")
+    Exported(traced.step)(x)
+    assert compiles == [1] and packages(cache) == [package]
 
 
 def test_refuses_gradients(cache):
