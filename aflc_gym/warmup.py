@@ -23,7 +23,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-#: Each task's env id and the config class that checks its keywords.
+#: Each task's Gymnasium env id.
 TASKS = {"force": "aflc_gym/ForceTracking-v0", "stimulation": "aflc_gym/StimulationTracking-v0"}
 
 
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", nargs="+", type=int, default=[1, 256],
                     help="numbers of environments (default: 1, and agents/train.py's 256); every number from 2 shares one compile")
     ap.add_argument("--models", nargs="+", default=[],
-                    help="muscle models (default: each task's own: aflc1 for force, hatze for stimulation)")
+                    help="muscle models, for every task given (default: each task's own: aflc1 for force, hatze for stimulation)")
     args = ap.parse_args(argv)
     try:
         jobs = plan(args.tasks, args.num_envs, args.models)
