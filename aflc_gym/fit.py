@@ -41,7 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -267,7 +267,7 @@ class _Problem:
         return torch.stack(out)
 
     def _forces(self, x, base: MuscleParams):
-        R, K = x.shape[0], len(self.trials)
+        K = len(self.trials)
         fields = {n: v.repeat_interleave(K) for n, v in self._columns(x, "param").items()}
         params = base.replace(**fields) if fields else base
         coeffs = {**self.coefficients, **{n: v.repeat_interleave(K) for n, v in self._columns(x, "coefficient").items()}}

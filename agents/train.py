@@ -218,7 +218,7 @@ def load_checkpoint(args: Args, out: Path):
     def broken(name, error):
         alt = out / "previous"
         hint = (f"The checkpoint before it is in {alt}: copy its files into {out} to resume from there."
-                if (alt / "model.zip").exists() else f"No earlier checkpoint is kept; start a new run (without --resume).")
+                if (alt / "model.zip").exists() else "No earlier checkpoint is kept; start a new run (without --resume).")
         return SystemExit(f"error: cannot resume from {out / name}: {type(error).__name__}: {error}. {hint}")
 
     try:

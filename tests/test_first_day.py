@@ -5,7 +5,6 @@ import shutil
 import subprocess
 import sys
 import sysconfig
-import time
 from pathlib import Path
 
 import numpy as np
@@ -160,16 +159,23 @@ def test_without_opensim_accuracy_says_what_to_install_and_speed_falls_back(monk
 # -- 4. --out is checked before the work ----------------------------------------
 
 
-def test_unwritable_out_fails_before_any_work(tmp_path):
+def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    start = time.perf_counter()
+    monkeypatch.setattr(pipeline, "run", lambda *a, **k: pytest.fail("benchmarked before checking --out"))
+    monkeypatch.setattr(bench_cli, "generate", lambda *a, **k: pytest.fail("generated before checking --out"))
     with pytest.raises(SystemExit, match="is not a writable folder"):
         bench_cli.benchmark_main(["--out", str(blocker / "sub")])
     with pytest.raises(SystemExit, match="is not a writable folder"):
         bench_cli.generate_main(["--out", str(blocker)])
-    assert time.perf_counter() - start < 5  # failed before the ~30 s run, not after it
     assert cli.writable_dir(tmp_path / "a" / "b").is_dir()
+
+
+def test_a_bad_data_folder_fails_before_out_is_made(tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="manifest.json: not found"):
+        bench_cli.benchmark_main(["--data", str(tmp_path / "missing"), "--out", str(out)])
+    assert not out.exists()
 
 
 # -- 6. dtypes -----------------------------------------------------------------

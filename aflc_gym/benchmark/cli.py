@@ -167,12 +167,12 @@ def benchmark_main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results/benchmark"),
                     help="folder for the CSVs and figures (default: results/benchmark)")
     args = ap.parse_args(argv)
-    writable_dir(args.out)
     start = time.perf_counter()
     try:
         manifest, recordings = dataset.load(args.data or dataset.shipped_data())
     except dataset.DataError as e:
         raise SystemExit(f"error: {e}") from None
+    writable_dir(args.out)  # after the data's checks, which write nothing; before the work
     synthetic = bool(manifest["synthetic"])
     stages = 1 + 5 + 2
     with tqdm(total=stages, desc="benchmark", unit="stage") as bar:
