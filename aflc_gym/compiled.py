@@ -10,7 +10,7 @@ import torch
 from torch._higher_order_ops.scan import scan
 
 from .codegen import KERNEL_CODEGEN
-from .exported import Exported
+from .exported import Exported, _describe
 from .models import MuscleState, _subset, muscle_step, newton_step
 from .simulation import _drive, _outputs, _tensors
 
@@ -73,7 +73,7 @@ def compiled(fn, batch, one=None):
         # The first call compiles for minutes and prints nothing of its own.
         _log.warning("aflc-gym: compiling %s for %s on %s with torch.compile at its first call per model and dtype "
                      "(~1 min on 2 cores; seconds from torch's disk cache in later processes)",
-                     getattr(target, "__qualname__", getattr(getattr(target, "func", None), "__qualname__", target)),
+                     _describe(getattr(target, "func", target)),
                      "batches" if batched else "one muscle", device)
 
         def call(*args):

@@ -442,6 +442,6 @@ class Exported:
                 torch._inductor.aoti_load_package(tmp)
             # The package is in place before its manifest: a manifest found is a package's.
             with written_beside(path.with_suffix(".json")) as tmp:
-                Path(tmp).write_text(json.dumps({"environment": _environment(), "traced": _hashes(traced)}, indent=1))
+                Path(tmp).write_text(json.dumps({"traced": _hashes(traced)}, indent=1))
         _prune(path.parent)
         _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)

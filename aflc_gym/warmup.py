@@ -45,6 +45,8 @@ def plan(tasks, num_envs, models) -> list[Job]:
     for n in num_envs:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"--num-envs must be positive integers, got {n!r}")
+    # Batches of 2 or more share one compile: the smallest serves them all.
+    sizes = [1] * (1 in num_envs) + sorted(n for n in set(num_envs) if n > 1)[:1]
     jobs = []
     for task in tasks:
         if task not in TASKS:
@@ -53,8 +55,6 @@ def plan(tasks, num_envs, models) -> list[Job]:
         for model in models or [""]:
             if model:
                 config_class(model=model, backend="compile")  # refuses a model the task does not take
-            # Batches of 2 or more share one compile: the smallest serves them all.
-            sizes = [1] * (1 in num_envs) + sorted(n for n in set(num_envs) if n > 1)[:1]
             jobs += [Job(task, n, model) for n in sizes]
     return jobs
 
