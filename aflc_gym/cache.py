@@ -1,12 +1,15 @@
-"""Where aflc-gym keeps what it builds once: curve tables, compiled packages."""
+"""Where aflc-gym keeps what it builds once (curve tables, compiled
+packages), and how long runs keep what each finished part produced."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["cache_dir", "written_beside"]
+__all__ = ["cache_dir", "written_beside", "part_path"]
 
 
 def cache_dir() -> Path:
@@ -28,3 +31,12 @@ def written_beside(path: Path):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def part_path(folder: Path, key: dict, suffix: str) -> Path:
+    """``folder/<hash of key><suffix>``: where a long run keeps one finished
+    part (a fit, a rollout), named by everything that determines it, so a
+    resumed run with other settings takes none of it. Values that are not
+    JSON enter ``key`` by their ``repr``."""
+    text = json.dumps(key, sort_keys=True, default=repr)
+    return Path(folder) / f"{hashlib.sha256(text.encode()).hexdigest()[:20]}{suffix}"

@@ -25,13 +25,18 @@ the others go on.
 ``aflc-gym fit-many`` is the command line: it prints a markdown table and
 writes ``fit_many.csv`` with the columns ``data,model,quantity,value,
 standard_error,on_bound,rmse_n,node,error``, one row per fitted quantity
-(activation levels as ``activation[GROUP]``).
+(activation levels as ``activation[GROUP]``). Each data set's rows are kept
+in ``--out``/data_sets as its fit finishes, named by a hash of the data set's
+path and ``trials.csv``, the model and the fit's settings: ``--resume`` takes
+those and fits only the rest.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import csv
+import hashlib
+import json
 import math
 import os
 from pathlib import Path
@@ -41,7 +46,7 @@ import torch
 from tqdm import tqdm
 
 from . import fit as fitting
-from .cache import written_beside
+from .cache import part_path, written_beside
 from .cli import writable_dir
 from .params import MuscleParams
 
@@ -149,14 +154,25 @@ def error_text(error: BaseException) -> str:
     return f"{type(cause).__name__}: {cause}"
 
 
+def _part_key(folder: str, model: str, free: dict, fit_kwargs: dict) -> dict:
+    """What a data set's fit depends on: the data (path and content), model, bounds, settings."""
+    data = Path(folder) / "trials.csv"
+    content = hashlib.sha256(data.read_bytes()).hexdigest() if data.is_file() else None
+    return {"data": folder, "trials.csv": content, "model": model, "free": free, "fit": fit_kwargs}
+
+
 def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpus_per_task: int = 1,
-             progress: bool = True, **fit_kwargs) -> list[dict]:
+             progress: bool = True, keep: Path | None = None, resume: bool = False, **fit_kwargs) -> list[dict]:
     """Fit ``model``'s ``free`` quantities to every data set in ``folders``, one
     Ray task each; rows as in ``fit_many.csv`` (see the module docstring).
 
     address: a Ray cluster ("auto", or host:port); default ``RAY_ADDRESS``, else
         a local Ray on this machine's CPUs. An already initialised Ray is used
         as it is.
+    keep: a folder where each data set's rows are written (as JSON, named by
+        :func:`aflc_gym.cache.part_path`) as soon as its fit succeeds.
+    resume: take the rows kept in ``keep`` for the same data and settings
+        instead of fitting again; Ray is not started if nothing is left.
     fit_kwargs: passed to :func:`aflc_gym.fit.fit` (``restarts``, ``params``, ...).
     """
     try:
@@ -168,22 +184,33 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         raise ValueError("fit_many needs at least one data set")
     if not isinstance(cpus_per_task, int) or cpus_per_task < 1:
         raise ValueError(f"cpus_per_task must be a positive integer, got {cpus_per_task!r}")
+    if resume and keep is None:
+        raise ValueError("resume takes the rows kept in keep: give keep")
     fitting.check(model, free, **fit_kwargs)  # before Ray starts: a typo costs no cluster, and no result file
-    with ray_session(address):
-        task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
-        # Workers do not share the driver's working directory: pass absolute paths.
-        pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task): folder
-                   for folder in folders}
-        results = {}
-        with tqdm(total=len(folders), desc="fit-many", unit="data set", disable=not progress) as bar:
-            while pending:
-                (ref,), _ = ray.wait(list(pending), num_returns=1)
-                folder = pending.pop(ref)
-                try:
-                    results[folder] = _rows(folder, model, ray.get(ref))
-                except ray.exceptions.RayTaskError as e:
-                    results[folder] = _rows(folder, model, None, error_text(e))
-                bar.update()
+    parts = {f: part_path(keep, _part_key(f, model, free, fit_kwargs), ".json") for f in folders} if keep else {}
+    results = {f: json.loads(parts[f].read_text()) for f in folders if resume and parts[f].is_file()}
+    todo = [f for f in folders if f not in results]
+    if results and progress:
+        print(f"resume: {len(results)} of {len(folders)} data sets already fitted in {keep}")
+    if todo:
+        with ray_session(address):
+            task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
+            # Workers do not share the driver's working directory: pass absolute paths.
+            pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task): folder
+                       for folder in todo}
+            with tqdm(total=len(todo), desc="fit-many", unit="data set", disable=not progress) as bar:
+                while pending:
+                    (ref,), _ = ray.wait(list(pending), num_returns=1)
+                    folder = pending.pop(ref)
+                    try:
+                        results[folder] = _rows(folder, model, ray.get(ref))
+                    except ray.exceptions.RayTaskError as e:
+                        results[folder] = _rows(folder, model, None, error_text(e))
+                    else:
+                        if keep:
+                            with written_beside(parts[folder]) as tmp:
+                                Path(tmp).write_text(json.dumps(results[folder]))
+                    bar.update()
     return [row for folder in folders for row in results[folder]]
 
 
@@ -213,6 +240,9 @@ def main(argv=None):
     ap.add_argument("--address", default=None,
                     help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else a local Ray on this machine)")
     ap.add_argument("--out", type=Path, default=Path("results/fit_many"), help="folder for fit_many.csv (default: results/fit_many)")
+    ap.add_argument("--resume", action="store_true",
+                    help="take the data sets an earlier run in --out fitted with the same data and settings "
+                         "(--out/data_sets), fit the rest")
     args = ap.parse_args(argv)
     try:
         import ray  # noqa: F401, PLC0415
@@ -222,9 +252,12 @@ def main(argv=None):
     try:
         params = MuscleParams.load(args.params) if args.params else None
         rows = fit_many(args.data, args.model, dict(args.free), address=args.address, cpus_per_task=args.cpus_per_task,
-                        restarts=args.restarts, params=params)
+                        keep=out / "data_sets", resume=args.resume, restarts=args.restarts, params=params)
     except (OSError, TypeError, ValueError) as e:  # the arguments, checked before Ray starts
         raise SystemExit(f"aflc-gym fit-many: {e}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(f"\ninterrupted: the data sets fitted so far are kept in {out / 'data_sets'}; "
+                         "run again with --resume to fit the rest") from None
     # A run with a failed data set does not replace an earlier result.
     failed = any(r["error"] for r in rows)
     path = out / ("fit_many.failed.csv" if failed and (out / "fit_many.csv").exists() else "fit_many.csv")

@@ -23,12 +23,17 @@ Writes ``eval.csv`` (env, controller, plant, displacement_mm, period:
 episode, first half or second half; rmse_percent: RMS of force − target in
 % of f_o; effort: mean squared excitation, or mean delivered charge rate /
 max rate × recruitment) and ``episodes_<controller>.png`` under ``--out``,
-and prints the tables.
+and prints the tables. Each finished rollout's result is kept in
+``--out``/rollouts, named by a hash of everything that determines it (the
+controller with its gains or checkpoint, plant, condition, seed, episodes,
+backend, env keywords): ``--resume`` takes those and runs only the rest, so
+an interrupted evaluation loses at most the rollout it was in.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import pickle
 import sys
@@ -41,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import aflc_gym  # noqa: E402
+from aflc_gym.cache import part_path, written_beside  # noqa: E402
 from aflc_gym.curves import TendonForceLengthCurve  # noqa: E402
 from aflc_gym.envs import Plant  # noqa: E402
 from aflc_gym.cli import writable_dir  # noqa: E402
@@ -72,6 +78,11 @@ class Learned:
         self.name = args["algo"] if self.env == "force" else f"stim-{args['algo']}"
         self.model = (PPO if args["algo"] == "ppo" else SAC).load(path / "model.zip", device="cpu")
         self.norm = pickle.loads((path / "vecnormalize.pkl").read_bytes())
+        files = (path / "model.zip").read_bytes() + (path / "vecnormalize.pkl").read_bytes()
+        self._digest = hashlib.sha256(files).hexdigest()[:16]
+
+    def __repr__(self):  # what a kept rollout of this policy is keyed on: the trained files, not where they are
+        return f"Learned({self.name}, sha256 {self._digest})"
 
     def reset(self, n):
         pass
@@ -80,9 +91,24 @@ class Learned:
         return self.model.predict(self.norm.normalize_obs(obs), deterministic=True)[0]
 
 
+def kept(folder: Path, resume: bool, key: dict, compute) -> dict:
+    """``compute()``'s arrays, saved in ``folder`` under a name hashed from
+    ``key`` when it returns; with ``resume``, read from that file instead
+    where it exists."""
+    path = part_path(folder, key, ".npz")
+    if resume and path.is_file():
+        with np.load(path) as saved:
+            return {k: saved[k] for k in saved.files if k != "key"}
+    result = compute()
+    with written_beside(path) as tmp:
+        np.savez(tmp, key=json.dumps(key, default=repr), **result)
+    return result
+
+
 def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
-             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND, **task):
-    """The force suite's rows, and episode plots; ``task``: further ForceTracking keywords."""
+             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND, resume=False, **task):
+    """The force suite's rows, and episode plots; ``task``: further ForceTracking
+    keywords. Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
     rows, examples = [], {}
@@ -95,13 +121,21 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                 for kind in targets:
                     for seed in seeds:
                         bar.set_postfix_str(f"{c.name}, {plant_name}, {d:g} mm, {kind}, seed {seed}")
-                        f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d, plant=plant,
-                                                    backend=backend, **task)
+
+                        def run():
+                            f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d,
+                                                        plant=plant, backend=backend, **task)
+                            # rollout's effort is already u²; the first episode is kept for the plots
+                            return {"sq": ((f - t) ** 2).mean(), "effort": u.mean(), "force": f[:, 0], "target": t[:, 0]}
+
+                        key = {"env": "force", "controller": repr(c), "plant": repr(plant), "displacement_mm": d,
+                               "target": kind, "seed": seed, "episodes": episodes, "backend": backend, "task": task}
+                        r = kept(out / "rollouts", resume, key, run)
                         bar.update()
-                        sq.append(((f - t) ** 2).mean())
-                        eff.append(u.mean())  # rollout's effort is already u²
+                        sq.append(r["sq"])
+                        eff.append(r["effort"])
                         if plant_name == next(iter(plants)) and seed == seeds[0]:
-                            examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", f[:, 0], t[:, 0]))
+                            examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", r["force"], r["target"]))
                 rows.append(("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
     bar.close()
     _plots(examples, out, next(iter(plants)), seeds[0])
@@ -109,9 +143,10 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
 
 
 def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"),
-                         displacements=DISPLACEMENTS, backend=BACKEND, **task):
+                         displacements=DISPLACEMENTS, backend=BACKEND, resume=False, **task):
     """The stimulation suite's rows, and an episode plot per controller;
-    ``task``: further StimulationTracking keywords (e.g. a shorter ``episode_steps``)."""
+    ``task``: further StimulationTracking keywords (e.g. a shorter
+    ``episode_steps``). Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
     rows = []
@@ -121,36 +156,50 @@ def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path
             err, eff = [], []
             for seed in seeds:
                 bar.set_postfix_str(f"{c.name}, {d:g} mm, seed {seed}")
-                f, t, u = baselines.rollout(c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend, **task)
+
+                def run():
+                    f, t, u = baselines.rollout(c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend,
+                                                **task)
+                    # per step, over the episodes
+                    return {"sq": ((f - t) ** 2).mean(1, dtype=np.float64), "effort": u.mean(1, dtype=np.float64)}
+
+                key = {"env": "stimulation", "controller": repr(c), "displacement_mm": d, "seed": seed,
+                       "episodes": episodes, "backend": backend, "task": task}
+                r = kept(out / "rollouts", resume, key, run)
                 bar.update()
-                err.append((f - t) ** 2)
-                eff.append(u)
-            err, eff = np.concatenate(err, 1), np.concatenate(eff, 1)
+                err.append(r["sq"])
+                eff.append(r["effort"])
+            # Every seed has as many episodes: the mean over all episodes is the mean of the seeds' means.
+            err, eff = np.mean(err, 0), np.mean(eff, 0)
             half = len(err) // 2
             for period, part in (("episode", slice(None)), ("first half", slice(None, half)), ("second half", slice(half, None))):
                 rows.append(("stimulation", c.name, "default", d, period, 100 * np.sqrt(err[part].mean()) / fo,
                              float(eff[part].mean())))
-        _stim_plot(c, out, seeds[0], backend=backend, **task)
+        _stim_plot(c, out, seeds[0], resume=resume, backend=backend, **task)
     bar.close()
     return rows
 
 
-def _stim_plot(controller, out: Path, seed: int, displacement=1.0, **task):
-    """One stimulation episode: target and force, rate, recruitment, fatigue."""
+def _stim_plot(controller, out: Path, seed: int, displacement=1.0, resume=False, **task):
+    """One stimulation episode: target and force, rate, recruitment, fatigue
+    (its trace kept under ``out``/rollouts as the suite's rollouts are)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=displacement, **task)
-    obs, _ = env.reset(seed=seed)
-    controller.reset(1)
-    cfg = env.config
-    trace = []
-    for _ in range(cfg.episode_steps - 1):  # the last step would show the next episode (autoreset)
-        obs, *_ = env.step(controller(obs))
-        trace.append(record(cfg, env.state))  # what the env renders: time, target, force, rate, recruitment, fatigue
-    time, target, force, rate, recruitment, fatigued = np.array(trace).T
+    def run():
+        env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=displacement, **task)
+        obs, _ = env.reset(seed=seed)
+        controller.reset(1)
+        trace = []
+        for _ in range(env.config.episode_steps - 1):  # the last step would show the next episode (autoreset)
+            obs, *_ = env.step(controller(obs))
+            trace.append(record(env.config, env.state))  # what the env renders: time, target, force, rate, recruitment, fatigue
+        return {"trace": np.array(trace)}
+
+    key = {"plot": "stimulation", "controller": repr(controller), "displacement_mm": displacement, "seed": seed, "task": task}
+    time, target, force, rate, recruitment, fatigued = kept(out / "rollouts", resume, key, run)["trace"].T
     fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
     axes[0].plot(time, target, "k--", lw=1, label="target")
     axes[0].plot(time, force, "C0", lw=1, label="force")
@@ -170,7 +219,7 @@ def _stim_plot(controller, out: Path, seed: int, displacement=1.0, **task):
 
 
 def write_csv(rows, out: Path):
-    with open(out / "eval.csv", "w", newline="") as fh:
+    with written_beside(out / "eval.csv") as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["env", "controller", "plant", "displacement_mm", "period", "rmse_percent", "effort"])
         w.writerows((env, c, p, f"{d:g}", period, f"{r:.3f}", f"{e:.4f}") for env, c, p, d, period, r, e in rows)
@@ -265,6 +314,9 @@ def main(argv=None):
                     help=f"physics backend (default: {BACKEND}; compiling takes ~1 min per plant on 2 cores, eager is faster for small runs)")
     ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
     ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
+    ap.add_argument("--resume", action="store_true",
+                    help="take the rollouts an earlier run in --out finished with the same settings (--out/rollouts), "
+                         "run the rest")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
@@ -299,18 +351,22 @@ def main(argv=None):
     writable_dir(args.out)
     learned = [Learned(p) for p in args.checkpoint]
     rows = []
-    if "force" in args.env:
-        controllers = [c for c in learned if c.env == "force"]
-        if not args.no_baselines:
-            controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
-        rows += evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
-                         tuple(args.displacements), tuple(args.targets), args.backend, **args.env_kwargs)
-    if "stimulation" in args.env:
-        controllers = [c for c in learned if c.env == "stimulation"]
-        if not args.no_baselines:
-            controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
-        rows += evaluate_stimulation(controllers, tuple(args.seeds), args.episodes, args.out, tuple(args.displacements),
-                                     args.backend, **args.env_kwargs)
+    try:
+        if "force" in args.env:
+            controllers = [c for c in learned if c.env == "force"]
+            if not args.no_baselines:
+                controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
+            rows += evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
+                             tuple(args.displacements), tuple(args.targets), args.backend, args.resume, **args.env_kwargs)
+        if "stimulation" in args.env:
+            controllers = [c for c in learned if c.env == "stimulation"]
+            if not args.no_baselines:
+                controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
+            rows += evaluate_stimulation(controllers, tuple(args.seeds), args.episodes, args.out,
+                                         tuple(args.displacements), args.backend, args.resume, **args.env_kwargs)
+    except KeyboardInterrupt:
+        raise SystemExit(f"\ninterrupted: the finished rollouts are kept in {args.out / 'rollouts'}; "
+                         "run again with --resume to run the rest") from None
     write_csv(rows, args.out)
     if "force" in args.env:
         print("\nForceTracking-v0: RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")

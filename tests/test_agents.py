@@ -250,3 +250,36 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     err = capsys.readouterr().err
     assert "evaluate" in err and "4/4" in err  # the progress bar
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)
+
+
+def test_an_interrupted_evaluation_keeps_its_rollouts_and_resumes(tmp_path, monkeypatch, capsys):
+    """Stopped after two of four rollouts: eval.csv of an earlier run is left as
+    it was, and --resume runs only the other two, to the same rows as one
+    uninterrupted run."""
+    flags = ["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "default",
+             "--displacements", "0", "--targets", "sine", "--backend", "eager", "--env-kwargs", '{"episode_steps": 20}']
+    whole = evaluate.main(flags + ["--out", str(tmp_path / "whole")])
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "eval.csv").write_text("an earlier result\n")
+    rollout, calls = baselines.rollout, []
+
+    def stopped_after_two(*a, **k):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(a[0].name)
+        return rollout(*a, **k)
+
+    monkeypatch.setattr(baselines, "rollout", stopped_after_two)
+    with pytest.raises(SystemExit, match="interrupted: .* --resume"):
+        evaluate.main(flags + ["--out", str(out)])
+    assert (out / "eval.csv").read_text() == "an earlier result\n"
+    assert len(list((out / "rollouts").glob("*.npz"))) == 2
+    monkeypatch.setattr(baselines, "rollout", lambda *a, **k: (calls.append(a[0].name), rollout(*a, **k))[1])
+    resumed = evaluate.main(flags + ["--out", str(out), "--resume"])
+    assert calls == ["pid", "feedforward-pi", "constant", "zero"]  # the first two were not run again
+    assert resumed == whole
+    assert (out / "eval.csv").read_text() == (tmp_path / "whole" / "eval.csv").read_text()
+    capsys.readouterr()
+    changed = evaluate.main(flags[:-1] + ['{"episode_steps": 21}', "--out", str(out), "--resume"])
+    assert len(calls) == 8 and changed != whole  # other settings: nothing is taken from the earlier rollouts

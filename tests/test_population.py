@@ -1,5 +1,6 @@
 """Population fits through Ray (issue 12): fit-many on a local two-node cluster."""
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,6 +77,31 @@ def test_fit_many_command_writes_its_table(tmp_path, cluster, capsys):
                             "max_isometric_force=5:80", "--restarts", "2", "--out", str(tmp_path / "out")])
     assert code == 1 and (tmp_path / "out" / "fit_many.csv").read_bytes() == good
     assert "header" in (tmp_path / "out" / "fit_many.failed.csv").read_text()
+
+
+def test_fit_many_resume_takes_the_finished_data_sets_without_fitting_them_again(tmp_path, cluster, monkeypatch, capsys):
+    folders = [str(_data_set(tmp_path / f"s{i}", g)) for i, g in enumerate(GAMMAS[:2])]
+    flags = ["--free", "gamma=0:3", "activation=0:1", "--out", str(tmp_path / "out")]
+    assert population.main(["--data", folders[0], "--restarts", "2"] + flags) == 0
+    assert len(list((tmp_path / "out" / "data_sets").glob("*.json"))) == 1
+    alone = (tmp_path / "out" / "fit_many.csv").read_text()
+    assert population.main(["--data", *folders, "--restarts", "2", "--resume"] + flags) == 0
+    assert "resume: 1 of 2 data sets already fitted" in capsys.readouterr().out
+    both = (tmp_path / "out" / "fit_many.csv").read_text()
+    assert both.startswith(alone)  # the kept rows, as they were
+    # All kept: Ray is not started, and the table is the same.
+    with monkeypatch.context() as m:
+        m.setattr(population, "ray_session", None)
+        assert population.main(["--data", *folders, "--restarts", "2", "--resume"] + flags) == 0
+    assert (tmp_path / "out" / "fit_many.csv").read_text() == both
+    assert "resume: 2 of 2" in capsys.readouterr().out
+    # Other settings, or other data, take nothing kept.
+    assert population.main(["--data", *folders, "--restarts", "3", "--resume"] + flags) == 0
+    assert "resume:" not in capsys.readouterr().out
+    trials = Path(folders[0]) / "trials.csv"
+    trials.write_text(trials.read_text().replace("a=0.2", "a=0.25"))
+    assert population.main(["--data", *folders, "--restarts", "2", "--resume"] + flags) == 0
+    assert "resume: 1 of 2 data sets already fitted" in capsys.readouterr().out
 
 
 def test_without_ray_fit_many_says_what_to_install(monkeypatch, tmp_path):
