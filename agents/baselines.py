@@ -1,8 +1,9 @@
 """Classical controllers for both tracking tasks, batched over environments.
 
-Each controller reads the same observation as the learned policy (see
-``aflc_gym.envs.task``). For ``ForceTracking-v0`` they return excitations of
-shape (N, 1):
+Each controller reads the same observation as the learned policy, where
+the env's ``config.observation_layout`` says its quantities are (given at
+``reset(n, config)``, before each batch of episodes). For
+``ForceTracking-v0`` they return excitations of shape (N, 1):
 
 - ``zero``: no stimulation.
 - ``constant``: one excitation for every step (tuned).
@@ -57,20 +58,13 @@ from aflc_gym.envs import task  # noqa: E402
 from aflc_gym.envs.task import LENGTH_SCALE, StimulationConfig  # noqa: E402
 
 TRAIN_SEEDS = (1, 2, 3)
-# Observation layout (aflc_gym.envs.task.observe), with the default 5 preview steps.
-FORCE, TARGET, LENGTH = 0, 1, 7
-
-
-def _preview(obs, k):
-    """Target k control steps ahead; k may be an (N,) array."""
-    return obs[np.arange(len(obs)), TARGET + np.asarray(k, dtype=int)]
 
 
 @dataclass
 class Zero:
     name = "zero"
 
-    def reset(self, n):
+    def reset(self, n, config):
         pass
 
     def __call__(self, obs):
@@ -82,7 +76,7 @@ class Constant:
     level: float = 0.4
     name = "constant"
 
-    def reset(self, n):
+    def reset(self, n, config):
         pass
 
     def __call__(self, obs):
@@ -101,9 +95,22 @@ class PID:
     dt: float = 0.01
     name = "pid"
 
-    def reset(self, n):
+    def reset(self, n, config):
         self._integral = np.zeros(n)
         self._last = None
+        self._at = config.observation_layout
+        self._lref = config.reference_length  # m: the observed MT length is relative to it
+
+    def _error(self, obs):
+        return obs[:, self._at["target"]] - obs[:, self._at["force"]]
+
+    def _preview(self, obs, k):
+        """Target (/ f_o) k control steps ahead; k may be an (N,) array."""
+        return obs[np.arange(len(obs)), self._at["target"] + np.asarray(k, dtype=int)]
+
+    def _mt_length(self, obs):
+        """MT length, m."""
+        return self._lref + obs[:, self._at["mt_length"]] * LENGTH_SCALE
 
     def _feedback(self, error, base):
         derivative = np.zeros_like(error) if self._last is None else (error - self._last) / self.dt
@@ -115,7 +122,7 @@ class PID:
         return np.clip(u, 0, 1).astype(np.float32)[:, None]
 
     def __call__(self, obs):
-        return self._feedback(obs[:, TARGET] - obs[:, FORCE], 0.0)
+        return self._feedback(self._error(obs), 0.0)
 
 
 @dataclass
@@ -132,14 +139,12 @@ class FeedforwardPI(PID):
 
     def __post_init__(self):
         self.params = self.params or aflc_gym.MuscleParams.cat_soleus()
-        self._lref = self.params.reference_mt_length()
 
     def __call__(self, obs):
         fo = self.params.max_isometric_force
-        lmt = self._lref + obs[:, LENGTH] * LENGTH_SCALE
-        target = _preview(obs, self.lead) * fo
-        ff = inverse_activation(self.model, target, lmt, self.params).numpy()
-        return self._feedback(obs[:, TARGET] - obs[:, FORCE], ff)
+        target = self._preview(obs, self.lead) * fo
+        ff = inverse_activation(self.model, target, self._mt_length(obs), self.params).numpy()
+        return self._feedback(self._error(obs), ff)
 
 
 @dataclass
@@ -148,7 +153,7 @@ class StimConstant:
     recruitment: float | np.ndarray = 0.4
     name = "stim-constant"
 
-    def reset(self, n):
+    def reset(self, n, config):
         pass
 
     def __call__(self, obs):
@@ -208,13 +213,11 @@ class StimFeedforwardPI(StimPID):
 
     def __post_init__(self):
         self.params = StimulationConfig().params
-        self._lref = self.params.reference_mt_length()
         self._maps = {}
 
     def __call__(self, obs):
         fo = self.params.max_isometric_force
-        lmt = self._lref + obs[:, LENGTH] * LENGTH_SCALE
-        activation = inverse_activation("aflc1", _preview(obs, self.lead) * fo, lmt, self.params).numpy()
+        activation = inverse_activation("aflc1", self._preview(obs, self.lead) * fo, self._mt_length(obs), self.params).numpy()
         recruitment = np.broadcast_to(self.recruitment, activation.shape)
         ff = np.empty_like(activation)
         for r in np.unique(recruitment):
@@ -223,7 +226,7 @@ class StimFeedforwardPI(StimPID):
             rates, acts = self._maps[float(r)]
             here = recruitment == r
             ff[here] = np.interp(activation[here], acts, rates)
-        rate = self._feedback(obs[:, TARGET] - obs[:, FORCE], ff)[:, 0]
+        rate = self._feedback(self._error(obs), ff)[:, 0]
         return np.stack([rate, recruitment], 1).astype(np.float32)
 
 
@@ -237,15 +240,16 @@ def rollout(controller, seed, episodes, env="force", repeat: int | None = None, 
     if repeat is not None:
         venv.state = task.take(venv.state, torch.arange(episodes) % repeat)
         obs = task.observe(venv.config, venv.state).numpy()
-    controller.reset(episodes)
+    controller.reset(episodes, venv.config)
     fo = venv.config.params.max_isometric_force
+    at = venv.config.observation_layout
     force, target, effort = [], [], []
     for _ in range(venv.config.episode_steps):
         action = controller(obs)
         obs, _, _, _, info = venv.step(action)
         last = info.get("final_obs", obs)
-        force.append(last[:, FORCE] * fo)
-        target.append(last[:, TARGET] * fo)
+        force.append(last[:, at["force"]] * fo)
+        target.append(last[:, at["target"]] * fo)
         sent = np.clip(np.asarray(action, dtype=np.float32).reshape(episodes, -1), 0, 1)
         effort.append(venv.config.drive.effort(torch.from_numpy(sent)).numpy())
     return np.array(force), np.array(target), np.array(effort)

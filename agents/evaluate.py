@@ -84,7 +84,7 @@ class Learned:
     def __repr__(self):  # what a kept rollout of this policy is keyed on: the trained files, not where they are
         return f"Learned({self.name}, sha256 {self._digest})"
 
-    def reset(self, n):
+    def reset(self, n, config):
         pass
 
     def __call__(self, obs):
@@ -191,7 +191,7 @@ def _stim_plot(controller, out: Path, seed: int, displacement=1.0, resume=False,
     def run():
         env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=displacement, **task)
         obs, _ = env.reset(seed=seed)
-        controller.reset(1)
+        controller.reset(1, env.config)
         trace = []
         for _ in range(env.config.episode_steps - 1):  # the last step would show the next episode (autoreset)
             obs, *_ = env.step(controller(obs))

@@ -26,7 +26,7 @@ def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVector
     target = torch.full_like(env.state.target, level * env.state.target.max().item() / 0.8)
     env.state = env.state._replace(target=target)
     obs = aflc_gym.envs.task.observe(env.config, env.state).numpy()
-    controller.reset(n)
+    controller.reset(n, env.config)
     errors = []
     for _ in range(steps - 1):
         obs = env.step(controller(obs))[0]

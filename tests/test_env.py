@@ -314,3 +314,22 @@ def test_env_signatures_show_the_task_keywords(env_class, config_class):
         if f.init:
             assert parameters[f.name].kind is inspect.Parameter.KEYWORD_ONLY
     assert parameters["model"].default == config_class().model
+
+
+@pytest.mark.parametrize("env", [aflc_gym.ForceTrackingVectorEnv, aflc_gym.StimulationTrackingVectorEnv])
+@pytest.mark.parametrize("preview_steps", [0, 3])
+def test_observation_layout_names_each_quantity(env, preview_steps):
+    env = env(3, preview_steps=preview_steps, displacement_mm=8.0, output="torch")
+    env.reset(seed=4)
+    cfg, at = env.config, env.config.observation_layout
+    obs, *_ = env.step(torch.full((3, len(cfg.drive.action_names)), 0.7))
+    s, p = env.state, cfg.params
+    fo = p.max_isometric_force
+    torch.testing.assert_close(obs[:, at["force"]], (s.force / fo).float())
+    torch.testing.assert_close(obs[:, at["target"]], (s.target[:, 1] / fo).float())
+    torch.testing.assert_close(obs[:, at["targets"]], (s.target[:, 1:2 + preview_steps] / fo).float())
+    torch.testing.assert_close(obs[:, at["mt_length"]], ((s.mt_length[:, 1] - cfg.reference_length) / task.LENGTH_SCALE).float())
+    velocity = (s.mt_length[:, 2] - s.mt_length[:, 1]) / cfg.control_dt
+    torch.testing.assert_close(obs[:, at["mt_velocity"]], (velocity / (p.max_contraction_velocity * p.optimal_fiber_length)).float())
+    torch.testing.assert_close(obs[:, at["previous_action"]], torch.full((3, len(cfg.drive.action_names)), 0.7))
+    assert obs.shape[1] == cfg.observation_size == at["previous_action"].stop

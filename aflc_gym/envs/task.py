@@ -96,8 +96,8 @@ class TaskConfig:
     """Constants of the force-tracking task; every field is documented in the Gymnasium env.
 
     Frozen (and its dicts copied): the compiled single env's code holds their
-    values, and the reachable force is cached; ``dataclasses.replace`` makes
-    another.
+    values, and what is derived from them is cached by value
+    (:func:`_derived`); ``dataclasses.replace`` makes another.
     """
 
     drive_name: ClassVar[str] = "excitation"
@@ -116,8 +116,6 @@ class TaskConfig:
     randomize_coefficients: float = 0.0
     plant: Plant | None = None
     backend: str = "eager"
-    _reachable: tuple | None = field(default=None, init=False, repr=False, compare=False)
-    _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "coefficients", dict(self.coefficients))
@@ -169,6 +167,17 @@ class TaskConfig:
     @property
     def observation_size(self) -> int:
         return 4 + self.preview_steps + len(self.drive.action_names)
+
+    @property
+    def observation_layout(self) -> dict[str, int | slice]:
+        """Where each quantity sits in an observation (:func:`observe`):
+        ``force`` (/ f_o), ``target`` (/ f_o, now; the previewed ones follow
+        it: ``targets``), ``mt_length`` ((MT length − reference) / 1 cm),
+        ``mt_velocity`` (/ (v_max l_opt)), ``previous_action``. A column is an
+        index, a group of columns a slice: ``obs[:, layout["force"]]`` is (N,)."""
+        p, a = self.preview_steps, len(self.drive.action_names)
+        return {"force": 0, "target": 1, "targets": slice(1, 2 + p), "mt_length": 2 + p, "mt_velocity": 3 + p,
+                "previous_action": slice(4 + p, 4 + p + a)}
 
     @cached_property
     def plant_spec(self) -> Plant:
@@ -412,6 +421,17 @@ class TaskState(NamedTuple):
     plant: tuple  # (MuscleTensors, coefficients, drive params) of the plant, batched when randomised
 
 
+@functools.lru_cache(maxsize=32)
+def _by_repr(text: str) -> dict:
+    return {}
+
+
+def _derived(cfg: TaskConfig) -> dict:
+    """A cache of what is solved once per config, shared by equal configs:
+    a config's repr holds every field's value (floats exactly)."""
+    return _by_repr(repr(cfg))
+
+
 def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
     """Force (N) of the nominal muscle at full drive, at rest, at ``lmt``.
 
@@ -420,7 +440,8 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
     float64) and interpolated linearly; the grid spacing is 0.05 mm, so the
     interpolation error is far below the target profiles' resolution.
     """
-    if cfg._reachable is None:
+    kept = _derived(cfg)
+    if "reachable" not in kept:
         model = get_model(cfg.model)
         m = muscle_tensors(cfg.params, model, torch.float64, "cpu")
         coeffs = coupling_coefficients(cfg.model, None, torch.float64, "cpu", **cfg.coefficients)
@@ -430,8 +451,8 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
                               dtype=torch.float64)
         full = cfg.full_drive * torch.ones_like(grid)
         _, out = at_rest(grid, full, m, model, coeffs)
-        object.__setattr__(cfg, "_reachable", (float(grid[0]), float(grid[1] - grid[0]), out.force))
-    start, step, force = cfg._reachable
+        kept["reachable"] = (float(grid[0]), float(grid[1] - grid[0]), out.force)
+    start, step, force = kept["reachable"]
     force = force.to(device=lmt.device, dtype=lmt.dtype)
     u = ((lmt - start) / step).clamp(0, len(force) - 1)
     i = u.floor().clamp(max=len(force) - 2)
@@ -513,12 +534,13 @@ def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m
     """
     fixed = cfg.randomize == 0 and cfg.randomize_coefficients == 0
     key = (mt_length.shape[0], mt_length.device, mt_length.dtype)
-    kept = cfg._starts.get(key)
+    starts = _derived(cfg).setdefault("starts", {})
+    kept = starts.get(key)
     if not (fixed and kept is not None and torch.equal(kept[0], mt_length) and torch.equal(kept[1], activation)):
         muscle, out = at_rest(mt_length, activation, m, get_model(cfg.plant_spec.model), coeffs)
         kept = (mt_length.clone(), activation.clone(), muscle, out.force)
         if fixed:
-            cfg._starts[key] = kept
+            starts[key] = kept
     # Copies: a caller may change its state in place, and the next episode must not see it.
     return MuscleState(*(x.clone() for x in kept[2])), kept[3].clone()
 
@@ -544,7 +566,8 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
 
 
 def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
-    """(N, observation_size) float32 observations."""
+    """(N, observation_size) float32 observations, laid out as
+    :attr:`TaskConfig.observation_layout` says."""
     p = cfg.params
     fo = p.max_isometric_force
     rows = torch.arange(s.target.shape[0], device=s.target.device)[:, None]
