@@ -41,21 +41,17 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import aflc_gym  # noqa: E402
-from aflc_gym.benchmark.pipeline import inverse_activation  # noqa: E402
-from aflc_gym.envs.force_tracking import VECTOR_ENVS  # noqa: E402
-from aflc_gym.envs import task  # noqa: E402
-from aflc_gym.envs.task import LENGTH_SCALE, StimulationConfig  # noqa: E402
+import aflc_gym
+from aflc_gym.benchmark.pipeline import inverse_activation
+from aflc_gym.envs.force_tracking import VECTOR_ENVS
+from aflc_gym.envs import task
+from aflc_gym.envs.task import LENGTH_SCALE, StimulationConfig
 
 TRAIN_SEEDS = (1, 2, 3)
 

@@ -36,24 +36,20 @@ import csv
 import hashlib
 import json
 import pickle
-import sys
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import aflc_gym
+from aflc_gym.cache import part_path, written_beside
+from aflc_gym.curves import TendonForceLengthCurve
+from aflc_gym.envs import Plant
+from aflc_gym.cli import writable_dir
+from aflc_gym.envs.force_tracking import record
+from aflc_gym.envs.task import TARGET_KINDS, TaskConfig
 
-import aflc_gym  # noqa: E402
-from aflc_gym.cache import part_path, written_beside  # noqa: E402
-from aflc_gym.curves import TendonForceLengthCurve  # noqa: E402
-from aflc_gym.envs import Plant  # noqa: E402
-from aflc_gym.cli import writable_dir  # noqa: E402
-from aflc_gym.envs.force_tracking import record  # noqa: E402
-from aflc_gym.envs.task import TARGET_KINDS, TaskConfig  # noqa: E402
-
-import baselines  # noqa: E402
+import baselines
 
 CHECKPOINTS = [Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo")]
 SEEDS = (101, 102)

@@ -44,9 +44,8 @@ from collections import defaultdict
 from pathlib import Path
 
 AGENTS = str(Path(__file__).resolve().parent)
-sys.path.insert(0, str(Path(AGENTS).parent))
 
-from aflc_gym.population import RAY_MISSING, error_text, ray_session  # noqa: E402
+from aflc_gym.population import RAY_MISSING, error_text, ray_session
 
 #: Columns of sweep.csv after the trial's flags.
 RESULT_COLUMNS = ("score", "timesteps", "seconds", "node", "run", "status", "error")
@@ -114,7 +113,7 @@ def trial(config: dict) -> None:
     import torch  # noqa: PLC0415
     from ray import tune  # noqa: PLC0415
 
-    sys.path.insert(0, AGENTS)
+    sys.path.insert(0, AGENTS)  # a Ray worker runs in its own process, without the script's folder on its path
     import train  # noqa: PLC0415
 
     torch.set_num_threads(config["threads"])

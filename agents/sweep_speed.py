@@ -12,17 +12,13 @@ Tune's bookkeeping included). Prints both times and their ratio.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import sweep  # noqa: E402
-import train  # noqa: E402
+import sweep
+import train
 
 
 def main(argv=None):

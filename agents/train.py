@@ -26,7 +26,6 @@ import os
 import pickle
 import shutil
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,14 +34,12 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import aflc_gym  # noqa: E402
-from aflc_gym.envs.force_tracking import VECTOR_ENVS  # noqa: E402
-from stable_baselines3 import PPO, SAC  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format  # noqa: E402
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize  # noqa: E402
+import aflc_gym
+from aflc_gym.envs.force_tracking import VECTOR_ENVS
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 
 def arg(default, help: str):  # noqa: A002 - argparse's word
