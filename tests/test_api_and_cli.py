@@ -1,4 +1,4 @@
-"""A new user's first day (issue 9): shapes, dtypes, input types, messages and the CLI."""
+"""The public API and the command line as a new user meets them: shapes, dtypes, input types, messages, the CLI, the wheel."""
 import json
 import re
 import shutil
