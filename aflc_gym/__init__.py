@@ -14,7 +14,7 @@ __all__ = [
     "ForceTrackingEnv", "ForceTrackingVectorEnv", "StimulationTrackingEnv", "StimulationTrackingVectorEnv", "Plant",
     "make_sb3_vec_env",
 ]
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 for _name in ("ForceTracking", "StimulationTracking"):
     if f"aflc_gym/{_name}-v0" not in _gym.registry:
