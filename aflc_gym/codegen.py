@@ -6,29 +6,22 @@ coefficients at a row that differs per muscle. Inductor's CPU backend (torch
 an array, makes one scalar load per lane into another and loads that as a
 vector (16 scalar loads per coefficient for AVX-512). ATen's
 ``at::vec::gather`` is the ``vgatherdps`` instruction on AVX2 and AVX-512
-(and the same lane loop elsewhere). With it, one 16-step window of 65 536
-muscles ran 1.2x as fast, with bit-identical results (the two compiles in one
-process, calls interleaved; ``aflc-gym speed`` measures whole calls).
+(and the same lane loop elsewhere). The results are bit-identical.
 
 On AVX2 a curve table's four coefficient columns are one 16-byte row per
 muscle, so the four gathers of a lookup become one row block
 (:data:`_ROW_BLOCK_AVX2`): a 128-bit load of each of the 8 lanes' rows and
 a 4 x 8 transpose, 20 instructions in place of four ``vgatherdps``, which
-were 37 % of a 65 536-muscle step's samples under ``perf``: 1.4x for the
-65 536-muscle trial of ``aflc-gym speed`` (a scratch A/B in the
-CHANGELOG), with the same outputs to the bit.
+led a large batch's step under ``perf``; the outputs are the same to the bit.
 
 **A loop body allocates only the buffers it uses.** The C++ wrapper
 (``cpp_wrapper``, which aflc-gym's CPU compiles use) inlines the body of a
 ``scan`` into its loop, and plans the body's allocations with the rest of the
 graph's, where only the outer graph's removed buffers are dropped: every
 intermediate that fusion removed from the body was still allocated, and freed,
-at every step (44 of the 51 allocations of a physics step of the env's
+at every step (most of the allocations of a physics step of the env's
 control step). The body's removed buffers are now the outer graph's too. Its
-kernels, and so its numbers, are the same. The two compiles in one process,
-calls interleaved: the core's 500-step trial 1.43x as fast at 64 muscles,
-1.11x at 65 536; the env's control step 1.49x at 64 envs, 1.08x at 16 384
-(the CHANGELOG has the rest).
+kernels, and so its numbers, are the same.
 
 The switch is :data:`KERNEL_CODEGEN`, an Inductor custom post-grad pass that
 changes no graph: set as ``post_grad_custom_post_pass`` in a compile's options

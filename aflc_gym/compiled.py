@@ -19,19 +19,13 @@ _log = logging.getLogger(__name__)
 #: Inductor options of every compiled kernel. Their gathers read curve-table
 #: rows that :meth:`~aflc_gym.curves.Curve.value_and_slope` clamps into the
 #: table, and the task's samples at a step index it clamps to the episode,
-#: so the bounds assert Inductor adds to each gather only costs: without it
-#: a 65 536-muscle step ran 1.15x, and the 16 384-env control step 1.2x,
-#: as fast. Those gathers are hardware gathers (:mod:`aflc_gym.codegen`):
-#: 1.1x-1.2x again for the core's window at 1000-65 536 muscles, 1.25x for
-#: the 16 384-env control step; on AVX2 a lookup's four are one row block,
-#: 1.4x again for 65 536 muscles, 1.3x for the 16 384-env control step.
-#: The same switch has a scan's loop body allocate only the buffers its
-#: kernels use: 1.1x for 65 536 muscles, 1.4x for 64, 1.08x-1.5x for the
-#: control step from 16 384 envs down to 64. Inductor keeps no compile of a
-#: graph with a scan in its disk cache unless the scan is marked cacheable,
-#: so every process compiled a batch's trial or control step again (40-70 s):
-#: with the mark, a later process loads it (~8 s for the control step). The
-#: key holds the scan's body: a changed body misses (tested).
+#: so the bounds assert Inductor adds to each gather only costs. Those
+#: gathers are hardware gathers, on AVX2 a lookup's four one row block, and a
+#: scan's loop body allocates only the buffers its kernels use
+#: (:mod:`aflc_gym.codegen`). Inductor keeps no compile of a graph with a
+#: scan in its disk cache unless the scan is marked cacheable, so without
+#: the mark every process compiled a batch's trial or control step again;
+#: the key holds the scan's body, so a changed body misses (tested).
 KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": KERNEL_CODEGEN,
                   "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan": torch.__version__}}
 
@@ -64,9 +58,8 @@ def compiled(fn, batch, one=None):
         if batched:
             # Inductor runs a loop in parallel if its size hint, the batch
             # size of the first call, is large enough; the compile serves
-            # every batch after it. 64 envs first made every later
-            # 16 384-env step serial (1.7x slower), so loops over a batch
-            # are always parallel.
+            # every batch after it: a small first batch would leave every
+            # later large one serial, so loops over a batch are always parallel.
             options["cpp.min_chunk_size"] = 1
         target = fn if batched or one is None else one
         compiled = torch.compile(target, fullgraph=True, options=options)
@@ -174,18 +167,16 @@ def _pick(t, rows):
     return t[rows] if isinstance(t, torch.Tensor) and t.dim() and t.shape[0] > 1 else t
 
 
-#: Steps of one muscle's compiled window, which is unrolled. In
-#: ``long_trial_speed`` 16 ran 9.9e4 muscle-steps/s and 8 7.9e4 (before
-#: the writes were one foreach copy), against 4.9e4-5.1e4 as a scan of 128;
-#: they compiled in ~100 s and ~50 s.
+#: Steps of one muscle's compiled window, which is unrolled: more steps a
+#: call spread the call's fixed cost further, and compile for longer (the
+#: compile grows with the unrolled steps).
 ONE_WINDOW = 16
 
 #: Bytes of one output of a window of a batch's trial written into given
 #: outputs (``into``): windows this small reuse the memory the one before
 #: freed (glibc maps new memory for blocks above a threshold that rises to
-#: 32 MiB at most). In a scratch A/B at 65 536 muscles x 500 steps (16-step
-#: windows) they ran 1.2x as fast as one scan into new outputs, and windows
-#: copied into new outputs 0.94x: the copy is paid, the page faults are not.
+#: 32 MiB at most), so the copy into ``into`` is paid and new pages' faults
+#: are not.
 WINDOW_BYTES = 4 << 20
 
 
@@ -246,8 +237,7 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
         first, saved = run(state, None, 0)
     else:
         # Without ``into``, the first pass writes its outputs once, as the
-        # trial's: copied out of windows they cost a page fault per 4 KiB
-        # twice (at 65 536 muscles x 500 steps, 1.2x-1.5x as fast without).
+        # trial's: copied out of windows they would fault in every page twice.
         window = steps if into is None else max(2, WINDOW_BYTES // (n * lmt.element_size()))
         out, first, saved = into, torch.full((n,), steps, dtype=torch.int32, device=lmt.device), state
         for start in range(0, steps, window):

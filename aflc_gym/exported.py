@@ -431,9 +431,7 @@ class Exported:
                 with _stack_buffers():
                     # Intermediate buffers on the C++ stack: allocating them
                     # (88 for one env's step, from pools with planned memory)
-                    # was most of a call, whose kernel is a few µs. The call
-                    # took ~30 µs against ~145 µs with planned memory, and
-                    # that against 1.7x as long without either.
+                    # was most of a call, whose kernel is a few µs.
                     torch._inductor.aoti_compile_and_package(
                         program, package_path=tmp,
                         inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})

@@ -654,8 +654,7 @@ def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, acti
     ``out.unconverged`` flags the entries to solve again with
     :func:`muscle_step`, as 1.0 (0.0 where converged) in the inputs' dtype:
     a compiled CPU kernel stores a vector of bools lane by lane, in a loop
-    over 64 lanes per 16 muscles (a 65 536-muscle window ran 1.2x faster
-    with float flags). Arguments as :func:`muscle_step`."""
+    over 64 lanes per 16 muscles. Arguments as :func:`muscle_step`."""
     if model.tendon == "rigid":
         new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
         return new, out._replace(unconverged=out.unconverged.to(mt_length.dtype))

@@ -274,9 +274,9 @@ def simulate(
             as an earlier call's on inputs of the same shape, dtype and
             device: each field contiguous, in memory of its own (not the
             inputs'). The call then takes no new memory for its outputs,
-            which at 65 536 muscles x 500 steps with ``backend="compile"``
-            ran ~1.2x as fast on a 2-core CPU (``aflc-gym speed`` prints it).
-            Every field is overwritten.
+            whose new pages are a large batch's call's largest cost beside
+            its kernel (``aflc-gym speed`` times both). Every field is
+            overwritten.
         **coupling: the model's coupling coefficients, floats or (N,) tensors:
             ``gamma`` for aflc1; ``gamma`` and ``slack_shift_ratio`` for aflc2;
             defaults and ranges in ``MODELS[model].coupling.coefficients``.

@@ -144,9 +144,9 @@ def reused_runs(n: int, steps: int, backends, devices) -> dict:
 #: most (32 MiB) to which glibc's adaptive threshold rises, so by default
 #: each call maps new memory, which the OS faults in and zeroes page by page
 #: as the compiled step first writes it. Both must be set before the process
-#: starts: the mapping threshold alone changed nothing in a scratch A/B at
-#: 65 536 muscles (freed blocks go back to the OS), the trim threshold alone
-#: turns the adaptive threshold off and made the call 1.6x slower.
+#: starts. The mapping threshold alone changes nothing (freed blocks go back
+#: to the OS); the trim threshold alone turns the adaptive threshold off,
+#: so every large block is a new mapping again.
 KEPT_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**32)}
 
 

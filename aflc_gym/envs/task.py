@@ -696,17 +696,16 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 
 
 #: The compiled control step. One environment's physics steps are unrolled
-#: into one kernel: an iteration of a scan costs ~15 µs beyond its kernel
-#: (its tensor handles and buffers), more than a step's own arithmetic.
-#: Unrolled, the single env ran 1.5x-1.8x faster in interleaved runs; it
-#: compiles in ~60-80 s, not ~25-50 s (the stimulation task's in ~210-230 s).
-#: On CPU it is compiled ahead of time (:class:`~aflc_gym.exported.Exported`,
-#: kept on disk), which took its call from ~180-250 µs through torch.compile
-#: to ~75 µs. A batch's physics steps stay a scan: unrolled, its vectorised
-#: kernel took 10 min to compile (then 1.3e6 env-steps/s at 16 384 envs,
-#: against 1.0e6-1.2e6 as a scan). A batch's scan carries the stimulation
-#: drive's bins bin-major (:func:`_bins_major`; a median 1.38x at 16 384
-#: envs); one env's unrolled steps keep the rows, as they ran slower so.
+#: into one kernel: an iteration of a scan costs more than a step's own
+#: arithmetic for one muscle (its tensor handles and buffers), at the price
+#: of a longer compile. On CPU it is compiled ahead of time
+#: (:class:`~aflc_gym.exported.Exported`, kept on disk): a torch.compile
+#: call's guards and wrappers cost more than the step. A batch's physics
+#: steps stay a scan: unrolled, its vectorised kernel compiles for too long
+#: for what it gains. A batch's scan carries the stimulation drive's bins
+#: bin-major (:func:`_bins_major`), so that a sum over bins runs across
+#: environments in vector lanes; one env's unrolled steps keep the rows, as
+#: they ran slower so (``aflc-gym env-speed`` measures both).
 @functools.cache
 def _compiled_step():
     from ..compiled import compiled
