@@ -2,6 +2,9 @@ site_name: aflc-gym
 site_description: Batched PyTorch musculotendon models (Millard 2012, AFLC 1 and 2) behind Gymnasium environments
 docs_dir: docs
 strict: true
+# The result files' tables are parts of pages (docs/generate.py), not pages.
+exclude_docs: |
+  results/*/tables/
 theme:
   name: material
   features:

@@ -37,6 +37,7 @@ import csv
 import dataclasses
 import json
 import re
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,7 @@ from .cli import writable_dir
 from .models import get_model
 from .params import MuscleParams
 from .realdata import SOURCES, load_digitized
+from .results import write_run
 from .simulation import equilibrium
 
 KG = 9.80665  # N per kg-force
@@ -696,8 +698,10 @@ def main(argv=None):
         print(f"## {exp.name}: {exp.source}\n")
         for table in exp.tables:
             print(table + "\n")
+    tables = {exp.name if i == 0 else f"{exp.name}-{i + 1}": table for exp in results for i, table in enumerate(exp.tables)}
+    write_run(out, ["aflc-gym", "validate", *(sys.argv[1:] if argv is None else argv)], tables)
     figures = ", ".join(f for exp in results for f in exp.figures)
-    print(f"wrote validate.csv, {figures} to {out} in {time.perf_counter() - start:.1f} s")
+    print(f"wrote validate.csv, {figures}, tables/*.md and run.json to {out} in {time.perf_counter() - start:.1f} s")
 
 
 if __name__ == "__main__":

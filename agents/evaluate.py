@@ -23,7 +23,8 @@ Writes ``eval.csv`` (env, controller, plant, displacement_mm, period:
 episode, first half or second half; rmse_percent: RMS of force − target in
 % of f_o; effort: mean squared excitation, or mean delivered charge rate /
 max rate × recruitment) and ``episodes_<controller>.png`` under ``--out``,
-and prints the tables. Each finished rollout's result is kept in
+and prints the tables (also written as ``tables/*.md``, with the run's
+``run.json``: see ``aflc_gym.results``). Each finished rollout's result is kept in
 ``--out``/rollouts, named by a hash of everything that determines it (the
 controller with its gains or checkpoint, plant, condition, seed, episodes,
 backend, env keywords): ``--resume`` takes those and runs only the rest, so
@@ -36,6 +37,7 @@ import csv
 import hashlib
 import json
 import pickle
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,7 @@ from aflc_gym.envs import Plant
 from aflc_gym.cli import writable_dir
 from aflc_gym.envs.force_tracking import record
 from aflc_gym.envs.task import TARGET_KINDS, TaskConfig
+from aflc_gym.results import write_run
 
 import baselines
 
@@ -364,15 +367,19 @@ def main(argv=None):
         raise SystemExit(f"\ninterrupted: the finished rollouts are kept in {args.out / 'rollouts'}; "
                          "run again with --resume to run the rest") from None
     write_csv(rows, args.out)
+    tables = {}
+    seeds = ", ".join(map(str, args.seeds))
     if "force" in args.env:
-        print("\nForceTracking-v0: RMSE, % of f_o (lower is better), seeds", args.seeds, "\n")
-        print(table(rows))
+        tables["force"] = (f"ForceTracking-v0: RMSE, % of f_o (lower is better), seeds {seeds}, {args.episodes} episodes "
+                           f"per seed and condition; effort: mean squared excitation\n\n{table(rows)}")
     if "stimulation" in args.env:
-        print("\nStimulationTracking-v0 (simulated plant): RMSE, % of f_o (lower is better), fresh first and fatigued "
-              "second half of each 60 s episode, and mean delivered charge (rate / max rate x recruitment); seeds",
-              args.seeds, "\n")
-        print(stimulation_table(rows))
-    print(f"\nwrote eval.csv and episodes_*.png to {args.out}")
+        tables["stimulation"] = (
+            "StimulationTracking-v0 (simulated plant): RMSE, % of f_o (lower is better), fresh first and fatigued "
+            f"second half of the episodes, seeds {seeds}, {args.episodes} episodes per seed and condition; charge: mean "
+            f"delivered charge (rate / max rate x recruitment)\n\n{stimulation_table(rows)}")
+    print("\n" + "\n\n".join(tables.values()))
+    write_run(args.out, ["python", "agents/evaluate.py", *(sys.argv[1:] if argv is None else argv)], tables)
+    print(f"\nwrote eval.csv, episodes_*.png, tables/*.md and run.json to {args.out}")
     return rows
 
 

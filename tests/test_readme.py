@@ -54,3 +54,29 @@ def test_the_api_reference_covers_every_public_name_with_a_docstring():
             obj = getattr(module, name)
             if inspect.isclass(obj) or inspect.isfunction(obj):
                 assert obj.__doc__ and obj.__doc__.strip(), f"{module.__name__}.{name} has no docstring"
+
+
+def test_result_tables_are_what_the_result_files_give():
+    """Every results block of the README and the docs pages is its result
+    files' tables as docs/generate.py writes them (so no table is typed by
+    hand), and each names the command that made it."""
+    run = subprocess.run([sys.executable, str(ROOT / "docs" / "generate.py"), "--check"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    blocks = [b for page in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]
+              for b in re.findall(r"<!-- results: .*? -->\n(.*?)<!-- /results -->", page.read_text(), flags=re.S)]
+    assert blocks and all("*Made by `" in b and "|---|" in b for b in blocks)
+
+
+def test_a_run_records_its_command_versions_and_machine(tmp_path):
+    import json
+
+    import torch
+
+    from aflc_gym import __version__, results
+
+    results.write_run(tmp_path, ["aflc-gym", "benchmark", "--out", "x y"], {"t": "| a |\n|---|\n| 1 |\n"})
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert meta["command"] == "aflc-gym benchmark --out 'x y'" and meta["tables"] == ["t"]
+    assert meta["aflc_gym"] == __version__ and meta["torch"] == torch.__version__
+    assert "cores" in meta["machine"] and meta["date"].endswith("UTC")
+    assert (tmp_path / "tables" / "t.md").read_text() == "| a |\n|---|\n| 1 |\n"

@@ -1,0 +1,70 @@
+"""Results as data: what a measuring command writes beside its CSVs.
+
+Each command that measures writes, into its ``--out`` folder, every table it
+prints as ``tables/NAME.md`` (Markdown) and ``run.json``: the command line,
+the UTC date, aflc-gym's and torch's versions, the machine (CPU model, core
+count, platform) and, when the package runs from a git checkout, its commit
+and whether the tree had uncommitted changes. The docs' tables are made from
+these files (``python docs/generate.py``), never typed by hand; the results
+shown in the docs are the runs kept under ``docs/results/``.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import shlex
+import subprocess
+from pathlib import Path
+
+from .cache import written_beside
+
+__all__ = ["write_run", "machine"]
+
+
+def machine() -> str:
+    """This machine in a few words: CPU model, cores, OS and architecture."""
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return f"{cpu or 'unknown CPU'}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def write_run(out: Path, command: list[str], tables: dict[str, str]) -> None:
+    """Write ``tables`` (name -> Markdown, as printed) to ``out/tables/NAME.md``
+    and the run's metadata to ``out/run.json``; ``command``: the command line
+    that made them, as a list of words."""
+    import torch
+
+    from . import __version__
+
+    for name, text in tables.items():
+        with written_beside(Path(out) / "tables" / f"{name}.md") as tmp:
+            Path(tmp).write_text(text.strip() + "\n")
+    # Only a package that is itself a checkout's tracked files has a commit
+    # (not a wheel installed into a virtual environment inside one).
+    commit = _git("rev-parse", "HEAD") if _git("ls-files", "--error-unmatch", "__init__.py") is not None else None
+    meta = {
+        "command": shlex.join(command),
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "aflc_gym": __version__,
+        "torch": torch.__version__,
+        "machine": machine(),
+        "commit": commit,
+        "uncommitted_changes": None if commit is None else bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "tables": sorted(tables),
+    }
+    with written_beside(Path(out) / "run.json") as tmp:
+        Path(tmp).write_text(json.dumps(meta, indent=2) + "\n")
