@@ -12,14 +12,18 @@ iterations costs where it is allowed.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from . import models
 from . import oracle
+from .cli import writable_dir
 from .oracle import opensim_trial
 from .params import MuscleParams
+from .results import write_run
 from .simulation import simulate
 from .trials import random_trial
 
@@ -31,6 +35,8 @@ def main(argv=None):
     ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0],
                     help="step sizes of the batched core, ms (each a whole multiple of OpenSim's 1 ms output)")
     ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3], help="Newton iterations before each step's convergence test, to compare")
+    ap.add_argument("--out", type=Path, default=Path("results/accuracy"),
+                    help="folder for the table (tables/accuracy.md) and the run's run.json")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error(f"--trials must be at least 1, got {args.trials}")
@@ -40,6 +46,7 @@ def main(argv=None):
         ap.error(f"--steps-ms must be positive whole milliseconds, got {args.steps_ms}")
     if not oracle.available():
         raise SystemExit(f"error: aflc-gym accuracy compares against OpenSim. {oracle.MISSING}")
+    out = writable_dir(args.out)
 
     p = MuscleParams.cat_soleus()
     fo = p.max_isometric_force
@@ -49,9 +56,10 @@ def main(argv=None):
     lmt = np.stack([t[0] for t in trials], 1)
     act = np.stack([t[1] for t in trials], 1)
 
-    print(f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n")
-    print("| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |")
-    print("|---|---|" + "---|" * len(args.iterations))
+    lines = [f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n",
+             "| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |",
+             "|---|---|" + "---|" * len(args.iterations)]
+    print("\n".join(lines))
     default = models.NEWTON_ITERATIONS
     try:
         for name in ("millard", "millard-equilibrium", "millard-rigid"):
@@ -68,9 +76,12 @@ def main(argv=None):
                     if name == "millard-rigid":  # no Newton solve: one column says it all
                         cells += ["same"] * (len(args.iterations) - 1)
                         break
-                print(f"| {name} | {step_ms:g} | " + " | ".join(cells) + " |")
+                lines.append(f"| {name} | {step_ms:g} | " + " | ".join(cells) + " |")
+                print(lines[-1])
     finally:
         models.NEWTON_ITERATIONS = default
+    write_run(out, ["aflc-gym", "accuracy", *(sys.argv[1:] if argv is None else argv)], {"accuracy": "\n".join(lines)})
+    print(f"\nwrote tables/accuracy.md and run.json to {out}")
 
 
 if __name__ == "__main__":

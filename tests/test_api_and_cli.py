@@ -130,10 +130,10 @@ def test_pipeline_with_a_single_moving_trial_matches_the_batch():
 
 @pytest.mark.skipif(not oracle.available(), reason="needs opensim==4.6")
 @pytest.mark.slow  # an OpenSim sweep
-def test_accuracy_with_one_trial_reports_the_same_order_as_with_two(capsys):
+def test_accuracy_with_one_trial_reports_the_same_order_as_with_two(capsys, tmp_path):
     cells = {}
     for n in (1, 2):
-        accuracy.main(["--trials", str(n), "--steps-ms", "1", "--iterations", "2"])
+        accuracy.main(["--trials", str(n), "--steps-ms", "1", "--iterations", "2", "--out", str(tmp_path)])
         out = capsys.readouterr().out
         row = next(line for line in out.splitlines() if line.startswith("| millard | 1 |"))
         cells[n] = float(re.search(r"\| ([0-9.]+) \(", row).group(1))
