@@ -16,7 +16,8 @@ every row of a trial when ``activation`` is a free quantity.
 
 Every data set is one Ray task that asks for ``cpus_per_task`` CPUs and runs
 its fit batched (all trials and restarts in one tensor call) on that many torch
-threads. Ray is an optional extra (``pip install 'aflc-gym[ray]'``); it runs
+threads; the progress bar shows each fit's iterations as they run. Ray is an
+optional extra (``pip install 'aflc-gym[ray]'``); it runs
 on this machine by default, or on an existing cluster with ``address="auto"``
 (or ``RAY_ADDRESS``), where every node must read the data sets at the same
 path (a shared filesystem). A data set whose fit fails gets a row with its error;
@@ -107,18 +108,21 @@ def save_trials(folder, trials: list[fitting.Trial]) -> Path:
         for i, t in enumerate(trials):
             if t.dt is not None:
                 raise ValueError("save_trials writes static samples (dt=None) only")
-            act = [""] * len(t.force) if t.activation is None else [repr(float(a)) for a in t.activation]
+            act = [""] * len(t.force) if t.activation is None else [repr(float(a)) for a in np.atleast_1d(t.activation)]
             for lmt, force, a in zip(t.mt_length, t.force, act):
                 w.writerow([t.name or f"trial{i}", "" if t.group is None else t.group, repr(float(lmt)), repr(float(force)), a])
     return path
 
 
-def _fit_one(folder: str, model: str, free: dict, fit_kwargs: dict, threads: int) -> dict:
-    """One data set's fit, as a Ray task: its result and the node it ran on."""
+def _fit_one(folder: str, model: str, free: dict, fit_kwargs: dict, threads: int, queue=None) -> dict:
+    """One data set's fit, as a Ray task: its result and the node it ran on;
+    each iteration's (data set, iteration, best cost) is put on ``queue``
+    (a ``ray.util.queue.Queue``) for the driver's progress bar."""
     import ray  # noqa: PLC0415 - only inside a Ray worker
 
     torch.set_num_threads(threads)
-    res = fitting.fit(model, load_trials(folder), free, **fit_kwargs)
+    progress = None if queue is None else lambda it, cost: queue.put_nowait((folder, it, cost))
+    res = fitting.fit(model, load_trials(folder), free, progress=progress, **fit_kwargs)
     return {"rows": res.rows(), "rmse": res.rmse, "node": ray.get_runtime_context().get_node_id()}
 
 
@@ -186,6 +190,8 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         raise ValueError(f"cpus_per_task must be a positive integer, got {cpus_per_task!r}")
     if resume and keep is None:
         raise ValueError("resume takes the rows kept in keep: give keep")
+    if "progress" in fit_kwargs:
+        raise ValueError("fit_many reports each fit's progress on its own bar (progress=True); fit's progress is not taken")
     fitting.check(model, free, **fit_kwargs)  # before Ray starts: a typo costs no cluster, and no result file
     parts = {f: part_path(keep, _part_key(f, model, free, fit_kwargs), ".json") for f in folders} if keep else {}
     results = {f: json.loads(parts[f].read_text()) for f in folders if resume and parts[f].is_file()}
@@ -194,13 +200,24 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
         print(f"resume: {len(results)} of {len(folders)} data sets already fitted in {keep}")
     if todo:
         with ray_session(address):
+            from ray.util.queue import Queue  # noqa: PLC0415 - optional extra
+
+            # No CPU of its own: it must not wait for, or take, a fit's.
+            queue = Queue(actor_options={"num_cpus": 0}) if progress else None
             task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
             # Workers do not share the driver's working directory: pass absolute paths.
-            pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task): folder
+            pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task, queue): folder
                        for folder in todo}
             with tqdm(total=len(todo), desc="fit-many", unit="data set", disable=not progress) as bar:
                 while pending:
-                    (ref,), _ = ray.wait(list(pending), num_returns=1)
+                    done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+                    # The fits' iterations so far: a long fit shows it is moving.
+                    while queue is not None and not queue.empty():
+                        name, iteration, cost = queue.get_nowait()
+                        bar.set_postfix_str(f"{Path(name).name}: iteration {iteration}, cost {cost:.3g}")
+                    if not done:
+                        continue
+                    (ref,) = done
                     folder = pending.pop(ref)
                     try:
                         results[folder] = _rows(folder, model, ray.get(ref))

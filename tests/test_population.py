@@ -64,8 +64,9 @@ def test_fit_many_command_writes_its_table(tmp_path, cluster, capsys):
     folder = _data_set(tmp_path / "s", 0.5)
     code = population.main(["--data", str(folder), "--free", "gamma=0:3", "activation=0:1", "max_isometric_force=5:80",
                             "--restarts", "2", "--out", str(tmp_path / "out")])
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert code == 0 and f"| {folder} |" in out and "| gamma 0.5 ±" in out
+    assert "s: iteration " in err and "cost" in err  # the fit's own progress, from inside its Ray task
     header = (tmp_path / "out" / "fit_many.csv").read_text().splitlines()[0]
     assert header == ",".join(population.OUTPUT_COLUMNS)
     # A run with a data set that fails does not replace that result: it writes beside it.
