@@ -162,5 +162,5 @@ def _install() -> None:
             # graph's (V.graph here); a nested body's reach the top in turn.
             V.graph.removed_buffers |= subgraph.graph.removed_buffers
 
-    cpp.CppVecKernel.load = load
-    CppWrapperCpu.codegen_subgraph = codegen_subgraph
+    cpp.CppVecKernel.load = load  # type: ignore[method-assign]  # the patch this module is
+    CppWrapperCpu.codegen_subgraph = codegen_subgraph  # type: ignore[method-assign]

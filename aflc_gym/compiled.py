@@ -272,7 +272,8 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     while rows.shape[0]:
         t = first[rows]
         sub_m, step_inputs = muscles(rows), [x[t, rows] for x in inputs]
-        new, o = muscle_step(MuscleState(*(x[rows] for x in saved)), *_drive(step_inputs), dt, *sub_m)
+        mt_length, mt_velocity, activation = _drive(step_inputs)
+        new, o = muscle_step(MuscleState(*(x[rows] for x in saved)), mt_length, mt_velocity, activation, dt, *sub_m)
         put(rows, t, [y[None] for y in _outputs(o, step_inputs[0], sub_m[0])])
         going = t + 1 < steps
         rows, t, new = rows[going], t[going], MuscleState(*(x[going] for x in new))

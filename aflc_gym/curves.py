@@ -136,6 +136,13 @@ class Curve:
     #: value and in slope; the table is refined until it is met.
     _table_value_tol = 1e-10
     _table_slope_tol = 1e-7
+    # Derived from the parameters in __post_init__ (not dataclass fields).
+    _px: torch.Tensor
+    _py: torch.Tensor
+    _x_knots: torch.Tensor
+    _resolved: dict
+    _banks: dict
+    _xs: torch.Tensor
 
     def __post_init__(self):
         self._validate()
@@ -265,7 +272,7 @@ class Curve:
 
     def _shared_table(self, device, dtype):
         # Keyed by the parameters, so equal curves share one table.
-        base = (type(self), dataclasses.astuple(self))
+        base = (type(self), dataclasses.astuple(self))  # type: ignore[call-overload]  # subclasses are dataclasses
         key = base + (torch.device(device), dtype)
         if key in _TABLES:
             return _TABLES[key]
@@ -277,7 +284,8 @@ class Curve:
         parameters, the tolerances and :func:`_version`: a new process
         loads it in about a millisecond instead of building it (0.03-0.14 s
         a curve on this 2-core CPU)."""
-        text = (f"{_version()}\n{type(self).__module__}.{type(self).__qualname__}{dataclasses.astuple(self)!r}\n"
+        text = (f"{_version()}\n{type(self).__module__}.{type(self).__qualname__}"
+                f"{dataclasses.astuple(self)!r}\n"  # type: ignore[call-overload]  # subclasses are dataclasses
                 f"{self._table_value_tol!r} {self._table_slope_tol!r}")
         path = cache_dir() / "tables" / f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.npz"
         try:

@@ -225,7 +225,7 @@ def _describe(x) -> str:
         return f"{_describe(x.kind)}({keys}{_describe(x.items)})"
     if isinstance(x, torch.Tensor):  # a constant inside an object: its values shape the code
         data = x.detach().cpu().contiguous()
-        return f"tensor({tuple(x.shape)}, {x.dtype}, sha256 {hashlib.sha256(data.view(torch.uint8).numpy()).hexdigest()})"
+        return f"tensor({tuple(x.shape)}, {x.dtype}, sha256 {hashlib.sha256(data.view(torch.uint8).numpy().tobytes()).hexdigest()})"
     if isinstance(x, functools.partial):
         return f"partial({_describe(x.func)}, {_describe(x.args)}, {_describe(x.keywords)})"
     if isinstance(x, type) or (callable(x) and hasattr(x, "__qualname__") and not dataclasses.is_dataclass(x)):
@@ -394,8 +394,8 @@ class Exported:
         with contextlib.suppress(OSError):  # a cache this process may not write is still read
             os.utime(path)  # loaded now: kept KEEP_DAYS more
         # Every size and stride given, so none is dynamic (None would be).
-        guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],
-                              dynamic_dims_strides=[list(t.stride()) for t in tensors])
+        guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],  # type: ignore[misc]
+                              dynamic_dims_strides=[list(t.stride()) for t in tensors])  # type: ignore[misc]
         run = torch._inductor.aoti_load_package(str(path)).loader.run
         # An output in a stack buffer comes back in a thread-local tensor
         # that the next call overwrites (a state or an observation that a

@@ -158,7 +158,7 @@ class _Slot:
     key: object  # field name, (curve, parameter), coefficient name, group, None
     lower: float
     upper: float
-    start: float
+    start: float | None
 
 
 def _slots(model: str, free: dict, groups: list, params: MuscleParams) -> list[_Slot]:
@@ -249,10 +249,10 @@ class _Problem:
         if not curve_cols:
             return self._forces(x, self.params)
         keys = [tuple(float(v) for v in row) for row in x.detach()[:, curve_cols]]
-        out = [None] * x.shape[0]
+        out: list[torch.Tensor | None] = [None] * x.shape[0]
         for key in dict.fromkeys(keys):
             rows = [i for i, k in enumerate(keys) if k == key]
-            curves = {}
+            curves: dict[str, dict] = {}
             for j, v in zip(curve_cols, key):
                 curve, name = self.slots[j].key
                 curves.setdefault(curve, {})[name] = v
@@ -264,7 +264,7 @@ class _Problem:
                 continue
             for i, f in zip(rows, self._forces(x[rows], p)):
                 out[i] = f
-        return torch.stack(out)
+        return torch.stack(out)  # type: ignore[arg-type]  # every row is set
 
     def _forces(self, x, base: MuscleParams):
         K = len(self.trials)
@@ -273,12 +273,12 @@ class _Problem:
         coeffs = {**self.coefficients, **{n: v.repeat_interleave(K) for n, v in self._columns(x, "coefficient").items()}}
         acts = self._columns(x, "activation")
         offset = self._columns(x, "offset").get(None)
-        out = [None] * K
+        out: list[torch.Tensor | None] = [None] * K
         for which, run in ((self.static, self._static), (self.dynamic, self._dynamic)):
             if which:
                 for k, f in zip(which, run(which, x.shape[0], params, coeffs, acts, offset, K)):
                     out[k] = f
-        return torch.cat(out, dim=1)
+        return torch.cat(out, dim=1)  # type: ignore[arg-type]  # every trial is static or dynamic
 
     def _select(self, value, which, R, K):
         """(R*K,)-batched tensors or floats, restricted to the trials ``which``."""
@@ -377,7 +377,7 @@ def passive_force(model: str, lmt, params: MuscleParams, **coupling) -> torch.Te
 
 
 def _groups(trials) -> list:
-    seen = {}
+    seen: dict = {}
     for k, t in enumerate(trials):
         seen.setdefault(t.group if t.group is not None else ("trial", k), None)
     return list(seen)
@@ -511,7 +511,9 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         except RuntimeError:  # singular: not identifiable from these data
             pass
 
-    values, errors, bound = {}, {}, []
+    values: dict = {}
+    errors: dict = {}
+    bound: list = []
     for j, s in enumerate(slots):
         v = float(xb[0, j])
         if s.kind == "activation":
@@ -535,7 +537,7 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     per_trial = [float(np.sqrt(s[m].mean())) for s, m in zip(sq, mask)]
 
     fitted_fields = {s.key: values[s.quantity] for s in slots if s.kind == "param"}
-    curves = {}
+    curves: dict[str, dict] = {}
     for s in slots:
         if s.kind == "curve":
             curves.setdefault(s.key[0], {})[s.key[1]] = values[s.quantity]

@@ -141,7 +141,7 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
     """
     m_, mus, state, manager = _manager(model, lmt, activation, excitation, dt, params, accuracy)
     times = np.arange(len(lmt)) * dt if at is None else np.asarray(at, dtype=float)
-    out = {k: np.empty(len(times)) for k in ("force", "fiber_length", "fiber_velocity", "activation")}
+    out: dict = {k: np.empty(len(times)) for k in ("force", "fiber_length", "fiber_velocity", "activation")}
     start = time.perf_counter()
     for i, t in enumerate(times):
         s = manager.integrate(float(t)) if t > state.getTime() else state

@@ -157,7 +157,7 @@ class MuscleParams:
         the tetanic force of the cat soleus, and every error this project
         reports is normalised by f_o, so the tables do not depend on it.
         """
-        kw = dict(
+        kw: dict = dict(
             max_isometric_force=22.0,
             optimal_fiber_length=0.038,
             tendon_slack_length=0.027,
@@ -237,7 +237,7 @@ class MuscleParams:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(sorted(known - {'units'}))}")
-        kw = {}
+        kw: dict = {}
         for n in _RANGES:
             if n in d:
                 kw[n] = torch.tensor(d[n], dtype=torch.float64) if isinstance(d[n], list) else d[n]

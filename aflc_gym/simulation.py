@@ -71,7 +71,8 @@ def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable
     coefficients; the caller sets the grad mode."""
     lmt = inputs[0]
     if model.tendon == "rigid":
-        new, out = _rigid_step(state, *_drive(inputs), dt, m, model, coeffs)
+        mt_length, mt_velocity, activation = _drive(inputs)
+        new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
         length = new.fiber_length
         before = length[-2] if length.shape[0] > 1 else state.fiber_length
         return MuscleState(length[-1], length[-1] - before), *out[:3]
@@ -81,9 +82,10 @@ def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable
         before = torch.cat([(state.fiber_length_step / lopt)[None], increments[:-1]])
         fiber_velocity = (3.0 * increments - before) * (m.max_fiber_velocity * (m.neg_half_inv_vmax / -dt))
         return MuscleState(lengths[-1] * lopt, increments[-1] * lopt), force, lengths * lopt, fiber_velocity
-    rows = ([], [], [])
+    rows: tuple[list, list, list] = ([], [], [])
     for step_inputs in zip(*(x.unbind(0) for x in inputs)):
-        state, out = muscle_step(state, *_drive(step_inputs), dt, m, model, coeffs)
+        mt_length, mt_velocity, activation = _drive(step_inputs)
+        state, out = muscle_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
         for row, y in zip(rows, out):
             row.append(y)
     return state, *(torch.stack(row) for row in rows)

@@ -89,7 +89,7 @@ def rounds(runs: dict, repeats: int, desc: str, before: dict | None = None):
         return _time(runs[key], 1)
 
     first = {key: timed(key) for key in tqdm(runs, desc=f"{desc}: first calls", unit="config")}
-    times = {key: [] for key in runs}
+    times: dict = {key: [] for key in runs}
     for _ in tqdm(range(repeats), desc=f"{desc}: rounds", unit="round"):
         for key in runs:
             times[key].append(timed(key))
@@ -328,8 +328,9 @@ def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str
                     rates[side].append(json.loads(run.stdout.strip().splitlines()[-1]))
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", tmp], capture_output=True)
-    return tuple({key: statistics.median(r[key] for r in rates[side]) for key in rates[side][0]}
-                 for side in ("ours", "baseline"))
+    ours, base = ({key: statistics.median(r[key] for r in rates[side]) for key in rates[side][0]}
+                  for side in ("ours", "baseline"))
+    return ours, base
 
 
 def baseline_speed(ref: str, models, sizes, steps: int, repeats: int) -> dict:

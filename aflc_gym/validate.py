@@ -223,7 +223,7 @@ TETANIC_FREE = {
 #: Brown et al. papers come from the same laboratory (Brown, Scott & Loeb 1996
 #: is the model paper built on Scott, Brown & Loeb's measurements), so this
 #: tests the refit on other figures and specimens, not on independent muscles.
-TETANIC_HELD_OUT = {
+TETANIC_HELD_OUT: dict[str, list[tuple[str, tuple[str, ...]]]] = {
     "active": [("fig_BrownScottLoeb1996_fig7", ("fl",)), ("BrownChengLoeb1998_Fig2", ("fl0",))],
     "passive": [("BrownChengLoeb1998_Fig2", ("fpe0", "fpe1", "fpe2"))],
     "velocity": [("fig_BrownScottLoeb1996_Fig8", ("fv",)), ("fig_BrownScottLoeb1996_Fig9", ("fv",))],
@@ -286,7 +286,7 @@ def tetanic(out: Path, progress=None) -> Experiment:
         # One three-sample ramp per point; the middle sample is at l = l_opt
         # with MT velocity v, where the rigid muscle's force is f_V(v / v_max).
         "velocity": ("force-velocity (F/F_iso vs L0/s)", "force_velocity", lambda c, x: c.exact(x / vmax)[0].numpy(),
-                     [fitting.Trial(2.0 + v * (t - dt), np.full(3, f), activation=1.0, dt=dt, weight=[0.0, 1.0, 0.0])
+                     [fitting.Trial(2.0 + v * (t - dt), np.full(3, f), activation=1.0, dt=dt, weight=np.array([0.0, 1.0, 0.0]))
                       for v, f in fv4]),
     }
     exp = Experiment("tetanic", SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and 4A (fitted); Brown, Scott & Loeb 1996 "
@@ -508,7 +508,9 @@ def _welch(x: np.ndarray, y: np.ndarray, dt: float, segment: int):
     (Hann-windowed segments, 50 % overlap, means removed)."""
     window = np.hanning(segment)[:, None]
     starts = range(0, len(x) - segment + 1, segment // 2)
-    sxx = syy = sxy = 0.0
+    sxx: np.ndarray | float = 0.0
+    syy: np.ndarray | float = 0.0
+    sxy: np.ndarray | float = 0.0
     for s0 in starts:
         xs, ys = x[s0:s0 + segment], y[s0:s0 + segment]
         fx = np.fft.rfft((xs - xs.mean(0)) * window, axis=0)

@@ -65,7 +65,7 @@ def run(job: Job) -> float:
 
     from .envs.force_tracking import VECTOR_ENVS
 
-    kwargs = {"backend": "compile", **({"model": job.model} if job.model else {})}
+    kwargs: dict = {"backend": "compile", **({"model": job.model} if job.model else {})}
     start = time.perf_counter()
     env = gym.make(TASKS[job.task], **kwargs) if job.num_envs == 1 else VECTOR_ENVS[job.task](job.num_envs, **kwargs)
     env.reset(seed=0)

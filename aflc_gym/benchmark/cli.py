@@ -157,8 +157,8 @@ def _figures(res: pipeline.Results, out: Path, synthetic: bool):
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for m in ("aflc1", "aflc2"):
-        rows = [(g, e) for g, mm, e in res.gamma_sweep if mm == m]
-        ax.plot(*zip(*rows), colors[m], label=m)
+        sweep = [(g, e) for g, mm, e in res.gamma_sweep if mm == m]
+        ax.plot(*zip(*sweep), colors[m], label=m)
     ax.set_xlabel("gamma")
     ax.set_ylabel("mean RMSE (% f_o)")
     ax.legend()

@@ -130,7 +130,9 @@ def run(recordings: list[Recording], params: MuscleParams, progress=None) -> Res
 
     for model in MODELS:  # build curve tables outside the timed runs
         simulate(model, lmt[:2], activation["millard"][:2], dt=dt, params=params)
-    rmse, timing, traces = [], [], {}
+    rmse: list = []
+    timing: list = []
+    traces: dict = {}
     for source in ("millard", "own"):
         for model in MODELS:
             if source == "own" and model == "millard":

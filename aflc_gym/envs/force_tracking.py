@@ -83,16 +83,19 @@ def _spaces(cfg: TaskConfig):
 def _actions(action, shapes: tuple, size: int, device) -> torch.Tensor:
     """(n, size) float32 actions from an array or tensor of one of ``shapes``, checked
     (the task's step clips them)."""
-    tensor = isinstance(action, torch.Tensor)
-    a = action if tensor else np.asarray(action, dtype=np.float32)
-    if a.shape not in shapes:
-        raise ValueError(f"action must have shape {shapes[0]}, got {tuple(a.shape)}")
+    if isinstance(action, torch.Tensor):
+        if action.shape not in shapes:
+            raise ValueError(f"action must have shape {shapes[0]}, got {tuple(action.shape)}")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action contains NaN or inf; the environment state was left unchanged")
+        return action.to(device=device, dtype=torch.float32).reshape(-1, size)
     # An array is checked and shaped in numpy: for one env, a torch
     # operation costs more than the check.
-    if not (bool(torch.isfinite(a).all()) if tensor else np.isfinite(a).all()):
+    a = np.asarray(action, dtype=np.float32)
+    if a.shape not in shapes:
+        raise ValueError(f"action must have shape {shapes[0]}, got {tuple(a.shape)}")
+    if not np.isfinite(a).all():
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
-    if tensor:
-        return a.to(device=device, dtype=torch.float32).reshape(-1, size)
     return torch.from_numpy(a.reshape(-1, size)).to(device)
 
 
@@ -157,7 +160,7 @@ def _render(history, cfg: TaskConfig) -> np.ndarray:
     axes[-1].set_xlim(0, cfg.episode_steps * cfg.control_dt)
     fig.tight_layout()
     fig.canvas.draw()
-    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()  # type: ignore[attr-defined]  # the Agg canvas
     plt.close(fig)
     return image
 
@@ -196,6 +199,8 @@ class ForceTrackingVectorEnv(VectorEnv):
         self.device = _device(device)
         self._history: list = []
         self._out = _OUTPUTS[output]
+        self.single_observation_space: gym.spaces.Box
+        self.single_action_space: gym.spaces.Box
         self.single_observation_space, self.single_action_space = _spaces(self.config)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
@@ -265,7 +270,7 @@ class ForceTrackingEnv(gym.Env):
         self._vec = self.vector_class(1, **task_kwargs)
         self.config = self._vec.config
         self.observation_space = self._vec.single_observation_space
-        self.action_space = self._vec.single_action_space
+        self.action_space: gym.spaces.Box = self._vec.single_action_space
         self._history: list[tuple] = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -273,8 +278,8 @@ class ForceTrackingEnv(gym.Env):
         if seed is not None:
             self.action_space.seed(seed)
         obs, _ = self._vec.reset(seed=seed)
-        self._history = [record(self.config, self._vec.state)]
-        return obs[0], {}
+        self._history = [record(self.config, self._vec.state)]  # type: ignore[arg-type]  # reset set it
+        return np.asarray(obs)[0], {}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._vec.state is None:
@@ -288,7 +293,7 @@ class ForceTrackingEnv(gym.Env):
         self._vec.state = state
         if self.render_mode:
             self._history.append(record(self.config, state))
-        return obs.numpy()[0], reward.item(), False, truncated.item(), {}
+        return obs.numpy()[0], float(reward.item()), False, bool(truncated.item()), {}
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -334,12 +339,18 @@ def make_sb3_vec_env(num_envs: int, task: str = "force", **kwargs) -> "SB3VecEnv
 VECTOR_ENVS = {"force": ForceTrackingVectorEnv, "stimulation": StimulationTrackingVectorEnv}
 
 
+def _default(f: dataclasses.Field):
+    """A config field's default value (every field of the configs has one)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()  # type: ignore[operator]  # a field without a default has a factory
+
+
 def _keywords_in_signature(env_class, config_class) -> None:
     """Show ``config_class``'s fields as ``env_class``'s keywords in its
     signature (``help()``, ``inspect.signature``, IDEs), after its own arguments."""
     own = list(inspect.signature(env_class.__init__).parameters.values())[1:]
-    task = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=f.type,
-                              default=f.default_factory() if f.default is dataclasses.MISSING else f.default)
+    task = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=f.type, default=_default(f))
             for f in dataclasses.fields(config_class) if f.init]
     env_class.__signature__ = inspect.Signature([p for p in own if p.kind is not p.VAR_KEYWORD] + task)
 
