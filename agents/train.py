@@ -23,7 +23,6 @@ import dataclasses
 import json
 import math
 import os
-import pickle
 import shutil
 import signal
 import threading
@@ -201,7 +200,7 @@ def save_checkpoint(model, env, out: Path) -> None:
                 shutil.copy2(out / name, previous / (".tmp-" + name))
                 os.replace(previous / (".tmp-" + name), previous / name)
     _atomic(out / "model.zip", model.save)
-    _atomic(out / "vecnormalize.pkl", lambda p: p.write_bytes(pickle.dumps(env)))
+    _atomic(out / "vecnormalize.pkl", env.save)
     if isinstance(model, SAC):
         _atomic(out / "replay_buffer.pkl", model.save_replay_buffer)
 
@@ -209,7 +208,6 @@ def save_checkpoint(model, env, out: Path) -> None:
 def load_checkpoint(args: Args, out: Path):
     """The model and normalised env of the checkpoint in ``out``; a broken or
     missing file is named, with the checkpoint to resume from instead."""
-    env = make_env(args)
     cls = PPO if args.algo == "ppo" else SAC
 
     def broken(name, error):
@@ -219,8 +217,7 @@ def load_checkpoint(args: Args, out: Path):
         return SystemExit(f"error: cannot resume from {out / name}: {type(error).__name__}: {error}. {hint}")
 
     try:
-        saved = pickle.loads((out / "vecnormalize.pkl").read_bytes())
-        env.obs_rms, env.ret_rms = saved.obs_rms, saved.ret_rms
+        env = VecNormalize.load(str(out / "vecnormalize.pkl"), make_env(args).venv)
     except Exception as e:  # noqa: BLE001 - any unpickling failure means the file is broken
         raise broken("vecnormalize.pkl", e) from None
     try:
@@ -240,6 +237,8 @@ class ResumableCSV(CSVOutputFormat):
     header and rows, and PPO's ``time/iterations`` counts from the run's
     start (SB3 restarts it at 1 in every ``learn`` call)."""
 
+    # Not SB3's __init__: it opens the file with "w+", which empties it. The
+    # attributes are those it sets; writing is SB3's own.
     def __init__(self, filename: Path, rollout_size: int | None):
         exists = filename.exists() and filename.stat().st_size > 0
         self.file = open(filename, "r+" if exists else "w+")  # noqa: SIM115 - closed by Logger.close
