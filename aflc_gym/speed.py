@@ -44,8 +44,10 @@ import torch
 from tqdm import tqdm
 
 from . import oracle
+from .cli import writable_dir
 from .models import MODELS
 from .params import MuscleParams
+from .results import write_run
 from .simulation import simulate
 from .trials import random_trial
 
@@ -361,18 +363,31 @@ def main(argv=None):
     ap.add_argument("--baseline", metavar="REF",
                     help="instead, time the default (eager) simulate of this tree against git commit REF, each in "
                          "fresh processes, rounds alternating, and print both and their ratio")
+    ap.add_argument("--out", type=Path, default=Path("results/speed"),
+                    help="folder for the printed tables (tables/*.md) and the run's run.json (default: results/speed)")
     args = ap.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
         ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
+    writable_dir(args.out)
+    command = ["aflc-gym", "speed", *(sys.argv[1:] if argv is None else argv)]
     if args.baseline:
-        print(f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
-              f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
-              f"{torch.get_num_threads()} threads)\n")
-        print(f"| model | N | this tree | {args.baseline} | ratio |\n|---|---|---|---|---|")
+        lines = [f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
+                 f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
+                 f"{torch.get_num_threads()} threads)\n", f"| model | N | this tree | {args.baseline} | ratio |",
+                 "|---|---|---|---|---|"]
         for (m, n), (ours, base) in baseline_speed(args.baseline, args.models, args.sizes, args.steps,
                                                    args.repeats).items():
-            print(f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
+            lines.append(f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
+        print("\n".join(lines))
+        write_run(args.out, command, {"baseline": "\n".join(lines)})
         return
+    report: dict[str, str] = {}
+
+    def say(section: str, text: str) -> None:
+        """Print ``text``, and keep it as part of table ``section`` of the run's results."""
+        print(text)
+        report[section] = report.get(section, "") + text + "\n"
+
     devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     if "cuda" in devices and not torch.cuda.is_available():
         ap.error("--devices cuda: this torch build sees no CUDA device")
@@ -408,22 +423,22 @@ def main(argv=None):
             if "compile" in args.backends and args.long_steps else {})
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
 
-    print(f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
+    say("rates", f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
-    print("| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
-    print("|" + "---|" * (3 + len(args.sizes)))
+    say("rates", "| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
+    say("rates", "|" + "---|" * (3 + len(args.sizes)))
     table = {}
     for model, device, backend, size, rate, _ in rows:
         table.setdefault((model, device, backend), {})[size] = rate
     for (model, device, backend), rates in table.items():
-        print(f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
+        say("rates", f"| {model} | {device} | {backend} | " + " | ".join(f"{rates[s]:.3g}" for s in args.sizes) + " |")
 
     def variant(what: str, rates: dict, versus: str):
         """Print ``millard``'s ``rates`` (``{(device, backend): muscle-steps/s}``) at N = n beside the table's."""
         if rates:
-            print(f"\nmillard, N={n}, {what}, muscle-steps/s:")
+            say("variants", f"\nmillard, N={n}, {what}, muscle-steps/s:")
             for (device, backend), rate in rates.items():
-                print(f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x {versus})")
+                say("variants", f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x {versus})")
 
     mixed, reused = ({key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == tag}
                      for tag in ("mixed", "reused"))
@@ -436,28 +451,28 @@ def main(argv=None):
             "rounds above", {("cpu", b): rate for b, rate in kept.items()}, "the table's")
     compiled = [row for row in rows if row[2] == "compile"]
     if compiled:
-        print("\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
+        say("first_call", "\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
               "dtype and device; the rest reuse it):\n")
-        print("| model | device | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
-        print("|" + "---|" * (2 + len(args.sizes)))
+        say("first_call", "| model | device | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
+        say("first_call", "|" + "---|" * (2 + len(args.sizes)))
         firsts = {}
         for model, device, _, size, _, first_call in compiled:
             firsts.setdefault((model, device), {})[size] = first_call
         for (model, device), by_size in firsts.items():
-            print(f"| {model} | {device} | " + " | ".join(f"{by_size[s]:.1f}" for s in args.sizes) + " |")
+            say("first_call", f"| {model} | {device} | " + " | ".join(f"{by_size[s]:.1f}" for s in args.sizes) + " |")
 
     for device, rate in long.items():
-        print(f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s")
-    print(f"\nstart-up (medians of {args.repeats}): one model's four curve tables build in {build:.3f} s, paid by the "
+        say("long_trial", f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s")
+    say("startup", f"\nstart-up (medians of {args.repeats}): one model's four curve tables build in {build:.3f} s, paid by the "
           f"first simulate() where they are not in the disk cache yet, and load from it in {load:.4f} s; a first "
           f"two-step call (millard, float64, eager) in a fresh process takes {first:.3f} s beyond the imports "
           f"({first_empty:.3f} s with an empty cache)")
     if "aflc1" in args.models and "aflc2" in args.models:
-        print()
+        say("aflc2_over_aflc1", "")
         for device in devices:
             for backend in args.backends:
                 ratio = table[("aflc1", device, backend)][n] / table[("aflc2", device, backend)][n]
-                print(f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
+                say("aflc2_over_aflc1", f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
 
     ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
     ours.update({(d, f"{b}, out="): rate for (d, b), rate in reused.items()})
@@ -465,42 +480,44 @@ def main(argv=None):
     if osim is not None and ours:
         sweep, our_rms, per_sample = osim
         trial_s = args.steps * DT
-        print(f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, the same {trial_s:g} s trial integrated "
+        say("opensim", f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, the same {trial_s:g} s trial integrated "
               "in one Manager.integrate call (float64, error-controlled, a prescribed slider's rigid-body dynamics), "
               f"median of {args.repeats}; RMS force deviation from OpenSim at 1e-9, at the integrator's own steps:\n")
-        print("| accuracy | s per trial | muscle-steps/s | RMS deviation (N) |\n|---|---|---|---|")
+        say("opensim", "| accuracy | s per trial | muscle-steps/s | RMS deviation (N) |\n|---|---|---|---|")
         for accuracy, sec, rms in sweep:
-            print(f"| {accuracy:g} | {sec:.4f} | {args.steps / sec:.3g} | {rms:.2e} |")
+            say("opensim", f"| {accuracy:g} | {sec:.4f} | {args.steps / sec:.3g} | {rms:.2e} |")
         one_call = [sec for accuracy, sec, _ in sweep if accuracy == 1e-7]
         if one_call:
-            print(f"\nstopping at every sample instead (as the tests read OpenSim), accuracy 1e-7: {per_sample:.4f} s per "
+            say("opensim", f"\nstopping at every sample instead (as the tests read OpenSim), accuracy 1e-7: {per_sample:.4f} s per "
                   f"trial, {per_sample / one_call[0]:.2g}x the one-call time")
         matched = [row for row in sweep if row[2] <= our_rms]
-        print(f"\naflc-gym millard (float32, dt = 1 ms): RMS deviation from OpenSim at 1e-9 {our_rms:.2e} N at the samples")
+        say("opensim", f"\naflc-gym millard (float32, dt = 1 ms): RMS deviation from OpenSim at 1e-9 {our_rms:.2e} N at the samples")
         if matched:
             accuracy, sec, _ = matched[0]
-            print(f"matched accuracy: the loosest OpenSim setting at least as accurate as ours is {accuracy:g} "
+            say("opensim", f"matched accuracy: the loosest OpenSim setting at least as accurate as ours is {accuracy:g} "
                   f"({args.steps / sec:.3g} muscle-steps/s)")
             for (device, backend), rate in ours.items():
-                print(f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = "
+                say("opensim", f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = "
                       f"{rate / (args.steps / sec):.3g}x OpenSim at matched accuracy")
         else:
-            print("no swept OpenSim accuracy is as accurate as ours; no matched ratio")
+            say("opensim", "no swept OpenSim accuracy is as accurate as ours; no matched ratio")
     if mj is not None and ours:
         best = max(mj, key=lambda row: row[2])
-        print(f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
+        say("mujoco", f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
               f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
               "rigid tendon, no pennation; rollout writes the full state every step, into one buffer that every call reuses), "
               "median of "
               f"{args.repeats}, timed in the same rounds as ours:\n")
-        print("| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
+        say("mujoco", "| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
         for k, batch, rate in mj:
-            print(f"| {k} | {batch} | {rate:.3g} |")
-        print()
+            say("mujoco", f"| {k} | {batch} | {rate:.3g} |")
+        say("mujoco", "")
         for (device, backend), rate in ours.items():
-            print(f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = {rate / best[2]:.3g}x "
+            say("mujoco", f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = {rate / best[2]:.3g}x "
                   f"MuJoCo's best layout ({best[0]} muscles per model)")
 
+    write_run(args.out, command, report)
+    print(f"\nwrote tables/*.md and run.json to {args.out}")
 
 if __name__ == "__main__":
     main()

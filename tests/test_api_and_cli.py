@@ -144,12 +144,13 @@ def test_accuracy_with_one_trial_reports_the_same_order_as_with_two(capsys, tmp_
 
 
 @pytest.mark.slow  # an OpenSim sweep
-def test_without_opensim_accuracy_says_what_to_install_and_speed_falls_back(monkeypatch, capsys):
+def test_without_opensim_accuracy_says_what_to_install_and_speed_falls_back(monkeypatch, capsys, tmp_path):
     monkeypatch.setitem(sys.modules, "opensim", None)  # import opensim now raises ImportError
     assert not oracle.available()
     with pytest.raises(SystemExit, match=r"pip install 'aflc-gym\[oracle\]'"):
         accuracy.main(["--trials", "1"])
-    speed.main(["--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1", "--backends", "eager"])
+    speed.main(["--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1", "--backends", "eager",
+                "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "Skipping the OpenSim comparison" in out and "| millard | cpu | eager |" in out
     with pytest.raises(ModuleNotFoundError, match="opensim==4.6"):

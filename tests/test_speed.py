@@ -71,9 +71,11 @@ def test_mujoco_muscles_respond_to_the_excitation():
 
 
 @pytest.mark.slow  # times peers, or compiles
-def test_speed_prints_the_peers_side_by_side(capsys):
-    speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager"])
+def test_speed_prints_the_peers_side_by_side(capsys, tmp_path):
+    speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager",
+                "--out", str(tmp_path)])
     out = capsys.readouterr().out
+    assert (tmp_path / "tables" / "rates.md").read_text() in out  # what it printed is what it kept
     assert "| millard | cpu | eager |" in out
     assert "N=16, each muscle on a random trial of its own" in out and "- cpu, eager:" in out
     assert "N=16, each call writing into the Trajectory of the call before (simulate(out=...))" in out
@@ -109,13 +111,13 @@ def test_mixed_runs_give_each_muscle_its_own_trial():
     assert run().force.shape == (20, 3)
 
 
-def test_speed_refuses_cuda_without_cuda():
+def test_speed_refuses_cuda_without_cuda(tmp_path):
     import torch
 
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
     with pytest.raises(SystemExit):
-        speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco"])
+        speed.main(["--devices", "cuda", "--no-opensim", "--no-mujoco", "--out", str(tmp_path)])
 
 
 @pytest.mark.slow  # times peers, or compiles
@@ -162,15 +164,18 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     fake.write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path}/argv\necho 'MyoSuite banner'\necho '{json.dumps(peer)}'\n")
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
     args = argparse.Namespace(myosuite_python=str(fake), steps=3, steps_one=7, repeats=2)
-    env_speed._myosuite_peer(args, {("single env, gym.make, compiled step", 1): 3000.0})
+    kept = {}
+    env_speed._myosuite_peer(args, {("single env, gym.make, compiled step", 1): 3000.0},
+                             lambda section, text: (print(text), kept.setdefault(section, []).append(text)))
     out = capsys.readouterr().out
+    assert "\n".join(kept["peer"]) in out
     assert "2e+03 env-steps/s" in out and "6 MuJoCo muscle actuators" in out
     assert "single env, gym.make, compiled step: 1.5x MyoSuite's env-steps/s" in out
     argv = (tmp_path / "argv").read_text().split()
     assert argv[0].endswith("myosuite_rate.py") and argv[1:] == [env_speed.MYOSUITE_ENV, "7", "2"]
     fake.write_text("#!/bin/sh\necho 'No module named myosuite' >&2\nexit 1\n")
     with pytest.raises(SystemExit, match="No module named myosuite"):
-        env_speed._myosuite_peer(args, {})
+        env_speed._myosuite_peer(args, {}, lambda section, text: None)
 
 
 @pytest.mark.parametrize("empty_cache", [False, True])
@@ -194,10 +199,12 @@ def test_baseline_times_this_tree_and_a_commit_in_processes_of_their_own(capsys)
 
 
 @pytest.mark.slow  # times fresh processes of two trees
-def test_baseline_runs_this_tree_beside_a_commit(capsys):
+def test_baseline_runs_this_tree_beside_a_commit(capsys, tmp_path):
     """speed and env-speed --baseline: one row per configuration, both trees timed, and their ratio."""
-    speed.main(["--baseline", "HEAD", "--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1"])
-    env_speed.main(["--baseline", "HEAD", "--sizes", "1", "2", "--steps", "2", "--steps-one", "2", "--repeats", "1"])
+    speed.main(["--baseline", "HEAD", "--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1",
+                "--out", str(tmp_path)])
+    env_speed.main(["--baseline", "HEAD", "--sizes", "1", "2", "--steps", "2", "--steps-one", "2", "--repeats", "1",
+                    "--out", str(tmp_path / "env")])
     out = capsys.readouterr().out
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and line.endswith("x |")]
     assert [r[0] for r in rows] == ["| millard", "| ready, s", "| single env, gym.make", "| stimulation: single env, gym.make",

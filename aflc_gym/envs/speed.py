@@ -33,6 +33,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -41,6 +42,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ..cli import writable_dir
+from ..results import write_run
 from ..speed import against_baseline, rounds
 from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
 from .task import TaskConfig
@@ -105,18 +108,18 @@ print(json.dumps(rates))
 """
 
 
-def _against_baseline(args) -> None:
+def _against_baseline(args, say) -> None:
     """Print the default envs' env-steps/s of this tree and of ``args.baseline``, and MyoSuite's if asked."""
     config = {"sizes": [n for n in args.sizes if n > 1], "steps": args.steps, "steps_one": args.steps_one}
     ours, base = against_baseline(args.baseline, _BASELINE_CHILD, config, args.repeats, "aflc-gym env-speed")
-    print(f"\ndefault (eager) envs, env-steps per second, median of {args.repeats} rounds, each a fresh process per tree "
+    say("baseline", f"\ndefault (eager) envs, env-steps per second, median of {args.repeats} rounds, each a fresh process per tree "
           f"({args.steps_one} steps of one env, {args.steps} of a batch; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads); ready: seconds from the start of a fresh process to its first step's return\n")
-    print(f"| environment | this tree | {args.baseline} | ratio |\n|---|---|---|---|")
+    say("baseline", f"| environment | this tree | {args.baseline} | ratio |\n|---|---|---|---|")
     for key in ours:
-        print(f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
+        say("baseline", f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
     if args.myosuite_python:
-        _myosuite_peer(args, {("single env, gym.make", 1): ours["single env, gym.make"]})
+        _myosuite_peer(args, {("single env, gym.make", 1): ours["single env, gym.make"]}, say)
 
 
 def _reset_seconds(env, repeats: int) -> float:
@@ -150,13 +153,26 @@ def main(argv=None):
     ap.add_argument("--baseline", metavar="REF",
                     help="instead, time the default (eager) envs of this tree against git commit REF, each in fresh "
                          "processes, rounds alternating, and print both and their ratio (and MyoSuite's, if given)")
+    ap.add_argument("--out", type=Path, default=Path("results/env_speed"),
+                    help="folder for the printed tables (tables/*.md) and the run's run.json")
     args = ap.parse_args(argv)
     if not (1 <= args.steps <= EPISODE_STEPS and 1 <= args.steps_one <= EPISODE_STEPS) or args.repeats < 1 or min(args.sizes) < 1:
         ap.error(f"--steps and --steps-one must be 1 to {EPISODE_STEPS} (one force-tracking episode), --repeats and --sizes positive")
     if args.myosuite_python and not (shutil.which(args.myosuite_python) or os.access(args.myosuite_python, os.X_OK)):
         ap.error(f"--myosuite-python {args.myosuite_python}: no such executable (the python of a venv with MyoSuite)")
+    writable_dir(args.out)
+    command = ["aflc-gym", "env-speed", *(sys.argv[1:] if argv is None else argv)]
+    report: dict[str, str] = {}
+
+    def say(section: str, text: str) -> None:
+        """Print ``text``, and keep it as part of table ``section`` of the run's results."""
+        print(text)
+        report[section] = report.get(section, "") + text + "\n"
+
     if args.baseline:
-        return _against_baseline(args)
+        _against_baseline(args, say)
+        write_run(args.out, command, report)
+        return
 
     variants = {
         "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),
@@ -177,48 +193,50 @@ def main(argv=None):
             if not (name.startswith("Sync") and n > args.sync_max) and not ("single env" in name and n != 1)}
     rates, first = _rates(jobs, args.steps, args.repeats, args.steps_one)
 
-    print(f"\nenv-steps per second (force: control step 10 ms, 10 physics steps each; stimulation: 20 ms, 8 physics "
+    say("rates", f"\nenv-steps per second (force: control step 10 ms, 10 physics steps each; stimulation: 20 ms, 8 physics "
           f"steps each), median of {args.repeats} x {args.steps} steps ({args.steps_one} for num_envs=1) "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
-    print("| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
-    print("|---|" + "---|" * len(args.sizes))
+    say("rates", "| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
+    say("rates", "|---|" + "---|" * len(args.sizes))
     for name in variants:
         cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
-        print(f"| {name} | " + " | ".join(cells) + " |")
-    print(f"\nfirst timing ({args.steps} steps, {args.steps_one} for num_envs=1), s: compilation, or loading it from "
+        say("rates", f"| {name} | " + " | ".join(cells) + " |")
+    say("first_timing", f"\nfirst timing ({args.steps} steps, {args.steps_one} for num_envs=1), s: compilation, or loading it from "
           "the disk cache (torch's; aflc-gym's for one env on CPU); one compile serves every num_envs from 2\n")
-    print("| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
-    print("|---|" + "---|" * len(args.sizes))
+    say("first_timing", "| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
+    say("first_timing", "|---|" + "---|" * len(args.sizes))
     for name in (name for name in variants if "compiled" in name):
         cells = [f"{first[(name, n)]:.1f}" if (name, n) in first else "not run" for n in args.sizes]
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        say("first_timing", f"| {name} | " + " | ".join(cells) + " |")
     n = max(args.sizes)
     reset_s = _reset_seconds(ForceTrackingVectorEnv(n), 1)
-    print(f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
+    say("notes", f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
           f"An episode is {EPISODE_STEPS} steps, so it adds {100 * reset_s / (EPISODE_STEPS * n / rates[('native vector env, numpy', n)]):.1f} % "
           f"to eager stepping.")
     reset_one, compiled = _reset_seconds(gym.make("aflc_gym/ForceTracking-v0"), 5), ("single env, gym.make, compiled step", 1)
-    print(f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
+    say("notes", f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
           + (f": {100 * reset_one / (EPISODE_STEPS / rates[compiled]):.0f} % of an episode's {EPISODE_STEPS} compiled steps."
              if compiled in rates else "."))
     if ("single env, gym.make", 1) in rates:
-        print(f"single env, gym.make: compiled step {rates[('single env, gym.make, compiled step', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
+        say("notes", f"single env, gym.make: compiled step {rates[('single env, gym.make, compiled step', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
     for eager in ("native vector env, numpy", "stimulation: native vector env, numpy"):
-        print(f"{eager} at num_envs={n}: compiled step {rates[(eager + ', compiled step', n)] / rates[(eager, n)]:.2g}x eager")
+        say("notes", f"{eager} at num_envs={n}: compiled step {rates[(eager + ', compiled step', n)] / rates[(eager, n)]:.2g}x eager")
     sync = max((v for (name, _), v in rates.items() if name.startswith("Sync")), default=None)
     for name in ("native vector env, numpy", "native vector env, numpy, compiled step"):
         if sync is not None:
-            print(f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
-    print(f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
+            say("notes", f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
+    say("notes", f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
     if args.myosuite_python:
-        _myosuite_peer(args, rates)
+        _myosuite_peer(args, rates, say)
+    write_run(args.out, command, report)
+    print(f"\nwrote tables/*.md and run.json to {args.out}")
 
 
 #: MyoSuite's peer of the single env: one joint, six muscles.
 MYOSUITE_ENV = "myoElbowPose1D6MRandom-v0"
 
 
-def _myosuite_peer(args, rates):
+def _myosuite_peer(args, rates, say):
     """Time MyoSuite's env in its own interpreter, and print it beside ours."""
     run = subprocess.run([args.myosuite_python, str(Path(__file__).with_name("myosuite_rate.py")), MYOSUITE_ENV,
                           str(args.steps_one), str(args.repeats)], capture_output=True, text=True)
@@ -226,7 +244,7 @@ def _myosuite_peer(args, rates):
         raise SystemExit(f"the MyoSuite peer failed ({args.myosuite_python}):\n{run.stderr[-2000:]}")
     peer = json.loads(run.stdout.strip().splitlines()[-1])
     ours = TaskConfig()
-    print(f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
+    say("peer", f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
           f"its gym.make: {peer['rate']:.3g} env-steps/s. Its step: {peer['muscles']} MuJoCo muscle actuators "
           f"(rigid tendons: force from length and velocity, no tendon compliance, no solve), rigid-body dynamics of "
           f"{peer['dofs']} joint, {peer['substeps']} sub-steps of {peer['timestep_s'] * 1e3:g} ms, float64, its "
@@ -235,7 +253,7 @@ def _myosuite_peer(args, rates):
           f"observation and reward in torch.")
     for name in ("single env, gym.make", "single env, gym.make, compiled step"):
         if (name, 1) in rates:
-            print(f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")
+            say("peer", f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")
 
 
 if __name__ == "__main__":
