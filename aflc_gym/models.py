@@ -557,7 +557,7 @@ def _newton(p: _Step, iterations: int, adaptive: bool) -> tuple[Tensor, Tensor, 
     stops once converged, so that its result does not depend on the rest of
     the batch."""
     d = torch.maximum(p.last, p.low)
-    active = force = None
+    active: Tensor | None = None
     for k in range(iterations):
         e = p.evaluate(d)
         new, new_force = p.update(d, e)
@@ -570,6 +570,7 @@ def _newton(p: _Step, iterations: int, adaptive: bool) -> tuple[Tensor, Tensor, 
             active = going if active is None else active & going
             if adaptive and not bool(active.any()):
                 break
+    assert active is not None, "iterations must be at least NEWTON_ITERATIONS"
     return d, force, active
 
 
@@ -647,10 +648,11 @@ def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: Musc
     return torch.asin(sin), mt_length - fiber_length * torch.sqrt(1.0 - sin * sin)
 
 
-def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
-                m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
-    """One step of ``dt`` s with all ``MAX_NEWTON_ITERATIONS`` Newton
-    iterations and no branch on the data, for torch.compile;
+def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor | None, activation: Tensor, dt: float,
+                m: MuscleTensors, model: Model, coeffs: dict,
+                iterations: int = MAX_NEWTON_ITERATIONS) -> tuple[MuscleState, StepOutput]:
+    """One step of ``dt`` s with all ``iterations`` Newton iterations (at
+    least ``NEWTON_ITERATIONS``) and no branch on the data, for torch.compile;
     ``out.unconverged`` flags the entries to solve again with
     :func:`muscle_step`, as 1.0 (0.0 where converged) in the inputs' dtype:
     a compiled CPU kernel stores a vector of bools lane by lane, in a loop
@@ -659,11 +661,11 @@ def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, acti
         new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
         return new, out._replace(unconverged=out.unconverged.to(mt_length.dtype))
     p = _elastic(state, mt_length, activation, dt, m, model, coeffs)
-    d, force, active = _newton(p, MAX_NEWTON_ITERATIONS, False)
+    d, force, active = _newton(p, iterations, False)
     return p.output(d, force, active.to(mt_length.dtype))
 
 
-def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor, activation: Tensor, dt: float,
+def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor | None, activation: Tensor, dt: float,
                 m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
     """Advance one batch of muscles by ``dt`` seconds.
 

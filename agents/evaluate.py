@@ -10,7 +10,10 @@ soleus) and on a different plant (``millard-variant``: the Millard model, no
 coupling, with a 10 % longer optimal fiber length, 20 % slower fibers and a
 softer tendon). Each condition runs ``--episodes`` episodes as one batched
 env per seed in ``--seeds`` (default 101 and 102: held out from training,
-seed 0, and from the baselines' tuning seeds 1-3), with the compiled step (``backend="compile"``).
+seed 0, and from the baselines' tuning seeds 1-3), with the default eager
+step: at these batch sizes (32 envs) it is as fast as the compiled one, which
+would first compile for minutes per task, and, where the stimulation plant's
+Newton iterations do not converge in the compiled step's fixed count, faster.
 
 The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
 target kind mixed in one batch (each episode draws one), MT length still or
@@ -57,7 +60,7 @@ import baselines
 CHECKPOINTS = [Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo")]
 SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)
-BACKEND = "compile"
+BACKEND = "eager"
 PLANTS = {
     "default": None,
     "millard-variant": Plant("millard", aflc_gym.MuscleParams.cat_soleus(
@@ -310,7 +313,7 @@ def main(argv=None):
     ap.add_argument("--env-kwargs", type=_json_object, default={}, metavar="JSON",
                     help='further env keywords for every task evaluated, as a JSON object, e.g. \'{"fatigue_rate": 0.01}\'')
     ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default=BACKEND,
-                    help=f"physics backend (default: {BACKEND}; compiling takes ~1 min per plant on 2 cores, eager is faster for small runs)")
+                    help=f"physics backend (default: {BACKEND}; compile compiles each task's batched step first, minutes on 2 cores)")
     ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
     ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
     ap.add_argument("--resume", action="store_true",

@@ -202,3 +202,37 @@ def test_default_physics_step_is_close_to_a_fine_one():
     fo = StimulationConfig().params.max_isometric_force
     rms = float(((forces(StimulationConfig().physics_dt) - forces(0.0005)) / fo).pow(2).mean().sqrt())
     assert rms < 3e-3
+
+
+def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_changes(monkeypatch):
+    """The compiled step's fixed iterations (task._stepped_muscle, here looped
+    eagerly: the same arithmetic) leave environments to take again eagerly.
+    With the excitation drive's 4 the stimulation plant moved by 8 mm leaves
+    many; with the stimulation drive's own, few."""
+    import dataclasses
+
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "agents"))
+    import baselines
+
+    n = 32
+    env = aflc_gym.StimulationTrackingVectorEnv(n, displacement_mm=8.0, output="torch")
+    obs, _ = env.reset(seed=101)
+    controller = baselines.StimPID()
+    controller.reset(n, env.config)
+    stepped = task._stepped_muscle(task._loop)
+    model = task.get_model(env.config.plant_spec.model)
+    own = task.DRIVES["stimulation"]
+    fewer = dataclasses.replace(own, newton_iterations=task.MAX_NEWTON_ITERATIONS)
+    unconverged = {own.newton_iterations: 0, fewer.newton_iterations: 0}
+    for _ in range(60):
+        action = torch.from_numpy(controller(obs.numpy()))
+        for drive in (own, fewer):
+            monkeypatch.setitem(task.DRIVES, "stimulation", drive)
+            unconverged[drive.newton_iterations] += int(task._step(env.config, model, env.state, action, stepped)[-1].sum())
+        monkeypatch.setitem(task.DRIVES, "stimulation", own)
+        obs, *_ = env.step(action)
+    assert own.newton_iterations > task.MAX_NEWTON_ITERATIONS
+    assert unconverged[task.MAX_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])

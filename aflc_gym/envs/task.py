@@ -51,7 +51,7 @@ from typing import Callable, ClassVar, NamedTuple
 import torch
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import MuscleState, activation_steps, at_rest, get_model, muscle_tensors, newton_step
+from ..models import MAX_NEWTON_ITERATIONS, MuscleState, activation_steps, at_rest, get_model, muscle_tensors, newton_step
 from ..params import MuscleParams
 from ..simulation import as_seconds, coupling_coefficients, solve_trial
 
@@ -386,7 +386,10 @@ class Drive:
     - ``steps(state, action, dt, m, drive_params, substeps)``: the physics
       steps of a control step, which do not depend on the muscle: the state
       and the muscle model's activation input at the end of each, (substeps, N);
-    - ``effort(action)``: (N,) cost of the action in the reward.
+    - ``effort(action)``: (N,) cost of the action in the reward;
+    - ``newton_iterations``: the Newton iterations of a compiled physics step
+      (:func:`~aflc_gym.models.newton_step`); environments still unconverged
+      after them take their control step again eagerly.
     """
 
     action_names: tuple
@@ -396,15 +399,25 @@ class Drive:
     control: Callable
     steps: Callable
     effort: Callable
+    newton_iterations: int
 
+
+#: Newton iterations of the stimulation task's compiled physics step (see
+#: ``DRIVES``): with 4, most control steps of a 32-env batch moved by 8 mm had
+#: an environment to take again eagerly; with 6, about 1 %; more cost every
+#: step more than they save.
+STIMULATION_NEWTON_ITERATIONS = 6
 
 DRIVES = {
     "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
                         _excitation_initial, _excitation_control, _excitation_steps,
-                        lambda action: action[:, 0] * action[:, 0]),
+                        lambda action: action[:, 0] * action[:, 0], MAX_NEWTON_ITERATIONS),
+    # A pulse steps the activation input within a physics step, and with the
+    # MT length moving the fiber crosses the force-velocity knee: from the
+    # previous step's increment Newton needs more iterations there.
     "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
                          _stimulation_initial, _stimulation_control, _stimulation_steps,
-                         lambda action: action[:, 0] * action[:, 1]),
+                         lambda action: action[:, 0] * action[:, 1], STIMULATION_NEWTON_ITERATIONS),
 }
 
 
@@ -609,10 +622,11 @@ def _bins_major(t):
     return t.T.contiguous().T if isinstance(t, torch.Tensor) and t.dim() == 2 else t
 
 
-def _eager_muscle(muscle: MuscleState, inputs, dt, m, model, coeffs):
+def _eager_muscle(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations):
     """The muscle over a control step's physics steps, ``inputs`` as
     :func:`~aflc_gym.simulation.solve_trial`'s, solved as ``simulate`` solves a
-    trial: the muscle state, the force (N) of the last step, and no
+    trial (as many iterations as each step needs, so ``iterations`` is not
+    used): the muscle state, the force (N) of the last step, and no
     unconverged step (every step is solved)."""
     muscle, force, *_ = solve_trial(muscle, inputs, dt, m, model, coeffs, False)
     return muscle, force[-1], torch.zeros_like(force[-1], dtype=torch.bool)
@@ -623,13 +637,13 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
     :func:`~aflc_gym.models.newton_step` (no branch on the data), looped by
     ``loop`` (``scan``'s contract), the coefficients in ``layout``; also
     returns which environments were unconverged in a step."""
-    def muscle_over(muscle: MuscleState, inputs, dt, m, model, coeffs):
+    def muscle_over(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations):
         lengths, activations, *velocity = inputs
         velocity = velocity[0][0] if velocity else None  # one MT velocity over the control step
         coeffs = {key: layout(value) for key, value in coeffs.items()}
 
         def body(carry, x):
-            new, out = newton_step(MuscleState(*carry), x[0], velocity, x[1], dt, m, model, coeffs)
+            new, out = newton_step(MuscleState(*carry), x[0], velocity, x[1], dt, m, model, coeffs, iterations)
             return list(new), (out.force, out.unconverged)
 
         # the state keeps one layout, so that a compiled step is not compiled again for another
@@ -651,10 +665,10 @@ def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, d
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
     drive_state, activations = drive.steps(drive_state, action, dt, m, drive_params, substeps)
-    inputs = (lengths, activations)
+    inputs: tuple = (lengths, activations)
     if model.tendon == "rigid":  # simulate's inputs: the MT velocity only where it is read
         inputs += (((l1 - l0) / (substeps * dt)).expand(substeps, -1),)
-    muscle, force, unconverged = muscle_over(muscle, inputs, dt, m, model, coeffs)
+    muscle, force, unconverged = muscle_over(muscle, inputs, dt, m, model, coeffs, drive.newton_iterations)
     return muscle, drive_state, force, unconverged
 
 
@@ -717,8 +731,8 @@ def _compiled_step():
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     """:func:`_step` as one compiled call (``_compiled_step``): its physics
-    steps are :func:`~aflc_gym.models.newton_step`, which runs all
-    ``MAX_NEWTON_ITERATIONS`` Newton iterations and nothing else;
+    steps are :func:`~aflc_gym.models.newton_step`, which runs the drive's
+    ``newton_iterations`` Newton iterations and nothing else;
     environments where a physics step did not converge take the control
     step again eagerly."""
     *result, unconverged = _compiled_step()(cfg, model, s, action)
