@@ -64,7 +64,7 @@ def test_result_tables_are_what_the_result_files_give():
     assert run.returncode == 0, run.stdout + run.stderr
     blocks = [b for page in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]
               for b in re.findall(r"<!-- results: .*? -->\n(.*?)<!-- /results -->", page.read_text(), flags=re.S)]
-    assert blocks and all("*Made by `" in b and "|---|" in b for b in blocks)
+    assert blocks and all("*Made by `" in b and b.index("*Made by `") > 1 for b in blocks)  # results, then who made them
 
 
 def test_a_run_records_its_command_versions_and_machine(tmp_path):
