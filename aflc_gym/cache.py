@@ -37,6 +37,7 @@ def part_path(folder: Path, key: dict, suffix: str) -> Path:
     """``folder/<hash of key><suffix>``: where a long run keeps one finished
     part (a fit, a rollout), named by everything that determines it, so a
     resumed run with other settings takes none of it. Values that are not
-    JSON enter ``key`` by their ``repr``."""
+    JSON enter ``key`` by their ``repr``. The code is not in the key: after
+    changing it, resume into a fresh folder."""
     text = json.dumps(key, sort_keys=True, default=repr)
     return Path(folder) / f"{hashlib.sha256(text.encode()).hexdigest()[:20]}{suffix}"

@@ -4,9 +4,9 @@ Each command that measures writes, into its ``--out`` folder, every table it
 prints as ``tables/NAME.md`` (Markdown) and ``run.json``: the command line,
 the UTC date, aflc-gym's and torch's versions, the machine (CPU model, core
 count, platform) and, when the package runs from a git checkout, its commit
-and whether the tree had uncommitted changes. The docs' tables are made from
-these files (``python docs/generate.py``), never typed by hand; the results
-shown in the docs are the runs kept under ``docs/results/``.
+and whether the tree had uncommitted changes. The docs' result blocks are
+made from these files (``python docs/generate.py``), not typed by hand; the
+runs they show are kept under ``docs/results/``.
 """
 from __future__ import annotations
 

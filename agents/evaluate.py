@@ -11,9 +11,8 @@ coupling, with a 10 % longer optimal fiber length, 20 % slower fibers and a
 softer tendon). Each condition runs ``--episodes`` episodes as one batched
 env per seed in ``--seeds`` (default 101 and 102: held out from training,
 seed 0, and from the baselines' tuning seeds 1-3), with the default eager
-step: at these batch sizes (32 envs) it is as fast as the compiled one, which
-would first compile for minutes per task, and, where the stimulation plant's
-Newton iterations do not converge in the compiled step's fixed count, faster.
+step: at these batch sizes (32 envs) it is no slower than the compiled one,
+which would first compile for minutes per task.
 
 The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
 target kind mixed in one batch (each episode draws one), MT length still or
