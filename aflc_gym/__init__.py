@@ -1,17 +1,35 @@
 """aflc-gym: batched PyTorch musculotendon models (Millard 2012, AFLC 1, AFLC 2)
 behind a Gymnasium force-tracking environment."""
+
 import gymnasium as _gym
 
 from . import curves
 from .models import MODELS
 from .params import MuscleParams
 from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, simulate
-from .envs import (ForceTrackingEnv, ForceTrackingVectorEnv, Plant, StimulationTrackingEnv, StimulationTrackingVectorEnv,
-                   make_sb3_vec_env)
+from .envs import (
+    ForceTrackingEnv,
+    ForceTrackingVectorEnv,
+    Plant,
+    StimulationTrackingEnv,
+    StimulationTrackingVectorEnv,
+    make_sb3_vec_env,
+)
 
 __all__ = [
-    "curves", "MODELS", "MuscleParams", "simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS",
-    "ForceTrackingEnv", "ForceTrackingVectorEnv", "StimulationTrackingEnv", "StimulationTrackingVectorEnv", "Plant",
+    "curves",
+    "MODELS",
+    "MuscleParams",
+    "simulate",
+    "Trajectory",
+    "equilibrium",
+    "Equilibrium",
+    "BACKENDS",
+    "ForceTrackingEnv",
+    "ForceTrackingVectorEnv",
+    "StimulationTrackingEnv",
+    "StimulationTrackingVectorEnv",
+    "Plant",
     "make_sb3_vec_env",
 ]
 __version__ = "0.2.0"

@@ -9,6 +9,7 @@ iterations, or a bracketed solve, where Newton has not converged
 (``NEWTON_TOLERANCE``), so the columns differ by what stopping after k
 iterations costs where it is allowed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,14 +30,32 @@ from .trials import random_trial
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym accuracy", description=__doc__,
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--trials", type=int, default=4, help="number of random 1 s trials (one OpenSim run each, per model)")
-    ap.add_argument("--steps-ms", nargs="+", type=float, default=[1.0, 2.0, 5.0, 10.0],
-                    help="step sizes of the batched core, ms (each a whole multiple of OpenSim's 1 ms output)")
-    ap.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3], help="Newton iterations before each step's convergence test, to compare")
-    ap.add_argument("--out", type=Path, default=Path("results/accuracy"),
-                    help="folder for the table (tables/accuracy.md) and the run's run.json")
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym accuracy", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    ap.add_argument(
+        "--trials", type=int, default=4, help="number of random 1 s trials (one OpenSim run each, per model)"
+    )
+    ap.add_argument(
+        "--steps-ms",
+        nargs="+",
+        type=float,
+        default=[1.0, 2.0, 5.0, 10.0],
+        help="step sizes of the batched core, ms (each a whole multiple of OpenSim's 1 ms output)",
+    )
+    ap.add_argument(
+        "--iterations",
+        nargs="+",
+        type=int,
+        default=[1, 2, 3],
+        help="Newton iterations before each step's convergence test, to compare",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/accuracy"),
+        help="folder for the table (tables/accuracy.md) and the run's run.json",
+    )
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error(f"--trials must be at least 1, got {args.trials}")
@@ -56,14 +75,18 @@ def main(argv=None):
     lmt = np.stack([t[0] for t in trials], 1)
     act = np.stack([t[1] for t in trials], 1)
 
-    lines = [f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n",
-             "| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |",
-             "|---|---|" + "---|" * len(args.iterations)]
+    lines = [
+        f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n",
+        "| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |",
+        "|---|---|" + "---|" * len(args.iterations),
+    ]
     print("\n".join(lines))
     default = models.NEWTON_ITERATIONS
     try:
         for name in ("millard", "millard-equilibrium", "millard-rigid"):
-            ref = np.stack([opensim_trial(name, lmt[:, i], act[:, i], dt=fine, params=p)["force"] for i in range(args.trials)], 1)
+            ref = np.stack(
+                [opensim_trial(name, lmt[:, i], act[:, i], dt=fine, params=p)["force"] for i in range(args.trials)], 1
+            )
             for step_ms in args.steps_ms:
                 stride = round(step_ms * 1e-3 / fine)
                 cells = []

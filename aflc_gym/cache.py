@@ -1,5 +1,6 @@
 """Where aflc-gym keeps what it builds once (curve tables, compiled
 packages), and how long runs keep what each finished part produced."""
+
 from __future__ import annotations
 
 import contextlib

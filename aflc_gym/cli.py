@@ -1,4 +1,5 @@
 """The ``aflc-gym`` command: one subcommand per job."""
+
 from __future__ import annotations
 
 import os

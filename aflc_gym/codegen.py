@@ -31,6 +31,7 @@ compiles in the process get Inductor's code unchanged. The first compile that
 runs the pass installs the changes into Inductor's C++ backend, so that
 importing aflc-gym does not import that backend (0.3-0.7 s).
 """
+
 from __future__ import annotations
 
 import functools
@@ -99,8 +100,11 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
     lane = kernel.itervars[kernel.tiling_idx]
     indirect = [s for s in index.free_symbols if symbol_is_type(s, SymT.TMP)]
     numel = V.graph.get_numel(name)
-    if len(indirect) != 1 or lane in index.free_symbols or not (
-            isinstance(numel, (int, sympy.Integer)) and int(numel) <= _INT32_MAX):
+    if (
+        len(indirect) != 1
+        or lane in index.free_symbols
+        or not (isinstance(numel, (int, sympy.Integer)) and int(numel) <= _INT32_MAX)
+    ):
         return None
     (tmp,) = indirect
     rows = kernel.cse.varname_map[tmp.name]
@@ -114,8 +118,14 @@ def _gather_line(kernel, name: str, index: sympy.Expr) -> str | None:
         return None
     # A table column's entry: ``offset + scale * row``, the row from the vector of rows.
     var = kernel.args.input(name)
-    if (type(kernel.vec_isa) is VecAVX2 and kernel.tiling_factor == 8 and scale == 4 and offset.is_Integer
-            and 0 <= int(offset) < 4 and int(numel) % 4 == 0):
+    if (
+        type(kernel.vec_isa) is VecAVX2
+        and kernel.tiling_factor == 8
+        and scale == 4
+        and offset.is_Integer
+        and 0 <= int(offset) < 4
+        and int(numel) % 4 == 0
+    ):
         # Inductor's CSE makes the block once per kernel, rows and table: the other three columns reuse it.
         block = kernel.cse.generate(kernel.loads, f"{_ROW_BLOCK_AVX2}({var}, {rows})", dtype=torch.float32)
         return f"{block}[{int(offset)}]"
@@ -143,8 +153,9 @@ def _install() -> None:
             try:
                 line = _gather_line(self, name, renamed)
             except AttributeError as e:  # only torch 2.13 is tested; another's kernel may lack these fields
-                warnings.warn(f"aflc_gym.codegen does not know this torch's Inductor ({e}); its own loads are used",
-                              stacklevel=2)
+                warnings.warn(
+                    f"aflc_gym.codegen does not know this torch's Inductor ({e}); its own loads are used", stacklevel=2
+                )
                 line = None
             if line is not None:
                 csevar = self.cse.generate(self.loads, line, dtype=torch.float32)

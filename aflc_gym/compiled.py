@@ -2,6 +2,7 @@
 
 Imported only when that backend is selected: it loads torch's compiler.
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,8 +27,11 @@ _log = logging.getLogger(__name__)
 #: scan in its disk cache unless the scan is marked cacheable, so without
 #: the mark every process compiled a batch's trial or control step again;
 #: the key holds the scan's body, so a changed body misses (tested).
-KERNEL_OPTIONS = {"assert_indirect_indexing": False, "post_grad_custom_post_pass": KERNEL_CODEGEN,
-                  "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan": torch.__version__}}
+KERNEL_OPTIONS = {
+    "assert_indirect_indexing": False,
+    "post_grad_custom_post_pass": KERNEL_CODEGEN,
+    "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan": torch.__version__},
+}
 
 
 def compiled(fn, batch, one=None):
@@ -64,10 +68,13 @@ def compiled(fn, batch, one=None):
         target = fn if batched or one is None else one
         compiled = torch.compile(target, fullgraph=True, options=options)
         # The first call compiles for minutes and prints nothing of its own.
-        _log.warning("aflc-gym: compiling %s for %s on %s with torch.compile at its first call per model and dtype "
-                     "(~1 min on 2 cores; seconds from torch's disk cache in later processes)",
-                     _describe(getattr(target, "func", target)),
-                     "batches" if batched else "one muscle", device)
+        _log.warning(
+            "aflc-gym: compiling %s for %s on %s with torch.compile at its first call per model and dtype "
+            "(~1 min on 2 cores; seconds from torch's disk cache in later processes)",
+            _describe(getattr(target, "func", target)),
+            "batches" if batched else "one muscle",
+            device,
+        )
 
         def call(*args):
             for t in _tensors(args):
@@ -124,8 +131,11 @@ def _scanned_trial(state: MuscleState, inputs, dt, m, model, coeffs):
     each (T, N), then the last carry."""
     steps = inputs[0].shape[0]
     index = torch.arange(steps, dtype=torch.int32, device=inputs[0].device)
-    carry, ys = scan(lambda c, x: _watched_step(c, x[0], x[1:], dt, m, model, coeffs, steps),
-                     _initial_carry(state, steps), (index, *inputs))
+    carry, ys = scan(
+        lambda c, x: _watched_step(c, x[0], x[1:], dt, m, model, coeffs, steps),
+        _initial_carry(state, steps),
+        (index, *inputs),
+    )
     return (*ys, *carry)
 
 
@@ -196,8 +206,9 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, inputs, m, coeffs))):
         # It works, and matches eager to 1e-13 in float64, but its backward
         # took 12 min to compile for one model on 2 cores.
-        raise ValueError("backend='compile' does not differentiate; use backend='eager' for gradients "
-                         "(or run under torch.no_grad())")
+        raise ValueError(
+            "backend='compile' does not differentiate; use backend='eager' for gradients (or run under torch.no_grad())"
+        )
     lmt = inputs[0]
     steps, n = lmt.shape
 
@@ -227,7 +238,9 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
             start, state = int(start), torch.stack(tuple(state))
             while True:
                 end = start + ONE_WINDOW
-                window, state, first, saved = _compiled_trial(state, tuple(x[start:end] for x in held), dt, m, model, coeffs)
+                window, state, first, saved = _compiled_trial(
+                    state, tuple(x[start:end] for x in held), dt, m, model, coeffs
+                )
                 values.narrow(1, start, ONE_WINDOW).copy_(window)
                 first = int(first)
                 if first < min(ONE_WINDOW, steps - start) or end >= steps:
@@ -243,13 +256,16 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
         for start in range(0, steps, window):
             end = min(start + window, steps)
             # A window of one step is held to two: a size of 1 would compile apart.
-            values, state, at, before = _parts(_compiled_trial(
-                state, tuple(_held(x[start:end], max(2, end - start)) for x in inputs), dt, m, model, coeffs))
+            values, state, at, before = _parts(
+                _compiled_trial(
+                    state, tuple(_held(x[start:end], max(2, end - start)) for x in inputs), dt, m, model, coeffs
+                )
+            )
             if into is None:
                 out = [y[:steps] for y in values]
             else:
                 for full, part in zip(into, values):
-                    full[start:end] = part[:end - start]
+                    full[start:end] = part[: end - start]
             hit = (first == steps) & (at < end - start)
             first = torch.where(hit, at + start, first)
             saved = MuscleState(*(torch.where(hit, y, x) for x, y in zip(saved, before)))
@@ -261,7 +277,9 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
             k = rows.shape[0]
             if k == 1:  # a batch of one would compile apart
                 state, rows, start = MuscleState(*(x.repeat(2) for x in state)), rows.repeat(2), start.repeat(2)
-            at = (start + torch.arange(max(2, steps - int(start.min())), device=lmt.device)[:, None]).clamp_max(steps - 1)
+            at = (start + torch.arange(max(2, steps - int(start.min())), device=lmt.device)[:, None]).clamp_max(
+                steps - 1
+            )
             sub_m = muscles(rows)
             values, _, first, saved = _parts(_compiled_trial(state, tuple(x[at, rows] for x in inputs), dt, *sub_m))
             put(rows, start, values)
@@ -287,5 +305,3 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     # One muscle's outputs are views of one buffer: saving one would save all
     # five (with ``into`` they are copied there).
     return out if n > 1 or into else [y.clone() for y in out]
-
-

@@ -21,6 +21,7 @@ Two evaluation paths:
   measured error against the exact curve is below 1e-7 (see
   ``tests/test_curves.py``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -265,8 +266,10 @@ class Curve:
         key = (device, dtype)
         if key not in self._resolved:
             if dtype not in (torch.float32, torch.float64):
-                raise TypeError(f"{type(self).__name__}: input dtype {dtype} is not supported; "
-                                f"curves are evaluated in float32 or float64 (convert with .float() or .double())")
+                raise TypeError(
+                    f"{type(self).__name__}: input dtype {dtype} is not supported; "
+                    f"curves are evaluated in float32 or float64 (convert with .float() or .double())"
+                )
             self._resolved[key] = self._shared_table(device, dtype)
         return self._resolved[key]
 
@@ -284,9 +287,11 @@ class Curve:
         parameters, the tolerances and :func:`_version`: a new process
         loads it in about a millisecond instead of building it (0.03-0.14 s
         a curve on this 2-core CPU)."""
-        text = (f"{_version()}\n{type(self).__module__}.{type(self).__qualname__}"
-                f"{dataclasses.astuple(self)!r}\n"  # type: ignore[call-overload]  # subclasses are dataclasses
-                f"{self._table_value_tol!r} {self._table_slope_tol!r}")
+        text = (
+            f"{_version()}\n{type(self).__module__}.{type(self).__qualname__}"
+            f"{dataclasses.astuple(self)!r}\n"  # type: ignore[call-overload]  # subclasses are dataclasses
+            f"{self._table_value_tol!r} {self._table_slope_tol!r}"
+        )
         path = cache_dir() / "tables" / f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.npz"
         try:
             with np.load(path) as f:
@@ -304,7 +309,11 @@ class Curve:
         number or NumPy array (float32 arrays stay float32, the rest become
         float64)."""
         if not isinstance(x, torch.Tensor):
-            x = torch.as_tensor(x) if isinstance(x, np.ndarray) and x.dtype == np.float32 else torch.as_tensor(x).double()
+            x = (
+                torch.as_tensor(x)
+                if isinstance(x, np.ndarray) and x.dtype == np.float32
+                else torch.as_tensor(x).double()
+            )
         (value,), (slope,) = read_curves(self._bank(x.device, x.dtype), (x,))
         return value, slope
 
@@ -410,7 +419,11 @@ class ForceVelocityCurve(Curve):
 
     def _corners(self):
         dc, dnc, diso = self.concentric_slope_at_vmax, self.concentric_slope_near_vmax, self.isometric_slope
-        de, dne, fmax = self.eccentric_slope_at_vmax, self.eccentric_slope_near_vmax, self.max_eccentric_velocity_force_multiplier
+        de, dne, fmax = (
+            self.eccentric_slope_at_vmax,
+            self.eccentric_slope_near_vmax,
+            self.max_eccentric_velocity_force_multiplier,
+        )
         cc, ce = self.concentric_curviness, self.eccentric_curviness
         xc, yc, xnc = -1.0, 0.0, -0.9
         ync = yc + 0.5 * dnc * (xnc - xc) + 0.5 * dc * (xnc - xc)
@@ -428,7 +441,6 @@ class ForceVelocityCurve(Curve):
 class FiberForceLengthCurve(Curve):
     """Passive fiber force f_PE(l̃) of normalised fiber length; zero below
     1 + strain_at_zero_force."""
-
 
     strain_at_zero_force: float = 0.0
     strain_at_one_norm_force: float = 0.7
@@ -458,7 +470,6 @@ class TendonForceLengthCurve(Curve):
     """Tendon force f_T(l̃_T) of normalised tendon length l̃_T = l_T/l_s; zero
     when slack, a curved toe up to ``norm_force_at_toe_end``, then linear."""
 
-
     strain_at_one_norm_force: float = 0.049
     stiffness_at_one_norm_force: float = 1.375 / 0.049
     norm_force_at_toe_end: float = 2.0 / 3.0
@@ -472,7 +483,12 @@ class TendonForceLengthCurve(Curve):
         _check("curviness", self.curviness, 0, 1, False, False)
 
     def _corners(self):
-        e, kiso, ftoe, c = self.strain_at_one_norm_force, self.stiffness_at_one_norm_force, self.norm_force_at_toe_end, self.curviness
+        e, kiso, ftoe, c = (
+            self.strain_at_one_norm_force,
+            self.stiffness_at_one_norm_force,
+            self.norm_force_at_toe_end,
+            self.curviness,
+        )
         xiso = 1.0 + e
         xtoe = (ftoe - 1) / kiso + xiso
         xfoot = 1.0 + (xtoe - 1.0) / 10.0
@@ -517,8 +533,10 @@ def curve_bank(curves, device, dtype) -> CurveBank:
     Built from each curve's float64 table (on disk after the first build) and
     kept with the tables, keyed by the curves' parameters."""
     if dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"{type(curves[0]).__name__}: input dtype {dtype} is not supported; "
-                        f"curves are evaluated in float32 or float64 (convert with .float() or .double())")
+        raise TypeError(
+            f"{type(curves[0]).__name__}: input dtype {dtype} is not supported; "
+            f"curves are evaluated in float32 or float64 (convert with .float() or .double())"
+        )
     key = ("bank", tuple((type(c), dataclasses.astuple(c)) for c in curves), torch.device(device), dtype)
     if key in _TABLES:
         return _TABLES[key]
@@ -532,10 +550,17 @@ def curve_bank(curves, device, dtype) -> CurveBank:
         start += k + 2
     rows = torch.cat(tables)
     column = lambda values: torch.tensor(values, dtype=torch.float64)[:, None]  # noqa: E731
-    bank = CurveBank(rows, rows[:, :4].contiguous(), column([s[2] for s in layout]),
-                     column([-s[1] * s[2] for s in layout]), column([-1.0] * len(layout)),
-                     column([float(s[3]) for s in layout]), column([float(s[0]) for s in layout]),
-                     column([0.0 if s[4] else -math.inf for s in layout]), tuple(layout))
+    bank = CurveBank(
+        rows,
+        rows[:, :4].contiguous(),
+        column([s[2] for s in layout]),
+        column([-s[1] * s[2] for s in layout]),
+        column([-1.0] * len(layout)),
+        column([float(s[3]) for s in layout]),
+        column([float(s[0]) for s in layout]),
+        column([0.0 if s[4] else -math.inf for s in layout]),
+        tuple(layout),
+    )
     bank = bank._replace(**{f: getattr(bank, f).to(device=device, dtype=dtype) for f in CurveBank._fields[:-1]})
     return _remember(key, bank)
 
@@ -583,8 +608,9 @@ def _read_one(coefficients: torch.Tensor, spec: tuple, x: torch.Tensor) -> tuple
     t = u - cell
     # Clamped again as integers: compiled gathers are not bounds-checked.
     rows = (cell + start).reshape(-1).int().clamp(start - 1, start + k)
-    c0, c1, c2, c3 = (torch.nn.functional.embedding(rows, column[:, None]).reshape(x.shape)
-                      for column in coefficients.unbind(1))
+    c0, c1, c2, c3 = (
+        torch.nn.functional.embedding(rows, column[:, None]).reshape(x.shape) for column in coefficients.unbind(1)
+    )
     value = c0 + t * (c1 + t * (c2 + t * c3))
     slope = (c1 + t * (2 * c2 + t * (3 * c3))) * inv_h
     return (value.clamp_min(0.0) if nonnegative else value), slope

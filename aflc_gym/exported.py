@@ -24,6 +24,7 @@ elsewhere (the CLI, the docs) keeps it. Processes that need it at once take
 turns (one compiles, the others wait and load it). A package not loaded for
 ``KEEP_DAYS`` days is removed when another is compiled.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -165,8 +166,10 @@ def _code(skeleton, tensor: Callable[[int], str] = "t[{}]".format) -> tuple[Call
         return f"{kind}([{', '.join(parts)}])"
 
     made = visit(skeleton, "x")
-    source = ("def take(x):\n" + "".join(f"    {line}\n" for line in checks) + f"    return [{', '.join(taken)}]\n"
-              f"def make(t, a=None):\n    return {made}\n")
+    source = (
+        "def take(x):\n" + "".join(f"    {line}\n" for line in checks) + f"    return [{', '.join(taken)}]\n"
+        f"def make(t, a=None):\n    return {made}\n"
+    )
     namespace = dict(consts)
     exec(source, namespace)  # noqa: S102 (code from our own skeleton, as namedtuple and dataclasses generate theirs)
     return namespace["take"], namespace["make"]
@@ -251,8 +254,16 @@ def _environment() -> str:
 KEEP_DAYS = 30
 _PACKAGE = str(Path(__file__).parent)
 #: Installed libraries (torch among them, wherever it is) and the standard library: not the traced code.
-_LIBRARIES = tuple(sorted({*(sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")),
-                           *site.getsitepackages(), site.getusersitepackages(), str(Path(torch.__file__).parent)}))
+_LIBRARIES = tuple(
+    sorted(
+        {
+            *(sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")),
+            *site.getsitepackages(),
+            site.getusersitepackages(),
+            str(Path(torch.__file__).parent),
+        }
+    )
+)
 
 
 def _traced_source(filename: str) -> bool:
@@ -318,7 +329,9 @@ class _Entry(NamedTuple):
 
 
 def _entry(skeleton, text: str, guards: TensorGuards, run: Callable, outputs, sources: _Outputs, take=None) -> _Entry:
-    return _Entry(skeleton, text, guards, run, outputs, sources, take or _code(skeleton)[0], _code(outputs, sources.tensor)[1])
+    return _Entry(
+        skeleton, text, guards, run, outputs, sources, take or _code(skeleton)[0], _code(outputs, sources.tensor)[1]
+    )
 
 
 class Exported:
@@ -355,15 +368,16 @@ class Exported:
         for entry in self._entries:
             if entry.text == text and entry.guards.check(*tensors):
                 objects = {id(old): new for old, new in zip(_leaves(entry.skeleton), _leaves(skeleton))}
-                return self._remember(_entry(skeleton, text, entry.guards, entry.run,
-                                             _substitute(entry.outputs, objects), entry.sources))
+                return self._remember(
+                    _entry(skeleton, text, entry.guards, entry.run, _substitute(entry.outputs, objects), entry.sources)
+                )
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             raise ValueError("a compiled step does not differentiate; use backend='eager' for gradients")
         return self._remember(self._build(skeleton, text, tensors))
 
     def _remember(self, entry: _Entry) -> _Entry:
         # Newest first; the oldest beyond ENTRIES are dropped (and reloaded from disk if needed).
-        self._entries = [entry] + self._entries[:ENTRIES - 1]
+        self._entries = [entry] + self._entries[: ENTRIES - 1]
         return entry
 
     def _build(self, skeleton, text: str, tensors) -> _Entry:
@@ -384,8 +398,9 @@ class Exported:
         # A custom Inductor pass among the options runs in the compile, not in
         # the export: its uuid() (Inductor's own cache key of it) keys the package.
         passes = [v.uuid() for v in self.options.values() if callable(getattr(v, "uuid", None))]
-        key = hashlib.sha256("\n".join([_environment(), _describe(fn), text, repr(layouts),
-                                        _describe(self.options), *passes]).encode())
+        key = hashlib.sha256(
+            "\n".join([_environment(), _describe(fn), text, repr(layouts), _describe(self.options), *passes]).encode()
+        )
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
         if not _current(path):
             with _alone(key.hexdigest()):
@@ -394,8 +409,10 @@ class Exported:
         with contextlib.suppress(OSError):  # a cache this process may not write is still read
             os.utime(path)  # loaded now: kept KEEP_DAYS more
         # Every size and stride given, so none is dynamic (None would be).
-        guards = TensorGuards(*tensors, dynamic_dims_sizes=[list(t.shape) for t in tensors],  # type: ignore[misc]
-                              dynamic_dims_strides=[list(t.stride()) for t in tensors])  # type: ignore[misc]
+        # (torch's stub types the sizes as SymInt | None; ints are what it takes)
+        sizes: list = [list(t.shape) for t in tensors]
+        strides: list = [list(t.stride()) for t in tensors]
+        guards = TensorGuards(*tensors, dynamic_dims_sizes=sizes, dynamic_dims_strides=strides)
         run = torch._inductor.aoti_load_package(str(path)).loader.run
         # An output in a stack buffer comes back in a thread-local tensor
         # that the next call overwrites (a state or an observation that a
@@ -405,9 +422,12 @@ class Exported:
         # per dtype, cloned once, cost more: a view costs what a clone does.)
         inputs = {t.untyped_storage().data_ptr() for t in tensors}
         first, second = run(tensors), run(tensors)
-        copied = frozenset(k for k, (a, b) in enumerate(zip(first, second))
-                           if a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
-                           and a.untyped_storage().data_ptr() not in inputs)
+        copied = frozenset(
+            k
+            for k, (a, b) in enumerate(zip(first, second))
+            if a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
+            and a.untyped_storage().data_ptr() not in inputs
+        )
         return _entry(skeleton, text, guards, run, outputs, _Outputs(sources, copied), take)
 
     def _compile(self, module: torch.nn.Module, tensors, path: Path) -> None:
@@ -416,10 +436,13 @@ class Exported:
         # level Python's default handler shows, so that a first step
         # that seems to hang says why (silenced through logging).
         name = _describe(getattr(self.fn, "func", self.fn))
-        _log.warning("aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
-                     "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
-                     "kept in %s for later processes",
-                     name, path.parent)
+        _log.warning(
+            "aflc-gym: compiling %s ahead of time for this layout of its arguments, once "
+            "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
+            "kept in %s for later processes",
+            name,
+            path.parent,
+        )
         start = time.perf_counter()
         with warnings.catch_warnings():
             # torch 2.13 warns of its own use of LeafSpec while packaging: nothing a caller can act on.
@@ -433,8 +456,10 @@ class Exported:
                     # (88 for one env's step, from pools with planned memory)
                     # was most of a call, whose kernel is a few µs.
                     torch._inductor.aoti_compile_and_package(
-                        program, package_path=tmp,
-                        inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options})
+                        program,
+                        package_path=tmp,
+                        inductor_configs={"aot_inductor.allow_stack_allocation": True, **self.options},
+                    )
                 # Loaded before it is put in place: a package that does not
                 # load is not kept for later processes.
                 torch._inductor.aoti_load_package(tmp)

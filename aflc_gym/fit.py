@@ -36,6 +36,7 @@ sqrt(diag(s² (JᵀJ)⁻¹)) at the optimum, s² the weighted residual variance,
 for quantities not on a bound. A quantity within 1e-6 of its range of a
 bound is reported in ``on_bound``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -231,9 +232,13 @@ class _Problem:
         free_act = any(s.kind == "activation" for s in slots)
         for t in trials:
             if free_act and (t.activation is not None or t.excitation is not None):
-                raise ValueError(f"{t.name or 'a trial'}: activation is a free quantity, so the trial must not give one")
+                raise ValueError(
+                    f"{t.name or 'a trial'}: activation is a free quantity, so the trial must not give one"
+                )
             if not free_act and t.activation is None and t.excitation is None:
-                raise ValueError(f"{t.name or 'a trial'}: give its activation (or excitation), or make 'activation' free")
+                raise ValueError(
+                    f"{t.name or 'a trial'}: give its activation (or excitation), or make 'activation' free"
+                )
         self.measured = torch.tensor(np.concatenate([t.force for t in trials]))
         self.weight = torch.tensor(np.concatenate([t.weight for t in trials]))
 
@@ -257,7 +262,9 @@ class _Problem:
                 curve, name = self.slots[j].key
                 curves.setdefault(curve, {})[name] = v
             try:
-                p = self.params.replace(**{c: dataclasses.replace(getattr(self.params, c), **kw) for c, kw in curves.items()})
+                p = self.params.replace(
+                    **{c: dataclasses.replace(getattr(self.params, c), **kw) for c, kw in curves.items()}
+                )
             except ValueError:  # an invalid curve (e.g. a stiffness below 1/strain): no prediction
                 for i in rows:
                     out[i] = torch.full_like(self.measured, math.nan)
@@ -270,7 +277,10 @@ class _Problem:
         K = len(self.trials)
         fields = {n: v.repeat_interleave(K) for n, v in self._columns(x, "param").items()}
         params = base.replace(**fields) if fields else base
-        coeffs = {**self.coefficients, **{n: v.repeat_interleave(K) for n, v in self._columns(x, "coefficient").items()}}
+        coeffs = {
+            **self.coefficients,
+            **{n: v.repeat_interleave(K) for n, v in self._columns(x, "coefficient").items()},
+        }
         acts = self._columns(x, "activation")
         offset = self._columns(x, "offset").get(None)
         out: list[torch.Tensor | None] = [None] * K
@@ -365,7 +375,7 @@ class _Problem:
         down = torch.maximum(x[:, None, :] - eye, lo)
         with torch.no_grad():
             r = self.residual(torch.cat([up, down], 1).reshape(R * 2 * P, P)).reshape(R, 2, P, -1)
-        width = (torch.diagonal(up, dim1=1, dim2=2) - torch.diagonal(down, dim1=1, dim2=2))  # (R, P)
+        width = torch.diagonal(up, dim1=1, dim2=2) - torch.diagonal(down, dim1=1, dim2=2)  # (R, P)
         return ((r[:, 0] - r[:, 1]) / width[:, :, None]).transpose(1, 2)
 
 
@@ -405,9 +415,19 @@ def _arguments(model, free, params, restarts, trials) -> tuple[MuscleParams, lis
     return params, _slots(model, free, _groups(trials), params)
 
 
-def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | None = None,
-        coefficients: dict | None = None, restarts: int = 16, seed: int = 0, max_iterations: int = 60,
-        tolerance: float = 1e-10, progress=None) -> FitResult:
+def fit(
+    model: str,
+    trials: list[Trial],
+    free: dict,
+    *,
+    params: MuscleParams | None = None,
+    coefficients: dict | None = None,
+    restarts: int = 16,
+    seed: int = 0,
+    max_iterations: int = 60,
+    tolerance: float = 1e-10,
+    progress=None,
+) -> FitResult:
     """Fit ``free`` quantities of ``model`` to ``trials``; see the module docstring.
 
     params: the muscle (default cat soleus); fixed fields keep their values.
@@ -441,7 +461,9 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     # Scrambled Sobol points cover the box more evenly than uniform draws.
     x = torch.tensor([first], dtype=torch.float64)
     if restarts > 1:
-        spread = torch.quasirandom.SobolEngine(len(slots), scramble=True, seed=seed).draw(restarts - 1, dtype=torch.float64)
+        spread = torch.quasirandom.SobolEngine(len(slots), scramble=True, seed=seed).draw(
+            restarts - 1, dtype=torch.float64
+        )
         x = torch.cat([x, lo + (hi - lo) * spread])
     R, P = x.shape
 
@@ -469,7 +491,9 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
         held = ((xk <= lo + eps) & (g > 0)) | ((xk >= hi - eps) & (g < 0))
         keep = (~held).double()
         Hm = H * keep[:, :, None] * keep[:, None, :]
-        diag = torch.diagonal(Hm, dim1=1, dim2=2).clamp_min(1e-12 * torch.diagonal(H, dim1=1, dim2=2).amax(1, keepdim=True).clamp_min(1e-300))
+        diag = torch.diagonal(Hm, dim1=1, dim2=2).clamp_min(
+            1e-12 * torch.diagonal(H, dim1=1, dim2=2).amax(1, keepdim=True).clamp_min(1e-300)
+        )
         A = Hm + torch.diag_embed(lk[:, None] * diag + (1 - keep))
         # A perturbation without a valid prediction leaves NaN in J: no step.
         step = torch.nan_to_num(torch.linalg.solve(A, -(g * keep)[..., None])[..., 0], nan=0.0, posinf=0.0, neginf=0.0)
@@ -491,11 +515,14 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
             converged = True
             break
     if not converged:
-        warnings.warn(f"fit stopped at max_iterations={max_iterations} before every restart converged; "
-                      f"raise max_iterations or check FitResult.converged", stacklevel=2)
+        warnings.warn(
+            f"fit stopped at max_iterations={max_iterations} before every restart converged; "
+            f"raise max_iterations or check FitResult.converged",
+            stacklevel=2,
+        )
 
     best = int(torch.argmin(cost))
-    xb = x[best:best + 1]
+    xb = x[best : best + 1]
     J = problem.jacobian(xb)[0]
     rb = r[best]
     on = [(bool(xb[0, j] <= lo[j] + eps[j]) or bool(xb[0, j] >= hi[j] - eps[j])) for j in range(P)]
@@ -541,7 +568,13 @@ def fit(model: str, trials: list[Trial], free: dict, *, params: MuscleParams | N
     for s in slots:
         if s.kind == "curve":
             curves.setdefault(s.key[0], {})[s.key[1]] = values[s.quantity]
-    fitted = params.replace(**fitted_fields, **{c: dataclasses.replace(getattr(params, c), **kw) for c, kw in curves.items()})
-    coeffs = {**{k: float(v) for k, v in problem.coefficients.items()},
-              **{s.key: values[s.quantity] for s in slots if s.kind == "coefficient"}}
-    return FitResult(values, errors, rmse, per_trial, bound, predicted, fitted, coeffs, cost.numpy(), iterations, converged)
+    fitted = params.replace(
+        **fitted_fields, **{c: dataclasses.replace(getattr(params, c), **kw) for c, kw in curves.items()}
+    )
+    coeffs = {
+        **{k: float(v) for k, v in problem.coefficients.items()},
+        **{s.key: values[s.quantity] for s in slots if s.kind == "coefficient"},
+    }
+    return FitResult(
+        values, errors, rmse, per_trial, bound, predicted, fitted, coeffs, cost.numpy(), iterations, converged
+    )

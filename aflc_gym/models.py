@@ -29,6 +29,7 @@ cycle. So each entry iterates until its residual before the last update is
 below ``NEWTON_TOLERANCE``, and what has not converged after
 ``MAX_NEWTON_ITERATIONS`` is solved on a bracket (:func:`muscle_step`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -219,7 +220,9 @@ def _damped_curves(p: MuscleParams) -> MuscleParams:
     """OpenSim 4.6, damped or rigid-tendon variant: f_L falls to 0 at its ends
     and f_V is flat beyond ±v_max."""
     fv = dataclasses.replace(p.force_velocity, concentric_slope_at_vmax=0.0, eccentric_slope_at_vmax=0.0)
-    return p.replace(active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.0), force_velocity=fv)
+    return p.replace(
+        active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.0), force_velocity=fv
+    )
 
 
 def _classic_curves(p: MuscleParams) -> MuscleParams:
@@ -232,7 +235,9 @@ def _classic_curves(p: MuscleParams) -> MuscleParams:
         concentric_slope_at_vmax=0.5 * fv.concentric_slope_near_vmax,
         eccentric_slope_at_vmax=0.5 * fv.eccentric_slope_near_vmax,
     )
-    return p.replace(active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.1), force_velocity=fv)
+    return p.replace(
+        active_force_length=dataclasses.replace(p.active_force_length, minimum_value=0.1), force_velocity=fv
+    )
 
 
 @dataclass(frozen=True)
@@ -250,19 +255,48 @@ class Model:
 MODELS: dict[str, Model] = {
     m.name: m
     for m in [
-        Model("millard", "elastic", 0.1, NO_COUPLING, _damped_curves,
-              "Millard 2012 damped equilibrium model, β = 0.1 (the paper's common Hill-type model)"),
-        Model("millard-equilibrium", "elastic", 0.0, NO_COUPLING, _classic_curves,
-              "Millard 2012 equilibrium model, undamped; activation ≥ minimum_activation"),
-        Model("millard-rigid", "rigid", 0.0, NO_COUPLING, _damped_curves,
-              "Millard 2012 rigid-tendon model"),
-        Model("aflc1", "elastic", 0.1, AFLC1_COUPLING, _damped_curves,
-              "AFLC 1: damped Millard with optimal fiber length coupled to activation"),
-        Model("aflc2", "elastic", 0.1, AFLC2_COUPLING, _damped_curves,
-              "AFLC 2: damped Millard with the active force-length curve reshaped per activation"),
-        Model("hatze", "elastic", 0.1, CALCIUM_COUPLING, _damped_curves,
-              "damped Millard dynamics with Hatze's length-dependent calcium sensitivity; "
-              "its activation input is the free calcium concentration (the benchmark's virtual soleus)"),
+        Model(
+            "millard",
+            "elastic",
+            0.1,
+            NO_COUPLING,
+            _damped_curves,
+            "Millard 2012 damped equilibrium model, β = 0.1 (the paper's common Hill-type model)",
+        ),
+        Model(
+            "millard-equilibrium",
+            "elastic",
+            0.0,
+            NO_COUPLING,
+            _classic_curves,
+            "Millard 2012 equilibrium model, undamped; activation ≥ minimum_activation",
+        ),
+        Model("millard-rigid", "rigid", 0.0, NO_COUPLING, _damped_curves, "Millard 2012 rigid-tendon model"),
+        Model(
+            "aflc1",
+            "elastic",
+            0.1,
+            AFLC1_COUPLING,
+            _damped_curves,
+            "AFLC 1: damped Millard with optimal fiber length coupled to activation",
+        ),
+        Model(
+            "aflc2",
+            "elastic",
+            0.1,
+            AFLC2_COUPLING,
+            _damped_curves,
+            "AFLC 2: damped Millard with the active force-length curve reshaped per activation",
+        ),
+        Model(
+            "hatze",
+            "elastic",
+            0.1,
+            CALCIUM_COUPLING,
+            _damped_curves,
+            "damped Millard dynamics with Hatze's length-dependent calcium sensitivity; "
+            "its activation input is the free calcium concentration (the benchmark's virtual soleus)",
+        ),
     ]
 }
 
@@ -321,12 +355,27 @@ def muscle_tensors(params: MuscleParams, model: Model, dtype, device) -> MuscleT
     bank = curve_bank([getattr(curves, name) for name in MuscleParams._CURVES], t["max_isometric_force"].device, dtype)
     # OpenSim: the fiber may not be shorter than the active curve's minimum
     # active length, nor so short that pennation exceeds its maximum.
-    min_len = torch.clamp_min(sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length)
+    min_len = torch.clamp_min(
+        sin_opt / torch.sin(t["maximum_pennation_angle"]), curves.active_force_length.min_active_norm_fiber_length
+    )
     lopt, ls, vmax = t["optimal_fiber_length"], t["tendon_slack_length"], t["max_contraction_velocity"]
     return MuscleTensors(
-        t["max_isometric_force"], lopt, ls, sin_opt, vmax, min_len, t["activation_time_constant"],
-        t["deactivation_time_constant"], t["minimum_activation"], vmax * lopt, -sin_opt * sin_opt, -lopt / ls,
-        1.0 / ls, -0.5 / vmax, curves, bank,
+        t["max_isometric_force"],
+        lopt,
+        ls,
+        sin_opt,
+        vmax,
+        min_len,
+        t["activation_time_constant"],
+        t["deactivation_time_constant"],
+        t["minimum_activation"],
+        vmax * lopt,
+        -sin_opt * sin_opt,
+        -lopt / ls,
+        1.0 / ls,
+        -0.5 / vmax,
+        curves,
+        bank,
     )
 
 
@@ -350,7 +399,9 @@ class StepOutput(NamedTuple):
     unconverged: Tensor
 
 
-def active_force(norm_fiber_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> tuple[Tensor, Tensor]:
+def active_force(
+    norm_fiber_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs
+) -> tuple[Tensor, Tensor]:
     """The active force-length term of ``model`` (units of f_o) as it couples
     activation, and its derivative with respect to the normalised fiber length."""
     x, dx, scale, dscale = model.coupling.fn(norm_fiber_length, activation, m.curves.active_force_length, **coeffs)
@@ -410,8 +461,12 @@ class _Step(NamedTuple):
         through_velocity = per_velocity * self.v1 * cos
         neg_dcos = m.neg_sin_sq / (norm * along * norm)  # d cos α / d l̃ = sin² α_opt / (l̃² · l̃ cos α)
         tendon_slope = dft * m.neg_fiber_over_tendon / cos  # d l̃_T / d l̃ = -(l_opt / l_s) / cos α
-        dr = torch.addcmul(torch.addcmul(through_velocity, torch.addcmul(dfpe, dactive, fv), cos), fiber, neg_dcos,
-                           value=-1.0) - tendon_slope
+        dr = (
+            torch.addcmul(
+                torch.addcmul(through_velocity, torch.addcmul(dfpe, dactive, fv), cos), fiber, neg_dcos, value=-1.0
+            )
+            - tendon_slope
+        )
         return _Eval(fiber * cos - ft, dr, ft, tendon_slope, through_velocity)
 
     def residual(self, d) -> tuple[Tensor, Tensor]:
@@ -432,8 +487,10 @@ class _Step(NamedTuple):
         lopt = m.optimal_fiber_length
         fiber_length = (self.ln + d) * lopt
         velocity = torch.addcmul(self.v0, d, self.v1) * m.max_fiber_velocity
-        return (MuscleState(fiber_length, d * lopt),
-                StepOutput(tendon_force * m.max_isometric_force, fiber_length, velocity, unconverged))
+        return (
+            MuscleState(fiber_length, d * lopt),
+            StepOutput(tendon_force * m.max_isometric_force, fiber_length, velocity, unconverged),
+        )
 
     def subset(self, pick: Callable) -> "_Step":
         """The step of part of the batch, each per-entry tensor taken by ``pick``."""
@@ -446,15 +503,37 @@ def _elastic(state: MuscleState, mt_length, activation, dt, m: MuscleTensors, mo
     ln = state.fiber_length / lopt
     last = state.fiber_length_step / lopt
     scale = m.neg_half_inv_vmax / dt  # -1 / (2 dt v_max)
-    return _Step(ln, last, last * scale, scale * -3.0, m.min_norm_fiber_length - ln,
-                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
+    return _Step(
+        ln,
+        last,
+        last * scale,
+        scale * -3.0,
+        m.min_norm_fiber_length - ln,
+        mt_length * m.inv_tendon_slack_length,
+        mt_length,
+        activation,
+        m,
+        model,
+        coeffs,
+    )
 
 
 def _at_rest(mt_length, activation, m: MuscleTensors, model: Model, coeffs) -> _Step:
     """The residual of the fiber at rest (ṽ = 0) as a :class:`_Step` whose increment d is l̃ itself."""
     zero = torch.zeros_like(mt_length)
-    return _Step(zero, zero, zero, zero, m.min_norm_fiber_length * torch.ones_like(mt_length),
-                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
+    return _Step(
+        zero,
+        zero,
+        zero,
+        zero,
+        m.min_norm_fiber_length * torch.ones_like(mt_length),
+        mt_length * m.inv_tendon_slack_length,
+        mt_length,
+        activation,
+        m,
+        model,
+        coeffs,
+    )
 
 
 def _increasing_root(residual, x, a, b, ra, done, converged):
@@ -527,15 +606,24 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
     with torch.no_grad():
         r_lo = p.evaluate(p.low).r
         at_slack = r_lo >= 0
-        norm = _increasing_root(p.residual, hi, p.low, hi, r_lo, at_slack,
-                                lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= max(1e-13, 4 * eps) * b))
+        norm = _increasing_root(
+            p.residual,
+            hi,
+            p.low,
+            hi,
+            r_lo,
+            at_slack,
+            lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= max(1e-13, 4 * eps) * b),
+        )
         norm = torch.where(at_slack, p.low, norm)
     if torch.is_grad_enabled():
         norm = _implicit(p, norm, at_slack)[0]
     return MuscleState(norm * lopt, torch.zeros_like(norm))
 
 
-def at_rest(mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs) -> tuple[MuscleState, StepOutput]:
+def at_rest(
+    mt_length: Tensor, activation: Tensor, m: MuscleTensors, model: Model, coeffs
+) -> tuple[MuscleState, StepOutput]:
     """Static equilibrium and what a step reports there (tendon force, N).
 
     From equilibrium, a step at the same MT length has zero velocity and zero
@@ -589,8 +677,15 @@ def _bracketed(p: _Step, d: Tensor, force: Tensor, mask: Tensor) -> tuple[Tensor
     newton = pick(d)
     # From Newton's last iterate: the root is usually near.
     start = torch.where(torch.isfinite(newton), torch.minimum(torch.maximum(newton, sub.low), hi), hi)
-    solved = _increasing_root(sub.residual, start, sub.low, hi, r_low, at_min,
-                              lambda r, a, b: (r.abs() <= NEWTON_TOLERANCE**2) | (b - a <= 4 * eps * sub.ln))
+    solved = _increasing_root(
+        sub.residual,
+        start,
+        sub.low,
+        hi,
+        r_low,
+        at_min,
+        lambda r, a, b: (r.abs() <= NEWTON_TOLERANCE**2) | (b - a <= 4 * eps * sub.ln),
+    )
     # One Newton update from there squares the residual (to ~1e-11 f_o).
     solved = torch.where(at_min, sub.low, solved)
     new, new_force = sub.update(solved, sub.evaluate(solved))
@@ -612,14 +707,16 @@ def _select(t, mask: Tensor):
         return t
     if t.dim() < mask.dim():
         t = torch.broadcast_to(t, mask.shape)
-    return t.expand(*mask.shape, *t.shape[mask.dim():])[mask]
+    return t.expand(*mask.shape, *t.shape[mask.dim() :])[mask]
 
 
 def _subset(m: MuscleTensors, coeffs: dict, pick: Callable) -> tuple[MuscleTensors, dict]:
     """The muscle tensors and coupling coefficients of part of the batch,
     each tensor taken by ``pick``."""
-    return (m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f not in _SHARED_FIELDS}),
-            {k: pick(v) for k, v in coeffs.items()})
+    return (
+        m._replace(**{f: pick(getattr(m, f)) for f in m._fields if f not in _SHARED_FIELDS}),
+        {k: pick(v) for k, v in coeffs.items()},
+    )
 
 
 def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
@@ -635,8 +732,10 @@ def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: M
     (fl, fv, fpe, _), _ = read_curves(m.bank, (x, velocity / m.max_fiber_velocity, norm, norm))
     fiber = torch.addcmul(fpe, scale * fl, fv)
     force = (fiber * cos).clamp_min(0.0) * m.max_isometric_force
-    return (MuscleState(norm * lopt, norm * lopt - state.fiber_length),
-            StepOutput(force, norm * lopt, velocity, torch.zeros_like(at_min)))
+    return (
+        MuscleState(norm * lopt, norm * lopt - state.fiber_length),
+        StepOutput(force, norm * lopt, velocity, torch.zeros_like(at_min)),
+    )
 
 
 def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: MuscleTensors) -> tuple[Tensor, Tensor]:
@@ -648,9 +747,17 @@ def pennation_and_tendon_length(fiber_length: Tensor, mt_length: Tensor, m: Musc
     return torch.asin(sin), mt_length - fiber_length * torch.sqrt(1.0 - sin * sin)
 
 
-def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor | None, activation: Tensor, dt: float,
-                m: MuscleTensors, model: Model, coeffs: dict,
-                iterations: int = MAX_NEWTON_ITERATIONS) -> tuple[MuscleState, StepOutput]:
+def newton_step(
+    state: MuscleState,
+    mt_length: Tensor,
+    mt_velocity: Tensor | None,
+    activation: Tensor,
+    dt: float,
+    m: MuscleTensors,
+    model: Model,
+    coeffs: dict,
+    iterations: int = MAX_NEWTON_ITERATIONS,
+) -> tuple[MuscleState, StepOutput]:
     """One step of ``dt`` s with all ``iterations`` Newton iterations (at
     least ``NEWTON_ITERATIONS``) and no branch on the data, for torch.compile;
     ``out.unconverged`` flags the entries to solve again with
@@ -665,8 +772,16 @@ def newton_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor | Non
     return p.output(d, force, active.to(mt_length.dtype))
 
 
-def muscle_step(state: MuscleState, mt_length: Tensor, mt_velocity: Tensor | None, activation: Tensor, dt: float,
-                m: MuscleTensors, model: Model, coeffs: dict) -> tuple[MuscleState, StepOutput]:
+def muscle_step(
+    state: MuscleState,
+    mt_length: Tensor,
+    mt_velocity: Tensor | None,
+    activation: Tensor,
+    dt: float,
+    m: MuscleTensors,
+    model: Model,
+    coeffs: dict,
+) -> tuple[MuscleState, StepOutput]:
     """Advance one batch of muscles by ``dt`` seconds.
 
     ``mt_length`` (m), ``mt_velocity`` (m/s, read by the rigid tendon alone)

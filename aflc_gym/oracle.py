@@ -5,6 +5,7 @@ the musculotendon length is the slider coordinate, prescribed as a
 ``SimmSpline`` through the samples; activation (or excitation) is the control
 of a ``PrescribedController`` through a ``PiecewiseLinearFunction``.
 """
+
 from __future__ import annotations
 
 import time
@@ -26,6 +27,7 @@ def available() -> bool:
         return False
     return True
 
+
 # model name -> (fiber damping, ignore tendon compliance)
 _VARIANTS = {"millard": (0.1, False), "millard-equilibrium": (0.0, False), "millard-rigid": (0.0, True)}
 
@@ -46,16 +48,39 @@ def _osim():
 def opensim_curves(params: MuscleParams):
     """The four OpenSim curve objects with the parameters of ``params``."""
     osim = _osim()
-    fl, fv, fpe, ft = params.active_force_length, params.force_velocity, params.passive_force_length, params.tendon_force_length
-    a = osim.ActiveForceLengthCurve(fl.min_active_norm_fiber_length, fl.transition_norm_fiber_length,
-                                    fl.max_active_norm_fiber_length, fl.shallow_ascending_slope, fl.minimum_value)
-    v = osim.ForceVelocityCurve(fv.concentric_slope_at_vmax, fv.concentric_slope_near_vmax, fv.isometric_slope,
-                                fv.eccentric_slope_at_vmax, fv.eccentric_slope_near_vmax,
-                                fv.max_eccentric_velocity_force_multiplier, fv.concentric_curviness, fv.eccentric_curviness)
-    p = osim.FiberForceLengthCurve(fpe.strain_at_zero_force, fpe.strain_at_one_norm_force, fpe.stiffness_at_low_force,
-                                   fpe.stiffness_at_one_norm_force, fpe.curviness)
-    t = osim.TendonForceLengthCurve(ft.strain_at_one_norm_force, ft.stiffness_at_one_norm_force,
-                                    ft.norm_force_at_toe_end, ft.curviness)
+    fl, fv, fpe, ft = (
+        params.active_force_length,
+        params.force_velocity,
+        params.passive_force_length,
+        params.tendon_force_length,
+    )
+    a = osim.ActiveForceLengthCurve(
+        fl.min_active_norm_fiber_length,
+        fl.transition_norm_fiber_length,
+        fl.max_active_norm_fiber_length,
+        fl.shallow_ascending_slope,
+        fl.minimum_value,
+    )
+    v = osim.ForceVelocityCurve(
+        fv.concentric_slope_at_vmax,
+        fv.concentric_slope_near_vmax,
+        fv.isometric_slope,
+        fv.eccentric_slope_at_vmax,
+        fv.eccentric_slope_near_vmax,
+        fv.max_eccentric_velocity_force_multiplier,
+        fv.concentric_curviness,
+        fv.eccentric_curviness,
+    )
+    p = osim.FiberForceLengthCurve(
+        fpe.strain_at_zero_force,
+        fpe.strain_at_one_norm_force,
+        fpe.stiffness_at_low_force,
+        fpe.stiffness_at_one_norm_force,
+        fpe.curviness,
+    )
+    t = osim.TendonForceLengthCurve(
+        ft.strain_at_one_norm_force, ft.stiffness_at_one_norm_force, ft.norm_force_at_toe_end, ft.curviness
+    )
     return a, v, p, t
 
 
@@ -83,8 +108,9 @@ def _model(model: str, lmt, drive, *, dt: float, params: MuscleParams | None, pr
     coord.setDefaultValue(float(lmt[0]))
 
     f = lambda name: float(getattr(params, name))  # noqa: E731
-    mus = osim.Millard2012EquilibriumMuscle("muscle", f("max_isometric_force"), f("optimal_fiber_length"),
-                                            f("tendon_slack_length"), f("pennation_angle"))
+    mus = osim.Millard2012EquilibriumMuscle(
+        "muscle", f("max_isometric_force"), f("optimal_fiber_length"), f("tendon_slack_length"), f("pennation_angle")
+    )
     mus.set_max_contraction_velocity(f("max_contraction_velocity"))
     mus.set_activation_time_constant(f("activation_time_constant"))
     mus.set_deactivation_time_constant(f("deactivation_time_constant"))
@@ -128,8 +154,17 @@ def _manager(model, lmt, activation, excitation, dt, params, accuracy):
     return m_, mus, state, manager
 
 
-def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: float,
-                  params: MuscleParams | None = None, accuracy: float = 1e-7, at=None) -> dict:
+def opensim_trial(
+    model: str,
+    lmt,
+    activation=None,
+    excitation=None,
+    *,
+    dt: float,
+    params: MuscleParams | None = None,
+    accuracy: float = 1e-7,
+    at=None,
+) -> dict:
     """Integrate one trial with OpenSim's ``Millard2012EquilibriumMuscle``.
 
     ``model`` is "millard", "millard-equilibrium" or "millard-rigid"; ``lmt``
@@ -155,8 +190,16 @@ def opensim_trial(model: str, lmt, activation=None, excitation=None, *, dt: floa
     return out
 
 
-def opensim_one_call(model: str, lmt, activation=None, excitation=None, *, dt: float,
-                     params: MuscleParams | None = None, accuracy: float = 1e-7) -> dict:
+def opensim_one_call(
+    model: str,
+    lmt,
+    activation=None,
+    excitation=None,
+    *,
+    dt: float,
+    params: MuscleParams | None = None,
+    accuracy: float = 1e-7,
+) -> dict:
     """The trial of :func:`opensim_trial` integrated in one ``Manager.integrate``
     call to its end, OpenSim's fastest mode: no stop at the samples.
 

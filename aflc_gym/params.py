@@ -1,4 +1,5 @@
 """Musculotendon parameters in SI units, batched over muscles."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -95,7 +96,9 @@ class MuscleParams:
                 object.__setattr__(self, name, value)
             if isinstance(value, torch.Tensor):
                 if value.dim() > 1:
-                    raise ValueError(f"{name} must be a float or a tensor of shape (N,), got shape {tuple(value.shape)}")
+                    raise ValueError(
+                        f"{name} must be a float or a tensor of shape (N,), got shape {tuple(value.shape)}"
+                    )
                 v = value.detach().double()
             elif isinstance(value, (int, float)) and not isinstance(value, bool):
                 v = torch.tensor(float(value), dtype=torch.float64)
@@ -121,8 +124,10 @@ class MuscleParams:
         for name, most in _PLAUSIBLE_LENGTHS_M.items():
             longest = float(torch.as_tensor(getattr(self, name)).detach().max())
             if longest > most:
-                raise ValueError(f"{name} is {longest:g} m, over {most:g} m: lengths are in metres "
-                                 f"(a length in mm is that number / 1000, e.g. {longest / 1000:g} m)")
+                raise ValueError(
+                    f"{name} is {longest:g} m, over {most:g} m: lengths are in metres "
+                    f"(a length in mm is that number / 1000, e.g. {longest / 1000:g} m)"
+                )
 
     def __eq__(self, other) -> bool:
         """Equal values: numeric fields (a float equals only a float, a
@@ -142,8 +147,10 @@ class MuscleParams:
 
     def __hash__(self) -> int:
         # Tensor fields hash by shape only (their values may change in place); equal objects hash equal.
-        return hash(tuple(tuple(v.shape) if isinstance(v, torch.Tensor) else v for v in
-                          (getattr(self, n) for n in _RANGES)) + tuple(_curve_key(getattr(self, n)) for n in self._CURVES))
+        return hash(
+            tuple(tuple(v.shape) if isinstance(v, torch.Tensor) else v for v in (getattr(self, n) for n in _RANGES))
+            + tuple(_curve_key(getattr(self, n)) for n in self._CURVES)
+        )
 
     @classmethod
     def cat_soleus(cls, **overrides) -> "MuscleParams":
@@ -190,7 +197,9 @@ class MuscleParams:
         where the benchmark trials and the environment's MT length sit."""
         if self.batch_size() is not None:
             raise ValueError("reference_mt_length needs a single muscle (float fields)")
-        return float(self.optimal_fiber_length) * math.cos(float(self.pennation_angle)) + tendon_stretch * float(self.tendon_slack_length)
+        return float(self.optimal_fiber_length) * math.cos(float(self.pennation_angle)) + tendon_stretch * float(
+            self.tendon_slack_length
+        )
 
     def numeric_fields(self) -> list[str]:
         return list(_RANGES)
@@ -200,7 +209,11 @@ class MuscleParams:
 
     def batch_size(self) -> int | None:
         """N when any field is a tensor of shape (N,), else None."""
-        sizes = {getattr(self, n).shape[0] for n in _RANGES if isinstance(getattr(self, n), torch.Tensor) and getattr(self, n).dim() == 1}
+        sizes = {
+            getattr(self, n).shape[0]
+            for n in _RANGES
+            if isinstance(getattr(self, n), torch.Tensor) and getattr(self, n).dim() == 1
+        }
         if len(sizes) > 1:
             raise ValueError(f"MuscleParams fields have different batch sizes {sorted(sizes)}")
         return sizes.pop() if sizes else None
@@ -236,7 +249,9 @@ class MuscleParams:
         known = set(_RANGES) | set(cls._CURVES) | {"units"}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(sorted(known - {'units'}))}")
+            raise ValueError(
+                f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(sorted(known - {'units'}))}"
+            )
         kw: dict = {}
         for n in _RANGES:
             if n in d:

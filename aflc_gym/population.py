@@ -31,6 +31,7 @@ in ``--out``/data_sets as its fit finishes, named by a hash of the data set's
 path and ``trials.csv``, the model and the fit's settings: ``--resume`` takes
 those and fits only the rest.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,14 +71,18 @@ def load_trials(folder) -> list[fitting.Trial]:
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None or tuple(reader.fieldnames) != COLUMNS:
-            raise ValueError(f"{path}: line 1: the header must be {','.join(COLUMNS)}, got {','.join(reader.fieldnames or [])}")
+            raise ValueError(
+                f"{path}: line 1: the header must be {','.join(COLUMNS)}, got {','.join(reader.fieldnames or [])}"
+            )
         for line, row in enumerate(reader, start=2):
             try:
                 lmt, force = float(row["mt_length_m"]), float(row["force_n"])
                 act = float(row["activation"]) if row["activation"] else None
             except (TypeError, ValueError):
-                raise ValueError(f"{path}: line {line}: mt_length_m and force_n must be numbers, activation a number "
-                                 f"or empty, got {row}") from None
+                raise ValueError(
+                    f"{path}: line {line}: mt_length_m and force_n must be numbers, activation a number "
+                    f"or empty, got {row}"
+                ) from None
             if not (math.isfinite(lmt) and math.isfinite(force)) or (act is not None and not 0 <= act <= 1):
                 raise ValueError(f"{path}: line {line}: lengths and forces must be finite, activation in [0, 1]")
             rows.setdefault(row["trial"], []).append((line, row["group"], lmt, force, act))
@@ -87,13 +92,21 @@ def load_trials(folder) -> list[fitting.Trial]:
     for name, samples in rows.items():
         groups = {g for _, g, *_ in samples}
         if len(groups) != 1:
-            raise ValueError(f"{path}: line {samples[0][0]}: trial {name!r} has rows in several groups {sorted(groups)}")
+            raise ValueError(
+                f"{path}: line {samples[0][0]}: trial {name!r} has rows in several groups {sorted(groups)}"
+            )
         acts = [a for *_, a in samples]
         if any(a is None for a in acts) and not all(a is None for a in acts):
             raise ValueError(f"{path}: line {samples[0][0]}: trial {name!r} mixes empty and given activations")
-        trials.append(fitting.Trial(np.array([s[2] for s in samples]), np.array([s[3] for s in samples]),
-                                    activation=None if acts[0] is None else np.array(acts),
-                                    group=groups.pop() or None, name=name))
+        trials.append(
+            fitting.Trial(
+                np.array([s[2] for s in samples]),
+                np.array([s[3] for s in samples]),
+                activation=None if acts[0] is None else np.array(acts),
+                group=groups.pop() or None,
+                name=name,
+            )
+        )
     return trials
 
 
@@ -110,7 +123,9 @@ def save_trials(folder, trials: list[fitting.Trial]) -> Path:
                 raise ValueError("save_trials writes static samples (dt=None) only")
             act = [""] * len(t.force) if t.activation is None else [repr(float(a)) for a in np.atleast_1d(t.activation)]
             for lmt, force, a in zip(t.mt_length, t.force, act):
-                w.writerow([t.name or f"trial{i}", "" if t.group is None else t.group, repr(float(lmt)), repr(float(force)), a])
+                w.writerow(
+                    [t.name or f"trial{i}", "" if t.group is None else t.group, repr(float(lmt)), repr(float(force)), a]
+                )
     return path
 
 
@@ -128,10 +143,33 @@ def _fit_one(folder: str, model: str, free: dict, fit_kwargs: dict, threads: int
 
 def _rows(folder: str, model: str, result: dict | None, error: str = "") -> list[dict]:
     if result is None:
-        return [{"data": folder, "model": model, "quantity": "", "value": "", "standard_error": "", "on_bound": "",
-                 "rmse_n": "", "node": "", "error": error}]
-    return [{"data": folder, "model": model, "quantity": q, "value": v, "standard_error": se, "on_bound": bound,
-             "rmse_n": result["rmse"], "node": result["node"], "error": ""} for q, v, se, bound in result["rows"]]
+        return [
+            {
+                "data": folder,
+                "model": model,
+                "quantity": "",
+                "value": "",
+                "standard_error": "",
+                "on_bound": "",
+                "rmse_n": "",
+                "node": "",
+                "error": error,
+            }
+        ]
+    return [
+        {
+            "data": folder,
+            "model": model,
+            "quantity": q,
+            "value": v,
+            "standard_error": se,
+            "on_bound": bound,
+            "rmse_n": result["rmse"],
+            "node": result["node"],
+            "error": "",
+        }
+        for q, v, se, bound in result["rows"]
+    ]
 
 
 @contextlib.contextmanager
@@ -165,8 +203,18 @@ def _part_key(folder: str, model: str, free: dict, fit_kwargs: dict) -> dict:
     return {"data": folder, "trials.csv": content, "model": model, "free": free, "fit": fit_kwargs}
 
 
-def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpus_per_task: int = 1,
-             progress: bool = True, keep: Path | None = None, resume: bool = False, **fit_kwargs) -> list[dict]:
+def fit_many(
+    folders,
+    model: str,
+    free: dict,
+    *,
+    address: str | None = None,
+    cpus_per_task: int = 1,
+    progress: bool = True,
+    keep: Path | None = None,
+    resume: bool = False,
+    **fit_kwargs,
+) -> list[dict]:
     """Fit ``model``'s ``free`` quantities to every data set in ``folders``, one
     Ray task each; rows as in ``fit_many.csv`` (see the module docstring).
 
@@ -191,7 +239,9 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
     if resume and keep is None:
         raise ValueError("resume takes the rows kept in keep: give keep")
     if "progress" in fit_kwargs:
-        raise ValueError("fit_many reports each fit's progress on its own bar (progress=True); fit's progress is not taken")
+        raise ValueError(
+            "fit_many reports each fit's progress on its own bar (progress=True); fit's progress is not taken"
+        )
     fitting.check(model, free, **fit_kwargs)  # before Ray starts: a typo costs no cluster, and no result file
     parts = {f: part_path(keep, _part_key(f, model, free, fit_kwargs), ".json") for f in folders} if keep else {}
     results = {f: json.loads(parts[f].read_text()) for f in folders if resume and parts[f].is_file()}
@@ -206,8 +256,10 @@ def fit_many(folders, model: str, free: dict, *, address: str | None = None, cpu
             queue = Queue(actor_options={"num_cpus": 0}) if progress else None
             task = ray.remote(_fit_one).options(num_cpus=cpus_per_task)
             # Workers do not share the driver's working directory: pass absolute paths.
-            pending = {task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task, queue): folder
-                       for folder in todo}
+            pending = {
+                task.remote(str(Path(folder).resolve()), model, free, fit_kwargs, cpus_per_task, queue): folder
+                for folder in todo
+            }
             with tqdm(total=len(todo), desc="fit-many", unit="data set", disable=not progress) as bar:
                 while pending:
                     done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -244,22 +296,41 @@ def _bounds(text: str):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym fit-many", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym fit-many", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--data", nargs="+", required=True, help="data set folders, each with a trials.csv")
     ap.add_argument("--model", default="aflc1", help="model to fit (default: aflc1)")
-    ap.add_argument("--free", nargs="+", type=_bounds, required=True, metavar="NAME=LO:HI[:START]",
-                    help="free quantities with bounds, e.g. gamma=0:3 activation=0:1 max_isometric_force=5:100")
-    ap.add_argument("--params", type=Path, default=None,
-                    help="a MuscleParams JSON file (MuscleParams.save) for the fixed fields (default: the cat soleus)")
+    ap.add_argument(
+        "--free",
+        nargs="+",
+        type=_bounds,
+        required=True,
+        metavar="NAME=LO:HI[:START]",
+        help="free quantities with bounds, e.g. gamma=0:3 activation=0:1 max_isometric_force=5:100",
+    )
+    ap.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        help="a MuscleParams JSON file (MuscleParams.save) for the fixed fields (default: the cat soleus)",
+    )
     ap.add_argument("--restarts", type=int, default=16, help="starting points per fit, batched (default: 16)")
     ap.add_argument("--cpus-per-task", type=int, default=1, help="CPUs each data set's task asks Ray for (default: 1)")
-    ap.add_argument("--address", default=None,
-                    help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else a local Ray on this machine)")
-    ap.add_argument("--out", type=Path, default=Path("results/fit_many"), help="folder for fit_many.csv (default: results/fit_many)")
-    ap.add_argument("--resume", action="store_true",
-                    help="take the data sets an earlier run in --out fitted with the same data and settings "
-                         "(--out/data_sets), fit the rest")
+    ap.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else a local Ray on this machine)",
+    )
+    ap.add_argument(
+        "--out", type=Path, default=Path("results/fit_many"), help="folder for fit_many.csv (default: results/fit_many)"
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="take the data sets an earlier run in --out fitted with the same data and settings "
+        "(--out/data_sets), fit the rest",
+    )
     args = ap.parse_args(argv)
     try:
         import ray  # noqa: F401, PLC0415
@@ -268,13 +339,24 @@ def main(argv=None):
     out = writable_dir(args.out)
     try:
         params = MuscleParams.load(args.params) if args.params else None
-        rows = fit_many(args.data, args.model, dict(args.free), address=args.address, cpus_per_task=args.cpus_per_task,
-                        keep=out / "data_sets", resume=args.resume, restarts=args.restarts, params=params)
+        rows = fit_many(
+            args.data,
+            args.model,
+            dict(args.free),
+            address=args.address,
+            cpus_per_task=args.cpus_per_task,
+            keep=out / "data_sets",
+            resume=args.resume,
+            restarts=args.restarts,
+            params=params,
+        )
     except (OSError, TypeError, ValueError) as e:  # the arguments, checked before Ray starts
         raise SystemExit(f"aflc-gym fit-many: {e}") from None
     except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: the data sets fitted so far are kept in {out / 'data_sets'}; "
-                         "run again with --resume to fit the rest") from None
+        raise SystemExit(
+            f"\ninterrupted: the data sets fitted so far are kept in {out / 'data_sets'}; "
+            "run again with --resume to fit the rest"
+        ) from None
     # A run with a failed data set does not replace an earlier result.
     failed = any(r["error"] for r in rows)
     path = out / ("fit_many.failed.csv" if failed and (out / "fit_many.csv").exists() else "fit_many.csv")
@@ -292,8 +374,10 @@ def main(argv=None):
         fitted = ", ".join(f"{r['quantity']} {r['value']:.4g} ± {r['standard_error']:.2g}" for r in mine)
         bound = ", ".join(r["quantity"] for r in mine if r["on_bound"]) or "-"
         print(f"| {folder} | {mine[0]['rmse_n']:.3g} | {fitted} | {bound} | |")
-    print(f"\nwrote {path}" + (f" (a data set failed: {out / 'fit_many.csv'} is kept as it was)"
-                                if path.name != "fit_many.csv" else ""))
+    print(
+        f"\nwrote {path}"
+        + (f" (a data set failed: {out / 'fit_many.csv'} is kept as it was)" if path.name != "fit_many.csv" else "")
+    )
     return 1 if failed else 0
 
 

@@ -10,6 +10,7 @@ twice.
 Format: several series one after another, each a header line ``x,NAME``
 followed by ``x,y`` rows; blank lines between series are allowed.
 """
+
 from __future__ import annotations
 
 import math
@@ -71,7 +72,9 @@ def load_digitized(path) -> dict[str, np.ndarray]:
                 continue
             cells = [c.strip() for c in line.split(",")]
             if len(cells) != 2:
-                raise DigitizedDataError(f"{path}, line {lineno}: expected two comma-separated cells, got {len(cells)}: {line!r}")
+                raise DigitizedDataError(
+                    f"{path}, line {lineno}: expected two comma-separated cells, got {len(cells)}: {line!r}"
+                )
             if cells[0] == "x":
                 name = cells[1]
                 if not name:

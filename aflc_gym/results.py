@@ -8,6 +8,7 @@ and whether the tree had uncommitted changes. The docs' result blocks are
 made from these files (``python docs/generate.py``), not typed by hand; the
 runs they show are kept under ``docs/results/``.
 """
+
 from __future__ import annotations
 
 import datetime

@@ -1,4 +1,5 @@
 """``simulate``: integrate a batch of muscles over a prescribed trial."""
+
 from __future__ import annotations
 
 import contextlib
@@ -9,12 +10,30 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .models import (MuscleState, _rigid_step, activation_step, at_rest, get_model, muscle_step, muscle_tensors,
-                     pennation_and_tendon_length, static_equilibrium)
+from .models import (
+    MuscleState,
+    _rigid_step,
+    activation_step,
+    at_rest,
+    get_model,
+    muscle_step,
+    muscle_tensors,
+    pennation_and_tendon_length,
+    static_equilibrium,
+)
 from .solver import windowed, windowed_trial
 from .params import MuscleParams
 
-__all__ = ["simulate", "Trajectory", "equilibrium", "Equilibrium", "BACKENDS", "coupling_coefficients", "check_dtype", "as_seconds"]
+__all__ = [
+    "simulate",
+    "Trajectory",
+    "equilibrium",
+    "Equilibrium",
+    "BACKENDS",
+    "coupling_coefficients",
+    "check_dtype",
+    "as_seconds",
+]
 
 
 class Trajectory(NamedTuple):
@@ -169,11 +188,15 @@ def _as_tensor(name, x, like: torch.Tensor | None) -> tuple[torch.Tensor, float,
 def unit_hint(longest: float, params: MuscleParams) -> str | None:
     """Why an MT length of ``longest`` m cannot be in metres (100x the
     longest muscle's l_opt + l_s or more, as lengths in mm are), or None."""
-    rest = float((torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).detach().max())
+    rest = float(
+        (torch.as_tensor(params.optimal_fiber_length) + torch.as_tensor(params.tendon_slack_length)).detach().max()
+    )
     if longest <= 100 * rest:
         return None
-    return (f"over 100x the muscle's l_opt + l_s ({rest:g} m): lengths are in metres "
-            f"(were they in mm? {longest:g} mm is {longest / 1000:g} m)")
+    return (
+        f"over 100x the muscle's l_opt + l_s ({rest:g} m): lengths are in metres "
+        f"(were they in mm? {longest:g} mm is {longest / 1000:g} m)"
+    )
 
 
 def _check_lengths(lmt_min: float, lmt_max: float, params: MuscleParams) -> None:
@@ -201,8 +224,10 @@ def check_dtype(name: str, dtype: torch.dtype) -> None:
     only to ~30 µm (about 0.03 f_o of tendon force at 30 f_o per unit strain) and bfloat16 to ~0.2 mm,
     and their curve-table indices overflow."""
     if dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"{name} has dtype {dtype}; the muscle models run in float32 or float64 "
-                        f"(convert with .float() or .double())")
+        raise TypeError(
+            f"{name} has dtype {dtype}; the muscle models run in float32 or float64 "
+            f"(convert with .float() or .double())"
+        )
 
 
 def as_seconds(name: str, x) -> float:
@@ -223,11 +248,15 @@ def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **c
     unknown = set(coefficients) - set(spec)
     if unknown:
         valid = ", ".join(spec) if spec else "none"
-        raise TypeError(f"model {model_name!r} takes no coefficient {', '.join(sorted(unknown))}; its coefficients: {valid}")
+        raise TypeError(
+            f"model {model_name!r} takes no coefficient {', '.join(sorted(unknown))}; its coefficients: {valid}"
+        )
     out = {}
     for name, (default, (lo, hi), meaning) in spec.items():
         value = coefficients.get(name, default)
-        if isinstance(value, (str, bytes, bool)) or not isinstance(value, (numbers.Real, np.ndarray, np.generic, torch.Tensor, list, tuple)):
+        if isinstance(value, (str, bytes, bool)) or not isinstance(
+            value, (numbers.Real, np.ndarray, np.generic, torch.Tensor, list, tuple)
+        ):
             raise TypeError(f"{name} must be a number or a tensor of shape (N,), got {value!r}")
         try:
             t = torch.as_tensor(value, dtype=dtype, device=device)
@@ -329,15 +358,20 @@ def simulate(
     if batch is None and lmt.dim() == drive.dim() == 1 and lmt.shape[0] > 1:
         per_step = [name for name, c in coeffs.items() if c.dim() == 1 and c.shape[0] == lmt.shape[0]]
         if per_step:
-            raise ValueError(f"{per_step[0]} has shape ({lmt.shape[0]},), the trial's length T: coefficients are per "
-                             f"muscle, not per step; to run {lmt.shape[0]} muscles on this trial, pass lmt of shape (T, 1)")
+            raise ValueError(
+                f"{per_step[0]} has shape ({lmt.shape[0]},), the trial's length T: coefficients are per "
+                f"muscle, not per step; to run {lmt.shape[0]} muscles on this trial, pass lmt of shape (T, 1)"
+            )
     batched = lmt.dim() == 2 or drive.dim() == 2 or pn is not None or any(c.dim() == 1 for c in coeffs.values())
     for c in coeffs.values():
         if c.dim() == 1 and c.shape[0] > 1:
             batch = c.shape[0] if batch is None else batch
     # A batch of one stays a batch: (T, 1) in, (T, 1) out.
     shape = (lmt.shape[0], batch or 1) if batched else (lmt.shape[0],)
-    lmt, drive = lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1), drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1)
+    lmt, drive = (
+        lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1),
+        drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1),
+    )
 
     steps = shape[0]
     if out is not None:
@@ -366,15 +400,18 @@ def simulate(
     state = static_equilibrium(lmt[0], act[0], m, mdl, coeffs)
     time = torch.arange(steps, dtype=lmt.dtype, device=lmt.device) * dt
     if out is not None:
-        into = [x.view(steps, -1) for x in (out.force, out.fiber_length, out.fiber_velocity, out.pennation_angle,
-                                            out.tendon_length)]
+        into = [
+            x.view(steps, -1)
+            for x in (out.force, out.fiber_length, out.fiber_velocity, out.pennation_angle, out.tendon_length)
+        ]
         for full, part in zip(into, BACKENDS[backend](state, inputs, dt, m, mdl, coeffs, into)):
             if part is not full:
                 full.copy_(part)
         out.time.copy_(time)
         return out
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
-        x.reshape(shape) for x in BACKENDS[backend](state, inputs, dt, m, mdl, coeffs))
+        x.reshape(shape) for x in BACKENDS[backend](state, inputs, dt, m, mdl, coeffs)
+    )
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
 
 
@@ -388,8 +425,10 @@ def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:
         want = shape[:1] if name == "time" else shape
         if not isinstance(x, torch.Tensor) or x.shape != want or x.dtype != like.dtype or x.device != like.device:
             got = f"{tuple(x.shape)} {x.dtype} on {x.device}" if isinstance(x, torch.Tensor) else type(x).__name__
-            raise ValueError(f"out.{name} must be a {like.dtype} tensor of shape {want} on {like.device}, "
-                             f"as this call returns; got {got}")
+            raise ValueError(
+                f"out.{name} must be a {like.dtype} tensor of shape {want} on {like.device}, "
+                f"as this call returns; got {got}"
+            )
         if not x.is_contiguous():
             raise ValueError(f"out.{name} must be contiguous")
         storage = x.untyped_storage().data_ptr()
@@ -423,8 +462,10 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     try:
         shape = torch.broadcast_shapes(L.shape, A.shape, (pn,) if pn else (), *(c.shape for c in coeffs.values()))
     except RuntimeError:
-        raise ValueError(f"shapes do not broadcast: lmt {tuple(L.shape)}, activation {tuple(A.shape)}, params N={pn}, "
-                         f"coefficients {[tuple(c.shape) for c in coeffs.values()]}") from None
+        raise ValueError(
+            f"shapes do not broadcast: lmt {tuple(L.shape)}, activation {tuple(A.shape)}, params N={pn}, "
+            f"coefficients {[tuple(c.shape) for c in coeffs.values()]}"
+        ) from None
     L, A = L.expand(shape), A.expand(shape)
     m = muscle_tensors(params, mdl, L.dtype, L.device)
     _, out = at_rest(L, torch.maximum(A, m.minimum_activation), m, mdl, coeffs)

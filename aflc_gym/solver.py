@@ -30,6 +30,7 @@ its whole system with autograd gives the implicit-function gradient,
 dD/dθ = −J⁻¹ ∂R/∂θ, with the value unchanged (a fiber held at its
 minimum length has that length's gradient).
 """
+
 from __future__ import annotations
 
 import functools
@@ -88,15 +89,27 @@ def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     return torch.linalg.solve_triangular(system, rho.T[:, :, None], upper=False, unitriangular=True)[:, :, 0].T
 
 
-def _window_step(start: torch.Tensor, last: torch.Tensor, increments: torch.Tensor, mt_length, activation, dt, m, model,
-                 coeffs) -> _Step:
+def _window_step(
+    start: torch.Tensor, last: torch.Tensor, increments: torch.Tensor, mt_length, activation, dt, m, model, coeffs
+) -> _Step:
     """The steps of a window with the given fiber length increments (W, N), from
     the normalised fiber length ``start`` and increment ``last`` before it (N,)."""
     before = torch.cat([last[None], increments[:-1]])
     ln = start + torch.cat([torch.zeros_like(start)[None], torch.cumsum(increments[:-1], 0)])
     scale = m.neg_half_inv_vmax / dt
-    return _Step(ln, before, before * scale, (scale * -3.0).expand_as(ln), m.min_norm_fiber_length - ln,
-                 mt_length * m.inv_tendon_slack_length, mt_length, activation, m, model, coeffs)
+    return _Step(
+        ln,
+        before,
+        before * scale,
+        (scale * -3.0).expand_as(ln),
+        m.min_norm_fiber_length - ln,
+        mt_length * m.inv_tendon_slack_length,
+        mt_length,
+        activation,
+        m,
+        model,
+        coeffs,
+    )
 
 
 def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool):
@@ -122,9 +135,10 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
     while at < steps:
         end = at + d.shape[0]
         with torch.no_grad():
-            here = rows[:d.shape[0]]
-            p = _window_step(start.detach(), last.detach(), d, mt_length[at:end], activation[at:end], dt, m, model,
-                             coeffs)
+            here = rows[: d.shape[0]]
+            p = _window_step(
+                start.detach(), last.detach(), d, mt_length[at:end], activation[at:end], dt, m, model, coeffs
+            )
             e = p.evaluate(d)
             fixed = here < front
             # One Newton update of every row not fixed before: the last of the rows
@@ -168,10 +182,18 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
             with torch.no_grad():
                 sub_m, sub_coeffs = _subset(m, coeffs, pick)
-                new, out = muscle_step(MuscleState((pick(start) + before) * sub_m.optimal_fiber_length,
-                                                   prior * sub_m.optimal_fiber_length),
-                                       mt_length[at + row, index], None, activation[at + row, index], dt, sub_m, model,
-                                       sub_coeffs)
+                new, out = muscle_step(
+                    MuscleState(
+                        (pick(start) + before) * sub_m.optimal_fiber_length, prior * sub_m.optimal_fiber_length
+                    ),
+                    mt_length[at + row, index],
+                    None,
+                    activation[at + row, index],
+                    dt,
+                    sub_m,
+                    model,
+                    sub_coeffs,
+                )
                 d[row, index] = new.fiber_length_step / sub_m.optimal_fiber_length
                 force[row, index] = out.force / sub_m.max_isometric_force
                 length[row, index] = new.fiber_length / sub_m.optimal_fiber_length
@@ -187,18 +209,34 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         # the minimum length (a sum over the whole trial would round apart).
         done, done_force, done_length = d[:k], force[:k], length[:k]
         if differentiable:
-            done, done_force, done_length = _with_gradient(start, last, done, done_force, done_length,
-                                                           mt_length[at:at + k], activation[at:at + k], dt, m, model,
-                                                           coeffs)
+            done, done_force, done_length = _with_gradient(
+                start,
+                last,
+                done,
+                done_force,
+                done_length,
+                mt_length[at : at + k],
+                activation[at : at + k],
+                dt,
+                m,
+                model,
+                coeffs,
+            )
         forces.append(done_force)
         increments.append(done)
         lengths.append(done_length)
         start, last, at = done_length[-1], done[-1], at + k
         with torch.no_grad():
             room = min(width, steps - at) - (d.shape[0] - k)
-            d = torch.cat([d[k:], d[-1:].expand(max(room, 0), n)]) if d.shape[0] > k else last.detach().expand(room, n).clone()
-            force, length = (torch.cat([x[k:], torch.zeros_like(d[:max(room, 0)])]) if x.shape[0] > k else
-                             torch.zeros_like(d) for x in (force, length))
+            d = (
+                torch.cat([d[k:], d[-1:].expand(max(room, 0), n)])
+                if d.shape[0] > k
+                else last.detach().expand(room, n).clone()
+            )
+            force, length = (
+                torch.cat([x[k:], torch.zeros_like(d[: max(room, 0)])]) if x.shape[0] > k else torch.zeros_like(d)
+                for x in (force, length)
+            )
             front = front - k
     return torch.cat(forces) * m.max_isometric_force, torch.cat(increments), torch.cat(lengths)
 
@@ -219,5 +257,8 @@ def _with_gradient(start, last, d, force, length, mt_length, activation, dt, m, 
     rho = torch.where(held, p.low - p.low.detach(), (e.r.detach() - e.r) / dr)
     delta = _solve(w, rho)
     moved = torch.cumsum(delta, 0)
-    return (d + delta, force + (e.tendon_force - e.tendon_force.detach()) + e.tendon_slope.detach() * moved,
-            length + (start - start.detach()) + moved)
+    return (
+        d + delta,
+        force + (e.tendon_force - e.tendon_force.detach()) + e.tendon_slope.detach() * moved,
+        length + (start - start.detach()) + moved,
+    )

@@ -25,6 +25,7 @@ OpenSim adds rigid-body dynamics (a prescribed slider) in float64 with error
 control; MuJoCo integrates a body on a slider per muscle, in float64, with a
 rigid tendon, no pennation and its own simpler curves.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,6 +86,7 @@ def rounds(runs: dict, repeats: int, desc: str, before: dict | None = None):
     calls timed side by side. ``before`` (``{key: call}``, optional) runs,
     untimed, before every call of its key (an env's reset).
     """
+
     def timed(key):
         if before:
             before[key]()
@@ -102,10 +104,18 @@ def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
     """``{(model, device, backend, N): call}``: each call simulates the speed
     trial (``steps`` steps of 1 ms) on N muscles, without gradients."""
     lmt, act = _trial(steps)
-    inputs = {(d, n): tuple(torch.tensor(x, dtype=dtype, device=d)[:, None].expand(steps, n).contiguous()
-                            for x in (lmt, act)) for d in devices for n in sizes}
-    return {(m, d, b, n): torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
-            for d in devices for b in backends for m in models for n in sizes}
+    inputs = {
+        (d, n): tuple(torch.tensor(x, dtype=dtype, device=d)[:, None].expand(steps, n).contiguous() for x in (lmt, act))
+        for d in devices
+        for n in sizes
+    }
+    return {
+        (m, d, b, n): torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
+        for d in devices
+        for b in backends
+        for m in models
+        for n in sizes
+    }
 
 
 def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
@@ -118,8 +128,11 @@ def mixed_runs(n: int, steps: int, backends, devices, dtype=torch.float32):
     reference = MuscleParams.cat_soleus().reference_mt_length()
     lmt, act = (np.stack(x, axis=1) for x in zip(*(random_trial(rng, steps, DT, reference, 0.004) for _ in range(n))))
     inputs = {d: tuple(torch.tensor(x, dtype=dtype, device=d) for x in (lmt, act)) for d in devices}
-    return {("millard", d, b, n): torch.no_grad()(partial(simulate, "millard", *inputs[d], dt=DT, backend=b))
-            for d in devices for b in backends}
+    return {
+        ("millard", d, b, n): torch.no_grad()(partial(simulate, "millard", *inputs[d], dt=DT, backend=b))
+        for d in devices
+        for b in backends
+    }
 
 
 def reused_runs(n: int, steps: int, backends, devices) -> dict:
@@ -127,6 +140,7 @@ def reused_runs(n: int, steps: int, backends, devices) -> dict:
     into the :class:`~aflc_gym.Trajectory` of the call before
     (``simulate(out=)``), so it takes no new memory for its outputs, as
     MuJoCo's rollout writes into one buffer that every call reuses."""
+
     def reusing(call):
         out = None
 
@@ -134,6 +148,7 @@ def reused_runs(n: int, steps: int, backends, devices) -> dict:
             nonlocal out
             out = call(out=out)
             return out
+
         return run
 
     return {key: reusing(call) for key, call in core_runs(["millard"], [n], steps, backends, devices).items()}
@@ -158,12 +173,15 @@ def kept_memory_speed(n: int, steps: int, repeats: int, backends) -> dict:
     (glibc only): each call's outputs reuse the memory the last call
     freed. A first call, then the median of ``repeats``, each round over
     the backends in turn."""
-    code = ("import json; from aflc_gym import speed; "
-            f"runs = speed.core_runs(['millard'], [{n}], {steps}, {list(backends)!r}, ['cpu']); "
-            f"_, s = speed.rounds(runs, {repeats}, 'kept memory'); "
-            f"print(json.dumps({{key[2]: {n * steps} / sec for key, sec in s.items()}}))")
-    done = subprocess.run([sys.executable, "-c", code], check=True, stdout=subprocess.PIPE, text=True,
-                          env={**os.environ, **KEPT_MEMORY})
+    code = (
+        "import json; from aflc_gym import speed; "
+        f"runs = speed.core_runs(['millard'], [{n}], {steps}, {list(backends)!r}, ['cpu']); "
+        f"_, s = speed.rounds(runs, {repeats}, 'kept memory'); "
+        f"print(json.dumps({{key[2]: {n * steps} / sec for key, sec in s.items()}}))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], check=True, stdout=subprocess.PIPE, text=True, env={**os.environ, **KEPT_MEMORY}
+    )
     return json.loads(done.stdout.splitlines()[-1])
 
 
@@ -200,12 +218,15 @@ def first_call_seconds(empty_cache: bool) -> float:
     beyond its imports (curve tables and first dispatch), in a subprocess;
     with ``empty_cache``, one whose cache directory is new and empty (the
     tables built, as on a new install)."""
-    code = ("import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
-            "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)")
+    code = (
+        "import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
+        "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)"
+    )
     with tempfile.TemporaryDirectory() as empty:
         env = {**os.environ, "AFLC_GYM_CACHE": empty} if empty_cache else None
-        return float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
-                                    env=env).stdout)
+        return float(
+            subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env).stdout
+        )
 
 
 def opensim_speed(steps: int, repeats: int, accuracies=OPENSIM_ACCURACIES):
@@ -223,11 +244,20 @@ def opensim_speed(steps: int, repeats: int, accuracies=OPENSIM_ACCURACIES):
     ours = simulate("millard", lmt, act, dt=DT, params=p).force.numpy()
     rows = []
     for accuracy in tqdm(accuracies, desc="OpenSim accuracy sweep", unit="accuracy"):
-        runs = [oracle.opensim_one_call("millard", lmt, act, dt=DT, params=p, accuracy=accuracy) for _ in range(repeats)]
+        runs = [
+            oracle.opensim_one_call("millard", lmt, act, dt=DT, params=p, accuracy=accuracy) for _ in range(repeats)
+        ]
         at = oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-9, at=runs[0]["time"])["force"]
-        rows.append((accuracy, statistics.median(r["seconds"] for r in runs), float(np.sqrt(np.mean((runs[0]["force"] - at) ** 2)))))
-    per_sample = statistics.median(oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-7)["seconds"]
-                                   for _ in range(repeats))
+        rows.append(
+            (
+                accuracy,
+                statistics.median(r["seconds"] for r in runs),
+                float(np.sqrt(np.mean((runs[0]["force"] - at) ** 2))),
+            )
+        )
+    per_sample = statistics.median(
+        oracle.opensim_trial("millard", lmt, act, dt=DT, params=p, accuracy=1e-7)["seconds"] for _ in range(repeats)
+    )
     return rows, float(np.sqrt(np.mean((ours - ref["force"]) ** 2))), per_sample
 
 
@@ -238,11 +268,17 @@ def _mujoco_model(muscles: int, params: MuscleParams):
     span = 0.5 * float(params.optimal_fiber_length)
     bodies = "".join(
         f'<body pos="0 {i} 0"><joint name="j{i}" type="slide" axis="1 0 0" stiffness="500" damping="5" range="{-span} {span}"/>'
-        f'<geom type="sphere" size="0.01" mass="0.1" contype="0" conaffinity="0"/></body>' for i in range(muscles))
-    actuators = "".join(f'<muscle joint="j{i}" lengthrange="{-span} {span}" force="{float(params.max_isometric_force)}" '
-                        f'ctrlrange="0 1"/>' for i in range(muscles))
-    return mujoco.MjModel.from_xml_string(f'<mujoco><option timestep="{DT}"/><worldbody>{bodies}</worldbody>'
-                                          f'<actuator>{actuators}</actuator></mujoco>')
+        f'<geom type="sphere" size="0.01" mass="0.1" contype="0" conaffinity="0"/></body>'
+        for i in range(muscles)
+    )
+    actuators = "".join(
+        f'<muscle joint="j{i}" lengthrange="{-span} {span}" force="{float(params.max_isometric_force)}" '
+        f'ctrlrange="0 1"/>'
+        for i in range(muscles)
+    )
+    return mujoco.MjModel.from_xml_string(
+        f'<mujoco><option timestep="{DT}"/><worldbody>{bodies}</worldbody><actuator>{actuators}</actuator></mujoco>'
+    )
 
 
 def mujoco_runs(n: int, steps: int, layouts=MUJOCO_MUSCLES_PER_MODEL):
@@ -314,8 +350,9 @@ def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str
     ``repeats`` rounds, each one fresh process per tree, one after the other.
     Returns the medians of every rate, ``(ours, baseline)``."""
     root = Path(__file__).resolve().parents[1]
-    if subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}"],
-                      capture_output=True).returncode:
+    if subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}"], capture_output=True
+    ).returncode:
         raise SystemExit(f"{prog}: --baseline {ref!r} is not a commit of the git checkout at {root}")
     with tempfile.TemporaryDirectory(prefix="aflc-gym-baseline-") as tmp:
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "--quiet", tmp, ref], check=True)
@@ -323,15 +360,17 @@ def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str
             rates: dict = {"ours": [], "baseline": []}
             for _ in tqdm(range(repeats), desc=f"this tree and {ref}, alternating", unit="round"):
                 for side, tree in (("ours", root), ("baseline", Path(tmp))):
-                    run = subprocess.run([sys.executable, "-c", child, str(tree), json.dumps(config)],
-                                         capture_output=True, text=True)
+                    run = subprocess.run(
+                        [sys.executable, "-c", child, str(tree), json.dumps(config)], capture_output=True, text=True
+                    )
                     if run.returncode:
                         raise SystemExit(f"{prog}: timing the {side} tree failed:\n{run.stderr[-2000:]}")
                     rates[side].append(json.loads(run.stdout.strip().splitlines()[-1]))
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", tmp], capture_output=True)
-    ours, base = ({key: statistics.median(r[key] for r in rates[side]) for key in rates[side][0]}
-                  for side in ("ours", "baseline"))
+    ours, base = (
+        {key: statistics.median(r[key] for r in rates[side]) for key in rates[side][0]} for side in ("ours", "baseline")
+    )
     return ours, base
 
 
@@ -339,44 +378,83 @@ def baseline_speed(ref: str, models, sizes, steps: int, repeats: int) -> dict:
     """Eager ``simulate`` muscle-steps/s of this source tree and of git
     commit ``ref`` with default arguments (:func:`against_baseline`):
     ``{(model, N): (ours, baseline)}``."""
-    ours, base = against_baseline(ref, _BASELINE_CHILD, {"models": list(models), "sizes": list(sizes), "steps": steps},
-                                  repeats, "aflc-gym speed")
+    ours, base = against_baseline(
+        ref, _BASELINE_CHILD, {"models": list(models), "sizes": list(sizes), "steps": steps}, repeats, "aflc-gym speed"
+    )
     return {(m, n): (ours[f"{m} {n}"], base[f"{m} {n}"]) for m in models for n in sizes}
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym speed", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time (default: all)")
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 4096, 65536], help="batch sizes N, muscles per call "
-                    "(default: 1 64 4096 65536); the peers are compared at the largest")
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym speed", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time (default: all)"
+    )
+    ap.add_argument(
+        "--sizes",
+        nargs="+",
+        type=int,
+        default=[1, 64, 4096, 65536],
+        help="batch sizes N, muscles per call (default: 1 64 4096 65536); the peers are compared at the largest",
+    )
     ap.add_argument("--steps", type=int, default=500, help="time steps per call, dt = 1 ms (default: 500)")
-    ap.add_argument("--repeats", type=int, default=3, help="rounds of timed calls, each over every configuration; the median is reported (default: 3)")
-    ap.add_argument("--backends", nargs="+", default=["eager", "compile"], choices=["eager", "compile"],
-                    help="step backends (compile: torch.compile, compiles on first use; default: both)")
-    ap.add_argument("--devices", nargs="+", choices=["cpu", "cuda"], default=None,
-                    help="devices to time (default: cpu, and cuda when available)")
-    ap.add_argument("--long-steps", type=int, default=10000,
-                    help="steps of the long one-muscle trial timed with the compile backend (0: skip; default: 10000)")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="rounds of timed calls, each over every configuration; the median is reported (default: 3)",
+    )
+    ap.add_argument(
+        "--backends",
+        nargs="+",
+        default=["eager", "compile"],
+        choices=["eager", "compile"],
+        help="step backends (compile: torch.compile, compiles on first use; default: both)",
+    )
+    ap.add_argument(
+        "--devices",
+        nargs="+",
+        choices=["cpu", "cuda"],
+        default=None,
+        help="devices to time (default: cpu, and cuda when available)",
+    )
+    ap.add_argument(
+        "--long-steps",
+        type=int,
+        default=10000,
+        help="steps of the long one-muscle trial timed with the compile backend (0: skip; default: 10000)",
+    )
     ap.add_argument("--no-opensim", action="store_true", help="skip the OpenSim comparison")
     ap.add_argument("--no-mujoco", action="store_true", help="skip the MuJoCo comparison")
-    ap.add_argument("--baseline", metavar="REF",
-                    help="instead, time the default (eager) simulate of this tree against git commit REF, each in "
-                         "fresh processes, rounds alternating, and print both and their ratio")
-    ap.add_argument("--out", type=Path, default=Path("results/speed"),
-                    help="folder for the printed tables (tables/*.md) and the run's run.json (default: results/speed)")
+    ap.add_argument(
+        "--baseline",
+        metavar="REF",
+        help="instead, time the default (eager) simulate of this tree against git commit REF, each in "
+        "fresh processes, rounds alternating, and print both and their ratio",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/speed"),
+        help="folder for the printed tables (tables/*.md) and the run's run.json (default: results/speed)",
+    )
     args = ap.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
         ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
     writable_dir(args.out)
     command = ["aflc-gym", "speed", *(sys.argv[1:] if argv is None else argv)]
     if args.baseline:
-        lines = [f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
-                 f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
-                 f"{torch.get_num_threads()} threads)\n", f"| model | N | this tree | {args.baseline} | ratio |",
-                 "|---|---|---|---|---|"]
-        for (m, n), (ours, base) in baseline_speed(args.baseline, args.models, args.sizes, args.steps,
-                                                   args.repeats).items():
+        lines = [
+            f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
+            f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
+            f"{torch.get_num_threads()} threads)\n",
+            f"| model | N | this tree | {args.baseline} | ratio |",
+            "|---|---|---|---|---|",
+        ]
+        for (m, n), (ours, base) in baseline_speed(
+            args.baseline, args.models, args.sizes, args.steps, args.repeats
+        ).items():
             lines.append(f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
         print("\n".join(lines))
         write_run(args.out, command, {"baseline": "\n".join(lines)})
@@ -399,11 +477,14 @@ def main(argv=None):
         args.no_mujoco = True
 
     build, load = (statistics.median(x) for x in zip(*(table_seconds() for _ in range(args.repeats))))
-    first, first_empty = (statistics.median(first_call_seconds(empty) for _ in range(args.repeats))
-                          for empty in (False, True))
+    first, first_empty = (
+        statistics.median(first_call_seconds(empty) for _ in range(args.repeats)) for empty in (False, True)
+    )
     n = max(args.sizes)
-    runs = {("ours", *key): run for key, run in core_runs(args.models, args.sizes, args.steps, args.backends,
-                                                           devices).items()}
+    runs = {
+        ("ours", *key): run
+        for key, run in core_runs(args.models, args.sizes, args.steps, args.backends, devices).items()
+    }
     if "millard" in args.models:
         runs.update({("mixed", *key): run for key, run in mixed_runs(n, args.steps, args.backends, devices).items()})
         runs.update({("reused", *key): run for key, run in reused_runs(n, args.steps, args.backends, devices).items()})
@@ -412,19 +493,32 @@ def main(argv=None):
     first_s, seconds = rounds(runs, args.repeats, "core speed and MuJoCo" if not args.no_mujoco else "core speed")
     if not args.no_mujoco:
         from mujoco import rollout  # noqa: PLC0415 - optional peer
+
         rollout.shutdown_persistent_pool()
     # (model, device, backend, N, muscle-steps/s, seconds of the first call: curve tables, and compilation)
     rows = [(*key[1:], key[4] * args.steps / sec, first_s[key]) for key, sec in seconds.items() if key[0] == "ours"]
-    mj = None if args.no_mujoco else [(key[1], n // key[1], n * args.steps / sec) for key, sec in seconds.items()
-                                      if key[0] == "mujoco"]
-    kept = (kept_memory_speed(n, args.steps, args.repeats, args.backends)
-            if "millard" in args.models and "cpu" in devices and platform.libc_ver()[0] == "glibc" else {})
-    long = ({d: long_trial_speed(args.long_steps, args.repeats, d) for d in devices}
-            if "compile" in args.backends and args.long_steps else {})
+    mj = (
+        None
+        if args.no_mujoco
+        else [(key[1], n // key[1], n * args.steps / sec) for key, sec in seconds.items() if key[0] == "mujoco"]
+    )
+    kept = (
+        kept_memory_speed(n, args.steps, args.repeats, args.backends)
+        if "millard" in args.models and "cpu" in devices and platform.libc_ver()[0] == "glibc"
+        else {}
+    )
+    long = (
+        {d: long_trial_speed(args.long_steps, args.repeats, d) for d in devices}
+        if "compile" in args.backends and args.long_steps
+        else {}
+    )
     osim = None if args.no_opensim else opensim_speed(args.steps, args.repeats)
 
-    say("rates", f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
-          f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
+    say(
+        "rates",
+        f"\nmuscle-steps per second, float32, dt = 1 ms, {args.steps} steps per call, median of {args.repeats} "
+        f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n",
+    )
     say("rates", "| model | device | backend | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
     say("rates", "|" + "---|" * (3 + len(args.sizes)))
     table = {}
@@ -438,21 +532,40 @@ def main(argv=None):
         if rates:
             say("variants", f"\nmillard, N={n}, {what}, muscle-steps/s:")
             for (device, backend), rate in rates.items():
-                say("variants", f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x {versus})")
+                say(
+                    "variants",
+                    f"- {device}, {backend}: {rate:.3g} ({rate / table[('millard', device, backend)][n]:.2f}x {versus})",
+                )
 
-    mixed, reused = ({key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == tag}
-                     for tag in ("mixed", "reused"))
-    variant("each muscle on a random trial of its own (the table drives every muscle with the same trial: an eager "
-            "batch then iterates Newton as often as one muscle does)", mixed, "the same trial's")
-    variant("each call writing into the Trajectory of the call before (simulate(out=...)): no new memory for the "
-            "outputs, as MuJoCo's rollout below; timed in the same rounds", reused, "the table's")
-    variant(f"cpu, in a process whose allocator keeps the memory a call frees for the next call's outputs "
-            f"({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process after the "
-            "rounds above", {("cpu", b): rate for b, rate in kept.items()}, "the table's")
+    mixed, reused = (
+        {key[2:4]: n * args.steps / sec for key, sec in seconds.items() if key[0] == tag} for tag in ("mixed", "reused")
+    )
+    variant(
+        "each muscle on a random trial of its own (the table drives every muscle with the same trial: an eager "
+        "batch then iterates Newton as often as one muscle does)",
+        mixed,
+        "the same trial's",
+    )
+    variant(
+        "each call writing into the Trajectory of the call before (simulate(out=...)): no new memory for the "
+        "outputs, as MuJoCo's rollout below; timed in the same rounds",
+        reused,
+        "the table's",
+    )
+    variant(
+        f"cpu, in a process whose allocator keeps the memory a call frees for the next call's outputs "
+        f"({' '.join(f'{k}={v}' for k, v in KEPT_MEMORY.items())}, glibc), timed in a child process after the "
+        "rounds above",
+        {("cpu", b): rate for b, rate in kept.items()},
+        "the table's",
+    )
     compiled = [row for row in rows if row[2] == "compile"]
     if compiled:
-        say("first_call", "\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
-              "dtype and device; the rest reuse it):\n")
+        say(
+            "first_call",
+            "\nfirst call of the compile backend, s (compilation: one for N = 1 and one for any larger N, per model, "
+            "dtype and device; the rest reuse it):\n",
+        )
         say("first_call", "| model | device | " + " | ".join(f"N={s}" for s in args.sizes) + " |")
         say("first_call", "|" + "---|" * (2 + len(args.sizes)))
         firsts = {}
@@ -462,17 +575,26 @@ def main(argv=None):
             say("first_call", f"| {model} | {device} | " + " | ".join(f"{by_size[s]:.1f}" for s in args.sizes) + " |")
 
     for device, rate in long.items():
-        say("long_trial", f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s")
-    say("startup", f"\nstart-up (medians of {args.repeats}): one model's four curve tables build in {build:.3f} s, paid by the "
-          f"first simulate() where they are not in the disk cache yet, and load from it in {load:.4f} s; a first "
-          f"two-step call (millard, float64, eager) in a fresh process takes {first:.3f} s beyond the imports "
-          f"({first_empty:.3f} s with an empty cache)")
+        say(
+            "long_trial",
+            f"\none muscle (millard, {device}, compile), one {args.long_steps}-step trial: {rate:.3g} muscle-steps/s",
+        )
+    say(
+        "startup",
+        f"\nstart-up (medians of {args.repeats}): one model's four curve tables build in {build:.3f} s, paid by the "
+        f"first simulate() where they are not in the disk cache yet, and load from it in {load:.4f} s; a first "
+        f"two-step call (millard, float64, eager) in a fresh process takes {first:.3f} s beyond the imports "
+        f"({first_empty:.3f} s with an empty cache)",
+    )
     if "aflc1" in args.models and "aflc2" in args.models:
         say("aflc2_over_aflc1", "")
         for device in devices:
             for backend in args.backends:
                 ratio = table[("aflc1", device, backend)][n] / table[("aflc2", device, backend)][n]
-                say("aflc2_over_aflc1", f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)")
+                say(
+                    "aflc2_over_aflc1",
+                    f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)",
+                )
 
     ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
     ours.update({(d, f"{b}, out="): rate for (d, b), rate in reused.items()})
@@ -480,44 +602,66 @@ def main(argv=None):
     if osim is not None and ours:
         sweep, our_rms, per_sample = osim
         trial_s = args.steps * DT
-        say("opensim", f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, the same {trial_s:g} s trial integrated "
-              "in one Manager.integrate call (float64, error-controlled, a prescribed slider's rigid-body dynamics), "
-              f"median of {args.repeats}; RMS force deviation from OpenSim at 1e-9, at the integrator's own steps:\n")
+        say(
+            "opensim",
+            f"\nOpenSim 4.6 Millard2012EquilibriumMuscle (damped), one muscle, the same {trial_s:g} s trial integrated "
+            "in one Manager.integrate call (float64, error-controlled, a prescribed slider's rigid-body dynamics), "
+            f"median of {args.repeats}; RMS force deviation from OpenSim at 1e-9, at the integrator's own steps:\n",
+        )
         say("opensim", "| accuracy | s per trial | muscle-steps/s | RMS deviation (N) |\n|---|---|---|---|")
         for accuracy, sec, rms in sweep:
             say("opensim", f"| {accuracy:g} | {sec:.4f} | {args.steps / sec:.3g} | {rms:.2e} |")
         one_call = [sec for accuracy, sec, _ in sweep if accuracy == 1e-7]
         if one_call:
-            say("opensim", f"\nstopping at every sample instead (as the tests read OpenSim), accuracy 1e-7: {per_sample:.4f} s per "
-                  f"trial, {per_sample / one_call[0]:.2g}x the one-call time")
+            say(
+                "opensim",
+                f"\nstopping at every sample instead (as the tests read OpenSim), accuracy 1e-7: {per_sample:.4f} s per "
+                f"trial, {per_sample / one_call[0]:.2g}x the one-call time",
+            )
         matched = [row for row in sweep if row[2] <= our_rms]
-        say("opensim", f"\naflc-gym millard (float32, dt = 1 ms): RMS deviation from OpenSim at 1e-9 {our_rms:.2e} N at the samples")
+        say(
+            "opensim",
+            f"\naflc-gym millard (float32, dt = 1 ms): RMS deviation from OpenSim at 1e-9 {our_rms:.2e} N at the samples",
+        )
         if matched:
             accuracy, sec, _ = matched[0]
-            say("opensim", f"matched accuracy: the loosest OpenSim setting at least as accurate as ours is {accuracy:g} "
-                  f"({args.steps / sec:.3g} muscle-steps/s)")
+            say(
+                "opensim",
+                f"matched accuracy: the loosest OpenSim setting at least as accurate as ours is {accuracy:g} "
+                f"({args.steps / sec:.3g} muscle-steps/s)",
+            )
             for (device, backend), rate in ours.items():
-                say("opensim", f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = "
-                      f"{rate / (args.steps / sec):.3g}x OpenSim at matched accuracy")
+                say(
+                    "opensim",
+                    f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = "
+                    f"{rate / (args.steps / sec):.3g}x OpenSim at matched accuracy",
+                )
         else:
             say("opensim", "no swept OpenSim accuracy is as accurate as ours; no matched ratio")
     if mj is not None and ours:
         best = max(mj, key=lambda row: row[2])
-        say("mujoco", f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
-              f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
-              "rigid tendon, no pennation; rollout writes the full state every step, into one buffer that every call reuses), "
-              "median of "
-              f"{args.repeats}, timed in the same rounds as ours:\n")
+        say(
+            "mujoco",
+            f"\nMuJoCo {__import__('mujoco').__version__} muscle actuator, mujoco.rollout on {torch.get_num_threads()} threads, "
+            f"N={n} muscles, {args.steps} steps (float64; each step also integrates a 1-DoF body per muscle; "
+            "rigid tendon, no pennation; rollout writes the full state every step, into one buffer that every call reuses), "
+            "median of "
+            f"{args.repeats}, timed in the same rounds as ours:\n",
+        )
         say("mujoco", "| muscles per model | models per rollout | muscle-steps/s |\n|---|---|---|")
         for k, batch, rate in mj:
             say("mujoco", f"| {k} | {batch} | {rate:.3g} |")
         say("mujoco", "")
         for (device, backend), rate in ours.items():
-            say("mujoco", f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = {rate / best[2]:.3g}x "
-                  f"MuJoCo's best layout ({best[0]} muscles per model)")
+            say(
+                "mujoco",
+                f"aflc-gym millard, N={n}, {device}, {backend}: {rate:.3g} muscle-steps/s = {rate / best[2]:.3g}x "
+                f"MuJoCo's best layout ({best[0]} muscles per model)",
+            )
 
     write_run(args.out, command, report)
     print(f"\nwrote tables/*.md and run.json to {args.out}")
+
 
 if __name__ == "__main__":
     main()

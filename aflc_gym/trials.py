@@ -1,4 +1,5 @@
 """Smooth random signals for trials: MT length changes and activation profiles."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,14 @@ import numpy as np
 __all__ = ["smooth_random", "random_trial"]
 
 
-def smooth_random(rng: np.random.Generator, steps: int, dt: float, max_frequency_hz: float = 4.0,
-                  components: int = 6, fade_in_s: float = 0.2) -> np.ndarray:
+def smooth_random(
+    rng: np.random.Generator,
+    steps: int,
+    dt: float,
+    max_frequency_hz: float = 4.0,
+    components: int = 6,
+    fade_in_s: float = 0.2,
+) -> np.ndarray:
     """A band-limited random signal of ``steps`` samples with max |x| = 1.
 
     A sum of ``components`` sines with frequencies uniform in
@@ -27,8 +34,14 @@ def smooth_random(rng: np.random.Generator, steps: int, dt: float, max_frequency
     return x / peak if peak > 0 else x
 
 
-def random_trial(rng: np.random.Generator, steps: int, dt: float, reference_length: float,
-                 max_displacement: float, activation_range: tuple[float, float] = (0.02, 1.0)):
+def random_trial(
+    rng: np.random.Generator,
+    steps: int,
+    dt: float,
+    reference_length: float,
+    max_displacement: float,
+    activation_range: tuple[float, float] = (0.02, 1.0),
+):
     """MT length (m) and activation arrays for one random smooth trial.
 
     The length moves by at most ``max_displacement`` (m) around

@@ -30,6 +30,7 @@ measured; a row per data point, per peak length, per RMSE and per fitted
 coefficient, ``measured`` empty where there is none), and one figure per
 experiment.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -112,74 +113,124 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
     params = MuscleParams.cat_soleus()
     l_ref = params.reference_mt_length()
     to_lmt = lambda x: l_ref + 0.01 * (np.asarray(x) - RW_X_REF)  # noqa: E731
-    trials = [fitting.Trial(to_lmt(xy[:, 0]), KG * xy[:, 1], group=rate, active_only=True, name=f"{rate}/s")
-              for rate, xy in series.items()]
+    trials = [
+        fitting.Trial(to_lmt(xy[:, 0]), KG * xy[:, 1], group=rate, active_only=True, name=f"{rate}/s")
+        for rate, xy in series.items()
+    ]
     peak_measured = max(float(t.force.max()) for t in trials)
     exp = Experiment("rack-westbury", SOURCES["RackWestbury1969_Figure8"])
     grid = np.linspace(1.5, 6.0, 451)
     fits = {}
     for label, model, fixed, free in models:
-        quantities = {"activation": (0.0, 1.0), "length_offset": (-0.03, 0.03, 0.0), "max_isometric_force": (5.0, 100.0, 22.0), **free}
+        quantities = {
+            "activation": (0.0, 1.0),
+            "length_offset": (-0.03, 0.03, 0.0),
+            "max_isometric_force": (5.0, 100.0, 22.0),
+            **free,
+        }
         res = fitting.fit(model, trials, quantities, params=params, coefficients=fixed)
         tick(f"rack-westbury: {label}")
         act = res.values["activation"]
         offset = res.values["length_offset"]
         lmt = to_lmt(grid) + offset
         passive = fitting.passive_force(model, lmt, res.params, **res.coefficients)
-        curves = {rate: (equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force - passive).numpy()
-                  for rate in series}
+        curves = {
+            rate: (equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force - passive).numpy()
+            for rate in series
+        }
         fits[label] = (res, curves)
         for trial, pred, (rate, xy) in zip(trials, res.predicted, series.items()):
             for x, m, p in zip(xy[:, 0], trial.force, pred):
                 exp.rows.append((exp.name, label, f"active tension N, {rate}/s, x={x:.3f}", m, p, p - m))
             exp.rows.append((exp.name, label, f"rmse N, {rate}/s", "", _rmse(pred, trial.force), ""))
-            exp.rows.append((exp.name, label, f"peak length cm, {rate}/s", float(xy[np.argmax(xy[:, 1]), 0]),
-                             float(grid[np.argmax(curves[rate])]), float(grid[np.argmax(curves[rate])] - xy[np.argmax(xy[:, 1]), 0])))
+            exp.rows.append(
+                (
+                    exp.name,
+                    label,
+                    f"peak length cm, {rate}/s",
+                    float(xy[np.argmax(xy[:, 1]), 0]),
+                    float(grid[np.argmax(curves[rate])]),
+                    float(grid[np.argmax(curves[rate])] - xy[np.argmax(xy[:, 1]), 0]),
+                )
+            )
         exp.rows.append((exp.name, label, "rmse N, all", "", res.rmse, ""))
         for name, value in res.values.items():
-            for g, v in (value.items() if isinstance(value, dict) else [(None, value)]):
+            for g, v in value.items() if isinstance(value, dict) else [(None, value)]:
                 q = name if g is None else f"{name}, {g}/s"
                 se = res.standard_errors[name] if g is None else res.standard_errors[name][g]
                 exp.rows.append((exp.name, label, f"fitted {q} (se {se:.3g})", "", v, ""))
 
     rates = list(series)
-    head = "| model | RMSE (N) | % of peak | " + " | ".join(f"{r}/s" for r in rates) + " | coefficients (± SE) | on a bound |"
-    lines = [f"Rack & Westbury 1969 Fig. 8 (REAL data, cat soleus): active tension vs MT length. RMSE of the FIT, N and "
-             f"% of the largest measured tension ({peak_measured:.1f} N); each model fits one activation per rate, a "
-             f"length offset and f_o\n", head, "|---|---|---|" + "---|" * len(rates) + "---|---|"]
+    head = (
+        "| model | RMSE (N) | % of peak | "
+        + " | ".join(f"{r}/s" for r in rates)
+        + " | coefficients (± SE) | on a bound |"
+    )
+    lines = [
+        f"Rack & Westbury 1969 Fig. 8 (REAL data, cat soleus): active tension vs MT length. RMSE of the FIT, N and "
+        f"% of the largest measured tension ({peak_measured:.1f} N); each model fits one activation per rate, a "
+        f"length offset and f_o\n",
+        head,
+        "|---|---|---|" + "---|" * len(rates) + "---|---|",
+    ]
     for label, (res, _) in fits.items():
-        coeffs = ", ".join(f"{k} {res.values[k]:.3g} ± {res.standard_errors[k]:.2g}" for k in res.values
-                           if k not in ("activation", "length_offset", "max_isometric_force")) or "-"
-        lines.append(f"| {label} | {res.rmse:.2f} | {100 * res.rmse / peak_measured:.1f} | "
-                     + " | ".join(f"{e:.2f}" for e in res.rmse_per_trial) + f" | {coeffs} | {', '.join(res.on_bound) or '-'} |")
+        coeffs = (
+            ", ".join(
+                f"{k} {res.values[k]:.3g} ± {res.standard_errors[k]:.2g}"
+                for k in res.values
+                if k not in ("activation", "length_offset", "max_isometric_force")
+            )
+            or "-"
+        )
+        lines.append(
+            f"| {label} | {res.rmse:.2f} | {100 * res.rmse / peak_measured:.1f} | "
+            + " | ".join(f"{e:.2f}" for e in res.rmse_per_trial)
+            + f" | {coeffs} | {', '.join(res.on_bound) or '-'} |"
+        )
     exp.tables.append("\n".join(lines))
 
-    lines = ["Length of peak active tension, cm on the figure's length axis (measured: the highest digitized point; "
-             "model: the maximum of the fitted curve on x in [1.5, 6])\n",
-             "| rate | measured | " + " | ".join(fits) + " |", "|---|---|" + "---|" * len(fits)]
+    lines = [
+        "Length of peak active tension, cm on the figure's length axis (measured: the highest digitized point; "
+        "model: the maximum of the fitted curve on x in [1.5, 6])\n",
+        "| rate | measured | " + " | ".join(fits) + " |",
+        "|---|---|" + "---|" * len(fits),
+    ]
     for rate, xy in series.items():
         measured = f"{xy[np.argmax(xy[:, 1]), 0]:.2f}" + (" (last point)" if np.argmax(xy[:, 1]) == len(xy) - 1 else "")
-        cells = [f"{grid[np.argmax(c[rate])]:.2f}" + (" (grid end)" if np.argmax(c[rate]) == len(grid) - 1 else "")
-                 for _, c in fits.values()]
+        cells = [
+            f"{grid[np.argmax(c[rate])]:.2f}" + (" (grid end)" if np.argmax(c[rate]) == len(grid) - 1 else "")
+            for _, c in fits.values()
+        ]
         lines.append(f"| {rate}/s | {measured} | " + " | ".join(cells) + " |")
     exp.tables.append("\n".join(lines))
 
-    lines = ["Optimum shift γ (1 − a) per rate, in l_opt, of the AFLC fits: the quantity the data determine when γ and "
-             "the activations trade off along a ridge\n",
-             "| model | " + " | ".join(f"{r}/s" for r in rates) + " |", "|---|" + "---|" * len(rates)]
+    lines = [
+        "Optimum shift γ (1 − a) per rate, in l_opt, of the AFLC fits: the quantity the data determine when γ and "
+        "the activations trade off along a ridge\n",
+        "| model | " + " | ".join(f"{r}/s" for r in rates) + " |",
+        "|---|" + "---|" * len(rates),
+    ]
     for label, (res, _) in fits.items():
         gamma = res.coefficients.get("gamma")
         if gamma is not None and label.startswith("aflc"):
-            lines.append(f"| {label} | " + " | ".join(f"{gamma * (1 - res.values['activation'][r]):.3f}" for r in rates) + " |")
+            lines.append(
+                f"| {label} | " + " | ".join(f"{gamma * (1 - res.values['activation'][r]):.3f}" for r in rates) + " |"
+            )
     exp.tables.append("\n".join(lines))
 
-    lines = ["Fitted activation per rate, length offset (mm) and f_o (N), ± SE\n",
-             "| model | " + " | ".join(f"a {r}/s" for r in rates) + " | offset (mm) | f_o (N) |", "|---|" + "---|" * (len(rates) + 2)]
+    lines = [
+        "Fitted activation per rate, length offset (mm) and f_o (N), ± SE\n",
+        "| model | " + " | ".join(f"a {r}/s" for r in rates) + " | offset (mm) | f_o (N) |",
+        "|---|" + "---|" * (len(rates) + 2),
+    ]
     for label, (res, _) in fits.items():
         a, se = res.values["activation"], res.standard_errors["activation"]
-        lines.append(f"| {label} | " + " | ".join(f"{a[r]:.3f} ± {se[r]:.2g}" for r in rates)
-                     + f" | {1e3 * res.values['length_offset']:.1f} ± {1e3 * res.standard_errors['length_offset']:.1f}"
-                     f" | {res.values['max_isometric_force']:.1f} ± {res.standard_errors['max_isometric_force']:.1f} |")
+        lines.append(
+            f"| {label} | "
+            + " | ".join(f"{a[r]:.3f} ± {se[r]:.2g}" for r in rates)
+            + f" | {1e3 * res.values['length_offset']:.1f} ± {1e3 * res.standard_errors['length_offset']:.1f}"
+            f" | {res.values['max_isometric_force']:.1f} ± {res.standard_errors['max_isometric_force']:.1f} |"
+        )
     exp.tables.append("\n".join(lines))
 
     plt = _pyplot()
@@ -195,27 +246,38 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
         ax.set_xlim(1.4, 5.6)
     axes[0].set_ylabel("active tension (N)")
     axes[0].legend(fontsize=7, title="measured / fit", title_fontsize=7)
-    _save(fig, exp, out / "rack_westbury.png", "REAL data: Rack & Westbury 1969 Fig. 8 (cat soleus), points; model fits, lines")
+    _save(
+        fig,
+        exp,
+        out / "rack_westbury.png",
+        "REAL data: Rack & Westbury 1969 Fig. 8 (cat soleus), points; model fits, lines",
+    )
     return exp
 
 
 #: Curve parameters fitted in the tetanic experiment, with bounds. Bounds keep
 #: each curve buildable; a combination a curve refuses is skipped by the fit.
 TETANIC_FREE = {
-    "active": {"active_force_length.min_norm_active_fiber_length": (0.3, 0.6),
-               "active_force_length.transition_norm_fiber_length": (0.61, 0.9),
-               "active_force_length.max_norm_active_fiber_length": (1.2, 2.4),
-               "active_force_length.shallow_ascending_slope": (0.0, 2.0)},
-    "passive": {"passive_force_length.strain_at_one_norm_force": (0.2, 1.5),
-                "passive_force_length.stiffness_at_one_norm_force": (1.5, 12.0),
-                "passive_force_length.stiffness_at_low_force": (0.01, 0.6),
-                "passive_force_length.curviness": (0.0, 1.0)},
-    "velocity": {"force_velocity.concentric_slope_near_vmax": (0.01, 0.99),
-                 "force_velocity.isometric_slope": (1.1, 15.0),
-                 "force_velocity.eccentric_slope_near_vmax": (0.01, 0.5),
-                 "force_velocity.max_eccentric_velocity_force_multiplier": (1.05, 2.0),
-                 "force_velocity.concentric_curviness": (0.0, 1.0),
-                 "force_velocity.eccentric_curviness": (0.0, 1.0)},
+    "active": {
+        "active_force_length.min_norm_active_fiber_length": (0.3, 0.6),
+        "active_force_length.transition_norm_fiber_length": (0.61, 0.9),
+        "active_force_length.max_norm_active_fiber_length": (1.2, 2.4),
+        "active_force_length.shallow_ascending_slope": (0.0, 2.0),
+    },
+    "passive": {
+        "passive_force_length.strain_at_one_norm_force": (0.2, 1.5),
+        "passive_force_length.stiffness_at_one_norm_force": (1.5, 12.0),
+        "passive_force_length.stiffness_at_low_force": (0.01, 0.6),
+        "passive_force_length.curviness": (0.0, 1.0),
+    },
+    "velocity": {
+        "force_velocity.concentric_slope_near_vmax": (0.01, 0.99),
+        "force_velocity.isometric_slope": (1.1, 15.0),
+        "force_velocity.eccentric_slope_near_vmax": (0.01, 0.5),
+        "force_velocity.max_eccentric_velocity_force_multiplier": (1.05, 2.0),
+        "force_velocity.concentric_curviness": (0.0, 1.0),
+        "force_velocity.eccentric_curviness": (0.0, 1.0),
+    },
 }
 
 
@@ -264,33 +326,65 @@ def tetanic(out: Path, progress=None) -> Experiment:
     tick = progress or (lambda label: None)
     fl3 = load_digitized("fig_ScottBrownLoeb1996_fig3")
     fv4 = load_digitized("fig_ScottBrownLoeb1996_fig4")["fv"]
-    fitted_on = {"active": np.concatenate([v for k, v in fl3.items() if k.startswith("fl")]),
-                 "passive": np.concatenate([v for k, v in fl3.items() if k.startswith("fp")]), "velocity": fv4}
-    held_out = {key: [(stem, np.concatenate([load_digitized(stem)[n] for n in names])) for stem, names in sources]
-                for key, sources in TETANIC_HELD_OUT.items()}
+    fitted_on = {
+        "active": np.concatenate([v for k, v in fl3.items() if k.startswith("fl")]),
+        "passive": np.concatenate([v for k, v in fl3.items() if k.startswith("fp")]),
+        "velocity": fv4,
+    }
+    held_out = {
+        key: [(stem, np.concatenate([load_digitized(stem)[n] for n in names])) for stem, names in sources]
+        for key, sources in TETANIC_HELD_OUT.items()
+    }
     preset = MuscleParams.cat_soleus()
     vmax = preset.max_contraction_velocity
     in_use = get_model("millard").curves_in_use(preset)
-    unit = MuscleParams(max_isometric_force=1.0, optimal_fiber_length=1.0, tendon_slack_length=1.0, pennation_angle=0.0,
-                        max_contraction_velocity=vmax, minimum_activation=0.0,
-                        active_force_length=in_use.active_force_length, force_velocity=in_use.force_velocity,
-                        passive_force_length=in_use.passive_force_length, tendon_force_length=in_use.tendon_force_length)
+    unit = MuscleParams(
+        max_isometric_force=1.0,
+        optimal_fiber_length=1.0,
+        tendon_slack_length=1.0,
+        pennation_angle=0.0,
+        max_contraction_velocity=vmax,
+        minimum_activation=0.0,
+        active_force_length=in_use.active_force_length,
+        force_velocity=in_use.force_velocity,
+        passive_force_length=in_use.passive_force_length,
+        tendon_force_length=in_use.tendon_force_length,
+    )
     dt = 1e-3
     t = np.arange(3) * dt
     active, passive = fitted_on["active"], fitted_on["passive"]
     cases = {
-        "active": ("active force-length (F0 vs L0)", "active_force_length", lambda c, x: c.exact(x)[0].numpy(),
-                   [fitting.Trial(1.0 + active[:, 0], active[:, 1], activation=1.0, active_only=True)]),
-        "passive": ("passive force-length (F0 vs L0)", "passive_force_length", lambda c, x: c.exact(x)[0].numpy(),
-                    [fitting.Trial(1.0 + passive[:, 0], passive[:, 1], activation=0.0)]),
+        "active": (
+            "active force-length (F0 vs L0)",
+            "active_force_length",
+            lambda c, x: c.exact(x)[0].numpy(),
+            [fitting.Trial(1.0 + active[:, 0], active[:, 1], activation=1.0, active_only=True)],
+        ),
+        "passive": (
+            "passive force-length (F0 vs L0)",
+            "passive_force_length",
+            lambda c, x: c.exact(x)[0].numpy(),
+            [fitting.Trial(1.0 + passive[:, 0], passive[:, 1], activation=0.0)],
+        ),
         # One three-sample ramp per point; the middle sample is at l = l_opt
         # with MT velocity v, where the rigid muscle's force is f_V(v / v_max).
-        "velocity": ("force-velocity (F/F_iso vs L0/s)", "force_velocity", lambda c, x: c.exact(x / vmax)[0].numpy(),
-                     [fitting.Trial(2.0 + v * (t - dt), np.full(3, f), activation=1.0, dt=dt, weight=np.array([0.0, 1.0, 0.0]))
-                      for v, f in fv4]),
+        "velocity": (
+            "force-velocity (F/F_iso vs L0/s)",
+            "force_velocity",
+            lambda c, x: c.exact(x / vmax)[0].numpy(),
+            [
+                fitting.Trial(
+                    2.0 + v * (t - dt), np.full(3, f), activation=1.0, dt=dt, weight=np.array([0.0, 1.0, 0.0])
+                )
+                for v, f in fv4
+            ],
+        ),
     }
-    exp = Experiment("tetanic", SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and 4A (fitted); Brown, Scott & Loeb 1996 "
-                     "Figs. 3, 7-9 and Brown, Cheng & Loeb 1998 Fig. 2 (held out)")
+    exp = Experiment(
+        "tetanic",
+        SOURCES["fig_ScottBrownLoeb1996_fig3"] + " and 4A (fitted); Brown, Scott & Loeb 1996 "
+        "Figs. 3, 7-9 and Brown, Cheng & Loeb 1998 Fig. 2 (held out)",
+    )
     short = lambda stem: re.sub(r", [^,]*\d+:\d+-\d+", "", SOURCES[stem])  # noqa: E731 (no journal)
 
     def compare(key, stem, data, **predicted):
@@ -303,10 +397,12 @@ def tetanic(out: Path, progress=None) -> Experiment:
             exp.rows.append((exp.name, label, f"{key} rmse {stem}", "", errors[label], ""))
         return errors
 
-    lines = ["Tetanic curves (REAL data, cat soleus): RMSE in F0 of the cat-soleus preset's curves (as the millard model "
-             "uses them) and of the same curves REFITTED to Scott, Brown & Loeb 1996; the other rows are held out of the fit\n",
-             "| curve | data | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "Tetanic curves (REAL data, cat soleus): RMSE in F0 of the cat-soleus preset's curves (as the millard model "
+        "uses them) and of the same curves REFITTED to Scott, Brown & Loeb 1996; the other rows are held out of the fit\n",
+        "| curve | data | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |",
+        "|---|---|---|---|---|---|---|",
+    ]
     results = {}
     for key, (label, curve_name, evaluate, trials) in cases.items():
         curve = lambda p, x, name=curve_name, evaluate=evaluate: evaluate(getattr(p, name), x)  # noqa: E731
@@ -323,20 +419,30 @@ def tetanic(out: Path, progress=None) -> Experiment:
                     name = q.split(".")[1]
                     was = getattr(getattr(in_use, curve_name), fitting.CURVE_ALIASES.get(name, name))
                     exp.rows.append((exp.name, "fitted", f"{q} (se {res.standard_errors[q]:.3g})", was, v, v - was))
-                fit_cells = (", ".join(f"{q.split('.')[1]} {v:.3g} ± {res.standard_errors[q]:.2g}" for q, v in res.values.items())
-                             + f" | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'}")
-            lines.append(f"| {label} | {source} | {len(data)} | {err['preset']:.3f} | {err['fitted']:.3f} | {fit_cells} |")
+                fit_cells = (
+                    ", ".join(
+                        f"{q.split('.')[1]} {v:.3g} ± {res.standard_errors[q]:.2g}" for q, v in res.values.items()
+                    )
+                    + f" | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'}"
+                )
+            lines.append(
+                f"| {label} | {source} | {len(data)} | {err['preset']:.3f} | {err['fitted']:.3f} | {fit_cells} |"
+            )
 
     tendon_curve = in_use.tendon_force_length
     tendon_data = load_digitized("fig_BrownScottLoeb1996_fig3")["fpe"]
     tendon = lambda x: tendon_curve.exact(x * (1.0 + tendon_curve.strain_at_one_norm_force))[0].numpy()  # noqa: E731
     err = compare("tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, preset=tendon(tendon_data[:, 0]))
-    lines.append(f"| tendon force-length (F0 vs L_T/L_T0) | {short('fig_BrownScottLoeb1996_fig3')} (held out) | "
-                 f"{len(tendon_data)} | {err['preset']:.3f} | not refitted | | |")
+    lines.append(
+        f"| tendon force-length (F0 vs L_T/L_T0) | {short('fig_BrownScottLoeb1996_fig3')} (held out) | "
+        f"{len(tendon_data)} | {err['preset']:.3f} | not refitted | | |"
+    )
     exp.tables.append("\n".join(lines))
 
     # The refitted curves on the preset's muscle: MuscleParams.cat_soleus_scott1996() ships this file.
-    refit = preset.replace(**{cases[key][1]: getattr(res.params, cases[key][1]) for key, (_, _, res) in results.items()})
+    refit = preset.replace(
+        **{cases[key][1]: getattr(res.params, cases[key][1]) for key, (_, _, res) in results.items()}
+    )
     refit.save(out / PRESET_FILE)
     exp.figures.append(PRESET_FILE)
 
@@ -356,14 +462,27 @@ def tetanic(out: Path, progress=None) -> Experiment:
         ax.set_xlabel("L0/s" if key == "velocity" else "fascicle length (L0)", fontsize=8)
         ax.legend(fontsize=6)
     x = np.linspace(tendon_data[:, 0].min() - 0.01, 1.01, 200)
-    axes[3].plot(tendon_data[:, 0], tendon_data[:, 1], "^", mfc="none", ms=4, color="0.45", label=short("fig_BrownScottLoeb1996_fig3"))
+    axes[3].plot(
+        tendon_data[:, 0],
+        tendon_data[:, 1],
+        "^",
+        mfc="none",
+        ms=4,
+        color="0.45",
+        label=short("fig_BrownScottLoeb1996_fig3"),
+    )
     axes[3].plot(x, tendon(x), "C0", label="cat-soleus preset")
     axes[3].set_title("series elastic (tendon), held out", fontsize=9)
     axes[3].set_xlabel("SE length / SE length at F0", fontsize=8)
     axes[3].legend(fontsize=6)
     axes[0].set_ylabel("force (F0)")
-    _save(fig, exp, out / "tetanic.png", "REAL data (cat soleus): Scott, Brown & Loeb 1996 (fitted) and Brown et al. 1996, 1998 "
-          "(held out) against the preset's curves")
+    _save(
+        fig,
+        exp,
+        out / "tetanic.png",
+        "REAL data (cat soleus): Scott, Brown & Loeb 1996 (fitted) and Brown et al. 1996, 1998 "
+        "(held out) against the preset's curves",
+    )
     return exp
 
 
@@ -424,9 +543,12 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     exp = Experiment("herzog-leonard", SOURCES["fig_HerzogLeonard1997Fig1A_forces"])
     predicted = {}
     for model in HL_MODELS:
-        static = fitting.fit(model, [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]),
-                                                   activation=1.0)],
-                             {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)}, params=params)
+        static = fitting.fit(
+            model,
+            [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]), activation=1.0)],
+            {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)},
+            params=params,
+        )
         p, offset = static.params, static.values["length_offset"]
         lmt = l_ref + offset + disp
         act = inverse_activation(model, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
@@ -449,24 +571,37 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
             e_after = _rmse(sim[after, j], force[after, j])
             left_model = float(sim[end, j].mean() - iso_model[j])
             cells.append((model, e_ramp, e_after, left_model))
-            exp.rows += [(exp.name, model, f"rmse N during ramp, {n}", "", e_ramp, ""),
-                         (exp.name, model, f"rmse N during hold after ramp, {n}", "", e_after, ""),
-                         (exp.name, model, f"force left vs isometric N, {n}", left, left_model, left_model - left)]
+            exp.rows += [
+                (exp.name, model, f"rmse N during ramp, {n}", "", e_ramp, ""),
+                (exp.name, model, f"rmse N during hold after ramp, {n}", "", e_after, ""),
+                (exp.name, model, f"force left vs isometric N, {n}", left, left_model, left_model - left),
+            ]
         rows.append((n, kind, speed, left, cells))
 
-    lines = ["Herzog & Leonard 1997 Fig. 1A (REAL data, cat soleus): each model driven with the measured length, "
-             "activation inverted from each trace's isometric hold; RMSE (N) during the ramp / the hold after it, and "
-             f"the force left at {HL_END - 0.05:.2f}-{HL_END:.2f} s minus the isometric force at 0 mm ({iso_force:.1f} N "
-             "measured; each model's own)\n",
-             "| trace | ramp | speed (mm/s) | force left, measured (N) | " + " | ".join(f"{m}: RMSE ramp / hold, left (N)" for m in HL_MODELS) + " |",
-             "|---|---|---|---|" + "---|" * len(HL_MODELS)]
+    lines = [
+        "Herzog & Leonard 1997 Fig. 1A (REAL data, cat soleus): each model driven with the measured length, "
+        "activation inverted from each trace's isometric hold; RMSE (N) during the ramp / the hold after it, and "
+        f"the force left at {HL_END - 0.05:.2f}-{HL_END:.2f} s minus the isometric force at 0 mm ({iso_force:.1f} N "
+        "measured; each model's own)\n",
+        "| trace | ramp | speed (mm/s) | force left, measured (N) | "
+        + " | ".join(f"{m}: RMSE ramp / hold, left (N)" for m in HL_MODELS)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(HL_MODELS),
+    ]
     for n, kind, speed, left, cells in rows:
-        lines.append(f"| {n} | {kind} | {speed:.1f} | {left:+.1f} | "
-                     + " | ".join(f"{a:.1f} / {b:.1f}, {c:+.1f}" for _, a, b, c in cells) + " |")
-    lines.append("\nFitted to the three isometric forces (activation 1): " + "; ".join(
-        f"{m}: f_o {st.values['max_isometric_force']:.1f} N, offset {1e3 * st.values['length_offset']:.1f} mm, "
-        f"RMSE {st.rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
-        for m, (_, _, st, a) in predicted.items()))
+        lines.append(
+            f"| {n} | {kind} | {speed:.1f} | {left:+.1f} | "
+            + " | ".join(f"{a:.1f} / {b:.1f}, {c:+.1f}" for _, a, b, c in cells)
+            + " |"
+        )
+    lines.append(
+        "\nFitted to the three isometric forces (activation 1): "
+        + "; ".join(
+            f"{m}: f_o {st.values['max_isometric_force']:.1f} N, offset {1e3 * st.values['length_offset']:.1f} mm, "
+            f"RMSE {st.rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
+            for m, (_, _, st, a) in predicted.items()
+        )
+    )
     exp.tables.append("\n".join(lines))
 
     plt = _pyplot()
@@ -479,7 +614,12 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
         ax.set_title(f"{model} (blue: shortening, red: stretching; black: measured)", fontsize=8)
         ax.set_xlabel("time (s)")
     axes[0, 0].set_ylabel("force (N)")
-    _save(fig, exp, out / "herzog_leonard.png", "REAL data: Herzog & Leonard 1997 Fig. 1A (cat soleus) and models driven by its lengths")
+    _save(
+        fig,
+        exp,
+        out / "herzog_leonard.png",
+        "REAL data: Herzog & Leonard 1997 Fig. 1A (cat soleus) and models driven by its lengths",
+    )
     return exp
 
 
@@ -512,7 +652,7 @@ def _welch(x: np.ndarray, y: np.ndarray, dt: float, segment: int):
     syy: np.ndarray | float = 0.0
     sxy: np.ndarray | float = 0.0
     for s0 in starts:
-        xs, ys = x[s0:s0 + segment], y[s0:s0 + segment]
+        xs, ys = x[s0 : s0 + segment], y[s0 : s0 + segment]
         fx = np.fft.rfft((xs - xs.mean(0)) * window, axis=0)
         fy = np.fft.rfft((ys - ys.mean(0)) * window, axis=0)
         sxx, syy, sxy = sxx + np.abs(fx) ** 2, syy + np.abs(fy) ** 2, sxy + np.conj(fx) * fy
@@ -546,8 +686,10 @@ def kirsch(out: Path, progress=None) -> Experiment:
     coherence = load_digitized("fig_KirschBoskovRymer1994_Fig3_coherence")
     # Curve1 runs to 98 Hz (the 90 Hz bandwidth), Curve2 to 22 Hz (15 Hz); in
     # Fig. 12 Curve1 reaches 11.5 N, the soleus (open squares), Curve2 is MG.
-    measured = {90.0: (gain["Curve1"], phase["Curve1"], coherence["Curve1"]),
-                15.0: (gain["Curve2"], phase["Curve2"], coherence["Curve2"])}
+    measured = {
+        90.0: (gain["Curve1"], phase["Curve1"], coherence["Curve1"]),
+        15.0: (gain["Curve2"], phase["Curve2"], coherence["Curve2"]),
+    }
     k12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_K")["Curve1"]
     b12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_D")["Curve1"]
     params = MuscleParams.cat_soleus()
@@ -580,12 +722,15 @@ def kirsch(out: Path, progress=None) -> Experiment:
         return _rmse(gm, g[:, 1]), _rmse(pm, p[:, 1])
 
     k12, b12 = k12[np.argsort(k12[:, 0])], b12[np.argsort(b12[:, 0])]
-    lines = ["Kirsch, Boskov & Rymer 1994 (REAL data, cat soleus): ±1.6 mm stochastic length perturbations. Fig. 3: RMSE of "
-             "gain (N/mm) and phase (deg) against the paper's curves, each model at its best-matching tonic level; Fig. 12: "
-             "spring-damper K (N/mm) and B (N s/mm) fitted from 3 Hz to the bandwidth, 90 Hz trials, beside the soleus "
-             "points (interpolated in force)\n",
-             "| model | Fig. 3, 15 Hz: tonic N, gain RMSE, phase RMSE, mean coherence² (data) | Fig. 3, 90 Hz: same | "
-             "K (data) at the lowest / middle / highest tonic force | B (data), same forces |", "|---|---|---|---|---|"]
+    lines = [
+        "Kirsch, Boskov & Rymer 1994 (REAL data, cat soleus): ±1.6 mm stochastic length perturbations. Fig. 3: RMSE of "
+        "gain (N/mm) and phase (deg) against the paper's curves, each model at its best-matching tonic level; Fig. 12: "
+        "spring-damper K (N/mm) and B (N s/mm) fitted from 3 Hz to the bandwidth, 90 Hz trials, beside the soleus "
+        "points (interpolated in force)\n",
+        "| model | Fig. 3, 15 Hz: tonic N, gain RMSE, phase RMSE, mean coherence² (data) | Fig. 3, 90 Hz: same | "
+        "K (data) at the lowest / middle / highest tonic force | B (data), same forces |",
+        "|---|---|---|---|---|",
+    ]
     for model, (freq, H, coh, fits, tonic) in results.items():
         cells = []
         for bw in KBR_BANDWIDTHS:
@@ -597,29 +742,54 @@ def kirsch(out: Path, progress=None) -> Experiment:
             cd = measured[bw][2]
             coh_data = float(cd[(cd[:, 0] >= KBR_FIT_FROM) & (cd[:, 0] <= bw), 1].mean())
             coh_model = float(coh[band, best].mean())
-            exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz mean coherence2 3 Hz-bandwidth, tonic {tonic[best]:.2f} N",
-                             coh_data, coh_model, coh_model - coh_data))
-            cells.append(f"{tonic[best]:.1f}, {errs[best][0]:.2f}, {errs[best][1]:.1f}, {coh_model:.3f} ({coh_data:.3f})")
+            exp.rows.append(
+                (
+                    exp.name,
+                    model,
+                    f"fig3 {bw:g} Hz mean coherence2 3 Hz-bandwidth, tonic {tonic[best]:.2f} N",
+                    coh_data,
+                    coh_model,
+                    coh_model - coh_data,
+                )
+            )
+            cells.append(
+                f"{tonic[best]:.1f}, {errs[best][0]:.2f}, {errs[best][1]:.1f}, {coh_model:.3f} ({coh_data:.3f})"
+            )
             for c in cols:
-                exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz gain rmse N/mm, tonic {tonic[c]:.2f} N", "", errs[c][0], ""))
-                exp.rows.append((exp.name, model, f"fig3 {bw:g} Hz phase rmse deg, tonic {tonic[c]:.2f} N", "", errs[c][1], ""))
+                exp.rows.append(
+                    (exp.name, model, f"fig3 {bw:g} Hz gain rmse N/mm, tonic {tonic[c]:.2f} N", "", errs[c][0], "")
+                )
+                exp.rows.append(
+                    (exp.name, model, f"fig3 {bw:g} Hz phase rmse deg, tonic {tonic[c]:.2f} N", "", errs[c][1], "")
+                )
         cols90 = [c for c, (b, _) in enumerate(columns) if b == 90.0]
         ks, bs = [], []
         for c in cols90:
             k_data = float(np.interp(tonic[c], k12[:, 0], k12[:, 1]))
             b_data = float(np.interp(tonic[c], b12[:, 0], b12[:, 1]))
-            exp.rows.append((exp.name, model, f"K N/mm at tonic {tonic[c]:.2f} N", k_data, fits[c][0], fits[c][0] - k_data))
-            exp.rows.append((exp.name, model, f"B N s/mm at tonic {tonic[c]:.2f} N", b_data, fits[c][1], fits[c][1] - b_data))
+            exp.rows.append(
+                (exp.name, model, f"K N/mm at tonic {tonic[c]:.2f} N", k_data, fits[c][0], fits[c][0] - k_data)
+            )
+            exp.rows.append(
+                (exp.name, model, f"B N s/mm at tonic {tonic[c]:.2f} N", b_data, fits[c][1], fits[c][1] - b_data)
+            )
             ks.append(f"{tonic[c]:.1f} N: {fits[c][0]:.2f} ({k_data:.2f})")
             bs.append(f"{fits[c][1]:.4f} ({b_data:.4f})")
         pick = [0, len(cols90) // 2, len(cols90) - 1]
-        lines.append(f"| {model} | {cells[0]} | {cells[1]} | " + " / ".join(ks[i] for i in pick) + " | "
-                     + " / ".join(bs[i] for i in pick) + " |")
+        lines.append(
+            f"| {model} | {cells[0]} | {cells[1]} | "
+            + " / ".join(ks[i] for i in pick)
+            + " | "
+            + " / ".join(bs[i] for i in pick)
+            + " |"
+        )
     peak = {bw: float(np.abs(np.diff(KBR_AMPLITUDE * x)).max() / KBR_DT) for bw, x in shapes.items()}
     vmax = params.max_contraction_velocity * params.optimal_fiber_length
-    lines.append("\nThe tonic force is each trial's mean force under the perturbation (the activations were set for static "
-                 f"forces of {KBR_TONIC_N[0]:g}-{KBR_TONIC_N[-1]:g} N). Peak MT velocity of the perturbations: "
-                 + ", ".join(f"{bw:g} Hz: {1e3 * v:.0f} mm/s ({v / vmax:.1f} v_max l_opt)" for bw, v in peak.items()))
+    lines.append(
+        "\nThe tonic force is each trial's mean force under the perturbation (the activations were set for static "
+        f"forces of {KBR_TONIC_N[0]:g}-{KBR_TONIC_N[-1]:g} N). Peak MT velocity of the perturbations: "
+        + ", ".join(f"{bw:g} Hz: {1e3 * v:.0f} mm/s ({v / vmax:.1f} v_max l_opt)" for bw, v in peak.items())
+    )
     exp.tables.append("\n".join(lines))
 
     plt = _pyplot()
@@ -645,24 +815,47 @@ def kirsch(out: Path, progress=None) -> Experiment:
     axes[2].set(title="stiffness K", xlabel="tonic force (N)", ylabel="N/mm")
     axes[3].set(title="damping B", xlabel="tonic force (N)", ylabel="N s/mm")
     axes[2].legend(fontsize=7)
-    _save(fig, exp, out / "kirsch.png", "REAL data: Kirsch, Boskov & Rymer 1994 Figs. 3, 12 (cat soleus) and models under the same perturbations")
+    _save(
+        fig,
+        exp,
+        out / "kirsch.png",
+        "REAL data: Kirsch, Boskov & Rymer 1994 Figs. 3, 12 (cat soleus) and models under the same perturbations",
+    )
     return exp
 
 
 EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic, "herzog-leonard": herzog_leonard, "kirsch": kirsch}
 #: Fits each experiment runs (for the progress bar).
-FITS = {"rack-westbury": len(RW_MODELS), "tetanic": len(TETANIC_FREE), "herzog-leonard": len(HL_MODELS), "kirsch": len(HL_MODELS)}
+FITS = {
+    "rack-westbury": len(RW_MODELS),
+    "tetanic": len(TETANIC_FREE),
+    "herzog-leonard": len(HL_MODELS),
+    "kirsch": len(HL_MODELS),
+}
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym validate", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=Path("results/validate"),
-                    help="folder for validate.csv and the figures (default: results/validate)")
-    ap.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS), default=list(EXPERIMENTS),
-                    help="experiments to run (default: all)")
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the experiments an earlier run in --out finished (experiments/NAME.json), run the rest")
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym validate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/validate"),
+        help="folder for validate.csv and the figures (default: results/validate)",
+    )
+    ap.add_argument(
+        "--experiments",
+        nargs="+",
+        choices=list(EXPERIMENTS),
+        default=list(EXPERIMENTS),
+        help="experiments to run (default: all)",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the experiments an earlier run in --out finished (experiments/NAME.json), run the rest",
+    )
     args = ap.parse_args(argv)
     out = writable_dir(args.out)
     start = time.perf_counter()
@@ -676,6 +869,7 @@ def main(argv=None):
             print(f"--resume: kept {', '.join(results)} from {kept}")
     todo = [name for name in args.experiments if name not in results]
     with tqdm(total=sum(FITS[name] for name in todo), desc="validate", unit="fit") as bar:
+
         def done(label):
             bar.set_postfix_str(label)
             bar.update(1)
@@ -684,8 +878,10 @@ def main(argv=None):
             try:
                 results[name] = EXPERIMENTS[name](out, progress=done)
             except KeyboardInterrupt:
-                raise SystemExit(f"\ninterrupted: {len(results)} finished experiment(s) kept in {kept}; "
-                                 f"run again with --resume to run the rest") from None
+                raise SystemExit(
+                    f"\ninterrupted: {len(results)} finished experiment(s) kept in {kept}; "
+                    f"run again with --resume to run the rest"
+                ) from None
             # Each finished experiment is kept, so an interrupted run loses only the one it was in.
             with written_beside(kept / f"{name}.json") as tmp:
                 Path(tmp).write_text(json.dumps(dataclasses.asdict(results[name]), default=float))
@@ -694,13 +890,17 @@ def main(argv=None):
         w = csv.writer(f)
         w.writerow(["experiment", "model", "quantity", "measured", "predicted", "error"])
         for exp in results:
-            w.writerows([(e, m, q, *(f"{v:.6g}" if isinstance(v, float) else v for v in rest)) for e, m, q, *rest in exp.rows])
+            w.writerows(
+                [(e, m, q, *(f"{v:.6g}" if isinstance(v, float) else v for v in rest)) for e, m, q, *rest in exp.rows]
+            )
     print("\nREAL data: digitized from published figures (data/real/PROVENANCE.md). Values are fits to these data.\n")
     for exp in results:
         print(f"## {exp.name}: {exp.source}\n")
         for table in exp.tables:
             print(table + "\n")
-    tables = {exp.name if i == 0 else f"{exp.name}-{i + 1}": table for exp in results for i, table in enumerate(exp.tables)}
+    tables = {
+        exp.name if i == 0 else f"{exp.name}-{i + 1}": table for exp in results for i, table in enumerate(exp.tables)
+    }
     write_run(out, ["aflc-gym", "validate", *(sys.argv[1:] if argv is None else argv)], tables)
     figures = ", ".join(f for exp in results for f in exp.figures)
     print(f"wrote validate.csv, {figures}, tables/*.md and run.json to {out} in {time.perf_counter() - start:.1f} s")

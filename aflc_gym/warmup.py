@@ -14,6 +14,7 @@ Each job is one env made with ``backend="compile"``, reset and stepped once:
 (every batch of 2 or more shares one compile per model). Every argument is
 checked before the first compile.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -76,20 +77,34 @@ def run(job: Job) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="aflc-gym warmup", description=__doc__.split("\n\n", 1)[1],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym warmup",
+        description=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--tasks", nargs="+", default=["force"], help=f"tasks: {', '.join(TASKS)} (default: force)")
-    ap.add_argument("--num-envs", nargs="+", type=int, default=[1, 256],
-                    help="numbers of environments (default: 1, and agents/train.py's 256); every number from 2 shares one compile")
-    ap.add_argument("--models", nargs="+", default=[],
-                    help="muscle models, for every task given (default: each task's own: aflc1 for force, hatze for stimulation)")
+    ap.add_argument(
+        "--num-envs",
+        nargs="+",
+        type=int,
+        default=[1, 256],
+        help="numbers of environments (default: 1, and agents/train.py's 256); every number from 2 shares one compile",
+    )
+    ap.add_argument(
+        "--models",
+        nargs="+",
+        default=[],
+        help="muscle models, for every task given (default: each task's own: aflc1 for force, hatze for stimulation)",
+    )
     args = ap.parse_args(argv)
     try:
         jobs = plan(args.tasks, args.num_envs, args.models)
     except ValueError as e:
         ap.error(str(e))
-    print(f"aflc-gym warmup: {len(jobs)} compiled step(s); each compiles once (minutes on a small CPU) "
-          "or loads from the cache (seconds)")
+    print(
+        f"aflc-gym warmup: {len(jobs)} compiled step(s); each compiles once (minutes on a small CPU) "
+        "or loads from the cache (seconds)"
+    )
     for job in tqdm(jobs, desc="warmup", unit="step"):
         seconds = run(job)
         tqdm.write(f"  {job}: ready in {seconds:.1f} s")

@@ -37,6 +37,7 @@ grid points shared their episodes); stimulation (``--episodes 8``): constant
 rate 0.8, recruitment 0.4; PID kp 4, ki 0.5, kd 0.02, recruitment 0.6;
 feedforward-PI kp 2, ki 0, lead 2, recruitment 0.8.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -180,7 +181,9 @@ def rate_activation_map(recruitment: float, rates=np.linspace(0.0, 1.0, 41), sec
     own plant, as a stimulator is calibrated on a patient."""
     dt = StimulationConfig.physics_dt  # force at every physics step: a control step of one
     steps = round(seconds / dt)
-    env = aflc_gym.StimulationTrackingVectorEnv(len(rates), output="torch", control_dt=dt, physics_dt=dt, episode_steps=steps + 1)
+    env = aflc_gym.StimulationTrackingVectorEnv(
+        len(rates), output="torch", control_dt=dt, physics_dt=dt, episode_steps=steps + 1
+    )
     cfg = env.config
     env.reset(seed=0)
     action = torch.tensor(np.stack([rates, np.full_like(rates, recruitment)], 1), dtype=torch.float32)
@@ -213,7 +216,9 @@ class StimFeedforwardPI(StimPID):
 
     def __call__(self, obs):
         fo = self.params.max_isometric_force
-        activation = inverse_activation("aflc1", self._preview(obs, self.lead) * fo, self._mt_length(obs), self.params).numpy()
+        activation = inverse_activation(
+            "aflc1", self._preview(obs, self.lead) * fo, self._mt_length(obs), self.params
+        ).numpy()
         recruitment = np.broadcast_to(self.recruitment, activation.shape)
         ff = np.empty_like(activation)
         for r in np.unique(recruitment):
@@ -254,8 +259,10 @@ def rollout(controller, seed, episodes, env="force", repeat: int | None = None, 
 def mean_error(controller, env_kwargs, seeds, n_per_seed, env="force", repeat=None):
     """Mean |force − target| / f_o per environment over one episode per seed."""
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
-    errors = [np.abs(f - t).mean(0) / fo for f, t, _ in
-              (rollout(controller, s, n_per_seed, env, repeat, **env_kwargs) for s in seeds)]
+    errors = [
+        np.abs(f - t).mean(0) / fo
+        for f, t, _ in (rollout(controller, s, n_per_seed, env, repeat, **env_kwargs) for s in seeds)
+    ]
     return np.mean(errors, axis=0)
 
 
@@ -278,19 +285,33 @@ GRIDS = {
         ("feedforward-pi", FeedforwardPI, {"kp": [2, 4, 8, 16, 32], "ki": [0, 20, 80, 320, 1280], "lead": [1, 2, 3]}),
     ],
     "stimulation": [
-        ("stim-constant", StimConstant, {"rate": np.round(np.arange(0.1, 1.01, 0.1), 2), "recruitment": [0.2, 0.4, 0.6, 0.8, 1.0]}),
-        ("stim-pid", StimPID, {"kp": [2, 4, 8, 16, 32], "ki": [0, 0.5, 1, 2, 5], "kd": [0.0, 0.02],
-                               "recruitment": [0.6, 0.8, 1.0]}),
-        ("stim-feedforward-pi", StimFeedforwardPI, {"kp": [1, 2, 4], "ki": [0, 0.5, 1, 2], "lead": [0, 1, 2],
-                                                    "recruitment": [0.6, 0.8, 1.0]}),
+        (
+            "stim-constant",
+            StimConstant,
+            {"rate": np.round(np.arange(0.1, 1.01, 0.1), 2), "recruitment": [0.2, 0.4, 0.6, 0.8, 1.0]},
+        ),
+        (
+            "stim-pid",
+            StimPID,
+            {"kp": [2, 4, 8, 16, 32], "ki": [0, 0.5, 1, 2, 5], "kd": [0.0, 0.02], "recruitment": [0.6, 0.8, 1.0]},
+        ),
+        (
+            "stim-feedforward-pi",
+            StimFeedforwardPI,
+            {"kp": [1, 2, 4], "ki": [0, 0.5, 1, 2], "lead": [0, 1, 2], "recruitment": [0.6, 0.8, 1.0]},
+        ),
     ],
 }
 
 
 def add_threads_argument(ap) -> None:
     """The scripts' ``--threads`` option (:func:`use_threads`)."""
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's own, one per core; 1 where other work shares the cores)",
+    )
 
 
 def use_threads(ap, threads: int | None) -> None:
@@ -306,11 +327,20 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_threads_argument(ap)
     ap.add_argument("--episodes", type=int, default=16, help="episodes per grid point and training seed (default: 16)")
-    ap.add_argument("--displacements", nargs="+", type=float, default=[0.0, 1.0, 8.0],
-                    help="MT length displacements the episodes draw from, mm (default: 0 1 8)")
+    ap.add_argument(
+        "--displacements",
+        nargs="+",
+        type=float,
+        default=[0.0, 1.0, 8.0],
+        help="MT length displacements the episodes draw from, mm (default: 0 1 8)",
+    )
     ap.add_argument("--env", choices=list(VECTOR_ENVS), default="force", help="the task (default: force)")
-    ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default="compile",
-                    help="physics backend (default: compile; compiles once per process, ~1 min)")
+    ap.add_argument(
+        "--backend",
+        choices=list(aflc_gym.BACKENDS),
+        default="compile",
+        help="physics backend (default: compile; compiles once per process, ~1 min)",
+    )
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")

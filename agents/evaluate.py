@@ -32,6 +32,7 @@ controller with its gains or checkpoint, plant, condition, seed, episodes,
 backend, env keywords): ``--resume`` takes those and runs only the rest, so
 an interrupted evaluation loses at most the rollout it was in.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,9 +63,14 @@ DISPLACEMENTS = (0.0, 1.0, 8.0)
 BACKEND = "eager"
 PLANTS = {
     "default": None,
-    "millard-variant": Plant("millard", aflc_gym.MuscleParams.cat_soleus(
-        optimal_fiber_length=0.038 * 1.1, max_contraction_velocity=4.65 * 0.8,
-        tendon_force_length=TendonForceLengthCurve(stiffness_at_one_norm_force=25.0))),
+    "millard-variant": Plant(
+        "millard",
+        aflc_gym.MuscleParams.cat_soleus(
+            optimal_fiber_length=0.038 * 1.1,
+            max_contraction_velocity=4.65 * 0.8,
+            tendon_force_length=TendonForceLengthCurve(stiffness_at_one_norm_force=25.0),
+        ),
+    ),
 }
 
 
@@ -106,8 +112,18 @@ def kept(folder: Path, resume: bool, key: dict, compute) -> dict:
     return result
 
 
-def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"), plants=PLANTS,
-             displacements=DISPLACEMENTS, targets=TARGET_KINDS, backend=BACKEND, resume=False, **task):
+def evaluate(
+    controllers,
+    seeds=SEEDS,
+    episodes=32,
+    out: Path = Path("results/eval"),
+    plants=PLANTS,
+    displacements=DISPLACEMENTS,
+    targets=TARGET_KINDS,
+    backend=BACKEND,
+    resume=False,
+    **task,
+):
     """The force suite's rows, and episode plots; ``task``: further ForceTracking
     keywords. Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -124,27 +140,59 @@ def evaluate(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/ev
                         bar.set_postfix_str(f"{c.name}, {plant_name}, {d:g} mm, {kind}, seed {seed}")
 
                         def run():
-                            f, t, u = baselines.rollout(c, seed, episodes, targets=(kind,), displacement_mm=d,
-                                                        plant=plant, backend=backend, **task)
+                            f, t, u = baselines.rollout(
+                                c,
+                                seed,
+                                episodes,
+                                targets=(kind,),
+                                displacement_mm=d,
+                                plant=plant,
+                                backend=backend,
+                                **task,
+                            )
                             # rollout's effort is already u²; the first episode is kept for the plots
-                            return {"sq": ((f - t) ** 2).mean(), "effort": u.mean(), "force": f[:, 0], "target": t[:, 0]}
+                            return {
+                                "sq": ((f - t) ** 2).mean(),
+                                "effort": u.mean(),
+                                "force": f[:, 0],
+                                "target": t[:, 0],
+                            }
 
-                        key = {"env": "force", "controller": repr(c), "plant": repr(plant), "displacement_mm": d,
-                               "target": kind, "seed": seed, "episodes": episodes, "backend": backend, "task": task}
+                        key = {
+                            "env": "force",
+                            "controller": repr(c),
+                            "plant": repr(plant),
+                            "displacement_mm": d,
+                            "target": kind,
+                            "seed": seed,
+                            "episodes": episodes,
+                            "backend": backend,
+                            "task": task,
+                        }
                         r = kept(out / "rollouts", resume, key, run)
                         bar.update()
                         sq.append(r["sq"])
                         eff.append(r["effort"])
                         if plant_name == next(iter(plants)) and seed == seeds[0]:
                             examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", r["force"], r["target"]))
-                rows.append(("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff))))
+                rows.append(
+                    ("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff)))
+                )
     bar.close()
     _plots(examples, out, next(iter(plants)), seeds[0])
     return rows
 
 
-def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path("results/eval"),
-                         displacements=DISPLACEMENTS, backend=BACKEND, resume=False, **task):
+def evaluate_stimulation(
+    controllers,
+    seeds=SEEDS,
+    episodes=32,
+    out: Path = Path("results/eval"),
+    displacements=DISPLACEMENTS,
+    backend=BACKEND,
+    resume=False,
+    **task,
+):
     """The stimulation suite's rows, and an episode plot per controller;
     ``task``: further StimulationTracking keywords (e.g. a shorter
     ``episode_steps``). Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
@@ -159,13 +207,21 @@ def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path
                 bar.set_postfix_str(f"{c.name}, {d:g} mm, seed {seed}")
 
                 def run():
-                    f, t, u = baselines.rollout(c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend,
-                                                **task)
+                    f, t, u = baselines.rollout(
+                        c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend, **task
+                    )
                     # per step, over the episodes
                     return {"sq": ((f - t) ** 2).mean(1, dtype=np.float64), "effort": u.mean(1, dtype=np.float64)}
 
-                key = {"env": "stimulation", "controller": repr(c), "displacement_mm": d, "seed": seed,
-                       "episodes": episodes, "backend": backend, "task": task}
+                key = {
+                    "env": "stimulation",
+                    "controller": repr(c),
+                    "displacement_mm": d,
+                    "seed": seed,
+                    "episodes": episodes,
+                    "backend": backend,
+                    "task": task,
+                }
                 r = kept(out / "rollouts", resume, key, run)
                 bar.update()
                 err.append(r["sq"])
@@ -173,9 +229,22 @@ def evaluate_stimulation(controllers, seeds=SEEDS, episodes=32, out: Path = Path
             # Every seed has as many episodes: the mean over all episodes is the mean of the seeds' means.
             err, eff = np.mean(err, 0), np.mean(eff, 0)
             half = len(err) // 2
-            for period, part in (("episode", slice(None)), ("first half", slice(None, half)), ("second half", slice(half, None))):
-                rows.append(("stimulation", c.name, "default", d, period, 100 * np.sqrt(err[part].mean()) / fo,
-                             float(eff[part].mean())))
+            for period, part in (
+                ("episode", slice(None)),
+                ("first half", slice(None, half)),
+                ("second half", slice(half, None)),
+            ):
+                rows.append(
+                    (
+                        "stimulation",
+                        c.name,
+                        "default",
+                        d,
+                        period,
+                        100 * np.sqrt(err[part].mean()) / fo,
+                        float(eff[part].mean()),
+                    )
+                )
         _stim_plot(c, out, seeds[0], resume=resume, backend=backend, **task)
     bar.close()
     return rows
@@ -196,24 +265,38 @@ def _stim_plot(controller, out: Path, seed: int, displacement=1.0, resume=False,
         trace = []
         for _ in range(env.config.episode_steps - 1):  # the last step would show the next episode (autoreset)
             obs, *_ = env.step(controller(obs))
-            trace.append(record(env.config, env.state))  # what the env renders: time, target, force, rate, recruitment, fatigue
+            trace.append(
+                record(env.config, env.state)
+            )  # what the env renders: time, target, force, rate, recruitment, fatigue
         return {"trace": np.array(trace)}
 
-    key = {"plot": "stimulation", "controller": repr(controller), "displacement_mm": displacement, "seed": seed, "task": task}
+    key = {
+        "plot": "stimulation",
+        "controller": repr(controller),
+        "displacement_mm": displacement,
+        "seed": seed,
+        "task": task,
+    }
     time, target, force, rate, recruitment, fatigued = kept(out / "rollouts", resume, key, run)["trace"].T
     fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
     axes[0].plot(time, target, "k--", lw=1, label="target")
     axes[0].plot(time, force, "C0", lw=1, label="force")
     axes[0].set_ylabel("tendon force (N)")
     axes[0].legend(loc="upper right", fontsize=8)
-    for ax, y, label, k in ((axes[1], rate, "rate (Hz)", 1), (axes[2], recruitment, "recruitment", 2),
-                            (axes[3], fatigued, "fatigued fraction\n(hidden)", 3)):
+    for ax, y, label, k in (
+        (axes[1], rate, "rate (Hz)", 1),
+        (axes[2], recruitment, "recruitment", 2),
+        (axes[3], fatigued, "fatigued fraction\n(hidden)", 3),
+    ):
         ax.plot(time, y, f"C{k}", lw=1)
         ax.set_ylabel(label, fontsize=8)
     axes[2].set_ylim(0, 1.05)
     axes[-1].set_xlabel("time (s)")
-    fig.suptitle(f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law fatigue; "
-                 f"seed {seed}, {displacement:g} mm)", fontsize=9)
+    fig.suptitle(
+        f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law fatigue; "
+        f"seed {seed}, {displacement:g} mm)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(out / f"episodes_{controller.name}.png", dpi=80)
     plt.close(fig)
@@ -261,8 +344,10 @@ def table(rows) -> str:
     for c in dict.fromkeys(r[0] for r in rows):
         mine = {(p, d): (r, e) for cc, p, d, r, e in rows if cc == c}
         cells = [mine[(p, d)][0] for p in plants for d in disps]
-        lines.append(f"| {c} | " + " | ".join(f"{x:.2f}" for x in cells) + f" | {np.mean(cells):.2f} | "
-                     f"{np.mean([e for _, e in mine.values()]):.3f} |")
+        lines.append(
+            f"| {c} | " + " | ".join(f"{x:.2f}" for x in cells) + f" | {np.mean(cells):.2f} | "
+            f"{np.mean([e for _, e in mine.values()]):.3f} |"
+        )
     return "\n".join(lines)
 
 
@@ -272,14 +357,20 @@ def stimulation_table(rows) -> str:
     rows = [r for r in rows if r[0] == "stimulation"]
     disps = sorted({r[3] for r in rows})
     cols = [(d, period) for d in disps for period in ("first half", "second half")]
-    head = ("| controller | " + " | ".join(f"{d:g} mm, {'fresh' if p == 'first half' else 'fatigued'}" for d, p in cols)
-            + " | episode mean | charge |")
+    head = (
+        "| controller | "
+        + " | ".join(f"{d:g} mm, {'fresh' if p == 'first half' else 'fatigued'}" for d, p in cols)
+        + " | episode mean | charge |"
+    )
     lines = [head, "|---|" + "---|" * (len(cols) + 2)]
     for c in dict.fromkeys(r[1] for r in rows):
         mine = {(d, p): (r, e) for _, cc, _, d, p, r, e in rows if cc == c}
         whole = [mine[(d, "episode")] for d in disps]
-        lines.append(f"| {c} | " + " | ".join(f"{mine[k][0]:.2f}" for k in cols)
-                     + f" | {np.mean([r for r, _ in whole]):.2f} | {np.mean([e for _, e in whole]):.3f} |")
+        lines.append(
+            f"| {c} | "
+            + " | ".join(f"{mine[k][0]:.2f}" for k in cols)
+            + f" | {np.mean([r for r, _ in whole]):.2f} | {np.mean([e for _, e in whole]):.3f} |"
+        )
     return "\n".join(lines)
 
 
@@ -295,29 +386,67 @@ def _json_object(text: str) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", nargs="*", type=Path, default=CHECKPOINTS,
-                    help="run folders of trained policies, each evaluated on its task (default: the shipped PPO "
-                         "checkpoints of both tasks); none: baselines only")
-    ap.add_argument("--env", nargs="+", choices=["force", "stimulation"], default=["force", "stimulation"],
-                    help="tasks to evaluate (default: both)")
+    ap.add_argument(
+        "--checkpoint",
+        nargs="*",
+        type=Path,
+        default=CHECKPOINTS,
+        help="run folders of trained policies, each evaluated on its task (default: the shipped PPO "
+        "checkpoints of both tasks); none: baselines only",
+    )
+    ap.add_argument(
+        "--env",
+        nargs="+",
+        choices=["force", "stimulation"],
+        default=["force", "stimulation"],
+        help="tasks to evaluate (default: both)",
+    )
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS), help="evaluation seeds (default: 101 102)")
     baselines.add_threads_argument(ap)
     ap.add_argument("--episodes", type=int, default=32, help="episodes per seed and condition (default: 32)")
-    ap.add_argument("--plants", nargs="+", choices=list(PLANTS), default=None,
-                    help="plants of the force suite (default: all; the stimulation suite has its default plant alone)")
-    ap.add_argument("--displacements", nargs="+", type=float, default=list(DISPLACEMENTS),
-                    help="MT length displacements, mm (default: 0 1 8)")
-    ap.add_argument("--targets", nargs="+", choices=TARGET_KINDS, default=None,
-                    help="target kinds of the force suite (default: all; the stimulation suite mixes all in each batch)")
-    ap.add_argument("--env-kwargs", type=_json_object, default={}, metavar="JSON",
-                    help='further env keywords for every task evaluated, as a JSON object, e.g. \'{"fatigue_rate": 0.01}\'')
-    ap.add_argument("--backend", choices=list(aflc_gym.BACKENDS), default=BACKEND,
-                    help=f"physics backend (default: {BACKEND}; compile compiles each task's batched step first, minutes on 2 cores)")
-    ap.add_argument("--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)")
+    ap.add_argument(
+        "--plants",
+        nargs="+",
+        choices=list(PLANTS),
+        default=None,
+        help="plants of the force suite (default: all; the stimulation suite has its default plant alone)",
+    )
+    ap.add_argument(
+        "--displacements",
+        nargs="+",
+        type=float,
+        default=list(DISPLACEMENTS),
+        help="MT length displacements, mm (default: 0 1 8)",
+    )
+    ap.add_argument(
+        "--targets",
+        nargs="+",
+        choices=TARGET_KINDS,
+        default=None,
+        help="target kinds of the force suite (default: all; the stimulation suite mixes all in each batch)",
+    )
+    ap.add_argument(
+        "--env-kwargs",
+        type=_json_object,
+        default={},
+        metavar="JSON",
+        help="further env keywords for every task evaluated, as a JSON object, e.g. '{\"fatigue_rate\": 0.01}'",
+    )
+    ap.add_argument(
+        "--backend",
+        choices=list(aflc_gym.BACKENDS),
+        default=BACKEND,
+        help=f"physics backend (default: {BACKEND}; compile compiles each task's batched step first, minutes on 2 cores)",
+    )
+    ap.add_argument(
+        "--out", type=Path, default=Path("results/eval"), help="folder for eval.csv and plots (default: results/eval)"
+    )
     ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
-    ap.add_argument("--resume", action="store_true",
-                    help="take the rollouts an earlier run in --out finished with the same settings (--out/rollouts), "
-                         "run the rest")
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="take the rollouts an earlier run in --out finished with the same settings (--out/rollouts), run the rest",
+    )
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
@@ -333,8 +462,10 @@ def main(argv=None):
     if args.env == ["stimulation"]:
         given = [flag for flag, value in (("--plants", args.plants), ("--targets", args.targets)) if value is not None]
         if given:
-            ap.error(f"{' and '.join(given)}: the stimulation suite has one plant and mixes every target kind; "
-                     "these apply to --env force")
+            ap.error(
+                f"{' and '.join(given)}: the stimulation suite has one plant and mixes every target kind; "
+                "these apply to --env force"
+            )
     args.plants = args.plants or list(PLANTS)
     args.targets = args.targets or list(TARGET_KINDS)
     try:
@@ -343,7 +474,9 @@ def main(argv=None):
         ap.error(f"--displacements: {e}")
     fixed = sorted({"displacement_mm", "backend", "plant", "targets"} & set(args.env_kwargs))
     if fixed:
-        ap.error(f"--env-kwargs: {', '.join(fixed)}: set by the suite (--displacements, --backend, --plants, --targets)")
+        ap.error(
+            f"--env-kwargs: {', '.join(fixed)}: set by the suite (--displacements, --backend, --plants, --targets)"
+        )
     for env in args.env:
         try:  # the env's own checks: a typo names the closest keyword
             (aflc_gym.StimulationTrackingEnv if env == "stimulation" else aflc_gym.ForceTrackingEnv)(**args.env_kwargs)
@@ -357,28 +490,51 @@ def main(argv=None):
             controllers = [c for c in learned if c.env == "force"]
             if not args.no_baselines:
                 controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
-            rows += evaluate(controllers, tuple(args.seeds), args.episodes, args.out, {p: PLANTS[p] for p in args.plants},
-                             tuple(args.displacements), tuple(args.targets), args.backend, args.resume, **args.env_kwargs)
+            rows += evaluate(
+                controllers,
+                tuple(args.seeds),
+                args.episodes,
+                args.out,
+                {p: PLANTS[p] for p in args.plants},
+                tuple(args.displacements),
+                tuple(args.targets),
+                args.backend,
+                args.resume,
+                **args.env_kwargs,
+            )
         if "stimulation" in args.env:
             controllers = [c for c in learned if c.env == "stimulation"]
             if not args.no_baselines:
                 controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
-            rows += evaluate_stimulation(controllers, tuple(args.seeds), args.episodes, args.out,
-                                         tuple(args.displacements), args.backend, args.resume, **args.env_kwargs)
+            rows += evaluate_stimulation(
+                controllers,
+                tuple(args.seeds),
+                args.episodes,
+                args.out,
+                tuple(args.displacements),
+                args.backend,
+                args.resume,
+                **args.env_kwargs,
+            )
     except KeyboardInterrupt:
-        raise SystemExit(f"\ninterrupted: the finished rollouts are kept in {args.out / 'rollouts'}; "
-                         "run again with --resume to run the rest") from None
+        raise SystemExit(
+            f"\ninterrupted: the finished rollouts are kept in {args.out / 'rollouts'}; "
+            "run again with --resume to run the rest"
+        ) from None
     write_csv(rows, args.out)
     tables = {}
     seeds = ", ".join(map(str, args.seeds))
     if "force" in args.env:
-        tables["force"] = (f"ForceTracking-v0: RMSE, % of f_o (lower is better), seeds {seeds}, {args.episodes} episodes "
-                           f"per seed and condition; effort: mean squared excitation\n\n{table(rows)}")
+        tables["force"] = (
+            f"ForceTracking-v0: RMSE, % of f_o (lower is better), seeds {seeds}, {args.episodes} episodes "
+            f"per seed and condition; effort: mean squared excitation\n\n{table(rows)}"
+        )
     if "stimulation" in args.env:
         tables["stimulation"] = (
             "StimulationTracking-v0 (simulated plant): RMSE, % of f_o (lower is better), fresh first and fatigued "
             f"second half of the episodes, seeds {seeds}, {args.episodes} episodes per seed and condition; charge: mean "
-            f"delivered charge (rate / max rate x recruitment)\n\n{stimulation_table(rows)}")
+            f"delivered charge (rate / max rate x recruitment)\n\n{stimulation_table(rows)}"
+        )
     print("\n" + "\n\n".join(tables.values()))
     write_run(args.out, ["python", "agents/evaluate.py", *(sys.argv[1:] if argv is None else argv)], tables)
     print(f"\nwrote eval.csv, episodes_*.png, tables/*.md and run.json to {args.out}")

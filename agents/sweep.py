@@ -30,6 +30,7 @@ whose mean score over seeds is best). Ray is an optional extra: ``pip install
 auto`` (or ``RAY_ADDRESS``) joins a cluster started with ``ray start``, whose
 nodes must see this repository and ``--out`` at the same paths.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,9 +44,9 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-AGENTS = str(Path(__file__).resolve().parent)
-
 from aflc_gym.population import RAY_MISSING, error_text, ray_session
+
+AGENTS = str(Path(__file__).resolve().parent)
 
 #: Columns of sweep.csv after the trial's flags.
 RESULT_COLUMNS = ("score", "timesteps", "seconds", "node", "run", "status", "error")
@@ -139,8 +140,15 @@ def trial(config: dict) -> None:
     if argv is not None:
         train.main(argv)
     score, steps = _score(run)
-    tune.report({"score": score, "timesteps": steps, "seconds": time.perf_counter() - started,
-                 "node": ray.get_runtime_context().get_node_id(), "run": str(run)})
+    tune.report(
+        {
+            "score": score,
+            "timesteps": steps,
+            "seconds": time.perf_counter() - started,
+            "node": ray.get_runtime_context().get_node_id(),
+            "run": str(run),
+        }
+    )
 
 
 def search_space(args) -> dict:
@@ -162,9 +170,18 @@ def rows(results) -> list[dict]:
     out = []
     for r in results:
         m = r.metrics or {}
-        out.append({**r.config["flags"], "score": m.get("score", math.nan), "timesteps": m.get("timesteps", ""),
-                    "seconds": m.get("seconds", ""), "node": m.get("node", ""), "run": m.get("run", ""),
-                    "status": "error" if r.error else "done", "error": error_text(r.error) if r.error else ""})
+        out.append(
+            {
+                **r.config["flags"],
+                "score": m.get("score", math.nan),
+                "timesteps": m.get("timesteps", ""),
+                "seconds": m.get("seconds", ""),
+                "node": m.get("node", ""),
+                "run": m.get("run", ""),
+                "status": "error" if r.error else "done",
+                "error": error_text(r.error) if r.error else "",
+            }
+        )
     return out
 
 
@@ -210,14 +227,29 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--env", nargs="+", default=["force"], help="tasks: force and/or stimulation")
     ap.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds, one trial each per configuration")
     ap.add_argument("--grid", nargs="+", default=[], metavar="NAME=V1,V2", help="a grid over a train.py flag")
-    ap.add_argument("--random", nargs="+", default=[], metavar="NAME=LOW:HIGH[:log]",
-                    help="a train.py flag drawn uniformly (or log-uniformly) per sample")
+    ap.add_argument(
+        "--random",
+        nargs="+",
+        default=[],
+        metavar="NAME=LOW:HIGH[:log]",
+        help="a train.py flag drawn uniformly (or log-uniformly) per sample",
+    )
     ap.add_argument("--samples", type=int, default=1, help="draws of the --random flags per grid point")
     ap.add_argument("--train", nargs="+", default=[], metavar="NAME=VALUE", help="train.py flags fixed for every trial")
     ap.add_argument("--cpus_per_trial", type=int, default=1, help="CPUs (and torch threads) each trial asks for")
-    ap.add_argument("--gpus_per_trial", type=float, default=0, help="GPUs each trial asks for (with --train device=cuda)")
-    ap.add_argument("--address", default=None, help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else Ray on this machine)")
-    ap.add_argument("--resume", action="store_true", help="continue the sweep in --out: unfinished trials resume, finished ones stay")
+    ap.add_argument(
+        "--gpus_per_trial", type=float, default=0, help="GPUs each trial asks for (with --train device=cuda)"
+    )
+    ap.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address, e.g. auto (default: RAY_ADDRESS, else Ray on this machine)",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the sweep in --out: unfinished trials resume, finished ones stay",
+    )
     return ap
 
 
@@ -251,8 +283,11 @@ def parse(argv=None):
         ap.set_defaults(**_config_defaults(config, ap))
     args = ap.parse_args(argv)
     try:
-        args.grid, args.random, args.train = (_pairs(args.grid, "grid"), _pairs(args.random, "random"),
-                                              _pairs(args.train, "train"))
+        args.grid, args.random, args.train = (
+            _pairs(args.grid, "grid"),
+            _pairs(args.random, "random"),
+            _pairs(args.train, "train"),
+        )
     except argparse.ArgumentTypeError as e:
         ap.error(str(e))
     for name, spec in args.random.items():
@@ -267,7 +302,9 @@ def parse(argv=None):
         args.random[name] = (low, high, log)
     for name in ("env", "seed", "out", "resume"):
         if name in args.train or name in args.grid or name in args.random:
-            ap.error(f"{name} is set by the sweep itself (--env, --seeds, per-trial folders); remove it from --train/--grid/--random")
+            ap.error(
+                f"{name} is set by the sweep itself (--env, --seeds, per-trial folders); remove it from --train/--grid/--random"
+            )
     if args.samples < 1 or args.cpus_per_trial < 1 or args.gpus_per_trial < 0:
         ap.error("--samples and --cpus_per_trial must be positive, --gpus_per_trial not negative")
     return args
@@ -291,9 +328,12 @@ def main(argv=None) -> list[dict]:
             tuner = tune.Tuner.restore(str(out), trainable, resume_unfinished=True, resume_errored=False)
         else:
             if out.exists() and any(out.iterdir()):
-                raise SystemExit(f"error: {out} is not empty; continue the sweep with --resume, or choose another --out")
+                raise SystemExit(
+                    f"error: {out} is not empty; continue the sweep with --resume, or choose another --out"
+                )
             tuner = tune.Tuner(
-                trainable, param_space=search_space(args),
+                trainable,
+                param_space=search_space(args),
                 tune_config=tune.TuneConfig(num_samples=args.samples),
                 run_config=tune.RunConfig(name=out.name, storage_path=str(out.parent), verbose=1),
             )

@@ -9,6 +9,7 @@ trial; the sequential side runs them in this process, the sweep side through
 ``agents/sweep.py`` (Ray start-up, workers importing torch and SB3, and
 Tune's bookkeeping included). Prints both times and their ratio.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,15 @@ def main(argv=None):
         ap.error("--steps and --cpus must be positive")
     import ray  # noqa: PLC0415 - optional extra
 
-    flags = {"total_timesteps": args.steps, "num_envs": 4, "n_steps": 16, "batch_size": 32, "n_epochs": 1,
-             "physics_backend": "eager", "checkpoint_every": args.steps}
+    flags = {
+        "total_timesteps": args.steps,
+        "num_envs": 4,
+        "n_steps": 16,
+        "batch_size": 32,
+        "n_epochs": 1,
+        "physics_backend": "eager",
+        "checkpoint_every": args.steps,
+    }
     seeds = [0, 1, 2, 3]
     with tempfile.TemporaryDirectory() as tmp:
         threads = torch.get_num_threads()
@@ -45,12 +53,22 @@ def main(argv=None):
         start = time.perf_counter()
         ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
         try:
-            sweep.main(["--out", f"{tmp}/sweep", "--seeds", *map(str, seeds),
-                        "--train", *(f"{k}={v}" for k, v in flags.items())])
+            sweep.main(
+                [
+                    "--out",
+                    f"{tmp}/sweep",
+                    "--seeds",
+                    *map(str, seeds),
+                    "--train",
+                    *(f"{k}={v}" for k, v in flags.items()),
+                ]
+            )
         finally:
             ray.shutdown()
         swept = time.perf_counter() - start
-    print(f"\n4 PPO trials of {args.steps} steps (4 envs, one torch thread each), torch {torch.__version__}, ray {ray.__version__}:")
+    print(
+        f"\n4 PPO trials of {args.steps} steps (4 envs, one torch thread each), torch {torch.__version__}, ray {ray.__version__}:"
+    )
     print(f"sequential, in one process: {sequential:.1f} s")
     print(f"Ray Tune sweep on {args.cpus} CPUs (Ray start-up included): {swept:.1f} s")
     print(f"speed-up: {sequential / swept:.2f}x")

@@ -16,6 +16,7 @@ replay buffer are written atomically (temporary file, then rename) under
 its ``args.json`` (only ``--total_timesteps`` may change) and appends to its
 logs. Logs: TensorBoard and ``progress.csv`` under ``OUT/logs``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,7 +48,9 @@ def arg(default, help: str):  # noqa: A002 - argparse's word
 
 @dataclass
 class Args:
-    env: str = arg("force", "the task: force (ForceTracking-v0, excitation) or stimulation (StimulationTracking-v0, pulses)")
+    env: str = arg(
+        "force", "the task: force (ForceTracking-v0, excitation) or stimulation (StimulationTracking-v0, pulses)"
+    )
     algo: str = arg("ppo", "ppo or sac")
     total_timesteps: int = arg(10_000_000, "environment steps to train for, in total (on --resume: the new total)")
     num_envs: int = arg(256, "batched environments")
@@ -55,10 +58,15 @@ class Args:
     device: str = arg("cpu", "torch device the policy trains on")
     env_device: str = arg("cpu", "torch device the muscles are simulated on")
     physics_backend: str = arg("compile", "eager or compile (compiles once per run: ~1 min on 2 cores)")
-    model: str = arg("", "the task's muscle model: millard, aflc1 or aflc2 for force; hatze for stimulation; empty: the task's own, aflc1 or hatze")
+    model: str = arg(
+        "",
+        "the task's muscle model: millard, aflc1 or aflc2 for force; hatze for stimulation; empty: the task's own, aflc1 or hatze",
+    )
     displacements_mm: tuple = arg((0.0, 1.0, 8.0), "MT length displacements, mm; each episode draws one")
     learning_rate: float = arg(3e-4, "Adam learning rate")
-    gamma: float = arg(0.98, "discount; 0.98 looks ~50 control steps ahead: 0.5 s at 100 Hz (force), 1 s at 50 Hz (stimulation)")
+    gamma: float = arg(
+        0.98, "discount; 0.98 looks ~50 control steps ahead: 0.5 s at 100 Hz (force), 1 s at 50 Hz (stimulation)"
+    )
     net_arch: tuple = arg((128, 128), "hidden layer sizes of policy and value networks")
     # PPO
     n_steps: int = arg(64, "PPO: rollout length per environment")
@@ -92,11 +100,20 @@ def _parser() -> argparse.ArgumentParser:
         if f.type == "bool":
             ap.add_argument(f"--{f.name}", action="store_true", default=argparse.SUPPRESS, help=help_)
         elif f.type == "tuple":
-            ap.add_argument(f"--{f.name}", nargs="+", type=float if f.name.endswith("_mm") else int,
-                            default=argparse.SUPPRESS, help=help_)
+            ap.add_argument(
+                f"--{f.name}",
+                nargs="+",
+                type=float if f.name.endswith("_mm") else int,
+                default=argparse.SUPPRESS,
+                help=help_,
+            )
         else:
-            ap.add_argument(f"--{f.name}", type={"int": int, "float": float, "str": str}[f.type],
-                            default=argparse.SUPPRESS, help=help_)
+            ap.add_argument(
+                f"--{f.name}",
+                type={"int": int, "float": float, "str": str}[f.type],
+                default=argparse.SUPPRESS,
+                help=help_,
+            )
     return ap
 
 
@@ -121,11 +138,17 @@ def parse(argv=None) -> Args:
         if not recorded.is_file():
             ap.error(f"--resume: {recorded} not found; is {out} a run folder?")
         saved = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(recorded.read_text()).items()}
-        conflicts = [f"--{k} {given[k]!r} (the run has {saved.get(k)!r})" for k in given
-                     if k not in RESUMABLE and given[k] != saved.get(k)]
+        conflicts = [
+            f"--{k} {given[k]!r} (the run has {saved.get(k)!r})"
+            for k in given
+            if k not in RESUMABLE and given[k] != saved.get(k)
+        ]
         if conflicts:
-            ap.error("--resume continues the run with its recorded arguments; these flags conflict: " + "; ".join(conflicts)
-                     + ". Start a new run with another --out to change them.")
+            ap.error(
+                "--resume continues the run with its recorded arguments; these flags conflict: "
+                + "; ".join(conflicts)
+                + ". Start a new run with another --out to change them."
+            )
         known = {f.name for f in dataclasses.fields(Args)}
         args = Args(**{**{k: v for k, v in saved.items() if k in known}, **given})
     else:
@@ -133,16 +156,33 @@ def parse(argv=None) -> Args:
     problems = [p for p in (_check_device("device", args.device), _check_device("env_device", args.env_device)) if p]
     if args.algo not in ("ppo", "sac"):
         problems.append(f"--algo must be ppo or sac, got {args.algo!r}")
-    for name in ("total_timesteps", "num_envs", "checkpoint_every", "n_steps", "batch_size", "n_epochs", "buffer_size",
-                 "sac_batch_size", "train_freq", "gradient_steps"):
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "checkpoint_every",
+        "n_steps",
+        "batch_size",
+        "n_epochs",
+        "buffer_size",
+        "sac_batch_size",
+        "train_freq",
+        "gradient_steps",
+    ):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be positive, got {getattr(args, name)}")
-    for name, lo, hi, lo_open in (("learning_rate", 0, math.inf, True), ("gamma", 0, 1, True), ("gae_lambda", 0, 1, False),
-                                  ("clip_range", 0, math.inf, True), ("ent_coef", 0, math.inf, False),
-                                  ("learning_starts", 0, math.inf, False)):
+    for name, lo, hi, lo_open in (
+        ("learning_rate", 0, math.inf, True),
+        ("gamma", 0, 1, True),
+        ("gae_lambda", 0, 1, False),
+        ("clip_range", 0, math.inf, True),
+        ("ent_coef", 0, math.inf, False),
+        ("learning_starts", 0, math.inf, False),
+    ):
         v = getattr(args, name)
         if not (math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi):
-            problems.append(f"--{name} must be in {'(' if lo_open else '['}{lo}, {hi}{']' if math.isfinite(hi) else ')'}, got {v}")
+            problems.append(
+                f"--{name} must be in {'(' if lo_open else '['}{lo}, {hi}{']' if math.isfinite(hi) else ')'}, got {v}"
+            )
     if not args.net_arch or min(args.net_arch) < 1:
         problems.append(f"--net_arch needs positive layer sizes, got {' '.join(map(str, args.net_arch))}")
     if args.env not in VECTOR_ENVS:
@@ -170,7 +210,11 @@ CHECKPOINT_FILES = ("model.zip", "vecnormalize.pkl", "replay_buffer.pkl")
 
 def task_kwargs(args: Args) -> dict:
     """The task's keywords from the arguments (the task's own model unless ``--model``)."""
-    return {"displacement_mm": args.displacements_mm, "backend": args.physics_backend, **({"model": args.model} if args.model else {})}
+    return {
+        "displacement_mm": args.displacements_mm,
+        "backend": args.physics_backend,
+        **({"model": args.model} if args.model else {}),
+    }
 
 
 def make_env(args: Args, training: bool = True):
@@ -182,12 +226,35 @@ def make_env(args: Args, training: bool = True):
 def new_model(args: Args, env):
     policy_kwargs = {"net_arch": list(args.net_arch)}
     if args.algo == "ppo":
-        return PPO("MlpPolicy", env, learning_rate=args.learning_rate, n_steps=args.n_steps, batch_size=args.batch_size,
-                   n_epochs=args.n_epochs, gamma=args.gamma, gae_lambda=args.gae_lambda, clip_range=args.clip_range,
-                   ent_coef=args.ent_coef, policy_kwargs=policy_kwargs, seed=args.seed, device=args.device)
-    return SAC("MlpPolicy", env, learning_rate=args.learning_rate, buffer_size=args.buffer_size, batch_size=args.sac_batch_size,
-               train_freq=args.train_freq, gradient_steps=args.gradient_steps, learning_starts=args.learning_starts,
-               gamma=args.gamma, policy_kwargs=policy_kwargs, seed=args.seed, device=args.device)
+        return PPO(
+            "MlpPolicy",
+            env,
+            learning_rate=args.learning_rate,
+            n_steps=args.n_steps,
+            batch_size=args.batch_size,
+            n_epochs=args.n_epochs,
+            gamma=args.gamma,
+            gae_lambda=args.gae_lambda,
+            clip_range=args.clip_range,
+            ent_coef=args.ent_coef,
+            policy_kwargs=policy_kwargs,
+            seed=args.seed,
+            device=args.device,
+        )
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=args.learning_rate,
+        buffer_size=args.buffer_size,
+        batch_size=args.sac_batch_size,
+        train_freq=args.train_freq,
+        gradient_steps=args.gradient_steps,
+        learning_starts=args.learning_starts,
+        gamma=args.gamma,
+        policy_kwargs=policy_kwargs,
+        seed=args.seed,
+        device=args.device,
+    )
 
 
 def save_checkpoint(model, env, out: Path) -> None:
@@ -212,8 +279,11 @@ def load_checkpoint(args: Args, out: Path):
 
     def broken(name, error):
         alt = out / "previous"
-        hint = (f"The checkpoint before it is in {alt}: copy its files into {out} to resume from there."
-                if (alt / "model.zip").exists() else "No earlier checkpoint is kept; start a new run (without --resume).")
+        hint = (
+            f"The checkpoint before it is in {alt}: copy its files into {out} to resume from there."
+            if (alt / "model.zip").exists()
+            else "No earlier checkpoint is kept; start a new run (without --resume)."
+        )
         return SystemExit(f"error: cannot resume from {out / name}: {type(error).__name__}: {error}. {hint}")
 
     try:
@@ -294,15 +364,19 @@ def main(argv=None) -> Path:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     rollout = args.n_steps * args.num_envs if args.algo == "ppo" else None
-    model.set_logger(Logger(str(logs), [ResumableCSV(logs / "progress.csv", rollout), make_output_format("tensorboard", str(logs))]))
+    model.set_logger(
+        Logger(str(logs), [ResumableCSV(logs / "progress.csv", rollout), make_output_format("tensorboard", str(logs))])
+    )
 
     start, t0 = model.num_timesteps, time.perf_counter()
     total = args.total_timesteps
     if rollout and total > start and (total - start) % rollout:
         # PPO learns in whole rollouts: say so before the wait, not after it.
         total = start + math.ceil((total - start) / rollout) * rollout
-        print(f"--total_timesteps {args.total_timesteps}: PPO trains whole rollouts of --n_steps x --num_envs = "
-              f"{rollout} steps, so this run trains to {total}")
+        print(
+            f"--total_timesteps {args.total_timesteps}: PPO trains whole rollouts of --n_steps x --num_envs = "
+            f"{rollout} steps, so this run trains to {total}"
+        )
     with tqdm(total=total, initial=start, desc=f"{args.algo} training", unit="step") as bar:
         callback = Training(bar, env, out, args.checkpoint_every)
 
@@ -324,11 +398,24 @@ def main(argv=None) -> Path:
         save_checkpoint(model, env, out)
     model.logger.close()
     seconds = time.perf_counter() - t0
-    _atomic(out / "train_time.json", lambda p: p.write_text(json.dumps(
-        {"seconds": seconds, "timesteps": model.num_timesteps, "resumed_from": start, "threads": torch.get_num_threads()})))
+    _atomic(
+        out / "train_time.json",
+        lambda p: p.write_text(
+            json.dumps(
+                {
+                    "seconds": seconds,
+                    "timesteps": model.num_timesteps,
+                    "resumed_from": start,
+                    "threads": torch.get_num_threads(),
+                }
+            )
+        ),
+    )
     if callback.stop:
-        print(f"stopped at step {model.num_timesteps}; checkpoint in {out}; continue with: "
-              f"python agents/train.py --out {out} --resume")
+        print(
+            f"stopped at step {model.num_timesteps}; checkpoint in {out}; continue with: "
+            f"python agents/train.py --out {out} --resume"
+        )
         raise SystemExit(130)
     print(f"trained {model.num_timesteps - start} steps in {seconds:.0f} s; checkpoint in {out}")
     return out

@@ -5,6 +5,7 @@
 - ``real/``: real cat-soleus measurements digitized from published figures,
   with their provenance and licences (``real/PROVENANCE.md``).
 """
+
 import importlib.resources
 from pathlib import Path
 

@@ -15,6 +15,7 @@ which command made them, when, and on what (from the run's ``run.json``,
 written by :func:`aflc_gym.results.write_run`). To update a table, run the
 command its line names (it writes into ``docs/results/...``), then this.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,10 @@ BLOCK = re.compile(r"(<!-- results: (?P<names>[^>]*?) -->\n)(?P<body>.*?)(<!-- /
 
 
 def _caption(run: dict) -> str:
-    return (f"*Made by `{run['command']}` on {run['date']}: {run['machine']}, aflc-gym {run['aflc_gym']}, "
-            f"torch {run['torch']}.*")
+    return (
+        f"*Made by `{run['command']}` on {run['date']}: {run['machine']}, aflc-gym {run['aflc_gym']}, "
+        f"torch {run['torch']}.*"
+    )
 
 
 def block(names: list[str]) -> str:

@@ -8,6 +8,7 @@ From γ = 0.05 and activations 0.5, L-BFGS on the mean squared force error
 recovers all three, with both trials in one batched ``simulate`` call and
 gradients through it.
 """
+
 import numpy as np
 import torch
 
@@ -28,7 +29,9 @@ opt = torch.optim.LBFGS([raw], max_iter=30, line_search_fn="strong_wolfe")
 def loss():
     opt.zero_grad()
     gamma, *activation = torch.sigmoid(raw)
-    force = aflc_gym.simulate("aflc1", lmt, torch.stack(activation).expand(len(t), 2), dt=1e-3, params=p, gamma=gamma).force
+    force = aflc_gym.simulate(
+        "aflc1", lmt, torch.stack(activation).expand(len(t), 2), dt=1e-3, params=p, gamma=gamma
+    ).force
     value = ((force - measured) ** 2).mean()
     value.backward()
     return value
@@ -36,5 +39,7 @@ def loss():
 
 opt.step(loss)
 gamma, a1, a2 = torch.sigmoid(raw).detach().tolist()
-print(f"fitted gamma {gamma:.3f} (true 0.3), activations {a1:.3f}, {a2:.3f} (true 0.2, 0.6), "
-      f"RMSE {float(loss().detach().sqrt()):.3f} N (noise 0.05 N)")
+print(
+    f"fitted gamma {gamma:.3f} (true 0.3), activations {a1:.3f}, {a2:.3f} (true 0.2, 0.6), "
+    f"RMSE {float(loss().detach().sqrt()):.3f} N (noise 0.05 N)"
+)

@@ -7,6 +7,7 @@ on ``make_sb3_vec_env``; ``agents/train.py`` is the full trainer with
 checkpoints and logs. Prints the mean |force - target| / f_o of the policy
 before and after training, on the same held-out seed.
 """
+
 import sys
 
 import numpy as np

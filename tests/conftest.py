@@ -5,7 +5,9 @@ import os
 # (two workers with 2 threads each ran a tetanic refit 11x slower than with 1).
 # Set before torch is imported, so that subprocesses of the tests inherit it.
 if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
-    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+    os.environ.setdefault(
+        "OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    )
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -1,4 +1,5 @@
 """agents/: baselines hold a constant target, evaluate.py on a tiny suite, train.py --resume."""
+
 import csv
 import dataclasses
 import json
@@ -31,7 +32,7 @@ def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVector
     for _ in range(steps - 1):
         obs = env.step(controller(obs))[0]
         errors.append(np.abs(obs[:, 0] - obs[:, 1]))
-    return float(np.mean(errors[steps // 2:]))
+    return float(np.mean(errors[steps // 2 :]))
 
 
 @pytest.mark.parametrize("controller,bound", [(baselines.PID(), 0.01), (baselines.FeedforwardPI(), 0.01)])
@@ -63,18 +64,36 @@ def test_open_loop_baselines():
 
 def test_force_effort_is_the_mean_squared_excitation(tmp_path):
     """A constant excitation u has effort u² (once, not squared again)."""
-    rows = evaluate.evaluate([baselines.Constant(0.4)], seeds=(7,), episodes=1, out=tmp_path, plants={"default": None},
-                             displacements=(0.0,), targets=("step",), backend="eager")
+    rows = evaluate.evaluate(
+        [baselines.Constant(0.4)],
+        seeds=(7,),
+        episodes=1,
+        out=tmp_path,
+        plants={"default": None},
+        displacements=(0.0,),
+        targets=("step",),
+        backend="eager",
+    )
     assert rows[0][-1] == pytest.approx(0.16, rel=1e-6)
 
 
 @pytest.mark.slow  # trains or evaluates
 def test_evaluate_on_a_tiny_suite(tmp_path):
-    rows = evaluate.evaluate([baselines.PID(), baselines.Zero()], seeds=(7,), episodes=2, out=tmp_path,
-                             plants={"default": None}, displacements=(0.0, 8.0), targets=("sine",))
+    rows = evaluate.evaluate(
+        [baselines.PID(), baselines.Zero()],
+        seeds=(7,),
+        episodes=2,
+        out=tmp_path,
+        plants={"default": None},
+        displacements=(0.0, 8.0),
+        targets=("sine",),
+    )
     assert [(e, c, p, d) for e, c, p, d, *_ in rows] == [
-        ("force", "pid", "default", 0.0), ("force", "pid", "default", 8.0),
-        ("force", "zero", "default", 0.0), ("force", "zero", "default", 8.0)]
+        ("force", "pid", "default", 0.0),
+        ("force", "pid", "default", 8.0),
+        ("force", "zero", "default", 0.0),
+        ("force", "zero", "default", 8.0),
+    ]
     evaluate.write_csv(rows, tmp_path)
     header = (tmp_path / "eval.csv").read_text().splitlines()[0]
     assert header == "env,controller,plant,displacement_mm,period,rmse_percent,effort"
@@ -91,11 +110,19 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     train.main(TINY + ["--env", "stimulation", "--total_timesteps", "256", "--out", str(run)])
     learned = evaluate.Learned(run)
     assert learned.env == "stimulation" and learned.name == "stim-ppo"
-    rows = evaluate.evaluate_stimulation([learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0)], seeds=(7,),
-                                         episodes=2, out=tmp_path, displacements=(0.0,), backend="eager", episode_steps=40)
+    rows = evaluate.evaluate_stimulation(
+        [learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0)],
+        seeds=(7,),
+        episodes=2,
+        out=tmp_path,
+        displacements=(0.0,),
+        backend="eager",
+        episode_steps=40,
+    )
     periods = [(c, period) for _, c, _, _, period, *_ in rows]
-    assert periods == [(c, p) for c in ("stim-ppo", "stim-pid", "stim-constant")
-                       for p in ("episode", "first half", "second half")]
+    assert periods == [
+        (c, p) for c in ("stim-ppo", "stim-pid", "stim-constant") for p in ("episode", "first half", "second half")
+    ]
     rmse = {(c, p): r for _, c, _, _, p, r, _ in rows}
     assert rmse[("stim-pid", "second half")] < 0.5 * rmse[("stim-constant", "second half")]
     charge = {(c, p): e for _, c, _, _, p, _, e in rows}
@@ -106,8 +133,25 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
 
 @pytest.mark.slow  # trains or evaluates
 def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
-    flags = ["--num_envs", "8", "--n_steps", "16", "--batch_size", "64", "--n_epochs", "1", "--checkpoint_every", "128",
-             "--physics_backend", "eager", "--net_arch", "16", "16", "--out", str(tmp_path)]
+    flags = [
+        "--num_envs",
+        "8",
+        "--n_steps",
+        "16",
+        "--batch_size",
+        "64",
+        "--n_epochs",
+        "1",
+        "--checkpoint_every",
+        "128",
+        "--physics_backend",
+        "eager",
+        "--net_arch",
+        "16",
+        "16",
+        "--out",
+        str(tmp_path),
+    ]
     args = train.parse(flags + ["--total_timesteps", "128"])
     env = train.make_env(args)
     model = train.new_model(args, env)
@@ -131,8 +175,22 @@ def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     assert after.obs_rms.count > env.obs_rms.count
 
 
-TINY = ["--num_envs", "2", "--n_steps", "128", "--batch_size", "64", "--n_epochs", "1", "--physics_backend", "eager",
-        "--net_arch", "8", "--displacements_mm", "0"]
+TINY = [
+    "--num_envs",
+    "2",
+    "--n_steps",
+    "128",
+    "--batch_size",
+    "64",
+    "--n_epochs",
+    "1",
+    "--physics_backend",
+    "eager",
+    "--net_arch",
+    "8",
+    "--displacements_mm",
+    "0",
+]
 
 
 def _progress(out):
@@ -166,8 +224,16 @@ def test_resume_refuses_conflicting_flags_and_new_runs_refuse_an_old_folder(tmp_
         train.main(TINY + out + ["--total_timesteps", "256"])
 
 
-@pytest.mark.parametrize("flag,value", [("--env_device", "banana"), ("--device", "cuda:7"), ("--model", "hill"),
-                                        ("--physics_backend", "jax"), ("--algo", "dqn")])
+@pytest.mark.parametrize(
+    "flag,value",
+    [
+        ("--env_device", "banana"),
+        ("--device", "cuda:7"),
+        ("--model", "hill"),
+        ("--physics_backend", "jax"),
+        ("--algo", "dqn"),
+    ],
+)
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, flag, value, capsys):
     out = tmp_path / "run"
     with pytest.raises(SystemExit):
@@ -237,15 +303,40 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
 
     titles = []
     real = matplotlib.figure.Figure.savefig
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
-                        lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1])
+    monkeypatch.setattr(
+        matplotlib.figure.Figure,
+        "savefig",
+        lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1],
+    )
     rollout, calls = baselines.rollout, []
     monkeypatch.setattr(baselines, "rollout", lambda *a, **k: (calls.append(k), rollout(*a, **k))[1])
-    rows = evaluate.main(["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "millard-variant",
-                          "--displacements", "1", "--targets", "sine", "--backend", "eager", "--out", str(tmp_path),
-                          "--env-kwargs", '{"episode_steps": 60, "effort_weight": 0.02}'])
+    rows = evaluate.main(
+        [
+            "--checkpoint",
+            "--env",
+            "force",
+            "--seeds",
+            "5",
+            "--episodes",
+            "1",
+            "--plants",
+            "millard-variant",
+            "--displacements",
+            "1",
+            "--targets",
+            "sine",
+            "--backend",
+            "eager",
+            "--out",
+            str(tmp_path),
+            "--env-kwargs",
+            '{"episode_steps": 60, "effort_weight": 0.02}',
+        ]
+    )
     assert {(e, p, d) for e, _, p, d, *_ in rows} == {("force", "millard-variant", 1.0)}
-    assert calls and all(k["episode_steps"] == 60 and k["effort_weight"] == 0.02 for k in calls)  # --env-kwargs reach the env
+    assert calls and all(
+        k["episode_steps"] == 60 and k["effort_weight"] == 0.02 for k in calls
+    )  # --env-kwargs reach the env
     assert len(rows) == 4  # the four baselines
     err = capsys.readouterr().err
     assert "evaluate" in err and "4/4" in err  # the progress bar
@@ -256,8 +347,25 @@ def test_an_interrupted_evaluation_keeps_its_rollouts_and_resumes(tmp_path, monk
     """Stopped after two of four rollouts: eval.csv of an earlier run is left as
     it was, and --resume runs only the other two, to the same rows as one
     uninterrupted run."""
-    flags = ["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "default",
-             "--displacements", "0", "--targets", "sine", "--backend", "eager", "--env-kwargs", '{"episode_steps": 20}']
+    flags = [
+        "--checkpoint",
+        "--env",
+        "force",
+        "--seeds",
+        "5",
+        "--episodes",
+        "1",
+        "--plants",
+        "default",
+        "--displacements",
+        "0",
+        "--targets",
+        "sine",
+        "--backend",
+        "eager",
+        "--env-kwargs",
+        '{"episode_steps": 20}',
+    ]
     whole = evaluate.main(flags + ["--out", str(tmp_path / "whole")])
     out = tmp_path / "out"
     out.mkdir()

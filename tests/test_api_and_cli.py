@@ -1,4 +1,5 @@
 """The public API and the command line as a new user meets them: shapes, dtypes, input types, messages, the CLI, the wheel."""
+
 import json
 import re
 import shutil
@@ -54,29 +55,67 @@ def test_wheel_runs_the_benchmark_outside_the_source_tree(tmp_path):
     shutil.copytree(ROOT / "aflc_gym", src / "aflc_gym", ignore=ignore)
     shutil.copytree(ROOT / "data", src / "data", ignore=ignore)
     wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(src)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(src)],
+        check=True,
+        capture_output=True,
+    )
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    site = Path(subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                               check=True, capture_output=True, text=True).stdout.strip())
+    site = Path(
+        subprocess.run(
+            [str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    )
     # The tested stack, without this checkout's editable install (a .pth in
     # an added folder is not executed, so its import hook stays out).
     (site / "tested_stack.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     wheel = next(wheels.glob("aflc_gym-*.whl"))
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q", "--no-deps", str(wheel)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(venv / "bin" / "python"),
+            "install",
+            "-q",
+            "--no-deps",
+            str(wheel),
+        ],
+        check=True,
+        capture_output=True,
+    )
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     env = {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path), "MPLBACKEND": "Agg"}
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import aflc_gym; print(aflc_gym.__file__)"],
-                           cwd=elsewhere, env=env, capture_output=True, text=True, check=True).stdout
+    where = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", "import aflc_gym; print(aflc_gym.__file__)"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert str(site) in where and str(ROOT) not in where
-    preset = subprocess.run([str(venv / "bin" / "python"), "-c", "import aflc_gym; aflc_gym.MuscleParams.cat_soleus_scott1996()"],
-                            cwd=elsewhere, env=env, capture_output=True, text=True)
+    preset = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", "import aflc_gym; aflc_gym.MuscleParams.cat_soleus_scott1996()"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert preset.returncode == 0, preset.stderr[-2000:]
-    run = subprocess.run([str(venv / "bin" / "aflc-gym"), "benchmark", "--out", "out"], cwd=elsewhere, env=env,
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [str(venv / "bin" / "aflc-gym"), "benchmark", "--out", "out"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "SYNTHETIC" in run.stdout
     assert (elsewhere / "out" / "rmse.csv").is_file() and (elsewhere / "out" / "gamma.png").is_file()
@@ -149,8 +188,22 @@ def test_without_opensim_accuracy_says_what_to_install_and_speed_falls_back(monk
     assert not oracle.available()
     with pytest.raises(SystemExit, match=r"pip install 'aflc-gym\[oracle\]'"):
         accuracy.main(["--trials", "1"])
-    speed.main(["--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1", "--backends", "eager",
-                "--out", str(tmp_path)])
+    speed.main(
+        [
+            "--models",
+            "millard",
+            "--sizes",
+            "1",
+            "--steps",
+            "5",
+            "--repeats",
+            "1",
+            "--backends",
+            "eager",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     out = capsys.readouterr().out
     assert "Skipping the OpenSim comparison" in out and "| millard | cpu | eager |" in out
     with pytest.raises(ModuleNotFoundError, match="opensim==4.6"):
@@ -218,10 +271,16 @@ def _load(tmp_path, manifest):
 @pytest.mark.parametrize(
     "change,match",
     [
-        (lambda m: m["trials"][0].update(rate_hz="ten"), r"trials\[0\]\.rate_hz: must be a non-negative number, got 'ten'"),
+        (
+            lambda m: m["trials"][0].update(rate_hz="ten"),
+            r"trials\[0\]\.rate_hz: must be a non-negative number, got 'ten'",
+        ),
         (lambda m: m["trials"][0].update(displacement_mm=None), r"trials\[0\]\.displacement_mm"),
         (lambda m: m.update(muscle={"f_o": 30}), r"muscle: unknown field\(s\) f_o"),
-        (lambda m: m.update(muscle={"max_isometric_force": -3}), r"muscle: max_isometric_force must be in \(0, inf\) N, got -3"),
+        (
+            lambda m: m.update(muscle={"max_isometric_force": -3}),
+            r"muscle: max_isometric_force must be in \(0, inf\) N, got -3",
+        ),
         (lambda m: m.update(muscle=[1]), r"'muscle' must be an object"),
         (lambda m: m.update(trials={"file": "x.csv"}), r"'trials' must be a non-empty list"),
         (lambda m: m.update(trials=["x.csv"]), r"trials\[0\]: expected an object"),
@@ -239,7 +298,9 @@ def test_manifest_errors_are_one_line_naming_file_and_field(tmp_path, change, ma
 def test_a_trial_file_that_is_a_folder_is_named(tmp_path):
     manifest = _dataset(tmp_path, file="folder.csv")
     (tmp_path / "folder.csv").mkdir()
-    with pytest.raises(dataset.DataError, match=r"folder.csv: listed in the manifest \(trials\[0\]\.file\) but is not a file"):
+    with pytest.raises(
+        dataset.DataError, match=r"folder.csv: listed in the manifest \(trials\[0\]\.file\) but is not a file"
+    ):
         _load(tmp_path, manifest)
 
 
@@ -259,9 +320,13 @@ def test_numpy_and_tensor_scalars_are_accepted():
     lmt, act = _trial()
     ref = aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, gamma=0.2).force
     for dt in (np.float32(1e-3), np.float64(1e-3), torch.tensor(1e-3)):
-        torch.testing.assert_close(aflc_gym.simulate("aflc1", lmt, act, dt=dt, gamma=0.2).force, ref, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(
+            aflc_gym.simulate("aflc1", lmt, act, dt=dt, gamma=0.2).force, ref, rtol=1e-6, atol=1e-6
+        )
     torch.testing.assert_close(aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, gamma=np.float64(0.2)).force, ref)
-    p = aflc_gym.MuscleParams.cat_soleus(max_isometric_force=np.float64(22.0), optimal_fiber_length=np.array([0.038, 0.04]))
+    p = aflc_gym.MuscleParams.cat_soleus(
+        max_isometric_force=np.float64(22.0), optimal_fiber_length=np.array([0.038, 0.04])
+    )
     assert isinstance(p.max_isometric_force, float)
     assert isinstance(p.optimal_fiber_length, torch.Tensor) and p.batch_size() == 2
     assert aflc_gym.simulate("millard", lmt, act, dt=1e-3, params=p).force.shape == (50, 2)
@@ -285,19 +350,25 @@ def test_bad_types_are_refused_with_the_value_shown(kwargs, exc, match):
 
 
 def test_pennation_error_shows_both_values():
-    with pytest.raises(ValueError, match=r"pennation_angle \(1.2 rad\) must be smaller than maximum_pennation_angle \(1 rad\)"):
+    with pytest.raises(
+        ValueError, match=r"pennation_angle \(1.2 rad\) must be smaller than maximum_pennation_angle \(1 rad\)"
+    ):
         aflc_gym.MuscleParams.cat_soleus(pennation_angle=1.2, maximum_pennation_angle=1.0)
 
 
 def test_muscle_params_json_round_trip(tmp_path):
-    p = aflc_gym.MuscleParams.cat_soleus(optimal_fiber_length=torch.tensor([0.038, 0.041]),
-                                         active_force_length=curves.ActiveForceLengthCurve(minimum_value=0.0))
+    p = aflc_gym.MuscleParams.cat_soleus(
+        optimal_fiber_length=torch.tensor([0.038, 0.041]),
+        active_force_length=curves.ActiveForceLengthCurve(minimum_value=0.0),
+    )
     p.save(tmp_path / "p.json")
     q = aflc_gym.MuscleParams.load(tmp_path / "p.json")
     assert q.to_dict() == p.to_dict()
     lmt, act = _trial(2)
-    torch.testing.assert_close(aflc_gym.simulate("millard", lmt, act, dt=1e-3, params=q).force,
-                               aflc_gym.simulate("millard", lmt, act, dt=1e-3, params=p).force)
+    torch.testing.assert_close(
+        aflc_gym.simulate("millard", lmt, act, dt=1e-3, params=q).force,
+        aflc_gym.simulate("millard", lmt, act, dt=1e-3, params=p).force,
+    )
     assert json.loads((tmp_path / "p.json").read_text())["units"]["max_isometric_force"] == "N"
     (tmp_path / "bad.json").write_text('{"max_isometric_force": 22, "f_o": 1}')
     with pytest.raises(ValueError, match=r"bad.json: unknown field\(s\) f_o"):
@@ -320,7 +391,11 @@ def test_curve_tables_meet_their_tolerance_with_fresh_parameters():
 
 
 def test_exact_curve_solve_converges_everywhere():
-    for c in (curves.ActiveForceLengthCurve(minimum_value=0.0), curves.ForceVelocityCurve(), curves.TendonForceLengthCurve()):
+    for c in (
+        curves.ActiveForceLengthCurve(minimum_value=0.0),
+        curves.ForceVelocityCurve(),
+        curves.TendonForceLengthCurve(),
+    ):
         x = torch.linspace(*c.x_range, 50001, dtype=torch.float64)
         value, slope = c.exact(x)
         # At the knots the curve passes through its corner points exactly.
@@ -340,7 +415,9 @@ def test_unknown_command_and_version(capsys):
     assert capsys.readouterr().out.strip() == f"aflc-gym {aflc_gym.__version__}"
 
 
-@pytest.mark.parametrize("command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed", "validate", "fit-many"])
+@pytest.mark.parametrize(
+    "command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed", "validate", "fit-many"]
+)
 def test_every_option_has_help(command, capsys):
     with pytest.raises(SystemExit):
         cli.main([command, "--help"])
@@ -381,11 +458,14 @@ def test_every_non_finite_action_is_refused_alike(bad):
     assert venv.state is before
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(effort_weight=float("inf")), r"effort_weight must be a finite number"),
-    (dict(effort_weight=float("nan")), r"effort_weight must be a finite number"),
-    (dict(control_dt="0.01"), r"control_dt must be a positive number of seconds"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(effort_weight=float("inf")), r"effort_weight must be a finite number"),
+        (dict(effort_weight=float("nan")), r"effort_weight must be a finite number"),
+        (dict(control_dt="0.01"), r"control_dt must be a positive number of seconds"),
+    ],
+)
 def test_env_constants_are_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):
         aflc_gym.ForceTrackingVectorEnv(2, **kwargs)
@@ -407,8 +487,13 @@ def test_cuda_without_cuda_fails_at_construction():
 def test_make_vec_renders_rgb_arrays():
     import gymnasium as gym
 
-    venv = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=4, vectorization_mode="vector_entry_point",
-                        render_mode="rgb_array", episode_steps=5)
+    venv = gym.make_vec(
+        "aflc_gym/ForceTracking-v0",
+        num_envs=4,
+        vectorization_mode="vector_entry_point",
+        render_mode="rgb_array",
+        episode_steps=5,
+    )
     venv.reset(seed=0)
     for _ in range(7):  # crosses an autoreset
         venv.step(np.full((4, 1), 0.5, np.float32))

@@ -1,4 +1,5 @@
 """The benchmark: regenerated data, the loader's errors, inverse activation, RMSE, a small pipeline run."""
+
 import filecmp
 import json
 import shutil
@@ -50,16 +51,38 @@ def _edit(path, line, fn):
 @pytest.mark.parametrize(
     "corrupt,match",
     [
-        (lambda p: p.write_text("\n".join(p.read_text().splitlines()[:40]) + "\n0.04"), r"line 41: expected 4 columns, got 1 \(truncated"),
+        (
+            lambda p: p.write_text("\n".join(p.read_text().splitlines()[:40]) + "\n0.04"),
+            r"line 41: expected 4 columns, got 1 \(truncated",
+        ),
         (lambda p: _edit(p, 1, lambda s: s.replace("force_n", "force")), r"line 1: missing column 'force_n'"),
-        (lambda p: _edit(p, 7, lambda s: s.split(",")[0] + ",abc," + ",".join(s.split(",")[2:])), r"line 7, column 'mt_length_m': 'abc' is not a number"),
-        (lambda p: _edit(p, 9, lambda s: "0.001," + ",".join(s.split(",")[1:])), r"line 9, column 'time_s': time 0.001 does not increase"),
-        (lambda p: _edit(p, 12, lambda s: ",".join(s.split(",")[:2]) + ",nan," + s.split(",")[3]), r"line 12, column 'force_n': nan is not finite"),
-        (lambda p: _edit(p, 5, lambda s: "0.0035," + ",".join(s.split(",")[1:])), r"line 5, column 'time_s': sampling is not uniform"),
-        (lambda p: _edit(p, 20, lambda s: ",".join(s.split(",")[:3]) + ",2"), r"line 20, column 'stimulus': must be 0 or 1"),
+        (
+            lambda p: _edit(p, 7, lambda s: s.split(",")[0] + ",abc," + ",".join(s.split(",")[2:])),
+            r"line 7, column 'mt_length_m': 'abc' is not a number",
+        ),
+        (
+            lambda p: _edit(p, 9, lambda s: "0.001," + ",".join(s.split(",")[1:])),
+            r"line 9, column 'time_s': time 0.001 does not increase",
+        ),
+        (
+            lambda p: _edit(p, 12, lambda s: ",".join(s.split(",")[:2]) + ",nan," + s.split(",")[3]),
+            r"line 12, column 'force_n': nan is not finite",
+        ),
+        (
+            lambda p: _edit(p, 5, lambda s: "0.0035," + ",".join(s.split(",")[1:])),
+            r"line 5, column 'time_s': sampling is not uniform",
+        ),
+        (
+            lambda p: _edit(p, 20, lambda s: ",".join(s.split(",")[:3]) + ",2"),
+            r"line 20, column 'stimulus': must be 0 or 1",
+        ),
         # A length in mm (the whole trial would be; one line is enough to refuse).
-        (lambda p: _edit(p, 15, lambda s: ",".join([s.split(",")[0], f"{float(s.split(',')[1]) * 1000:.6f}", *s.split(",")[2:]])),
-         r"line 15, column 'mt_length_m': 65.5\d* is over 100x the muscle's l_opt \+ l_s .* lengths are in metres \(were they in mm"),
+        (
+            lambda p: _edit(
+                p, 15, lambda s: ",".join([s.split(",")[0], f"{float(s.split(',')[1]) * 1000:.6f}", *s.split(",")[2:]])
+            ),
+            r"line 15, column 'mt_length_m': 65.5\d* is over 100x the muscle's l_opt \+ l_s .* lengths are in metres \(were they in mm",
+        ),
     ],
 )
 def test_loader_rejects_bad_files_naming_file_line_and_column(tmp_path, corrupt, match):
@@ -107,7 +130,9 @@ def test_rmse_is_percent_of_the_given_scale():
     measured = np.array([[1.0, 0.0], [3.0, 0.0]])
     simulated = np.array([[2.0, 0.0], [1.0, 4.0]])
     # column 0: errors 1 and -2 -> sqrt(2.5); column 1: 0 and 4 -> sqrt(8)
-    np.testing.assert_allclose(pipeline.rmse_percent(simulated, measured, 10.0), [100 * np.sqrt(2.5) / 10, 100 * np.sqrt(8) / 10])
+    np.testing.assert_allclose(
+        pipeline.rmse_percent(simulated, measured, 10.0), [100 * np.sqrt(2.5) / 10, 100 * np.sqrt(8) / 10]
+    )
 
 
 def test_pipeline_on_a_small_case():
@@ -117,9 +142,13 @@ def test_pipeline_on_a_small_case():
     recs = []
     for d in (0.0, 8.0):
         for rate in (10.0, 30.0):
-            lmt = params.reference_mt_length() + 1e-3 * d * aflc_gym.trials.smooth_random(np.random.default_rng(int(d)), len(t), 1e-3)
+            lmt = params.reference_mt_length() + 1e-3 * d * aflc_gym.trials.smooth_random(
+                np.random.default_rng(int(d)), len(t), 1e-3
+            )
             act = np.clip(0.1 * rate / 10 + 0.05 * np.sin(6 * t), 0, 1)
-            force = aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, params=params, gamma=0.3).force.numpy() + rng.normal(0, 0.01, len(t))
+            force = aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, params=params, gamma=0.3).force.numpy() + rng.normal(
+                0, 0.01, len(t)
+            )
             recs.append(dataset.Recording(f"d{d}_{rate}", d, "constant", rate, t, lmt, force, np.zeros(len(t))))
     res = pipeline.run(recs, params)
     assert len(res.rmse) == 2 * 3 * 2  # moving trials x models x activation sources
@@ -146,8 +175,11 @@ def test_inverse_activation_round_trips_through_the_static_equilibrium_and_clips
     mdl = get_model(model)
     m = muscle_tensors(params, mdl, torch.float64, "cpu")
     coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
-    rest = lambda a: muscle_step(static_equilibrium(lmt, a, m, mdl, coeffs), lmt, torch.zeros_like(lmt), a, 1e-3,  # noqa: E731
-                                 m, mdl, coeffs)[1].force
+
+    def rest(a):
+        equilibrium = static_equilibrium(lmt, a, m, mdl, coeffs)
+        return muscle_step(equilibrium, lmt, torch.zeros_like(lmt), a, 1e-3, m, mdl, coeffs)[1].force
+
     lo, hi = rest(torch.zeros_like(lmt)), rest(torch.ones_like(lmt))
     force = lo + torch.tensor(rng.uniform(0.0, 1.0, 400)) * (hi - lo)
     a = pipeline.inverse_activation(model, force, lmt, params)

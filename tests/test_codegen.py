@@ -1,5 +1,6 @@
 """aflc_gym.codegen: in the compiles that ask for it, hardware gathers (on AVX2 row blocks for 4-column tables) and
 loop bodies that allocate only the buffers they use, with the same numbers; other compiles unchanged."""
+
 import random
 import re
 from functools import partial
@@ -16,13 +17,19 @@ from aflc_gym.curves import ActiveForceLengthCurve
 from aflc_gym.compiled import KERNEL_OPTIONS
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU")]  # slow: compiles
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not pick_vec_isa(), reason="Inductor makes no vector kernels on this CPU"),
+]  # slow: compiles
 
 ROW_BLOCKS = type(pick_vec_isa()) is VecAVX2
 TABLE = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
 # Constants of the graph, as the curve tables are: three columns (gathered everywhere) and four (row blocks on AVX2).
-TABLES = {(torch.float32, 3): TABLE[:, :3].contiguous(), (torch.float64, 3): TABLE[:, :3].double(),
-          (torch.float32, 4): TABLE}
+TABLES = {
+    (torch.float32, 3): TABLE[:, :3].contiguous(),
+    (torch.float64, 3): TABLE[:, :3].double(),
+    (torch.float32, 4): TABLE,
+}
 CURVE = ActiveForceLengthCurve()
 
 
@@ -133,8 +140,11 @@ def compiled_loop(options):
     gen = torch.Generator().manual_seed(0)
     a, xs = 0.5 + torch.rand(1000, generator=gen), torch.rand(5, 1000, generator=gen)
     CURVE.value_and_slope(a)  # its table is built, or read from disk, outside the compile
-    fn = torch.compile(lambda a, xs: scan(newton_like, [a], xs), fullgraph=True,
-                       options={**options, "cpp_wrapper": True, "fx_graph_cache": False})
+    fn = torch.compile(
+        lambda a, xs: scan(newton_like, [a], xs),
+        fullgraph=True,
+        options={**options, "cpp_wrapper": True, "fx_graph_cache": False},
+    )
     (carry, ys), code = run_and_get_code(fn, a, xs)
     return carry[0], ys, "\n".join(code)
 
@@ -158,7 +168,9 @@ def test_a_scan_is_cached_on_disk_keyed_on_its_body():
             return [carry[0] * k + x], carry[0] + x
 
         torch._dynamo.reset()
-        fn = torch.compile(lambda a, xs: scan(body, [a], xs), fullgraph=True, options={**KERNEL_OPTIONS, "cpp_wrapper": True})
+        fn = torch.compile(
+            lambda a, xs: scan(body, [a], xs), fullgraph=True, options={**KERNEL_OPTIONS, "cpp_wrapper": True}
+        )
         a, xs = torch.ones(8), torch.ones(3, 8)
         hits = counters["inductor"]["fxgraph_cache_hit"]
         (carry, ys) = fn(a, xs)

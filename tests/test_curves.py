@@ -1,4 +1,5 @@
 """Curves against OpenSim 4.6: exact path to 1e-9, fast path to 1e-6 (float64) / 1e-5 (float32)."""
+
 import numpy as np
 import pytest
 import torch
@@ -8,7 +9,9 @@ from aflc_gym.oracle import opensim_curves
 from aflc_gym.params import MuscleParams
 
 NON_DEFAULT = MuscleParams(
-    1.0, 0.1, 0.2,
+    1.0,
+    0.1,
+    0.2,
     active_force_length=C.ActiveForceLengthCurve(0.5, 0.75, 1.7, 0.7, 0.05),
     force_velocity=C.ForceVelocityCurve(0.1, 0.2, 4.0, 0.05, 0.1, 1.6, 0.4, 0.7),
     passive_force_length=C.FiberForceLengthCurve(0.05, 0.6, 0.3, 3.0, 0.6),

@@ -1,4 +1,5 @@
 """The force-tracking environments: checkers, spaces, batching, seeding, autoreset, bad input, learning."""
+
 import warnings
 
 import gymnasium as gym
@@ -65,7 +66,9 @@ def test_seeding():
 
 def test_single_env_equals_vector_env_of_one():
     single = gym.make("aflc_gym/ForceTracking-v0", displacement_mm=1.0)
-    vec = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=1, vectorization_mode="vector_entry_point", displacement_mm=1.0)
+    vec = gym.make_vec(
+        "aflc_gym/ForceTracking-v0", num_envs=1, vectorization_mode="vector_entry_point", displacement_mm=1.0
+    )
     rs = rollout(single, 11, 30)
     rv = rollout(vec, 11, 30)[:, 0]
     np.testing.assert_array_equal(rs, rv)
@@ -118,7 +121,9 @@ def test_bad_actions():
     # Out-of-range actions are clipped to [0, 1].
     a, b = aflc_gym.ForceTrackingVectorEnv(2), aflc_gym.ForceTrackingVectorEnv(2)
     a.reset(seed=1), b.reset(seed=1)
-    np.testing.assert_array_equal(a.step(np.array([[2.0], [-1.0]], np.float32))[0], b.step(np.array([[1.0], [0.0]], np.float32))[0])
+    np.testing.assert_array_equal(
+        a.step(np.array([[2.0], [-1.0]], np.float32))[0], b.step(np.array([[1.0], [0.0]], np.float32))[0]
+    )
 
 
 @pytest.mark.parametrize(
@@ -147,7 +152,9 @@ def test_constructor_type_errors():
         aflc_gym.ForceTrackingVectorEnv(0)
     with pytest.raises(ValueError, match="output"):
         aflc_gym.ForceTrackingVectorEnv(2, output="jax")
-    with pytest.raises(TypeError, match="ForceTrackingVectorEnv: unknown keyword 'gamma'; valid keywords: model, params"):
+    with pytest.raises(
+        TypeError, match="ForceTrackingVectorEnv: unknown keyword 'gamma'; valid keywords: model, params"
+    ):
         aflc_gym.ForceTrackingVectorEnv(2, gamma=0.1)
 
 
@@ -207,7 +214,9 @@ def test_a_state_past_its_episode_repeats_its_last_step():
 
 
 def test_torch_output():
-    env = gym.make_vec("aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu")
+    env = gym.make_vec(
+        "aflc_gym/ForceTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", output="torch", device="cpu"
+    )
     obs, _ = env.reset(seed=0)
     assert isinstance(obs, torch.Tensor) and obs.dtype == torch.float32 and obs.shape == (3, 10)
     obs, reward, _, trunc, _ = env.step(torch.full((3, 1), 0.5))
@@ -225,7 +234,9 @@ def test_render_rgb_array():
 
 def test_plant_and_domain_randomisation():
     nominal = aflc_gym.ForceTrackingVectorEnv(2)
-    other = aflc_gym.ForceTrackingVectorEnv(2, plant=Plant("millard", aflc_gym.MuscleParams.cat_soleus(max_isometric_force=30.0)))
+    other = aflc_gym.ForceTrackingVectorEnv(
+        2, plant=Plant("millard", aflc_gym.MuscleParams.cat_soleus(max_isometric_force=30.0))
+    )
     rn, ro = rollout(nominal, 4, 10), rollout(other, 4, 10)
     np.testing.assert_array_equal(rn[:, :, 1], ro[:, :, 1])  # same targets
     assert not np.allclose(rn[:, :, 0], ro[:, :, 0])  # different force
@@ -274,8 +285,16 @@ def test_short_ppo_run_learns():
     from stable_baselines3 import PPO
 
     torch.manual_seed(0)
-    model = PPO("MlpPolicy", aflc_gym.make_sb3_vec_env(64), n_steps=32, batch_size=512, n_epochs=5,
-                learning_rate=1e-3, seed=0, device="cpu")
+    model = PPO(
+        "MlpPolicy",
+        aflc_gym.make_sb3_vec_env(64),
+        n_steps=32,
+        batch_size=512,
+        n_epochs=5,
+        learning_rate=1e-3,
+        seed=0,
+        device="cpu",
+    )
     model.learn(8192)
     zero = _mean_error(lambda o: np.zeros((len(o), 1), np.float32))
     learned = _mean_error(lambda o: model.predict(o, deterministic=True)[0])
@@ -287,22 +306,32 @@ def test_configs_and_parameters_are_frozen():
     import dataclasses
 
     coefficients = {"gamma": 0.2}
-    cfg = task.TaskConfig(coefficients=coefficients, plant=Plant("aflc2", aflc_gym.MuscleParams.cat_soleus(), coefficients))
+    cfg = task.TaskConfig(
+        coefficients=coefficients, plant=Plant("aflc2", aflc_gym.MuscleParams.cat_soleus(), coefficients)
+    )
     coefficients["gamma"] = 0.9  # the caller's dict is not the config's
     assert cfg.coefficients == {"gamma": 0.2} and cfg.plant.coefficients == {"gamma": 0.2}
-    for obj, name, value in ((cfg, "effort_weight", 1.0), (cfg.plant, "model", "millard"), (cfg.params, "max_isometric_force", 30.0),
-                             (cfg.params.tendon_force_length, "curviness", 0.9)):
+    for obj, name, value in (
+        (cfg, "effort_weight", 1.0),
+        (cfg.plant, "model", "millard"),
+        (cfg.params, "max_isometric_force", 30.0),
+        (cfg.params.tendon_force_length, "curviness", 0.9),
+    ):
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(obj, name, value)
     assert cfg.params.replace(max_isometric_force=30.0).max_isometric_force == 30.0
     assert dataclasses.replace(cfg, effort_weight=1.0).effort_weight == 1.0
 
 
-@pytest.mark.parametrize("env_class,config_class", [
-    (aflc_gym.ForceTrackingEnv, TaskConfig), (aflc_gym.ForceTrackingVectorEnv, TaskConfig),
-    (aflc_gym.StimulationTrackingEnv, StimulationConfig),
-    (aflc_gym.StimulationTrackingVectorEnv, StimulationConfig),
-])
+@pytest.mark.parametrize(
+    "env_class,config_class",
+    [
+        (aflc_gym.ForceTrackingEnv, TaskConfig),
+        (aflc_gym.ForceTrackingVectorEnv, TaskConfig),
+        (aflc_gym.StimulationTrackingEnv, StimulationConfig),
+        (aflc_gym.StimulationTrackingVectorEnv, StimulationConfig),
+    ],
+)
 def test_env_signatures_show_the_task_keywords(env_class, config_class):
     """help() and IDEs show every task keyword with its default, not **task_kwargs."""
     import dataclasses
@@ -327,9 +356,13 @@ def test_observation_layout_names_each_quantity(env, preview_steps):
     fo = p.max_isometric_force
     torch.testing.assert_close(obs[:, at["force"]], (s.force / fo).float())
     torch.testing.assert_close(obs[:, at["target"]], (s.target[:, 1] / fo).float())
-    torch.testing.assert_close(obs[:, at["targets"]], (s.target[:, 1:2 + preview_steps] / fo).float())
-    torch.testing.assert_close(obs[:, at["mt_length"]], ((s.mt_length[:, 1] - cfg.reference_length) / task.LENGTH_SCALE).float())
+    torch.testing.assert_close(obs[:, at["targets"]], (s.target[:, 1 : 2 + preview_steps] / fo).float())
+    torch.testing.assert_close(
+        obs[:, at["mt_length"]], ((s.mt_length[:, 1] - cfg.reference_length) / task.LENGTH_SCALE).float()
+    )
     velocity = (s.mt_length[:, 2] - s.mt_length[:, 1]) / cfg.control_dt
-    torch.testing.assert_close(obs[:, at["mt_velocity"]], (velocity / (p.max_contraction_velocity * p.optimal_fiber_length)).float())
+    torch.testing.assert_close(
+        obs[:, at["mt_velocity"]], (velocity / (p.max_contraction_velocity * p.optimal_fiber_length)).float()
+    )
     torch.testing.assert_close(obs[:, at["previous_action"]], torch.full((3, len(cfg.drive.action_names)), 0.7))
     assert obs.shape[1] == cfg.observation_size == at["previous_action"].stop

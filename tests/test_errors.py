@@ -1,6 +1,7 @@
 """Errors before work: each bad argument gets one line naming it, before
 anything is written or started; unit and shape mistakes are caught; long
 runs keep what they finished."""
+
 import json
 import subprocess
 import sys
@@ -29,41 +30,94 @@ def _simulate(lmt, **kw):
 
 # (case, call, exception, what the one line must say)
 CASES = [
-    ("fit: a bound outside gamma's range", lambda: fit.fit("aflc1", TRIALS, {"gamma": (0, 10)}), ValueError,
-     r"free\['gamma'\]: bound 10 .*must be in \[0.0, 3.0\]"),
-    ("fit: a negative force bound", lambda: fit.fit("millard", TRIALS, {"max_isometric_force": (-5, 50)}), ValueError,
-     r"free\['max_isometric_force'\]: bound -5 .*\(0, inf\) N"),
-    ("fit: a bound in mm", lambda: fit.fit("millard", TRIALS, {"optimal_fiber_length": (0.01, 38)}), ValueError,
-     r"bound 38 .*in metres"),
-    ("fit: restarts 0", lambda: fit.fit("millard", TRIALS, {"max_isometric_force": (5, 50)}, restarts=0), ValueError,
-     "restarts must be a positive integer, got 0"),
-    ("fit: an unknown model", lambda: fit.fit("milard", TRIALS, {"max_isometric_force": (5, 50)}), ValueError,
-     "unknown model 'milard'"),
+    (
+        "fit: a bound outside gamma's range",
+        lambda: fit.fit("aflc1", TRIALS, {"gamma": (0, 10)}),
+        ValueError,
+        r"free\['gamma'\]: bound 10 .*must be in \[0.0, 3.0\]",
+    ),
+    (
+        "fit: a negative force bound",
+        lambda: fit.fit("millard", TRIALS, {"max_isometric_force": (-5, 50)}),
+        ValueError,
+        r"free\['max_isometric_force'\]: bound -5 .*\(0, inf\) N",
+    ),
+    (
+        "fit: a bound in mm",
+        lambda: fit.fit("millard", TRIALS, {"optimal_fiber_length": (0.01, 38)}),
+        ValueError,
+        r"bound 38 .*in metres",
+    ),
+    (
+        "fit: restarts 0",
+        lambda: fit.fit("millard", TRIALS, {"max_isometric_force": (5, 50)}, restarts=0),
+        ValueError,
+        "restarts must be a positive integer, got 0",
+    ),
+    (
+        "fit: an unknown model",
+        lambda: fit.fit("milard", TRIALS, {"max_isometric_force": (5, 50)}),
+        ValueError,
+        "unknown model 'milard'",
+    ),
     ("fit: reversed bounds", lambda: fit.check("aflc1", {"gamma": (3, 0)}), ValueError, "lower < upper"),
-    ("MuscleParams: fields of batch sizes 2 and 3",
-     lambda: SOLEUS.replace(max_isometric_force=torch.ones(2) * 20, optimal_fiber_length=torch.full((3,), 0.04)),
-     ValueError, r"different batch sizes \[2, 3\]"),
-    ("MuscleParams: l_opt in mm", lambda: MuscleParams.cat_soleus(optimal_fiber_length=38), ValueError,
-     "optimal_fiber_length is 38 m, over 1 m: lengths are in metres"),
+    (
+        "MuscleParams: fields of batch sizes 2 and 3",
+        lambda: SOLEUS.replace(max_isometric_force=torch.ones(2) * 20, optimal_fiber_length=torch.full((3,), 0.04)),
+        ValueError,
+        r"different batch sizes \[2, 3\]",
+    ),
+    (
+        "MuscleParams: l_opt in mm",
+        lambda: MuscleParams.cat_soleus(optimal_fiber_length=38),
+        ValueError,
+        "optimal_fiber_length is 38 m, over 1 m: lengths are in metres",
+    ),
     ("simulate: MT length in mm", _simulate(np.full(10, L0 * 1000)), ValueError, "lengths are in metres .*mm"),
-    ("simulate: a (T,) coefficient with a (T,) trial", _simulate(np.full(10, L0), gamma=np.full(10, 0.1)), ValueError,
-     r"gamma has shape \(10,\), the trial's length T"),
-    ("simulate: an (N, T) trial for N muscles",
-     _simulate(np.full((3, 5), L0), params=SOLEUS.replace(max_isometric_force=torch.full((3,), 22.0))), ValueError,
-     r"trials are \(T, N\), time first: transpose"),
-    ("warmup: a model the task does not take", lambda: warmup.plan(["stimulation"], [1], ["aflc1"]), ValueError,
-     "model must be one of hatze for this task, got 'aflc1'"),
-    ("warmup: num_envs 0", lambda: warmup.plan(["force"], [1, 0], []), ValueError,
-     "--num-envs must be positive integers, got 0"),
-    ("warmup: an unknown task", lambda: warmup.plan(["forc"], [1], []), ValueError,
-     "--tasks must be among force, stimulation, got 'forc'"),
+    (
+        "simulate: a (T,) coefficient with a (T,) trial",
+        _simulate(np.full(10, L0), gamma=np.full(10, 0.1)),
+        ValueError,
+        r"gamma has shape \(10,\), the trial's length T",
+    ),
+    (
+        "simulate: an (N, T) trial for N muscles",
+        _simulate(np.full((3, 5), L0), params=SOLEUS.replace(max_isometric_force=torch.full((3,), 22.0))),
+        ValueError,
+        r"trials are \(T, N\), time first: transpose",
+    ),
+    (
+        "warmup: a model the task does not take",
+        lambda: warmup.plan(["stimulation"], [1], ["aflc1"]),
+        ValueError,
+        "model must be one of hatze for this task, got 'aflc1'",
+    ),
+    (
+        "warmup: num_envs 0",
+        lambda: warmup.plan(["force"], [1, 0], []),
+        ValueError,
+        "--num-envs must be positive integers, got 0",
+    ),
+    (
+        "warmup: an unknown task",
+        lambda: warmup.plan(["forc"], [1], []),
+        ValueError,
+        "--tasks must be among force, stimulation, got 'forc'",
+    ),
     ("Plant: an unknown model", lambda: Plant("foo", SOLEUS), ValueError, "unknown model 'foo'"),
     ("Plant: an unknown coefficient", lambda: Plant("aflc1", SOLEUS, {"gama": 0.1}), TypeError, "no coefficient gama"),
-    ("env: a keyword typo", lambda: gym.make("aflc_gym/ForceTracking-v0", displacment_mm=4), TypeError,
-     "ForceTrackingEnv: unknown keyword 'displacment_mm'; did you mean 'displacement_mm'"),
-    ("vector env: device mps",
-     lambda: gym.make_vec("aflc_gym/ForceTracking-v0", 2, vectorization_mode="vector_entry_point", device="mps"),
-     ValueError, "device 'mps': the environments run on 'cpu' or 'cuda'"),
+    (
+        "env: a keyword typo",
+        lambda: gym.make("aflc_gym/ForceTracking-v0", displacment_mm=4),
+        TypeError,
+        "ForceTrackingEnv: unknown keyword 'displacment_mm'; did you mean 'displacement_mm'",
+    ),
+    (
+        "vector env: device mps",
+        lambda: gym.make_vec("aflc_gym/ForceTracking-v0", 2, vectorization_mode="vector_entry_point", device="mps"),
+        ValueError,
+        "device 'mps': the environments run on 'cpu' or 'cuda'",
+    ),
 ]
 
 
@@ -116,35 +170,64 @@ def test_fit_many_refuses_bad_arguments_before_ray_and_keeps_the_earlier_result(
     with pytest.raises(SystemExit, match=message) as e:
         population.main(["--data", str(_data_set(tmp_path / "s")), *args, "--out", str(out)])
     assert "\n" not in str(e.value) and not ray.is_initialized()
-    assert (out / "fit_many.csv").read_text() == "an earlier, good result\n" and sorted(p.name for p in out.iterdir()) == ["fit_many.csv"]
+    assert (out / "fit_many.csv").read_text() == "an earlier, good result\n" and sorted(
+        p.name for p in out.iterdir()
+    ) == ["fit_many.csv"]
 
 
 COMMANDS = [
-    ("train.py --learning_rate -1", ["agents/train.py", "--learning_rate", "-1"], r"--learning_rate must be in \(0, inf\)"),
+    (
+        "train.py --learning_rate -1",
+        ["agents/train.py", "--learning_rate", "-1"],
+        r"--learning_rate must be in \(0, inf\)",
+    ),
     ("train.py --gamma 2", ["agents/train.py", "--gamma", "2"], r"--gamma must be in \(0, 1\]"),
     ("evaluate.py --checkpoint /nonexist", ["agents/evaluate.py", "--checkpoint", "/nonexist"], "not a run folder"),
     ("evaluate.py --seeds -1", ["agents/evaluate.py", "--seeds", "-1"], "--seeds must be non-negative"),
     ("evaluate.py --threads 0", ["agents/evaluate.py", "--threads", "0"], "--threads must be a positive integer"),
-    ("evaluate.py --displacements 50", ["agents/evaluate.py", "--displacements", "50"], r"--displacements: .*\[0, 20\] mm"),
-    ("evaluate.py --plants with --env stimulation", ["agents/evaluate.py", "--env", "stimulation", "--plants", "default"],
-     "--plants: the stimulation suite has one plant"),
-    ("evaluate.py --targets with --env stimulation", ["agents/evaluate.py", "--env", "stimulation", "--targets", "step"],
-     "--targets: the stimulation suite .* mixes every target kind"),
-    ("evaluate.py --env-kwargs typo", ["agents/evaluate.py", "--env", "stimulation", "--env-kwargs", '{"fatigue_rat": 1}'],
-     "--env-kwargs for --env stimulation: .*unknown keyword 'fatigue_rat'; did you mean 'fatigue_rate'"),
-    ("evaluate.py --env-kwargs a force keyword for both tasks", ["agents/evaluate.py", "--env-kwargs", '{"fatigue_rate": 0.01}'],
-     "--env-kwargs for --env force: .*unknown keyword 'fatigue_rate'"),
+    (
+        "evaluate.py --displacements 50",
+        ["agents/evaluate.py", "--displacements", "50"],
+        r"--displacements: .*\[0, 20\] mm",
+    ),
+    (
+        "evaluate.py --plants with --env stimulation",
+        ["agents/evaluate.py", "--env", "stimulation", "--plants", "default"],
+        "--plants: the stimulation suite has one plant",
+    ),
+    (
+        "evaluate.py --targets with --env stimulation",
+        ["agents/evaluate.py", "--env", "stimulation", "--targets", "step"],
+        "--targets: the stimulation suite .* mixes every target kind",
+    ),
+    (
+        "evaluate.py --env-kwargs typo",
+        ["agents/evaluate.py", "--env", "stimulation", "--env-kwargs", '{"fatigue_rat": 1}'],
+        "--env-kwargs for --env stimulation: .*unknown keyword 'fatigue_rat'; did you mean 'fatigue_rate'",
+    ),
+    (
+        "evaluate.py --env-kwargs a force keyword for both tasks",
+        ["agents/evaluate.py", "--env-kwargs", '{"fatigue_rate": 0.01}'],
+        "--env-kwargs for --env force: .*unknown keyword 'fatigue_rate'",
+    ),
     ("evaluate.py --env-kwargs not an object", ["agents/evaluate.py", "--env-kwargs", "[1]"], "must be a JSON object"),
-    ("evaluate.py --env-kwargs the suite's own", ["agents/evaluate.py", "--env-kwargs", '{"backend": "eager"}'],
-     "--env-kwargs: backend: set by the suite"),
+    (
+        "evaluate.py --env-kwargs the suite's own",
+        ["agents/evaluate.py", "--env-kwargs", '{"backend": "eager"}'],
+        "--env-kwargs: backend: set by the suite",
+    ),
 ]
 
 
 @pytest.mark.parametrize("argv, message", [c[1:] for c in COMMANDS], ids=[c[0] for c in COMMANDS])
 def test_agents_scripts_refuse_bad_arguments_in_one_line_and_write_nothing(tmp_path, argv, message):
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, str(ROOT / argv[0]), *argv[1:], "--out", str(out)], capture_output=True,
-                         text=True, cwd=tmp_path)
+    run = subprocess.run(
+        [sys.executable, str(ROOT / argv[0]), *argv[1:], "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert run.returncode == 2, run.stderr
     last = run.stderr.strip().splitlines()[-1]
     assert "error:" in last and __import__("re").search(message, last), run.stderr
@@ -176,11 +259,17 @@ def test_curves_take_numbers_and_numpy_arrays():
 
 def test_muscle_params_compare_by_value():
     assert MuscleParams.cat_soleus() == MuscleParams.cat_soleus()
-    assert MuscleParams.from_dict(SOLEUS.to_dict()) == SOLEUS and hash(MuscleParams.from_dict(SOLEUS.to_dict())) == hash(SOLEUS)
+    assert MuscleParams.from_dict(SOLEUS.to_dict()) == SOLEUS and hash(
+        MuscleParams.from_dict(SOLEUS.to_dict())
+    ) == hash(SOLEUS)
     assert SOLEUS != SOLEUS.replace(max_isometric_force=21.0)
     batch = SOLEUS.replace(max_isometric_force=torch.tensor([20.0, 22.0]))
-    assert MuscleParams.from_dict(batch.to_dict()) == batch and batch != SOLEUS.replace(max_isometric_force=torch.tensor([20.0, 23.0]))
-    assert SOLEUS != SOLEUS.replace(tendon_force_length=SOLEUS.tendon_force_length.__class__(stiffness_at_one_norm_force=25.0))
+    assert MuscleParams.from_dict(batch.to_dict()) == batch and batch != SOLEUS.replace(
+        max_isometric_force=torch.tensor([20.0, 23.0])
+    )
+    assert SOLEUS != SOLEUS.replace(
+        tendon_force_length=SOLEUS.tendon_force_length.__class__(stiffness_at_one_norm_force=25.0)
+    )
 
 
 def test_fit_says_whether_it_converged():
@@ -196,8 +285,9 @@ def test_an_interrupted_validate_keeps_its_finished_experiments_and_resumes(tmp_
     def finished(out, progress=None):
         ran.append("finished")
         progress("one")
-        return validate.Experiment("finished", "a source", rows=[("finished", "millard", "rmse", 1.0, 2.0, 1.0)],
-                                   tables=["| table |"])
+        return validate.Experiment(
+            "finished", "a source", rows=[("finished", "millard", "rmse", 1.0, 2.0, 1.0)], tables=["| table |"]
+        )
 
     def interrupted(out, progress=None):
         ran.append("interrupted")

@@ -1,4 +1,5 @@
 """Every script in examples/ runs and prints what its docstring promises."""
+
 import re
 import subprocess
 import sys
@@ -28,7 +29,11 @@ def test_custom_plant_example():
 def test_fit_example_recovers_the_synthetic_truth():
     m = re.search(r"fitted gamma ([0-9.]+) .*activations ([0-9.]+), ([0-9.]+)", run("fit_gamma.py"))
     gamma, a1, a2 = map(float, m.groups())
-    assert gamma == pytest.approx(0.3, abs=0.02) and a1 == pytest.approx(0.2, abs=0.01) and a2 == pytest.approx(0.6, abs=0.01)
+    assert (
+        gamma == pytest.approx(0.3, abs=0.02)
+        and a1 == pytest.approx(0.2, abs=0.01)
+        and a2 == pytest.approx(0.6, abs=0.01)
+    )
 
 
 @pytest.mark.slow  # trains

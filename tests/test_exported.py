@@ -1,4 +1,5 @@
 """aflc_gym.exported: a function compiled ahead of time, its disk cache, and what makes it compile again."""
+
 import ast
 import json
 import os
@@ -72,8 +73,11 @@ def test_matches_the_function_and_reuses_its_package(cache, monkeypatch, caplog)
     assert len(packages(cache)) == 1
     # Equal arguments in new objects (a reset's) take the same package, in
     # this process and in a fresh one (a new Exported), without compiling.
-    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package",
-                        lambda *a, **k: pytest.fail("compiled again instead of loading the package"))
+    monkeypatch.setattr(
+        torch._inductor,
+        "aoti_compile_and_package",
+        lambda *a, **k: pytest.fail("compiled again instead of loading the package"),
+    )
     caplog.clear()
     with caplog.at_level("WARNING", logger="aflc_gym"):
         check(step, args())
@@ -124,8 +128,10 @@ def test_processes_compiling_the_same_code_take_turns(cache):
     """Two processes that need the same package at once: one compiles it, the other waits and loads it.
     (Compiling the same code at once, Inductor's shared files could be packaged half-rewritten.)"""
     code = CHILD.format(tests=str(Path(__file__).parent))
-    children = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                for _ in range(2)]
+    children = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
     results = [child.communicate(timeout=600) for child in children]
     assert [child.returncode for child in children] == [0, 0], results
     expected = advance(*args())[0].x.tolist()
@@ -149,8 +155,14 @@ def test_outputs_a_caller_holds_stay_as_they_were(cache):
 
 def tally(s: State, count: torch.Tensor):
     """Outputs of three dtypes and several shapes; two of them inputs."""
-    return {"x": s.x * 2.0, "grid": s.v.reshape(1, 2) + 1.0, "count": count + 1, "moving": s.v != 0, "same": s.x,
-            "also": count}
+    return {
+        "x": s.x * 2.0,
+        "grid": s.v.reshape(1, 2) + 1.0,
+        "count": count + 1,
+        "moving": s.v != 0,
+        "same": s.x,
+        "also": count,
+    }
 
 
 def test_an_input_passed_on_is_the_input_not_a_kernel_output(cache):
@@ -237,10 +249,14 @@ def test_an_edit_of_the_traced_source_compiles_anew_in_place_and_others_keep_it(
     [package] = packages(cache)
     listed = json.loads(package.with_suffix(".json").read_text())["traced"]
     assert {str(code / "traced.py"), str(code / "helper.py"), exported.__file__} <= set(listed)
-    assert not any(name.startswith(str(Path(torch.__file__).parent)) or name == str(code / "unused.py") for name in listed)
+    assert not any(
+        name.startswith(str(Path(torch.__file__).parent)) or name == str(code / "unused.py") for name in listed
+    )
     compiles = []
     compile_ = torch._inductor.aoti_compile_and_package
-    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", lambda *a, **k: compiles.append(1) or compile_(*a, **k))
+    monkeypatch.setattr(
+        torch._inductor, "aoti_compile_and_package", lambda *a, **k: compiles.append(1) or compile_(*a, **k)
+    )
     (code / "unused.py").write_text("X = 2\n")
     Exported(traced.step)(x)
     assert not compiles

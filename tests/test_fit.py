@@ -1,4 +1,5 @@
 """Real-data loader, static equilibrium, and parameter identification (issue 8)."""
+
 import dataclasses
 
 import numpy as np
@@ -28,15 +29,18 @@ def test_every_shipped_real_file_loads_and_is_cited():
     assert {"d03", "d05", "d10", "d35", "d60"} <= set(rw)
 
 
-@pytest.mark.parametrize("text,match", [
-    ("1,2\n", r"line 1: data before the first 'x,NAME' header"),
-    ("x,a\n1,2\n1,two\n", r"line 3: '1,two' is not two numbers"),
-    ("x,a\n1,2,3\n", r"line 2: expected two comma-separated cells, got 3"),
-    ("x,a\n1,2\nx,a\n3,4\n", r"line 3: series 'a' appears twice"),
-    ("x,a\n1,nan\n", r"line 2: '1,nan' is not finite"),
-    ("x,a\n\nx,b\n1,2\n", r"series 'a' has no rows"),
-    ("", r"no series"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("1,2\n", r"line 1: data before the first 'x,NAME' header"),
+        ("x,a\n1,2\n1,two\n", r"line 3: '1,two' is not two numbers"),
+        ("x,a\n1,2,3\n", r"line 2: expected two comma-separated cells, got 3"),
+        ("x,a\n1,2\nx,a\n3,4\n", r"line 3: series 'a' appears twice"),
+        ("x,a\n1,nan\n", r"line 2: '1,nan' is not finite"),
+        ("x,a\n\nx,b\n1,2\n", r"series 'a' has no rows"),
+        ("", r"no series"),
+    ],
+)
 def test_malformed_digitized_files_name_file_and_line(tmp_path, text, match):
     path = tmp_path / "bad.csv"
     path.write_text(text)
@@ -68,7 +72,9 @@ def test_equilibrium_balances_fiber_and_tendon_and_does_not_depend_on_its_batch(
     curves = get_model("millard").curves_in_use(params)
     norm = eq.fiber_length / P.optimal_fiber_length
     act_t = torch.as_tensor(act, dtype=torch.float64)
-    fiber = (act_t * curves.active_force_length.exact(norm)[0] + curves.passive_force_length.exact(norm)[0]) * torch.cos(eq.pennation_angle)
+    fiber = (
+        act_t * curves.active_force_length.exact(norm)[0] + curves.passive_force_length.exact(norm)[0]
+    ) * torch.cos(eq.pennation_angle)
     tendon = curves.tendon_force_length.exact(eq.tendon_length / P.tendon_slack_length)[0]
     # A slack tendon holds no force; the fiber then sits at its minimum length.
     taut = tendon > 1e-9
@@ -81,8 +87,12 @@ def test_equilibrium_balances_fiber_and_tendon_and_does_not_depend_on_its_batch(
 
 
 def test_equilibrium_broadcasts_and_refuses_bad_input():
-    eq = aflc_gym.equilibrium("aflc1", L0 + np.linspace(-0.005, 0.005, 7)[:, None], np.array([0.1, 0.5, 1.0]),
-                              gamma=torch.tensor([0.0, 0.2, 0.4]))
+    eq = aflc_gym.equilibrium(
+        "aflc1",
+        L0 + np.linspace(-0.005, 0.005, 7)[:, None],
+        np.array([0.1, 0.5, 1.0]),
+        gamma=torch.tensor([0.0, 0.2, 0.4]),
+    )
     assert eq.force.shape == (7, 3)
     assert aflc_gym.equilibrium("millard", L0, 0.5).force.shape == ()
     with pytest.raises(ValueError, match="activation must be in"):
@@ -97,8 +107,15 @@ def test_equilibrium_broadcasts_and_refuses_bad_input():
 def _static_trials(gamma=0.4, fo=30.0, levels=(0.2, 0.5, 0.9)):
     lmt = np.linspace(L0 - 0.01, L0 + 0.012, 12)
     truth = P.replace(max_isometric_force=fo)
-    return [F.Trial(lmt, aflc_gym.equilibrium("aflc1", lmt, a, params=truth, gamma=gamma).force.numpy(), group=f"g{i}",
-                    name=f"a={a}") for i, a in enumerate(levels)]
+    return [
+        F.Trial(
+            lmt,
+            aflc_gym.equilibrium("aflc1", lmt, a, params=truth, gamma=gamma).force.numpy(),
+            group=f"g{i}",
+            name=f"a={a}",
+        )
+        for i, a in enumerate(levels)
+    ]
 
 
 def test_fit_recovers_gamma_force_and_activations_from_a_distant_start():
@@ -134,7 +151,9 @@ def test_each_restart_converges_on_its_own_path():
     batch = F.fit("aflc1", trials, free, restarts=6)
     assert alone.converged and batch.converged
     assert batch.cost_per_restart[0] == pytest.approx(alone.cost_per_restart[0], rel=1e-12)
-    assert 0.5 * batch.rmse ** 2 * sum(len(t.force) for t in trials) == pytest.approx(batch.cost_per_restart.min(), rel=1e-9)
+    assert 0.5 * batch.rmse**2 * sum(len(t.force) for t in trials) == pytest.approx(
+        batch.cost_per_restart.min(), rel=1e-9
+    )
 
 
 def test_fit_reports_a_quantity_that_ends_on_a_bound():
@@ -149,7 +168,9 @@ def test_fit_gradient_from_the_jacobian_agrees_with_autograd_and_finite_differen
     """The fit's gradient is Jᵀr, J by small central differences: the
     gradient autograd gives through the model, and large-step differences of the cost."""
     trials = _static_trials()
-    slots = F._slots("aflc1", {"gamma": (0, 3), "activation": (0, 1), "max_isometric_force": (5, 80)}, F._groups(trials), P)
+    slots = F._slots(
+        "aflc1", {"gamma": (0, 3), "activation": (0, 1), "max_isometric_force": (5, 80)}, F._groups(trials), P
+    )
     problem = F._Problem("aflc1", trials, slots, P, {})
     x = torch.tensor([[0.3, 0.25, 0.45, 0.8, 25.0], [0.5, 0.1, 0.6, 0.95, 35.0]], dtype=torch.float64)
     J = problem.jacobian(x)
@@ -172,21 +193,27 @@ def test_fit_time_series_with_an_offset_and_a_curve_parameter():
     lmt = L0 + 0.006 * np.sin(2 * np.pi * 6 * t)
     curved = P.replace(tendon_force_length=dataclasses.replace(P.tendon_force_length, strain_at_one_norm_force=0.06))
     f = aflc_gym.simulate("millard", lmt + 0.002, np.full(len(t), 0.5), dt=1e-3, params=curved).force.numpy()
-    res = F.fit("millard", [F.Trial(lmt, f, activation=0.5, dt=1e-3)],
-                {"length_offset": (-0.005, 0.005, 0.0), "tendon_force_length.strain_at_one_norm_force": (0.04, 0.1, 0.049)},
-                restarts=1)
+    res = F.fit(
+        "millard",
+        [F.Trial(lmt, f, activation=0.5, dt=1e-3)],
+        {"length_offset": (-0.005, 0.005, 0.0), "tendon_force_length.strain_at_one_norm_force": (0.04, 0.1, 0.049)},
+        restarts=1,
+    )
     assert res.values["length_offset"] == pytest.approx(0.002, abs=1e-6)
     assert res.values["tendon_force_length.strain_at_one_norm_force"] == pytest.approx(0.06, rel=1e-4)
     assert res.params.tendon_force_length.strain_at_one_norm_force == pytest.approx(0.06, rel=1e-4)
 
 
-@pytest.mark.parametrize("free,match", [
-    ({"f_o": (1, 2)}, "unknown free quantity 'f_o'"),
-    ({"gamma": (2, 1)}, "need finite lower < upper"),
-    ({"gamma": (0, 1, 5)}, r"start 5.0 is outside \[0.0, 1.0\]"),
-    ({"activation": (0, 2)}, r"bounds must lie in \[0, 1\]"),
-    ({"active_force_length.banana": (0, 1)}, "no curve parameter 'banana'"),
-])
+@pytest.mark.parametrize(
+    "free,match",
+    [
+        ({"f_o": (1, 2)}, "unknown free quantity 'f_o'"),
+        ({"gamma": (2, 1)}, "need finite lower < upper"),
+        ({"gamma": (0, 1, 5)}, r"start 5.0 is outside \[0.0, 1.0\]"),
+        ({"activation": (0, 2)}, r"bounds must lie in \[0, 1\]"),
+        ({"active_force_length.banana": (0, 1)}, "no curve parameter 'banana'"),
+    ],
+)
 def test_fit_refuses_bad_quantities(free, match):
     with pytest.raises(ValueError, match=match):
         F.fit("aflc1", _static_trials(), {**free, "activation": free.get("activation", (0, 1))})

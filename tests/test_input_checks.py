@@ -1,4 +1,5 @@
 """Bad input is refused with a message a user can act on."""
+
 import math
 
 import numpy as np

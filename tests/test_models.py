@@ -1,4 +1,5 @@
 """Trajectories against OpenSim 4.6, AFLC coupling properties, batching, dtypes, gradients."""
+
 import math
 
 import numpy as np
@@ -129,7 +130,9 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     the compiled step by a mask and eager by a mask and, once no entry is
     left, a break."""
     lmt, act = (x.float() for x in _abrupt_trial(soleus, n=6, steps=300))
-    params = soleus.replace(optimal_fiber_length=torch.linspace(0.036, 0.040, 6), max_contraction_velocity=np.linspace(4, 6, 6))
+    params = soleus.replace(
+        optimal_fiber_length=torch.linspace(0.036, 0.040, 6), max_contraction_velocity=np.linspace(4, 6, 6)
+    )
     from aflc_gym import compiled
 
     eager = aflc_gym.simulate("millard", lmt, act, dt=DT, params=params)
@@ -148,11 +151,19 @@ def test_compiled_backend_matches_eager(soleus, monkeypatch):
     assert redone and 300 % compiled.ONE_WINDOW
     assert one.force.shape == (300,)
     # Each output in storage of its own: saving one saves it alone.
-    assert all(getattr(one, f).untyped_storage().nbytes() == 300 * 4 for f in ("force", "fiber_length", "tendon_length"))
-    torch.testing.assert_close(one.force, aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus).force,
-                               rtol=0, atol=5e-5 * soleus.max_isometric_force)
+    assert all(
+        getattr(one, f).untyped_storage().nbytes() == 300 * 4 for f in ("force", "fiber_length", "tendon_length")
+    )
+    torch.testing.assert_close(
+        one.force,
+        aflc_gym.simulate("millard", lmt[:, 0], act[:, 0], dt=DT, params=soleus).force,
+        rtol=0,
+        atol=5e-5 * soleus.max_isometric_force,
+    )
     with pytest.raises(ValueError, match="does not differentiate"):
-        aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True))
+        aflc_gym.simulate(
+            "aflc1", lmt, act, dt=DT, params=soleus, backend="compile", gamma=torch.tensor(0.1, requires_grad=True)
+        )
 
 
 @pytest.mark.slow  # compiles
@@ -166,7 +177,9 @@ def test_compiled_backend_runs_the_rigid_tendon(soleus):
     eager = aflc_gym.simulate("millard-rigid", lmt, act, dt=DT)
     assert float(eager.fiber_velocity.abs().max()) > 0.01  # m/s: the MT velocity reached the step
     for field in ("force", "fiber_length", "fiber_velocity"):
-        torch.testing.assert_close(getattr(fused, field), getattr(eager, field), rtol=1e-5, atol=1e-6 * soleus.max_isometric_force)
+        torch.testing.assert_close(
+            getattr(fused, field), getattr(eager, field), rtol=1e-5, atol=1e-6 * soleus.max_isometric_force
+        )
 
 
 @pytest.mark.slow  # compiles
@@ -197,8 +210,9 @@ def test_compiled_backend_solves_again_only_the_muscle_that_needs_it(soleus, mon
     redone = []
     solve = compiled.muscle_step
     monkeypatch.setattr(compiled, "muscle_step", lambda *a: redone.append(a[1].shape[0]) or solve(*a))
-    both = aflc_gym.simulate("millard", torch.cat([lmt, calm[0]], 1), torch.cat([act, calm[1]], 1), dt=DT,
-                             backend="compile")
+    both = aflc_gym.simulate(
+        "millard", torch.cat([lmt, calm[0]], 1), torch.cat([act, calm[1]], 1), dt=DT, backend="compile"
+    )
     assert len(redone) > 1 and set(redone) == {1}, redone  # several steps, each of the one muscle
     redone.clear()
     alone = aflc_gym.simulate("millard", *calm, dt=DT, backend="compile")
@@ -248,12 +262,14 @@ def test_out_carries_gradients_and_refuses_what_it_cannot_hold(soleus):
     assert g_out == g_new != 0
 
     fresh = aflc_gym.simulate("millard", lmt, act, dt=DT)
-    for bad, match in [(fresh._replace(force=fresh.force[:, :2]), r"out.force must be a torch.float64 tensor of shape \(60, 3\)"),
-                       (fresh._replace(tendon_length=fresh.tendon_length.float()), "out.tendon_length must be a torch.float64"),
-                       (fresh._replace(time=fresh.time[:59]), r"out.time .* shape \(60,\)"),
-                       (fresh._replace(fiber_length=fresh.fiber_length.t().contiguous().t()), "out.fiber_length must be contiguous"),
-                       (fresh._replace(fiber_velocity=fresh.force), "out.fiber_velocity shares memory"),
-                       (fresh._replace(activation=act), "out.activation shares memory")]:
+    for bad, match in [
+        (fresh._replace(force=fresh.force[:, :2]), r"out.force must be a torch.float64 tensor of shape \(60, 3\)"),
+        (fresh._replace(tendon_length=fresh.tendon_length.float()), "out.tendon_length must be a torch.float64"),
+        (fresh._replace(time=fresh.time[:59]), r"out.time .* shape \(60,\)"),
+        (fresh._replace(fiber_length=fresh.fiber_length.t().contiguous().t()), "out.fiber_length must be contiguous"),
+        (fresh._replace(fiber_velocity=fresh.force), "out.fiber_velocity shares memory"),
+        (fresh._replace(activation=act), "out.activation shares memory"),
+    ]:
         with pytest.raises(ValueError, match=match):
             aflc_gym.simulate("millard", lmt, act, dt=DT, out=bad)
     with pytest.raises(TypeError, match="out must be a Trajectory"):
@@ -279,7 +295,9 @@ def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
     assert torch.isclose(grad, fd, rtol=1e-5), (float(grad), float(fd))
 
 
-@pytest.mark.parametrize("model,coeffs", [("aflc1", {"gamma": 0.0}), ("aflc2", {"gamma": 0.0, "slack_shift_ratio": 0.7})])
+@pytest.mark.parametrize(
+    "model,coeffs", [("aflc1", {"gamma": 0.0}), ("aflc2", {"gamma": 0.0, "slack_shift_ratio": 0.7})]
+)
 def test_aflc_with_zero_coupling_is_millard(model, coeffs, soleus, random_trials):
     lmt, act = random_trials
     ref = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus)
@@ -336,15 +354,40 @@ def test_batch_of_different_muscles_equals_single_calls(model):
     )
     from aflc_gym.trials import random_trial
 
-    cols = [random_trial(rng, 301, DT, float(params.optimal_fiber_length[i] * math.cos(params.pennation_angle[i]) + 1.03 * params.tendon_slack_length[i]), 0.003) for i in range(n)]
+    cols = [
+        random_trial(
+            rng,
+            301,
+            DT,
+            float(
+                params.optimal_fiber_length[i] * math.cos(params.pennation_angle[i])
+                + 1.03 * params.tendon_slack_length[i]
+            ),
+            0.003,
+        )
+        for i in range(n)
+    ]
     lmt, act = np.stack([c[0] for c in cols], 1), np.stack([c[1] for c in cols], 1)
     coeffs = {"gamma": torch.tensor([0.1, 0.15, 0.3], dtype=torch.float64)} if model.startswith("aflc") else {}
     if model == "millard-equilibrium":
         act = np.maximum(act, 0.05)
     batch = aflc_gym.simulate(model, lmt, act, dt=DT, params=params, **coeffs)
     for i in range(n):
-        one = params.replace(**{f: getattr(params, f)[i].item() for f in ["max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "pennation_angle", "max_contraction_velocity"]})
-        single = aflc_gym.simulate(model, lmt[:, i], act[:, i], dt=DT, params=one, **{k: v[i].item() for k, v in coeffs.items()})
+        one = params.replace(
+            **{
+                f: getattr(params, f)[i].item()
+                for f in [
+                    "max_isometric_force",
+                    "optimal_fiber_length",
+                    "tendon_slack_length",
+                    "pennation_angle",
+                    "max_contraction_velocity",
+                ]
+            }
+        )
+        single = aflc_gym.simulate(
+            model, lmt[:, i], act[:, i], dt=DT, params=one, **{k: v[i].item() for k, v in coeffs.items()}
+        )
         # Each muscle's steps are solved alone, to the window's tolerance (1e-7 f_o).
         torch.testing.assert_close(batch.force[:, i], single.force, rtol=0, atol=1e-5)
 
@@ -391,12 +434,22 @@ def test_gradients_reach_parameters_coefficients_and_inputs(soleus, random_trial
     params = soleus.replace(optimal_fiber_length=lopt, max_isometric_force=fo)
     out = aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=params, gamma=gamma)
     out.force.sum().backward()
-    for name, t in [("lmt", lmt), ("activation", act), ("optimal_fiber_length", lopt), ("max_isometric_force", fo), ("gamma", gamma)]:
+    for name, t in [
+        ("lmt", lmt),
+        ("activation", act),
+        ("optimal_fiber_length", lopt),
+        ("max_isometric_force", fo),
+        ("gamma", gamma),
+    ]:
         assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0, name
+
     # The gradient in gamma agrees with a central finite difference.
     def total(g):
         with torch.no_grad():
-            return aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=g).force.sum().item()
+            return (
+                aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=g).force.sum().item()
+            )
+
     fd = (total(0.15 + 1e-6) - total(0.15 - 1e-6)) / 2e-6
     gamma.grad = None
     aflc_gym.simulate("aflc1", lmt.detach(), act.detach(), dt=DT, params=soleus, gamma=gamma).force.sum().backward()
@@ -421,8 +474,10 @@ def test_hatze_coupling_moves_the_optimum_right_at_low_calcium():
     m = muscle_tensors(aflc_gym.MuscleParams.cat_soleus(), mdl, torch.float64, "cpu")
     coeffs = coupling_coefficients("hatze", None, torch.float64, "cpu")
     x = torch.linspace(0.5, 1.75, 12501, dtype=torch.float64)
-    peaks = [x[models.active_force(x, torch.tensor(g, dtype=torch.float64), m, mdl, coeffs)[0].argmax()].item()
-             for g in (0.05, 0.15, 1.0)]
+    peaks = [
+        x[models.active_force(x, torch.tensor(g, dtype=torch.float64), m, mdl, coeffs)[0].argmax()].item()
+        for g in (0.05, 0.15, 1.0)
+    ]
     assert peaks[0] > peaks[1] > peaks[2] >= 1.0
 
 

@@ -1,4 +1,5 @@
 """Population fits through Ray (issue 12): fit-many on a local two-node cluster."""
+
 import sys
 from pathlib import Path
 
@@ -10,7 +11,6 @@ from aflc_gym import fit as F
 from aflc_gym import population
 
 
-
 P = aflc_gym.MuscleParams.cat_soleus()
 L0 = P.reference_mt_length()
 GAMMAS = (0.2, 0.6, 1.2)
@@ -19,8 +19,15 @@ GAMMAS = (0.2, 0.6, 1.2)
 def _data_set(folder, gamma, fo=30.0):
     lmt = np.linspace(L0 - 0.01, L0 + 0.012, 10)
     truth = P.replace(max_isometric_force=fo)
-    trials = [F.Trial(lmt, aflc_gym.equilibrium("aflc1", lmt, a, params=truth, gamma=gamma).force.numpy(), group=f"g{i}",
-                      name=f"a={a}") for i, a in enumerate((0.2, 0.5, 0.9))]
+    trials = [
+        F.Trial(
+            lmt,
+            aflc_gym.equilibrium("aflc1", lmt, a, params=truth, gamma=gamma).force.numpy(),
+            group=f"g{i}",
+            name=f"a={a}",
+        )
+        for i, a in enumerate((0.2, 0.5, 0.9))
+    ]
     return population.save_trials(folder, trials).parent
 
 
@@ -62,8 +69,20 @@ def test_fit_many_recovers_each_data_sets_gamma_on_two_nodes_and_reports_a_failu
 
 def test_fit_many_command_writes_its_table(tmp_path, cluster, capsys):
     folder = _data_set(tmp_path / "s", 0.5)
-    code = population.main(["--data", str(folder), "--free", "gamma=0:3", "activation=0:1", "max_isometric_force=5:80",
-                            "--restarts", "2", "--out", str(tmp_path / "out")])
+    code = population.main(
+        [
+            "--data",
+            str(folder),
+            "--free",
+            "gamma=0:3",
+            "activation=0:1",
+            "max_isometric_force=5:80",
+            "--restarts",
+            "2",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     out, err = capsys.readouterr()
     assert code == 0 and f"| {folder} |" in out and "| gamma 0.5 ±" in out
     assert "s: iteration " in err and "cost" in err  # the fit's own progress, from inside its Ray task
@@ -74,13 +93,28 @@ def test_fit_many_command_writes_its_table(tmp_path, cluster, capsys):
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "trials.csv").write_text("not,a,header\n")
-    code = population.main(["--data", str(folder), str(broken), "--free", "gamma=0:3", "activation=0:1",
-                            "max_isometric_force=5:80", "--restarts", "2", "--out", str(tmp_path / "out")])
+    code = population.main(
+        [
+            "--data",
+            str(folder),
+            str(broken),
+            "--free",
+            "gamma=0:3",
+            "activation=0:1",
+            "max_isometric_force=5:80",
+            "--restarts",
+            "2",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert code == 1 and (tmp_path / "out" / "fit_many.csv").read_bytes() == good
     assert "header" in (tmp_path / "out" / "fit_many.failed.csv").read_text()
 
 
-def test_fit_many_resume_takes_the_finished_data_sets_without_fitting_them_again(tmp_path, cluster, monkeypatch, capsys):
+def test_fit_many_resume_takes_the_finished_data_sets_without_fitting_them_again(
+    tmp_path, cluster, monkeypatch, capsys
+):
     folders = [str(_data_set(tmp_path / f"s{i}", g)) for i, g in enumerate(GAMMAS[:2])]
     flags = ["--free", "gamma=0:3", "activation=0:1", "--out", str(tmp_path / "out")]
     assert population.main(["--data", folders[0], "--restarts", "2"] + flags) == 0

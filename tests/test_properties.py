@@ -1,4 +1,5 @@
 """Property-based: no NaN, inf or negative force anywhere in the valid input space."""
+
 import math
 
 import numpy as np
@@ -42,7 +43,9 @@ def test_outputs_are_finite_and_forces_nonnegative(model, muscle, seed, dtype, g
     act = np.repeat(rng.choice([0.0, 1.0, rng.uniform()], size=6), 40)
     act[rng.integers(len(act))] = 0.0
     coeffs = {"gamma": gamma} if model.startswith("aflc") else {}
-    out = aflc_gym.simulate(model, torch.tensor(lmt, dtype=dtype), torch.tensor(act, dtype=dtype), dt=1e-3, params=params, **coeffs)
+    out = aflc_gym.simulate(
+        model, torch.tensor(lmt, dtype=dtype), torch.tensor(act, dtype=dtype), dt=1e-3, params=params, **coeffs
+    )
     for name in out._fields:
         assert torch.isfinite(getattr(out, name)).all(), name
     assert (out.force >= 0).all()

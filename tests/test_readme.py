@@ -1,4 +1,5 @@
 """The README stays true: its two opening commands (CI runs the test command verbatim), its examples, and an API reference that covers every public name."""
+
 import inspect
 import pathlib
 import re
@@ -60,11 +61,18 @@ def test_result_tables_are_what_the_result_files_give():
     """Every results block of the README and the docs pages is its result
     files' tables as docs/generate.py writes them (so no table is typed by
     hand), and each names the command that made it."""
-    run = subprocess.run([sys.executable, str(ROOT / "docs" / "generate.py"), "--check"], capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "docs" / "generate.py"), "--check"], capture_output=True, text=True
+    )
     assert run.returncode == 0, run.stdout + run.stderr
-    blocks = [b for page in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]
-              for b in re.findall(r"<!-- results: .*? -->\n(.*?)<!-- /results -->", page.read_text(), flags=re.S)]
-    assert blocks and all("*Made by `" in b and b.index("*Made by `") > 1 for b in blocks)  # results, then who made them
+    blocks = [
+        b
+        for page in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]
+        for b in re.findall(r"<!-- results: .*? -->\n(.*?)<!-- /results -->", page.read_text(), flags=re.S)
+    ]
+    assert blocks and all(
+        "*Made by `" in b and b.index("*Made by `") > 1 for b in blocks
+    )  # results, then who made them
 
 
 def test_a_run_records_its_command_versions_and_machine(tmp_path):

@@ -1,4 +1,5 @@
 """The windowed trial solver (aflc_gym.solver) against step-by-step muscle_step."""
+
 import subprocess
 import sys
 
@@ -46,8 +47,10 @@ def test_windows_solve_the_same_steps_as_muscle_step(model, n, soleus, random_tr
     steps = _step_by_step(monkeypatch, model, lmt, act, dt=DT, params=soleus)
     for field in ("force", "fiber_length", "fiber_velocity", "tendon_length"):
         a, b = getattr(window, field), getattr(steps, field)
-        scale = {"force": soleus.max_isometric_force, "fiber_velocity": 50 * soleus.max_contraction_velocity
-                 * soleus.optimal_fiber_length}.get(field, soleus.optimal_fiber_length)
+        scale = {
+            "force": soleus.max_isometric_force,
+            "fiber_velocity": 50 * soleus.max_contraction_velocity * soleus.optimal_fiber_length,
+        }.get(field, soleus.optimal_fiber_length)
         assert (a - b).abs().max().item() < 2e-5 * scale, field
 
 
@@ -88,13 +91,18 @@ def test_window_gradients_match_finite_differences(soleus):
     lmt, act = _abrupt(soleus, 4, steps=200, seed=3)
     gamma = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
     force = torch.tensor(18.0, dtype=torch.float64, requires_grad=True)
-    loss = lambda g, f: aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=soleus.replace(max_isometric_force=f),  # noqa: E731
-                                          gamma=g).force.pow(2).sum()
+
+    def loss(g, f):
+        params = soleus.replace(max_isometric_force=f)
+        return aflc_gym.simulate("aflc1", lmt, act, dt=DT, params=params, gamma=g).force.pow(2).sum()
+
     grads = torch.autograd.grad(loss(gamma, force), (gamma, force))
     h = 1e-6
     with torch.no_grad():
-        fd = ((loss(gamma + h, force) - loss(gamma - h, force)) / (2 * h),
-              (loss(gamma, force + h) - loss(gamma, force - h)) / (2 * h))
+        fd = (
+            (loss(gamma + h, force) - loss(gamma - h, force)) / (2 * h),
+            (loss(gamma, force + h) - loss(gamma, force - h)) / (2 * h),
+        )
     for got, want in zip(grads, fd):
         assert torch.isclose(got, want, rtol=1e-5), (float(got), float(want))
 
@@ -102,9 +110,22 @@ def test_window_gradients_match_finite_differences(soleus):
 def test_import_loads_no_compiler_no_peer_and_no_plotting():
     """``import aflc_gym`` loads what the core needs: torch's compiler, the
     oracle, the peers, Ray, matplotlib and SB3 load only when used."""
-    code = ("import sys, torch; before = set(sys.modules); import aflc_gym; "
-            "print(sorted(m for m in set(sys.modules) - before))")
+    code = (
+        "import sys, torch; before = set(sys.modules); import aflc_gym; "
+        "print(sorted(m for m in set(sys.modules) - before))"
+    )
     loaded = eval(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
-    forbidden = ("torch._inductor", "torch._dynamo", "torch._higher_order_ops", "opensim", "mujoco", "ray",
-                 "matplotlib", "stable_baselines3", "aflc_gym.compiled", "aflc_gym.exported", "aflc_gym.codegen")
+    forbidden = (
+        "torch._inductor",
+        "torch._dynamo",
+        "torch._higher_order_ops",
+        "opensim",
+        "mujoco",
+        "ray",
+        "matplotlib",
+        "stable_baselines3",
+        "aflc_gym.compiled",
+        "aflc_gym.exported",
+        "aflc_gym.codegen",
+    )
     assert not [m for m in loaded if m.startswith(forbidden)]

@@ -1,4 +1,5 @@
 """The speed command's peers (issue 11): OpenSim in one integrate call, MuJoCo's muscle actuator."""
+
 import platform
 
 import numpy as np
@@ -72,8 +73,23 @@ def test_mujoco_muscles_respond_to_the_excitation():
 
 @pytest.mark.slow  # times peers, or compiles
 def test_speed_prints_the_peers_side_by_side(capsys, tmp_path):
-    speed.main(["--models", "millard", "--sizes", "1", "16", "--steps", "20", "--repeats", "1", "--backends", "eager",
-                "--out", str(tmp_path)])
+    speed.main(
+        [
+            "--models",
+            "millard",
+            "--sizes",
+            "1",
+            "16",
+            "--steps",
+            "20",
+            "--repeats",
+            "1",
+            "--backends",
+            "eager",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     out = capsys.readouterr().out
     assert (tmp_path / "tables" / "rates.md").read_text() in out  # what it printed is what it kept
     assert "| millard | cpu | eager |" in out
@@ -95,7 +111,7 @@ def test_speed_prints_the_peers_side_by_side(capsys, tmp_path):
 
 
 def test_reused_runs_write_into_the_last_calls_trajectory():
-    (key, run), = speed.reused_runs(3, 20, ["eager"], ["cpu"]).items()
+    ((key, run),) = speed.reused_runs(3, 20, ["eager"], ["cpu"]).items()
     assert key == ("millard", "cpu", "eager", 3)
     first = run()
     where = first.force.data_ptr()
@@ -103,7 +119,7 @@ def test_reused_runs_write_into_the_last_calls_trajectory():
 
 
 def test_mixed_runs_give_each_muscle_its_own_trial():
-    (key, run), = speed.mixed_runs(3, 20, ["eager"], ["cpu"]).items()
+    ((key, run),) = speed.mixed_runs(3, 20, ["eager"], ["cpu"]).items()
     assert key == ("millard", "cpu", "eager", 3)
     _, lmt, act = run.__wrapped__.args  # a partial under torch.no_grad
     assert lmt.shape == act.shape == (20, 3)
@@ -134,11 +150,14 @@ def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode
         def counting(action):
             steps[key] = steps.get(key, 0) + 1
             return step(action)
+
         env.step = counting
         return env
 
-    jobs = {("single", 1): (lambda n: counted(gym.make("aflc_gym/ForceTracking-v0"), "single"), False),
-            ("vector", 3): (lambda n: counted(ForceTrackingVectorEnv(n), "vector"), True)}
+    jobs = {
+        ("single", 1): (lambda n: counted(gym.make("aflc_gym/ForceTracking-v0"), "single"), False),
+        ("vector", 3): (lambda n: counted(ForceTrackingVectorEnv(n), "vector"), True),
+    }
     # A first timing and two rounds, of a whole episode each for the single
     # env: it is reset before each (it refuses a step past its episode).
     rates, first = env_speed._rates(jobs, 4, 2, steps_one=env_speed.EPISODE_STEPS)
@@ -156,17 +175,27 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     import json
     import stat
 
-
     # A stand-in interpreter: MyoSuite lives in its own venv, absent here.
     fake = tmp_path / "python"
-    peer = {"env_id": env_speed.MYOSUITE_ENV, "rate": 2000.0, "muscles": 6, "substeps": 10, "timestep_s": 0.002,
-            "dofs": 1, "myosuite": "3.0.0", "mujoco": "4.0.1"}
+    peer = {
+        "env_id": env_speed.MYOSUITE_ENV,
+        "rate": 2000.0,
+        "muscles": 6,
+        "substeps": 10,
+        "timestep_s": 0.002,
+        "dofs": 1,
+        "myosuite": "3.0.0",
+        "mujoco": "4.0.1",
+    }
     fake.write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path}/argv\necho 'MyoSuite banner'\necho '{json.dumps(peer)}'\n")
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
     args = argparse.Namespace(myosuite_python=str(fake), steps=3, steps_one=7, repeats=2)
     kept = {}
-    env_speed._myosuite_peer(args, {("single env, gym.make, compiled step", 1): 3000.0},
-                             lambda section, text: (print(text), kept.setdefault(section, []).append(text)))
+    env_speed._myosuite_peer(
+        args,
+        {("single env, gym.make, compiled step", 1): 3000.0},
+        lambda section, text: (print(text), kept.setdefault(section, []).append(text)),
+    )
     out = capsys.readouterr().out
     assert "\n".join(kept["peer"]) in out
     assert "2e+03 env-steps/s" in out and "6 MuJoCo muscle actuators" in out
@@ -201,12 +230,47 @@ def test_baseline_times_this_tree_and_a_commit_in_processes_of_their_own(capsys)
 @pytest.mark.slow  # times fresh processes of two trees
 def test_baseline_runs_this_tree_beside_a_commit(capsys, tmp_path):
     """speed and env-speed --baseline: one row per configuration, both trees timed, and their ratio."""
-    speed.main(["--baseline", "HEAD", "--models", "millard", "--sizes", "1", "--steps", "5", "--repeats", "1",
-                "--out", str(tmp_path)])
-    env_speed.main(["--baseline", "HEAD", "--sizes", "1", "2", "--steps", "2", "--steps-one", "2", "--repeats", "1",
-                    "--out", str(tmp_path / "env")])
+    speed.main(
+        [
+            "--baseline",
+            "HEAD",
+            "--models",
+            "millard",
+            "--sizes",
+            "1",
+            "--steps",
+            "5",
+            "--repeats",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    env_speed.main(
+        [
+            "--baseline",
+            "HEAD",
+            "--sizes",
+            "1",
+            "2",
+            "--steps",
+            "2",
+            "--steps-one",
+            "2",
+            "--repeats",
+            "1",
+            "--out",
+            str(tmp_path / "env"),
+        ]
+    )
     out = capsys.readouterr().out
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and line.endswith("x |")]
-    assert [r[0] for r in rows] == ["| millard", "| ready, s", "| single env, gym.make", "| stimulation: single env, gym.make",
-                                    "| native vector env, numpy, num_envs=2", "| stimulation: native vector env, numpy, num_envs=2"]
+    assert [r[0] for r in rows] == [
+        "| millard",
+        "| ready, s",
+        "| single env, gym.make",
+        "| stimulation: single env, gym.make",
+        "| native vector env, numpy, num_envs=2",
+        "| stimulation: native vector env, numpy, num_envs=2",
+    ]
     assert all(float(r[-2]) > 0 and float(r[-3]) > 0 for r in rows)

@@ -1,5 +1,6 @@
 """The stimulation-tracking task: checkers, determinism, bad actions, and the plant's physiology
 (pulse timing, twitch fusion, the force-length shift at low rates, fatigue and recovery)."""
+
 import math
 import warnings
 
@@ -80,8 +81,11 @@ def test_bad_actions_raise_and_leave_the_state_alone():
     env = aflc_gym.StimulationTrackingVectorEnv(2)
     env.reset(seed=0)
     before = env.state
-    for bad, match in [(np.full((2, 1), 0.5), r"shape \(2, 2\)"), (np.full((2,), 0.5), r"shape \(2, 2\)"),
-                       (np.array([[0.5, np.nan], [0.5, 0.5]]), "NaN or inf")]:
+    for bad, match in [
+        (np.full((2, 1), 0.5), r"shape \(2, 2\)"),
+        (np.full((2,), 0.5), r"shape \(2, 2\)"),
+        (np.array([[0.5, np.nan], [0.5, 0.5]]), "NaN or inf"),
+    ]:
         with pytest.raises(ValueError, match=match):
             env.step(bad)
         assert env.state is before
@@ -95,14 +99,17 @@ def test_bad_actions_raise_and_leave_the_state_alone():
     np.testing.assert_array_equal(a.step(np.array([[2.0, -1.0]]))[0], b.step(np.array([[1.0, 0.0]]))[0])
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(model="aflc1"), "model must be one of hatze"),
-    (dict(max_rate_hz=150.0, physics_dt=0.01), "more than one pulse per physics step"),
-    (dict(release_s=0.001), "at least one physics step"),
-    (dict(fatigue_rate=-0.1), "fatigue_rate must be a finite number"),
-    (dict(coefficients={"recruitment": 0.5}), "set by the task's drive"),
-    (dict(plant=aflc_gym.Plant("millard", aflc_gym.MuscleParams.cat_soleus())), "plant model must be one of hatze"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(model="aflc1"), "model must be one of hatze"),
+        (dict(max_rate_hz=150.0, physics_dt=0.01), "more than one pulse per physics step"),
+        (dict(release_s=0.001), "at least one physics step"),
+        (dict(fatigue_rate=-0.1), "fatigue_rate must be a finite number"),
+        (dict(coefficients={"recruitment": 0.5}), "set by the task's drive"),
+        (dict(plant=aflc_gym.Plant("millard", aflc_gym.MuscleParams.cat_soleus())), "plant model must be one of hatze"),
+    ],
+)
 def test_invalid_configuration_names_the_problem(kwargs, match):
     with pytest.raises(ValueError, match=match):
         StimulationConfig(**kwargs)
@@ -125,7 +132,7 @@ def test_pulses_honour_any_rate_within_one_pulse(rate_hz):
         calcium.append(float(new.calcium[0, 0]))
     assert abs(pulses - rate_hz * seconds) <= 1
     # Calcium stays in [0, 1] and rises with every pulse.
-    assert 0 < min(calcium[len(calcium) // 2:]) and max(calcium) < 1
+    assert 0 < min(calcium[len(calcium) // 2 :]) and max(calcium) < 1
 
 
 def test_force_fuses_between_10_and_30_hz():
@@ -160,13 +167,16 @@ def test_force_length_optimum_moves_to_longer_lengths_at_low_rate():
 
 def test_fatigue_builds_with_pulses_and_recovers_at_rest():
     # Fast fatigue so that the test takes seconds: F = 0.1/s, R = 0.02/s.
-    env = aflc_gym.StimulationTrackingVectorEnv(2, control_dt=0.1, physics_dt=0.01, episode_steps=400,
-                                                fatigue_rate=0.1, recovery_rate=0.02)
+    env = aflc_gym.StimulationTrackingVectorEnv(
+        2, control_dt=0.1, physics_dt=0.01, episode_steps=400, fatigue_rate=0.1, recovery_rate=0.02
+    )
     env.reset(seed=0)
     full = torch.ones(2, 2)
     force = drive(env, full, 100)  # 10 s at 50 Hz, all units
     assert float(force[-1, 0]) < 0.6 * float(force[5, 0])  # falls over the train
-    np.testing.assert_allclose(env.state.drive.fitness, 0.02 / 0.12 + (1 - 0.02 / 0.12) * math.exp(-0.12 * 10), rtol=1e-4)
+    np.testing.assert_allclose(
+        env.state.drive.fitness, 0.02 / 0.12 + (1 - 0.02 / 0.12) * math.exp(-0.12 * 10), rtol=1e-4
+    )
     tired = float(force[-1, 1])
     rest = torch.tensor([[1.0, 1.0], [0.0, 0.0]])
     drive(env, rest, 150)  # env 1 rests 15 s; env 0 goes on
@@ -181,7 +191,10 @@ def test_fatigue_builds_with_pulses_and_recovers_at_rest():
 
 
 def test_reward_charges_delivered_charge():
-    a, b = aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=0.0), aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=1.0)
+    a, b = (
+        aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=0.0),
+        aflc_gym.StimulationTrackingVectorEnv(1, effort_weight=1.0),
+    )
     a.reset(seed=2), b.reset(seed=2)
     action = np.array([[0.5, 0.4]], np.float32)
     ra, rb = a.step(action)[1], b.step(action)[1]
@@ -231,7 +244,9 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
         action = torch.from_numpy(controller(obs.numpy()))
         for drive in (own, fewer):
             monkeypatch.setitem(task.DRIVES, "stimulation", drive)
-            unconverged[drive.newton_iterations] += int(task._step(env.config, model, env.state, action, stepped)[-1].sum())
+            unconverged[drive.newton_iterations] += int(
+                task._step(env.config, model, env.state, action, stepped)[-1].sum()
+            )
         monkeypatch.setitem(task.DRIVES, "stimulation", own)
         obs, *_ = env.step(action)
     assert own.newton_iterations > task.MAX_NEWTON_ITERATIONS

@@ -1,4 +1,5 @@
 """agents/sweep.py: Ray Tune over train.py on a local two-node Ray cluster."""
+
 import csv
 import os
 import signal
@@ -18,8 +19,15 @@ pytestmark = pytest.mark.slow  # starts Ray
 
 
 #: A few seconds of PPO per trial: episodes of 200 steps finish, so a score is logged.
-TINY = ["total_timesteps=1024", "num_envs=4", "n_steps=16", "batch_size=32", "n_epochs=1", "physics_backend=eager",
-        "checkpoint_every=256"]
+TINY = [
+    "total_timesteps=1024",
+    "num_envs=4",
+    "n_steps=16",
+    "batch_size=32",
+    "n_epochs=1",
+    "physics_backend=eager",
+    "checkpoint_every=256",
+]
 
 
 def _read(out: Path) -> list[dict]:
@@ -30,17 +38,34 @@ def _read(out: Path) -> list[dict]:
 def test_failures_are_reported_and_the_sweep_goes_on(tmp_path, cluster):
     out = tmp_path / "sweep"
     # batch_size 1 passes train.py's checks and crashes inside SB3's PPO; x is refused by train.py.
-    sweep.main(["--out", str(out), "--address", cluster.address, "--seeds", "0", "1",
-                "--grid", "batch_size=32,1,x", "--train", *(f for f in TINY if not f.startswith("batch_size"))])
+    sweep.main(
+        [
+            "--out",
+            str(out),
+            "--address",
+            cluster.address,
+            "--seeds",
+            "0",
+            "1",
+            "--grid",
+            "batch_size=32,1,x",
+            "--train",
+            *(f for f in TINY if not f.startswith("batch_size")),
+        ]
+    )
     rows = _read(out)
     done = [r for r in rows if r["status"] == "done"]
     refused = [r for r in rows if r["batch_size"] == "x"]
     crashed = [r for r in rows if r["batch_size"] == "1"]
     assert len(rows) == 6 and len(done) == 2 and all(r["batch_size"] == "32" for r in done)
     # Each failure names its cause; the rest of the sweep went on.
-    assert all(r["status"] == "error" and "train.py refused" in r["error"] and "invalid int value: 'x'" in r["error"]
-               for r in refused)
-    assert all(r["status"] == "error" and "batch_size" in r["error"] and "greater than 1" in r["error"] for r in crashed)
+    assert all(
+        r["status"] == "error" and "train.py refused" in r["error"] and "invalid int value: 'x'" in r["error"]
+        for r in refused
+    )
+    assert all(
+        r["status"] == "error" and "batch_size" in r["error"] and "greater than 1" in r["error"] for r in crashed
+    )
     for r in done:
         assert float(r["score"]) < 0 and int(r["timesteps"]) == 1024
         assert (Path(r["run"]) / "model.zip").is_file()  # the trainer's own checkpoint
@@ -50,8 +75,21 @@ def test_failures_are_reported_and_the_sweep_goes_on(tmp_path, cluster):
 
 def test_a_killed_sweep_resumes_on_both_nodes_without_redoing_finished_trials(tmp_path, cluster):
     out = tmp_path / "sweep"
-    cmd = [sys.executable, str(Path(sweep.__file__)), "--out", str(out), "--address", cluster.address,
-           "--seeds", "0", "1", "2", "3", "--train", *TINY]
+    cmd = [
+        sys.executable,
+        str(Path(sweep.__file__)),
+        "--out",
+        str(out),
+        "--address",
+        cluster.address,
+        "--seeds",
+        "0",
+        "1",
+        "2",
+        "3",
+        "--train",
+        *TINY,
+    ]
     driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     runs = out / "runs"
     deadline = time.monotonic() + 300
@@ -60,7 +98,9 @@ def test_a_killed_sweep_resumes_on_both_nodes_without_redoing_finished_trials(tm
         time.sleep(0.5)
     os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
-    finished = {p.parent.name: p.parent.joinpath("logs", "progress.csv").read_text() for p in runs.glob("*/train_time.json")}
+    finished = {
+        p.parent.name: p.parent.joinpath("logs", "progress.csv").read_text() for p in runs.glob("*/train_time.json")
+    }
     assert not (out / "sweep.csv").exists()
 
     sweep.main(["--out", str(out), "--address", cluster.address, "--resume"])

@@ -1,4 +1,5 @@
 """aflc-gym validate: each experiment on a small case, the CSV schema, and the command line."""
+
 import csv
 
 import numpy as np
@@ -30,9 +31,17 @@ def test_tetanic_refit_does_not_do_worse_than_the_preset_on_its_data_and_reports
     exp = validate.tetanic(tmp_path)
     rmse = {(m, q.split()[0], q.split()[2]): r for e, m, q, _, r, _ in exp.rows if q.split()[1:2] == ["rmse"]}
     for curve in ("active", "passive", "velocity"):
-        assert rmse[("fitted", curve, "fig_ScottBrownLoeb1996")] <= rmse[("preset", curve, "fig_ScottBrownLoeb1996")] + 1e-9
+        assert (
+            rmse[("fitted", curve, "fig_ScottBrownLoeb1996")]
+            <= rmse[("preset", curve, "fig_ScottBrownLoeb1996")] + 1e-9
+        )
     held_out = {(m, c, stem) for m, c, stem in rmse if stem != "fig_ScottBrownLoeb1996"}
-    expected = {(m, c, stem) for c, sources in validate.TETANIC_HELD_OUT.items() for stem, _ in sources for m in ("preset", "fitted")}
+    expected = {
+        (m, c, stem)
+        for c, sources in validate.TETANIC_HELD_OUT.items()
+        for stem, _ in sources
+        for m in ("preset", "fitted")
+    }
     assert held_out == expected | {("preset", "tendon", "fig_BrownScottLoeb1996_fig3")}
     # Each held-out point is a row, with its error.
     points = [r for r in exp.rows if r[2].startswith("active fig_BrownScottLoeb1996_fig7 x=")]
@@ -92,7 +101,10 @@ def test_the_shipped_scott1996_preset_is_what_the_tetanic_experiment_writes(tmp_
         a, b = dataclasses.asdict(getattr(written, curve)), dataclasses.asdict(getattr(shipped, curve))
         assert a.keys() == b.keys() and all(abs(a[k] - b[k]) < 1e-6 * max(1.0, abs(b[k])) for k in a), curve
         assert a != dataclasses.asdict(getattr(default, curve)), f"{curve} was not refitted"
-    assert shipped.tendon_force_length.stiffness_at_one_norm_force == default.tendon_force_length.stiffness_at_one_norm_force
+    assert (
+        shipped.tendon_force_length.stiffness_at_one_norm_force
+        == default.tendon_force_length.stiffness_at_one_norm_force
+    )
     assert shipped.max_isometric_force == default.max_isometric_force
 
 

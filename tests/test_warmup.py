@@ -1,4 +1,5 @@
 """aflc-gym warmup: what it compiles, and that a later process then loads it."""
+
 import subprocess
 import sys
 
@@ -10,8 +11,15 @@ from aflc_gym.warmup import Job
 
 def test_every_batch_size_shares_one_job_per_task_and_model():
     assert warmup.plan(["force", "stimulation"], [256, 1, 64], []) == [
-        Job("force", 1, ""), Job("force", 64, ""), Job("stimulation", 1, ""), Job("stimulation", 64, "")]
-    assert warmup.plan(["force"], [256], ["millard", "aflc2"]) == [Job("force", 256, "millard"), Job("force", 256, "aflc2")]
+        Job("force", 1, ""),
+        Job("force", 64, ""),
+        Job("stimulation", 1, ""),
+        Job("stimulation", 64, ""),
+    ]
+    assert warmup.plan(["force"], [256], ["millard", "aflc2"]) == [
+        Job("force", 256, "millard"),
+        Job("force", 256, "aflc2"),
+    ]
 
 
 CHILD = """

@@ -13,6 +13,7 @@ plus, for generated data, the seeds and the generator's version.
 Real recordings in this schema run through the same benchmark with
 ``aflc-gym benchmark --data DIR``; nothing is dropped or resampled.
 """
+
 from __future__ import annotations
 
 import csv
@@ -63,7 +64,13 @@ def write_trial(path: Path, time, mt_length, force, stimulus) -> None:
     with open(path, "w", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
         for row in zip(time, mt_length, force, stimulus):
-            f.write(",".join(fmt.format(v) for fmt, v in zip(_FORMATS, (float(row[0]), float(row[1]), float(row[2]), int(row[3])))) + "\n")
+            f.write(
+                ",".join(
+                    fmt.format(v)
+                    for fmt, v in zip(_FORMATS, (float(row[0]), float(row[1]), float(row[2]), int(row[3])))
+                )
+                + "\n"
+            )
 
 
 def write_manifest(path: Path, manifest: dict) -> None:
@@ -105,8 +112,10 @@ def _read_csv(path: Path) -> np.ndarray:
         raise DataError(f"{path}, line {bad[0] + 3}, column 'time_s': time {t[bad[0] + 1]} does not increase")
     uneven = np.flatnonzero(np.abs(steps - steps[0]) > 1e-6 * max(1.0, abs(steps[0])) + 1e-9)
     if len(uneven):
-        raise DataError(f"{path}, line {uneven[0] + 3}, column 'time_s': sampling is not uniform "
-                        f"(step {steps[uneven[0]]:g} s, first step {steps[0]:g} s); resample before loading")
+        raise DataError(
+            f"{path}, line {uneven[0] + 3}, column 'time_s': sampling is not uniform "
+            f"(step {steps[uneven[0]]:g} s, first step {steps[0]:g} s); resample before loading"
+        )
     bad = np.flatnonzero(out[:, 1] <= 0)
     if len(bad):
         raise DataError(f"{path}, line {bad[0] + 2}, column 'mt_length_m': length must be positive")
@@ -134,13 +143,17 @@ def load(directory) -> tuple[dict, list[Recording]]:
     if not isinstance(manifest["synthetic"], bool):
         raise DataError(f"{mpath}: 'synthetic' must be true or false, got {manifest['synthetic']!r}")
     if not isinstance(manifest["trials"], list) or not manifest["trials"]:
-        raise DataError(f"{mpath}: 'trials' must be a non-empty list of trial objects, got {type(manifest['trials']).__name__}")
+        raise DataError(
+            f"{mpath}: 'trials' must be a non-empty list of trial objects, got {type(manifest['trials']).__name__}"
+        )
     muscle = muscle_params(manifest, mpath)
     recordings = []
     for k, entry in enumerate(manifest["trials"]):
         where = f"{mpath}: trials[{k}]"
         if not isinstance(entry, dict):
-            raise DataError(f"{where}: expected an object with file, displacement_mm, stimulation, rate_hz; got {entry!r}")
+            raise DataError(
+                f"{where}: expected an object with file, displacement_mm, stimulation, rate_hz; got {entry!r}"
+            )
         for key in ("file", "displacement_mm", "stimulation", "rate_hz"):
             if key not in entry:
                 raise DataError(f"{where}: missing '{key}'")
@@ -164,8 +177,11 @@ def load(directory) -> tuple[dict, list[Recording]]:
         hint = unit_hint(float(data[longest, 1]), muscle)
         if hint:
             raise DataError(f"{path}, line {longest + 2}, column 'mt_length_m': {data[longest, 1]:g} is {hint}")
-        recordings.append(Recording(Path(entry["file"]).stem, numbers["displacement_mm"], entry["stimulation"],
-                                    numbers["rate_hz"], *data.T))
+        recordings.append(
+            Recording(
+                Path(entry["file"]).stem, numbers["displacement_mm"], entry["stimulation"], numbers["rate_hz"], *data.T
+            )
+        )
     return manifest, recordings
 
 

@@ -10,6 +10,7 @@ RMSE is in percent of f_o (the paper's normalisation did not survive
 extraction; f_o is this project's choice) and, for comparison, in percent of
 the trial's peak measured force.
 """
+
 from __future__ import annotations
 
 import time
@@ -26,7 +27,10 @@ from .dataset import DataError, Recording
 MODELS = ("millard", "aflc1", "aflc2")
 GAMMAS = np.round(np.arange(0.0, 0.5001, 0.01), 2)
 #: Paper's bounds on RMSE (%), by displacement (Sect. 3).
-PAPER_BOUNDS = {1.0: {"millard": 3.35, "aflc1": 2.47, "aflc2": 2.82}, 8.0: {"millard": 16.59, "aflc1": 13.98, "aflc2": 13.81}}
+PAPER_BOUNDS = {
+    1.0: {"millard": 3.35, "aflc1": 2.47, "aflc2": 2.82},
+    8.0: {"millard": 16.59, "aflc1": 13.98, "aflc2": 13.81},
+}
 PAPER_AFLC2_OVER_AFLC1 = 17.0
 
 
@@ -37,6 +41,7 @@ def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.
     ~1e-14 in f; the nearer end where the target is outside [f(lo), f(hi)].
     A few rounds of f where bisection took 50-60: a feedforward controller
     inverts its model every control step."""
+
     def residual(x):
         f, slope = value_and_slope(x)
         return f - target, slope
@@ -44,8 +49,15 @@ def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.
     r_lo, r_hi = residual(lo)[0], residual(hi)[0]
     low, high = r_lo >= 0, r_hi < 0
     eps = torch.finfo(target.dtype).eps
-    x = _increasing_root(residual, 0.5 * (lo + hi), lo, hi, r_lo, low | high,
-                         lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= 4 * eps * b.abs().clamp_min(1.0)))
+    x = _increasing_root(
+        residual,
+        0.5 * (lo + hi),
+        lo,
+        hi,
+        r_lo,
+        low | high,
+        lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= 4 * eps * b.abs().clamp_min(1.0)),
+    )
     return torch.where(low, lo, torch.where(high, hi, x))
 
 
@@ -104,11 +116,15 @@ def pair_trials(recordings: list[Recording]) -> tuple[list[Recording], list[Reco
     for r in moving:
         key = (r.stimulation, r.rate_hz)
         if key not in iso:
-            raise DataError(f"{r.name}: no isometric (0 mm) trial with {r.stimulation} stimulation at {r.rate_hz:g} Hz to invert")
+            raise DataError(
+                f"{r.name}: no isometric (0 mm) trial with {r.stimulation} stimulation at {r.rate_hz:g} Hz to invert"
+            )
         i = iso[key]
         if len(i.time) != len(r.time) or abs(i.dt - r.dt) > 1e-9:
-            raise DataError(f"{r.name}: {len(r.time)} samples every {r.dt:g} s, but its isometric trial {i.name} has "
-                            f"{len(i.time)} every {i.dt:g} s; they must match sample for sample")
+            raise DataError(
+                f"{r.name}: {len(r.time)} samples every {r.dt:g} s, but its isometric trial {i.name} has "
+                f"{len(i.time)} every {i.dt:g} s; they must match sample for sample"
+            )
         pairs.append(i)
     return pairs, moving
 
@@ -150,7 +166,17 @@ def run(recordings: list[Recording], params: MuscleParams, progress=None) -> Res
             errors = rmse_percent(traces[(source, model)], measured, fo)
             errors_peak = rmse_percent(traces[(source, model)], measured, peak)
             for r, e, ep in zip(moving, errors, errors_peak):
-                rmse.append((r.displacement_mm, r.stimulation, r.rate_hz, model, source if source == "millard" else "own", e, ep))
+                rmse.append(
+                    (
+                        r.displacement_mm,
+                        r.stimulation,
+                        r.rate_hz,
+                        model,
+                        source if source == "millard" else "own",
+                        e,
+                        ep,
+                    )
+                )
 
     sweep = []
     n, g = len(moving), len(GAMMAS)

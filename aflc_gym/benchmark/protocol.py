@@ -6,6 +6,7 @@ Three groups of six trials: the musculotendon held at a reference length
 at random rates with those means. Every choice the papers leave open is a
 named default here.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

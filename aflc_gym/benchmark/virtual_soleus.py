@@ -26,6 +26,7 @@ none of the three being compared:
    (Allen, Lamb & Westerblad 2008). Rates chosen.
 5. **Sensor noise.** Gaussian, ``NOISE_FO`` × f_o, seeded per trial.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -77,7 +78,5 @@ def measured_force(trials: list[Trial]) -> np.ndarray:
     gamma = np.stack([free_calcium(tr) for tr in trials], 1)
     with torch.no_grad():
         force = simulate("hatze", lmt, gamma, dt=DT, params=VIRTUAL_SOLEUS).force.numpy()
-    noise = np.stack(
-        [np.random.default_rng(tr.length_seed + 7).normal(0.0, NOISE_FO, len(lmt)) for tr in trials], 1
-    )
+    noise = np.stack([np.random.default_rng(tr.length_seed + 7).normal(0.0, NOISE_FO, len(lmt)) for tr in trials], 1)
     return force + noise * VIRTUAL_SOLEUS.max_isometric_force

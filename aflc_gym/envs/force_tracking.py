@@ -53,6 +53,7 @@ Actions outside [0, 1] are clipped; a NaN or infinite action raises
 ``ValueError`` and leaves the state as it was. ``device`` is checked when the
 env is made (a CUDA device without CUDA raises ``ValueError`` there).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -118,8 +119,10 @@ def _device(device) -> torch.device:
     if d.type not in ("cpu", "cuda"):
         raise ValueError(f"device {device!r}: the environments run on 'cpu' or 'cuda' (e.g. 'cuda:1'), not {d.type}")
     if d.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r}: CUDA is not available (torch {torch.__version__} "
-                         f"{'has no CUDA support' if torch.version.cuda is None else 'finds no GPU'})")
+        raise ValueError(
+            f"device {device!r}: CUDA is not available (torch {torch.__version__} "
+            f"{'has no CUDA support' if torch.version.cuda is None else 'finds no GPU'})"
+        )
     if d.type == "cuda" and d.index is not None and d.index >= torch.cuda.device_count():
         raise ValueError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) present")
     return d
@@ -146,8 +149,9 @@ def _render(history, cfg: TaskConfig) -> np.ndarray:
 
     t, target, force, *drive = (np.array(x) for x in zip(*history))
     traces = TRACES[cfg.drive_name]
-    fig, (ax, *axes) = plt.subplots(1 + len(traces), 1, figsize=(6, 3 + len(traces)), sharex=True, dpi=80,
-                                    height_ratios=[3] + [1] * len(traces))
+    fig, (ax, *axes) = plt.subplots(
+        1 + len(traces), 1, figsize=(6, 3 + len(traces)), sharex=True, dpi=80, height_ratios=[3] + [1] * len(traces)
+    )
     ax.plot(t, target, "k--", label="target")
     ax.plot(t, force, "C0", label="force")
     ax.set_ylabel("tendon force (N)")
@@ -169,7 +173,12 @@ def record(cfg: TaskConfig, s: task.TaskState, i: int = 0):
     """(time s, target N, force N, *TRACES values) of environment ``i`` now:
     one frame of what ``render`` plots."""
     k = int(s.step[i])
-    return (k * cfg.control_dt, float(s.target[i, k]), float(s.force[i]), *(f(cfg, s, i) for *_, f in TRACES[cfg.drive_name]))
+    return (
+        k * cfg.control_dt,
+        float(s.target[i, k]),
+        float(s.force[i]),
+        *(f(cfg, s, i) for *_, f in TRACES[cfg.drive_name]),
+    )
 
 
 class ForceTrackingVectorEnv(VectorEnv):
@@ -184,8 +193,14 @@ class ForceTrackingVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 10}
     config_class = TaskConfig
 
-    def __init__(self, num_envs: int = 1, device: str | torch.device = "cpu", output: str = "numpy",
-                 render_mode: str | None = None, **task_kwargs):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        device: str | torch.device = "cpu",
+        output: str = "numpy",
+        render_mode: str | None = None,
+        **task_kwargs,
+    ):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if output not in _OUTPUTS:
@@ -216,7 +231,9 @@ class ForceTrackingVectorEnv(VectorEnv):
         fresh = task.reset(self.config, self._gen, self.num_envs, self.device)
         mask = None if options is None else options.get("reset_mask")
         if mask is not None and self.state is not None:
-            mask = torch.as_tensor(np.asarray(mask, dtype=bool) if not isinstance(mask, torch.Tensor) else mask, device=self.device)
+            mask = torch.as_tensor(
+                np.asarray(mask, dtype=bool) if not isinstance(mask, torch.Tensor) else mask, device=self.device
+            )
             fresh = task.merge(mask, fresh, self.state)
         self.state = fresh
         if self.render_mode:
@@ -331,8 +348,10 @@ def make_sb3_vec_env(num_envs: int, task: str = "force", **kwargs) -> "SB3VecEnv
     except ModuleNotFoundError as e:
         if (e.name or "").partition(".")[0] != "stable_baselines3":
             raise
-        raise ModuleNotFoundError("make_sb3_vec_env needs stable-baselines3; install it with: "
-                                  "pip install 'aflc-gym[rl]' (or pip install stable-baselines3)") from None
+        raise ModuleNotFoundError(
+            "make_sb3_vec_env needs stable-baselines3; install it with: "
+            "pip install 'aflc-gym[rl]' (or pip install stable-baselines3)"
+        ) from None
     return SB3VecEnv(VECTOR_ENVS[task](num_envs, output="numpy", **kwargs))
 
 
@@ -350,11 +369,18 @@ def _keywords_in_signature(env_class, config_class) -> None:
     """Show ``config_class``'s fields as ``env_class``'s keywords in its
     signature (``help()``, ``inspect.signature``, IDEs), after its own arguments."""
     own = list(inspect.signature(env_class.__init__).parameters.values())[1:]
-    task = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=f.type, default=_default(f))
-            for f in dataclasses.fields(config_class) if f.init]
+    task = [
+        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=f.type, default=_default(f))
+        for f in dataclasses.fields(config_class)
+        if f.init
+    ]
     env_class.__signature__ = inspect.Signature([p for p in own if p.kind is not p.VAR_KEYWORD] + task)
 
 
-for _env, _config in ((ForceTrackingVectorEnv, TaskConfig), (ForceTrackingEnv, TaskConfig),
-                      (StimulationTrackingVectorEnv, StimulationConfig), (StimulationTrackingEnv, StimulationConfig)):
+for _env, _config in (
+    (ForceTrackingVectorEnv, TaskConfig),
+    (ForceTrackingEnv, TaskConfig),
+    (StimulationTrackingVectorEnv, StimulationConfig),
+    (StimulationTrackingEnv, StimulationConfig),
+):
     _keywords_in_signature(_env, _config)

@@ -12,6 +12,7 @@ left out of the time.
 
     python myosuite_rate.py ENV_ID STEPS REPEATS
 """
+
 import json
 import statistics
 import sys
@@ -39,9 +40,16 @@ def main(env_id: str, steps: int, repeats: int) -> dict:
                 env.reset()
         times.append(elapsed)
     u = env.unwrapped
-    return {"env_id": env_id, "rate": steps / statistics.median(times), "muscles": int(u.mj_model.nu),
-            "substeps": int(u.frame_skip), "timestep_s": float(u.mj_model.opt.timestep),
-            "dofs": int(u.mj_model.nv), "myosuite": myosuite.__version__, "mujoco": mujoco.__version__}
+    return {
+        "env_id": env_id,
+        "rate": steps / statistics.median(times),
+        "muscles": int(u.mj_model.nu),
+        "substeps": int(u.frame_skip),
+        "timestep_s": float(u.mj_model.opt.timestep),
+        "dofs": int(u.mj_model.nv),
+        "myosuite": myosuite.__version__,
+        "mujoco": mujoco.__version__,
+    }
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 The physics runs as one batched call; only the list of per-environment info
 dicts, which SB3's API requires, is built per environment.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,7 +38,10 @@ class SB3VecEnv(VecEnv):
         if "final_obs" in infos:
             final = infos["final_obs"]
             for i in np.flatnonzero(infos["_final_obs"]):
-                out[i] = {"terminal_observation": final[i], "TimeLimit.truncated": bool(truncated[i] and not terminated[i])}
+                out[i] = {
+                    "terminal_observation": final[i],
+                    "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                }
         return obs, reward.astype(np.float32), dones, out
 
     def close(self) -> None:

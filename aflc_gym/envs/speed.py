@@ -26,6 +26,7 @@ virtual environment (its pins clash with this stack's):
     python3 -m venv .myosuite && .myosuite/bin/pip install myosuite==3.0.0
     aflc-gym env-speed --myosuite-python .myosuite/bin/python
 """
+
 from __future__ import annotations
 
 import argparse
@@ -112,9 +113,12 @@ def _against_baseline(args, say) -> None:
     """Print the default envs' env-steps/s of this tree and of ``args.baseline``, and MyoSuite's if asked."""
     config = {"sizes": [n for n in args.sizes if n > 1], "steps": args.steps, "steps_one": args.steps_one}
     ours, base = against_baseline(args.baseline, _BASELINE_CHILD, config, args.repeats, "aflc-gym env-speed")
-    say("baseline", f"\ndefault (eager) envs, env-steps per second, median of {args.repeats} rounds, each a fresh process per tree "
-          f"({args.steps_one} steps of one env, {args.steps} of a batch; torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads); ready: seconds from the start of a fresh process to its first step's return\n")
+    say(
+        "baseline",
+        f"\ndefault (eager) envs, env-steps per second, median of {args.repeats} rounds, each a fresh process per tree "
+        f"({args.steps_one} steps of one env, {args.steps} of a batch; torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads); ready: seconds from the start of a fresh process to its first step's return\n",
+    )
     say("baseline", f"| environment | this tree | {args.baseline} | ratio |\n|---|---|---|---|")
     for key in ours:
         say("baseline", f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
@@ -139,25 +143,57 @@ def _steps(env, action, steps: int) -> None:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="aflc-gym env-speed", description=__doc__,
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="aflc-gym env-speed", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 4096, 16384], help="numbers of environments")
-    ap.add_argument("--steps", type=int, default=20, help=f"control steps per timing of a batch, at most {EPISODE_STEPS}")
-    ap.add_argument("--steps-one", type=int, default=100,
-                    help=f"control steps per timing of one env (num_envs=1) and of the MyoSuite peer, at most {EPISODE_STEPS}")
-    ap.add_argument("--repeats", type=int, default=3, help="rounds of timings, each over every configuration; the median is reported")
-    ap.add_argument("--sync-max", type=int, default=64,
-                    help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step")
-    ap.add_argument("--myosuite-python", metavar="PYTHON",
-                    help="interpreter of a virtual environment with MyoSuite, to time it as a peer (see above)")
-    ap.add_argument("--baseline", metavar="REF",
-                    help="instead, time the default (eager) envs of this tree against git commit REF, each in fresh "
-                         "processes, rounds alternating, and print both and their ratio (and MyoSuite's, if given)")
-    ap.add_argument("--out", type=Path, default=Path("results/env_speed"),
-                    help="folder for the printed tables (tables/*.md) and the run's run.json")
+    ap.add_argument(
+        "--steps", type=int, default=20, help=f"control steps per timing of a batch, at most {EPISODE_STEPS}"
+    )
+    ap.add_argument(
+        "--steps-one",
+        type=int,
+        default=100,
+        help=f"control steps per timing of one env (num_envs=1) and of the MyoSuite peer, at most {EPISODE_STEPS}",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="rounds of timings, each over every configuration; the median is reported",
+    )
+    ap.add_argument(
+        "--sync-max",
+        type=int,
+        default=64,
+        help="largest num_envs for SyncVectorEnv: it costs num_envs single-env steps per step",
+    )
+    ap.add_argument(
+        "--myosuite-python",
+        metavar="PYTHON",
+        help="interpreter of a virtual environment with MyoSuite, to time it as a peer (see above)",
+    )
+    ap.add_argument(
+        "--baseline",
+        metavar="REF",
+        help="instead, time the default (eager) envs of this tree against git commit REF, each in fresh "
+        "processes, rounds alternating, and print both and their ratio (and MyoSuite's, if given)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/env_speed"),
+        help="folder for the printed tables (tables/*.md) and the run's run.json",
+    )
     args = ap.parse_args(argv)
-    if not (1 <= args.steps <= EPISODE_STEPS and 1 <= args.steps_one <= EPISODE_STEPS) or args.repeats < 1 or min(args.sizes) < 1:
-        ap.error(f"--steps and --steps-one must be 1 to {EPISODE_STEPS} (one force-tracking episode), --repeats and --sizes positive")
+    if (
+        not (1 <= args.steps <= EPISODE_STEPS and 1 <= args.steps_one <= EPISODE_STEPS)
+        or args.repeats < 1
+        or min(args.sizes) < 1
+    ):
+        ap.error(
+            f"--steps and --steps-one must be 1 to {EPISODE_STEPS} (one force-tracking episode), --repeats and --sizes positive"
+        )
     if args.myosuite_python and not (shutil.which(args.myosuite_python) or os.access(args.myosuite_python, os.X_OK)):
         ap.error(f"--myosuite-python {args.myosuite_python}: no such executable (the python of a venv with MyoSuite)")
     writable_dir(args.out)
@@ -176,7 +212,10 @@ def main(argv=None):
 
     variants = {
         "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),
-        "single env, gym.make, compiled step": (lambda n: gym.make("aflc_gym/ForceTracking-v0", backend="compile"), False),
+        "single env, gym.make, compiled step": (
+            lambda n: gym.make("aflc_gym/ForceTracking-v0", backend="compile"),
+            False,
+        ),
         "native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n), False),
         "native vector env, torch": (lambda n: ForceTrackingVectorEnv(n, output="torch"), True),
         "native vector env, numpy, compiled step": (lambda n: ForceTrackingVectorEnv(n, backend="compile"), False),
@@ -184,25 +223,39 @@ def main(argv=None):
         "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
         "stimulation: single env, gym.make": (lambda n: gym.make("aflc_gym/StimulationTracking-v0"), False),
         "stimulation: single env, gym.make, compiled step": (
-            lambda n: gym.make("aflc_gym/StimulationTracking-v0", backend="compile"), False),
+            lambda n: gym.make("aflc_gym/StimulationTracking-v0", backend="compile"),
+            False,
+        ),
         "stimulation: native vector env, numpy": (lambda n: StimulationTrackingVectorEnv(n), False),
         "stimulation: native vector env, numpy, compiled step": (
-            lambda n: StimulationTrackingVectorEnv(n, backend="compile"), False),
+            lambda n: StimulationTrackingVectorEnv(n, backend="compile"),
+            False,
+        ),
     }
-    jobs = {(name, n): variants[name] for name in variants for n in args.sizes
-            if not (name.startswith("Sync") and n > args.sync_max) and not ("single env" in name and n != 1)}
+    jobs = {
+        (name, n): variants[name]
+        for name in variants
+        for n in args.sizes
+        if not (name.startswith("Sync") and n > args.sync_max) and not ("single env" in name and n != 1)
+    }
     rates, first = _rates(jobs, args.steps, args.repeats, args.steps_one)
 
-    say("rates", f"\nenv-steps per second (force: control step 10 ms, 10 physics steps each; stimulation: 20 ms, 8 physics "
-          f"steps each), median of {args.repeats} x {args.steps} steps ({args.steps_one} for num_envs=1) "
-          f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
+    say(
+        "rates",
+        f"\nenv-steps per second (force: control step 10 ms, 10 physics steps each; stimulation: 20 ms, 8 physics "
+        f"steps each), median of {args.repeats} x {args.steps} steps ({args.steps_one} for num_envs=1) "
+        f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n",
+    )
     say("rates", "| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
     say("rates", "|---|" + "---|" * len(args.sizes))
     for name in variants:
         cells = [f"{rates[(name, n)]:.3g}" if (name, n) in rates else "not run" for n in args.sizes]
         say("rates", f"| {name} | " + " | ".join(cells) + " |")
-    say("first_timing", f"\nfirst timing ({args.steps} steps, {args.steps_one} for num_envs=1), s: compilation, or loading it from "
-          "the disk cache (torch's; aflc-gym's for one env on CPU); one compile serves every num_envs from 2\n")
+    say(
+        "first_timing",
+        f"\nfirst timing ({args.steps} steps, {args.steps_one} for num_envs=1), s: compilation, or loading it from "
+        "the disk cache (torch's; aflc-gym's for one env on CPU); one compile serves every num_envs from 2\n",
+    )
     say("first_timing", "| environment | " + " | ".join(f"num_envs={n}" for n in args.sizes) + " |")
     say("first_timing", "|---|" + "---|" * len(args.sizes))
     for name in (name for name in variants if "compiled" in name):
@@ -210,22 +263,46 @@ def main(argv=None):
         say("first_timing", f"| {name} | " + " | ".join(cells) + " |")
     n = max(args.sizes)
     reset_s = _reset_seconds(ForceTrackingVectorEnv(n), 1)
-    say("notes", f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
-          f"An episode is {EPISODE_STEPS} steps, so it adds {100 * reset_s / (EPISODE_STEPS * n / rates[('native vector env, numpy', n)]):.1f} % "
-          f"to eager stepping.")
-    reset_one, compiled = _reset_seconds(gym.make("aflc_gym/ForceTracking-v0"), 5), ("single env, gym.make, compiled step", 1)
-    say("notes", f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
-          + (f": {100 * reset_one / (EPISODE_STEPS / rates[compiled]):.0f} % of an episode's {EPISODE_STEPS} compiled steps."
-             if compiled in rates else "."))
+    say(
+        "notes",
+        f"\nA reset (new episodes) of all {n} native envs takes {reset_s * 1e3:.0f} ms; the rates above exclude it. "
+        f"An episode is {EPISODE_STEPS} steps, so it adds {100 * reset_s / (EPISODE_STEPS * n / rates[('native vector env, numpy', n)]):.1f} % "
+        f"to eager stepping.",
+    )
+    reset_one, compiled = (
+        _reset_seconds(gym.make("aflc_gym/ForceTracking-v0"), 5),
+        ("single env, gym.make, compiled step", 1),
+    )
+    say(
+        "notes",
+        f"A reset of the single env takes {reset_one * 1e3:.1f} ms (median of 5; the rates above exclude it)"
+        + (
+            f": {100 * reset_one / (EPISODE_STEPS / rates[compiled]):.0f} % of an episode's {EPISODE_STEPS} compiled steps."
+            if compiled in rates
+            else "."
+        ),
+    )
     if ("single env, gym.make", 1) in rates:
-        say("notes", f"single env, gym.make: compiled step {rates[('single env, gym.make, compiled step', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager")
+        say(
+            "notes",
+            f"single env, gym.make: compiled step {rates[('single env, gym.make, compiled step', 1)] / rates[('single env, gym.make', 1)]:.0f}x eager",
+        )
     for eager in ("native vector env, numpy", "stimulation: native vector env, numpy"):
-        say("notes", f"{eager} at num_envs={n}: compiled step {rates[(eager + ', compiled step', n)] / rates[(eager, n)]:.2g}x eager")
+        say(
+            "notes",
+            f"{eager} at num_envs={n}: compiled step {rates[(eager + ', compiled step', n)] / rates[(eager, n)]:.2g}x eager",
+        )
     sync = max((v for (name, _), v in rates.items() if name.startswith("Sync")), default=None)
     for name in ("native vector env, numpy", "native vector env, numpy, compiled step"):
         if sync is not None:
-            say("notes", f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)")
-    say("notes", f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.")
+            say(
+                "notes",
+                f"{name} at num_envs={n}: {rates[(name, n)] / sync:.0f}x the best SyncVectorEnv rate ({sync:.3g} env-steps/s)",
+            )
+    say(
+        "notes",
+        f"SyncVectorEnv beyond num_envs={args.sync_max} is not run: it steps one env at a time, so its rate is flat in num_envs.",
+    )
     if args.myosuite_python:
         _myosuite_peer(args, rates, say)
     write_run(args.out, command, report)
@@ -238,19 +315,31 @@ MYOSUITE_ENV = "myoElbowPose1D6MRandom-v0"
 
 def _myosuite_peer(args, rates, say):
     """Time MyoSuite's env in its own interpreter, and print it beside ours."""
-    run = subprocess.run([args.myosuite_python, str(Path(__file__).with_name("myosuite_rate.py")), MYOSUITE_ENV,
-                          str(args.steps_one), str(args.repeats)], capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            args.myosuite_python,
+            str(Path(__file__).with_name("myosuite_rate.py")),
+            MYOSUITE_ENV,
+            str(args.steps_one),
+            str(args.repeats),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if run.returncode != 0:
         raise SystemExit(f"the MyoSuite peer failed ({args.myosuite_python}):\n{run.stderr[-2000:]}")
     peer = json.loads(run.stdout.strip().splitlines()[-1])
     ours = TaskConfig()
-    say("peer", f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
-          f"its gym.make: {peer['rate']:.3g} env-steps/s. Its step: {peer['muscles']} MuJoCo muscle actuators "
-          f"(rigid tendons: force from length and velocity, no tendon compliance, no solve), rigid-body dynamics of "
-          f"{peer['dofs']} joint, {peer['substeps']} sub-steps of {peer['timestep_s'] * 1e3:g} ms, float64, its "
-          f"observation and reward in numpy. Ours: 1 muscle with an elastic, damped tendon (a Newton solve for the "
-          f"fiber length every sub-step), no skeleton, {ours.substeps} sub-steps of {ours.physics_dt * 1e3:g} ms, float32, "
-          f"observation and reward in torch.")
+    say(
+        "peer",
+        f"\nPeer, same run: MyoSuite {peer['myosuite']} `{peer['env_id']}` (MuJoCo {peer['mujoco']}), single env from "
+        f"its gym.make: {peer['rate']:.3g} env-steps/s. Its step: {peer['muscles']} MuJoCo muscle actuators "
+        f"(rigid tendons: force from length and velocity, no tendon compliance, no solve), rigid-body dynamics of "
+        f"{peer['dofs']} joint, {peer['substeps']} sub-steps of {peer['timestep_s'] * 1e3:g} ms, float64, its "
+        f"observation and reward in numpy. Ours: 1 muscle with an elastic, damped tendon (a Newton solve for the "
+        f"fiber length every sub-step), no skeleton, {ours.substeps} sub-steps of {ours.physics_dt * 1e3:g} ms, float32, "
+        f"observation and reward in torch.",
+    )
     for name in ("single env, gym.make", "single env, gym.make, compiled step"):
         if (name, 1) in rates:
             say("peer", f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")

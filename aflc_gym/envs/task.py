@@ -40,6 +40,7 @@ random) times the force the nominal muscle makes at full drive (u = 1, or
 the maximum rate at full recruitment, fresh) at rest at the current MT
 length, so every target is reachable by a fresh muscle.
 """
+
 from __future__ import annotations
 
 import functools
@@ -51,7 +52,15 @@ from typing import Callable, ClassVar, NamedTuple
 import torch
 
 from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
-from ..models import MAX_NEWTON_ITERATIONS, MuscleState, activation_steps, at_rest, get_model, muscle_tensors, newton_step
+from ..models import (
+    MAX_NEWTON_ITERATIONS,
+    MuscleState,
+    activation_steps,
+    at_rest,
+    get_model,
+    muscle_tensors,
+    newton_step,
+)
 from ..params import MuscleParams
 from ..simulation import as_seconds, coupling_coefficients, solve_trial
 
@@ -131,26 +140,47 @@ class TaskConfig:
             object.__setattr__(self, name, as_seconds(name, getattr(self, name)))
         ratio = self.control_dt / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})")
+            raise ValueError(
+                f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})"
+            )
         for name in ("episode_steps", "preview_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < (1 if name == "episode_steps" else 0):
-                raise ValueError(f"{name} must be a {'positive' if name == 'episode_steps' else 'non-negative'} integer, got {v!r}")
+                raise ValueError(
+                    f"{name} must be a {'positive' if name == 'episode_steps' else 'non-negative'} integer, got {v!r}"
+                )
         # A single kind given as a string is one kind, not its letters.
         object.__setattr__(self, "targets", (self.targets,) if isinstance(self.targets, str) else tuple(self.targets))
         bad = [t for t in self.targets if t not in TARGET_KINDS]
         if not self.targets or bad:
             raise ValueError(f"targets must be a non-empty subset of {TARGET_KINDS}, got {self.targets!r}")
-        displacements = self.displacement_mm if isinstance(self.displacement_mm, (tuple, list)) else (self.displacement_mm,)
+        displacements = (
+            self.displacement_mm if isinstance(self.displacement_mm, (tuple, list)) else (self.displacement_mm,)
+        )
         if not displacements or not all(isinstance(d, (int, float)) and 0 <= d <= 20 for d in displacements):
-            raise ValueError(f"displacement_mm must be in [0, 20] mm, or a tuple of such values, got {self.displacement_mm!r}")
-        object.__setattr__(self, "displacement_mm", tuple(float(d) for d in displacements) if isinstance(self.displacement_mm, (tuple, list)) else float(self.displacement_mm))
-        for name, hi in (("effort_weight", math.inf), ("randomize", 0.5),
-                         ("randomize_coefficients", 1.0), ("length_change_hz", 50.0)):
+            raise ValueError(
+                f"displacement_mm must be in [0, 20] mm, or a tuple of such values, got {self.displacement_mm!r}"
+            )
+        object.__setattr__(
+            self,
+            "displacement_mm",
+            tuple(float(d) for d in displacements)
+            if isinstance(self.displacement_mm, (tuple, list))
+            else float(self.displacement_mm),
+        )
+        for name, hi in (
+            ("effort_weight", math.inf),
+            ("randomize", 0.5),
+            ("randomize_coefficients", 1.0),
+            ("length_change_hz", 50.0),
+        ):
             _check_number(name, getattr(self, name), 0, hi)
         if self.backend not in STEPS:
             raise ValueError(f"backend must be one of {', '.join(STEPS)}, got {self.backend!r}")
-        for model, coefficients in {self.model: self.coefficients, self.plant_spec.model: self.plant_spec.coefficients}.items():
+        for model, coefficients in {
+            self.model: self.coefficients,
+            self.plant_spec.model: self.plant_spec.coefficients,
+        }.items():
             taken = sorted(set(coefficients) & set(self.drive.sets))
             if taken:
                 raise ValueError(f"coefficients {taken} are set by the task's drive every step")
@@ -176,8 +206,14 @@ class TaskConfig:
         ``mt_velocity`` (/ (v_max l_opt)), ``previous_action``. A column is an
         index, a group of columns a slice: ``obs[:, layout["force"]]`` is (N,)."""
         p, a = self.preview_steps, len(self.drive.action_names)
-        return {"force": 0, "target": 1, "targets": slice(1, 2 + p), "mt_length": 2 + p, "mt_velocity": 3 + p,
-                "previous_action": slice(4 + p, 4 + p + a)}
+        return {
+            "force": 0,
+            "target": 1,
+            "targets": slice(1, 2 + p),
+            "mt_length": 2 + p,
+            "mt_velocity": 3 + p,
+            "previous_action": slice(4 + p, 4 + p + a),
+        }
 
     @cached_property
     def plant_spec(self) -> Plant:
@@ -258,11 +294,18 @@ class StimulationConfig(TaskConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name, lo, hi in (("max_rate_hz", 1.0, 200.0), ("release_s", 1e-4, 0.1), ("calcium_rate", 0.1, 1000.0),
-                             ("fatigue_rate", 0.0, 1.0), ("recovery_rate", 0.0, 1.0)):
+        for name, lo, hi in (
+            ("max_rate_hz", 1.0, 200.0),
+            ("release_s", 1e-4, 0.1),
+            ("calcium_rate", 0.1, 1000.0),
+            ("fatigue_rate", 0.0, 1.0),
+            ("recovery_rate", 0.0, 1.0),
+        ):
             _check_number(name, getattr(self, name), lo, hi)
         if self.max_rate_hz * self.physics_dt > 1:
-            raise ValueError(f"max_rate_hz ({self.max_rate_hz}) allows more than one pulse per physics step ({self.physics_dt} s)")
+            raise ValueError(
+                f"max_rate_hz ({self.max_rate_hz}) allows more than one pulse per physics step ({self.physics_dt} s)"
+            )
         if self.release_s < self.physics_dt:
             raise ValueError(f"release_s ({self.release_s}) must last at least one physics step ({self.physics_dt} s)")
 
@@ -276,8 +319,9 @@ class StimulationConfig(TaskConfig):
             value = value * (spread() if self.randomize > 0 else torch.ones(n, dtype=torch.float64))
             return value.to(device=device, dtype=dtype)[:, None]
 
-        return PulseParams(self.max_rate_hz, self.release_s, self.calcium_rate, per_env(self.fatigue_rate),
-                           per_env(self.recovery_rate))
+        return PulseParams(
+            self.max_rate_hz, self.release_s, self.calcium_rate, per_env(self.fatigue_rate), per_env(self.recovery_rate)
+        )
 
 
 # --------------------------------------------------------------------------
@@ -409,15 +453,29 @@ class Drive:
 STIMULATION_NEWTON_ITERATIONS = 6
 
 DRIVES = {
-    "excitation": Drive(("excitation",), ("millard", "aflc1", "aflc2"), (),
-                        _excitation_initial, _excitation_control, _excitation_steps,
-                        lambda action: action[:, 0] * action[:, 0], MAX_NEWTON_ITERATIONS),
+    "excitation": Drive(
+        ("excitation",),
+        ("millard", "aflc1", "aflc2"),
+        (),
+        _excitation_initial,
+        _excitation_control,
+        _excitation_steps,
+        lambda action: action[:, 0] * action[:, 0],
+        MAX_NEWTON_ITERATIONS,
+    ),
     # A pulse steps the activation input within a physics step, and with the
     # MT length moving the fiber crosses the force-velocity knee: from the
     # previous step's increment Newton needs more iterations there.
-    "stimulation": Drive(("rate / max_rate_hz", "recruitment"), ("hatze",), ("recruitment",),
-                         _stimulation_initial, _stimulation_control, _stimulation_steps,
-                         lambda action: action[:, 0] * action[:, 1], STIMULATION_NEWTON_ITERATIONS),
+    "stimulation": Drive(
+        ("rate / max_rate_hz", "recruitment"),
+        ("hatze",),
+        ("recruitment",),
+        _stimulation_initial,
+        _stimulation_control,
+        _stimulation_steps,
+        lambda action: action[:, 0] * action[:, 1],
+        STIMULATION_NEWTON_ITERATIONS,
+    ),
 }
 
 
@@ -460,8 +518,12 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
         coeffs = coupling_coefficients(cfg.model, None, torch.float64, "cpu", **cfg.coefficients)
         d = max(cfg.displacement_mm) if isinstance(cfg.displacement_mm, tuple) else cfg.displacement_mm
         span = 1e-3 * d + 1e-3
-        grid = torch.linspace(cfg.reference_length - span, cfg.reference_length + span, max(3, round(2 * span / 5e-5) + 1),
-                              dtype=torch.float64)
+        grid = torch.linspace(
+            cfg.reference_length - span,
+            cfg.reference_length + span,
+            max(3, round(2 * span / 5e-5) + 1),
+            dtype=torch.float64,
+        )
         full = cfg.full_drive * torch.ones_like(grid)
         _, out = at_rest(grid, full, m, model, coeffs)
         kept["reachable"] = (float(grid[0]), float(grid[1] - grid[0]), out.force)
@@ -521,10 +583,17 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
     params, coeffs = plant.params, dict(plant.coefficients)
     spread = lambda width=cfg.randomize: 1.0 + width * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)  # noqa: E731
     if cfg.randomize > 0:
-        params = params.replace(**{
-            name: float(getattr(params, name)) * spread()
-            for name in ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "max_contraction_velocity")
-        })
+        params = params.replace(
+            **{
+                name: float(getattr(params, name)) * spread()
+                for name in (
+                    "max_isometric_force",
+                    "optimal_fiber_length",
+                    "tendon_slack_length",
+                    "max_contraction_velocity",
+                )
+            }
+        )
     model = get_model(plant.model)
     if cfg.randomize_coefficients > 0 and model.coupling.coefficients:
         for name, (default, (lo, hi), _) in model.coupling.coefficients.items():
@@ -535,7 +604,9 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
     return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), cfg.drive_params(spread, n, device, dtype)
 
 
-def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs) -> tuple[MuscleState, torch.Tensor]:
+def _start(
+    cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs
+) -> tuple[MuscleState, torch.Tensor]:
     """The muscle state and tendon force (N) at rest at an episode's first
     MT length (m) and undriven activation input (:func:`~aflc_gym.models.at_rest`).
 
@@ -562,7 +633,9 @@ def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m
 def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.float32) -> TaskState:
     """N fresh episodes drawn from ``gen``: the muscle at rest, undriven and fresh."""
     t = torch.arange(cfg.episode_steps + cfg.preview_steps + 1, device=device, dtype=dtype) * cfg.control_dt
-    choices = torch.tensor(cfg.displacement_mm if isinstance(cfg.displacement_mm, tuple) else (cfg.displacement_mm,), dtype=dtype)
+    choices = torch.tensor(
+        cfg.displacement_mm if isinstance(cfg.displacement_mm, tuple) else (cfg.displacement_mm,), dtype=dtype
+    )
     displacement = choices[torch.randint(len(choices), (n,), generator=gen)].to(device)[:, None] * 1e-3
     lmt_all = cfg.reference_length + displacement * _smooth(gen, n, t, cfg.length_change_hz, device, dtype)
     target = _profiles(gen, n, t, cfg, device, dtype) * _reachable_force(cfg, lmt_all)
@@ -574,8 +647,16 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
     _, rest = cfg.drive.steps(drive, action, 0.0, plant_m, plant_d, 1)
     muscle, force = _start(cfg, lmt[:, 0], rest[0], plant_m, rest_coeffs)
-    return TaskState(muscle, drive, force, action, torch.zeros(n, dtype=torch.long, device=device), target, lmt,
-                     (plant_m, plant_c, plant_d))
+    return TaskState(
+        muscle,
+        drive,
+        force,
+        action,
+        torch.zeros(n, dtype=torch.long, device=device),
+        target,
+        lmt,
+        (plant_m, plant_c, plant_d),
+    )
 
 
 def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
@@ -588,7 +669,9 @@ def observe(cfg: TaskConfig, s: TaskState) -> torch.Tensor:
     targets = s.target[rows, cols] / fo
     i = s.step.clamp(max=cfg.episode_steps - 1)
     here = s.mt_length.gather(1, s.step[:, None])[:, 0]
-    velocity = (s.mt_length.gather(1, (i + 1)[:, None])[:, 0] - s.mt_length.gather(1, i[:, None])[:, 0]) / cfg.control_dt
+    velocity = (
+        s.mt_length.gather(1, (i + 1)[:, None])[:, 0] - s.mt_length.gather(1, i[:, None])[:, 0]
+    ) / cfg.control_dt
     obs = torch.cat(
         [
             (s.force / fo)[:, None],
@@ -637,6 +720,7 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
     :func:`~aflc_gym.models.newton_step` (no branch on the data), looped by
     ``loop`` (``scan``'s contract), the coefficients in ``layout``; also
     returns which environments were unconverged in a step."""
+
     def muscle_over(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations):
         lengths, activations, *velocity = inputs
         velocity = velocity[0][0] if velocity else None  # one MT velocity over the control step
@@ -653,8 +737,21 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
     return muscle_over
 
 
-def _control_step(muscle: MuscleState, drive_state, action, l0, l1, m, coeffs, drive_params, model, drive: Drive,
-                  substeps: int, dt: float, muscle_over: Callable):
+def _control_step(
+    muscle: MuscleState,
+    drive_state,
+    action,
+    l0,
+    l1,
+    m,
+    coeffs,
+    drive_params,
+    model,
+    drive: Drive,
+    substeps: int,
+    dt: float,
+    muscle_over: Callable,
+):
     """One control step of physics: ``substeps`` physics steps of ``dt`` s
     with the action (N, action size) held and the MT length (m) moving
     linearly from ``l0`` to ``l1``. The drive does not depend on the muscle,
@@ -694,8 +791,21 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, muscle_ove
     i = s.step.clamp(0, cfg.episode_steps - 1)
     l0 = s.mt_length.gather(1, i[:, None])[:, 0]
     l1 = s.mt_length.gather(1, (i + 1)[:, None])[:, 0]
-    muscle, drive_state, force, unconverged = _control_step(s.muscle, s.drive, action, l0, l1, m, coeffs, drive_params,
-                                                            model, cfg.drive, cfg.substeps, cfg.physics_dt, muscle_over)
+    muscle, drive_state, force, unconverged = _control_step(
+        s.muscle,
+        s.drive,
+        action,
+        l0,
+        l1,
+        m,
+        coeffs,
+        drive_params,
+        model,
+        cfg.drive,
+        cfg.substeps,
+        cfg.physics_dt,
+        muscle_over,
+    )
     target = s.target.gather(1, (i + 1)[:, None])[:, 0]
     error = (force - target).abs() / cfg.params.max_isometric_force
     reward = -error - cfg.effort_weight * cfg.drive.effort(action)
@@ -724,9 +834,11 @@ def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 def _compiled_step():
     from ..compiled import compiled
 
-    return compiled(partial(_step, muscle_over=_stepped_muscle(_scan, _bins_major)),
-                    lambda cfg, model, s, action: (action, action.shape[0]),
-                    one=partial(_step, muscle_over=_stepped_muscle(_loop)))
+    return compiled(
+        partial(_step, muscle_over=_stepped_muscle(_scan, _bins_major)),
+        lambda cfg, model, s, action: (action, action.shape[0]),
+        one=partial(_step, muscle_over=_stepped_muscle(_loop)),
+    )
 
 
 def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
@@ -753,7 +865,9 @@ def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
 STEPS = {"eager": _eager_step, "compile": _fused_step}
 
 
-def step(cfg: TaskConfig, s: TaskState, action: torch.Tensor) -> tuple[TaskState, torch.Tensor, torch.Tensor, torch.Tensor]:
+def step(
+    cfg: TaskConfig, s: TaskState, action: torch.Tensor
+) -> tuple[TaskState, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Apply ``action`` (N, action size), clipped to [0, 1], for one control step.
 
     Returns the new state, its observation (N, observation_size), the
