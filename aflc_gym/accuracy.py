@@ -13,7 +13,7 @@ iterations costs where it is allowed.
 from __future__ import annotations
 
 import argparse
-import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from . import oracle
 from .cli import writable_dir
 from .oracle import opensim_trial
 from .params import MuscleParams
-from .results import write_run
+from .results import Report, write_run
 from .simulation import simulate
 from .trials import random_trial
 
@@ -75,12 +75,11 @@ def main(argv=None):
     lmt = np.stack([t[0] for t in trials], 1)
     act = np.stack([t[1] for t in trials], 1)
 
-    lines = [
-        f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n",
-        "| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |",
-        "|---|---|" + "---|" * len(args.iterations),
-    ]
-    print("\n".join(lines))
+    report = Report()
+    say = partial(report.say, "accuracy")
+    say(f"RMS force error against OpenSim 4.6, % of f_o, mean (max) over {args.trials} random trials\n")
+    say("| model | step (ms) | " + " | ".join(f"{k} Newton" for k in args.iterations) + " |")
+    say("|---|---|" + "---|" * len(args.iterations))
     default = models.NEWTON_ITERATIONS
     try:
         for name in ("millard", "millard-equilibrium", "millard-rigid"):
@@ -99,11 +98,10 @@ def main(argv=None):
                     if name == "millard-rigid":  # no Newton solve: one column says it all
                         cells += ["same"] * (len(args.iterations) - 1)
                         break
-                lines.append(f"| {name} | {step_ms:g} | " + " | ".join(cells) + " |")
-                print(lines[-1])
+                say(f"| {name} | {step_ms:g} | " + " | ".join(cells) + " |")
     finally:
         models.NEWTON_ITERATIONS = default
-    write_run(out, ["aflc-gym", "accuracy", *(sys.argv[1:] if argv is None else argv)], {"accuracy": "\n".join(lines)})
+    write_run(out, "aflc-gym accuracy", argv, report)
     print(f"\nwrote tables/accuracy.md and run.json to {out}")
 
 

@@ -17,11 +17,12 @@ import os
 import platform
 import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 from .cache import written_beside
 
-__all__ = ["write_run", "machine"]
+__all__ = ["write_run", "Report", "machine"]
 
 
 def machine() -> str:
@@ -43,10 +44,20 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
-def write_run(out: Path, command: list[str], tables: dict[str, str]) -> None:
+class Report(dict):
+    """Tables by name, kept as a command prints them: ``say(name, text)``
+    prints ``text`` and adds it, as a line, to table ``name``."""
+
+    def say(self, name: str, text: str) -> None:
+        print(text)
+        self[name] = self.get(name, "") + text + "\n"
+
+
+def write_run(out: Path, prog: str, argv: list[str] | None, tables: dict[str, str]) -> None:
     """Write ``tables`` (name -> Markdown, as printed) to ``out/tables/NAME.md``
-    and the run's metadata to ``out/run.json``; ``command``: the command line
-    that made them, as a list of words."""
+    and the run's metadata to ``out/run.json``. The command line recorded is
+    ``prog`` (e.g. "aflc-gym speed") and its arguments ``argv``, as the
+    command's ``main`` got them (None: this process's)."""
     import torch
 
     from . import __version__
@@ -58,7 +69,7 @@ def write_run(out: Path, command: list[str], tables: dict[str, str]) -> None:
     # (not a wheel installed into a virtual environment inside one).
     commit = _git("rev-parse", "HEAD") if _git("ls-files", "--error-unmatch", "__init__.py") is not None else None
     meta = {
-        "command": shlex.join(command),
+        "command": shlex.join([*shlex.split(prog), *(sys.argv[1:] if argv is None else argv)]),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "aflc_gym": __version__,
         "torch": torch.__version__,

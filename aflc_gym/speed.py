@@ -48,7 +48,7 @@ from . import oracle
 from .cli import writable_dir
 from .models import MODELS
 from .params import MuscleParams
-from .results import write_run
+from .results import Report, write_run
 from .simulation import simulate
 from .trials import random_trial
 
@@ -443,29 +443,22 @@ def main(argv=None):
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
         ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
     writable_dir(args.out)
-    command = ["aflc-gym", "speed", *(sys.argv[1:] if argv is None else argv)]
+    report = Report()
+    say = report.say
     if args.baseline:
-        lines = [
+        say(
+            "baseline",
             f"eager simulate (the default), float32, dt = 1 ms, {args.steps} steps per call, "
             f"muscle-steps per second, median of {args.repeats} rounds (torch {torch.__version__}, "
             f"{torch.get_num_threads()} threads)\n",
-            f"| model | N | this tree | {args.baseline} | ratio |",
-            "|---|---|---|---|---|",
-        ]
+        )
+        say("baseline", f"| model | N | this tree | {args.baseline} | ratio |\n|---|---|---|---|---|")
         for (m, n), (ours, base) in baseline_speed(
             args.baseline, args.models, args.sizes, args.steps, args.repeats
         ).items():
-            lines.append(f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
-        print("\n".join(lines))
-        write_run(args.out, command, {"baseline": "\n".join(lines)})
+            say("baseline", f"| {m} | {n} | {ours:.3g} | {base:.3g} | {ours / base:.1f}x |")
+        write_run(args.out, "aflc-gym speed", argv, report)
         return
-    report: dict[str, str] = {}
-
-    def say(section: str, text: str) -> None:
-        """Print ``text``, and keep it as part of table ``section`` of the run's results."""
-        print(text)
-        report[section] = report.get(section, "") + text + "\n"
-
     devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     if "cuda" in devices and not torch.cuda.is_available():
         ap.error("--devices cuda: this torch build sees no CUDA device")
@@ -659,7 +652,7 @@ def main(argv=None):
                 f"MuJoCo's best layout ({best[0]} muscles per model)",
             )
 
-    write_run(args.out, command, report)
+    write_run(args.out, "aflc-gym speed", argv, report)
     print(f"\nwrote tables/*.md and run.json to {args.out}")
 
 

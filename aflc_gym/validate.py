@@ -38,7 +38,6 @@ import csv
 import dataclasses
 import json
 import re
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -901,7 +900,7 @@ def main(argv=None):
     tables = {
         exp.name if i == 0 else f"{exp.name}-{i + 1}": table for exp in results for i, table in enumerate(exp.tables)
     }
-    write_run(out, ["aflc-gym", "validate", *(sys.argv[1:] if argv is None else argv)], tables)
+    write_run(out, "aflc-gym validate", argv, tables)
     figures = ", ".join(f for exp in results for f in exp.figures)
     print(f"wrote validate.csv, {figures}, tables/*.md and run.json to {out} in {time.perf_counter() - start:.1f} s")
 

@@ -40,7 +40,6 @@ import csv
 import hashlib
 import json
 import pickle
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -536,7 +535,7 @@ def main(argv=None):
             f"delivered charge (rate / max rate x recruitment)\n\n{stimulation_table(rows)}"
         )
     print("\n" + "\n\n".join(tables.values()))
-    write_run(args.out, ["python", "agents/evaluate.py", *(sys.argv[1:] if argv is None else argv)], tables)
+    write_run(args.out, "python agents/evaluate.py", argv, tables)
     print(f"\nwrote eval.csv, episodes_*.png, tables/*.md and run.json to {args.out}")
     return rows
 

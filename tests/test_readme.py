@@ -82,7 +82,7 @@ def test_a_run_records_its_command_versions_and_machine(tmp_path):
 
     from aflc_gym import __version__, results
 
-    results.write_run(tmp_path, ["aflc-gym", "benchmark", "--out", "x y"], {"t": "| a |\n|---|\n| 1 |\n"})
+    results.write_run(tmp_path, "aflc-gym benchmark", ["--out", "x y"], {"t": "| a |\n|---|\n| 1 |\n"})
     meta = json.loads((tmp_path / "run.json").read_text())
     assert meta["command"] == "aflc-gym benchmark --out 'x y'" and meta["tables"] == ["t"]
     assert meta["aflc_gym"] == __version__ and meta["torch"] == torch.__version__

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import time
 from pathlib import Path
 
@@ -247,7 +246,7 @@ def benchmark_main(argv=None):
     )
     tables = _tables(res, synthetic)
     print("\n\n".join(tables[name] for name in ("rmse", "largest_rmse", "run_time")) + "\n" + tables["gamma"])
-    results.write_run(args.out, ["aflc-gym", "benchmark", *(sys.argv[1:] if argv is None else argv)], tables)
+    results.write_run(args.out, "aflc-gym benchmark", argv, tables)
     print(
         f"\nwrote rmse.csv, rmse_peak.csv, timing.csv, gamma_sweep.csv, forces.png, rmse.png, timing.png, gamma.png, "
         f"tables/*.md and run.json to {args.out} in {time.perf_counter() - start:.1f} s"

@@ -34,7 +34,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -44,7 +43,7 @@ import numpy as np
 import torch
 
 from ..cli import writable_dir
-from ..results import write_run
+from ..results import Report, write_run
 from ..speed import against_baseline, rounds
 from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
 from .task import TaskConfig
@@ -197,17 +196,12 @@ def main(argv=None):
     if args.myosuite_python and not (shutil.which(args.myosuite_python) or os.access(args.myosuite_python, os.X_OK)):
         ap.error(f"--myosuite-python {args.myosuite_python}: no such executable (the python of a venv with MyoSuite)")
     writable_dir(args.out)
-    command = ["aflc-gym", "env-speed", *(sys.argv[1:] if argv is None else argv)]
-    report: dict[str, str] = {}
-
-    def say(section: str, text: str) -> None:
-        """Print ``text``, and keep it as part of table ``section`` of the run's results."""
-        print(text)
-        report[section] = report.get(section, "") + text + "\n"
+    report = Report()
+    say = report.say
 
     if args.baseline:
         _against_baseline(args, say)
-        write_run(args.out, command, report)
+        write_run(args.out, "aflc-gym env-speed", argv, report)
         return
 
     variants = {
@@ -305,7 +299,7 @@ def main(argv=None):
     )
     if args.myosuite_python:
         _myosuite_peer(args, rates, say)
-    write_run(args.out, command, report)
+    write_run(args.out, "aflc-gym env-speed", argv, report)
     print(f"\nwrote tables/*.md and run.json to {args.out}")
 
 

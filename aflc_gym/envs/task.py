@@ -503,15 +503,15 @@ def _derived(cfg: TaskConfig) -> dict:
     return _by_repr(repr(cfg))
 
 
-def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor) -> torch.Tensor:
+def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor, kept: dict) -> torch.Tensor:
     """Force (N) of the nominal muscle at full drive, at rest, at ``lmt``.
 
     It depends on the MT length alone, so it is solved once per config on a
     grid spanning every length an episode can reach (static equilibrium,
-    float64) and interpolated linearly; the grid spacing is 0.05 mm, so the
-    interpolation error is far below the target profiles' resolution.
+    float64), kept in ``kept`` (the config's :func:`_derived`), and
+    interpolated linearly; the grid spacing is 0.05 mm, so the interpolation
+    error is far below the target profiles' resolution.
     """
-    kept = _derived(cfg)
     if "reachable" not in kept:
         model = get_model(cfg.model)
         m = muscle_tensors(cfg.params, model, torch.float64, "cpu")
@@ -605,7 +605,7 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
 
 
 def _start(
-    cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs
+    cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs, kept: dict
 ) -> tuple[MuscleState, torch.Tensor]:
     """The muscle state and tendon force (N) at rest at an episode's first
     MT length (m) and undriven activation input (:func:`~aflc_gym.models.at_rest`).
@@ -613,20 +613,21 @@ def _start(
     Without randomisation every episode starts from the same plant at the
     reference length, so the solve is kept per batch size, device and
     dtype, and served while the MT lengths and activations are equal to its
-    own: it was ~15 ms of one env's ~17 ms reset, as long as ~150 of its
-    compiled steps (an episode is 200).
+    own (in ``kept``, the config's :func:`_derived`): it was ~15 ms of one
+    env's ~17 ms reset, as long as ~150 of its compiled steps (an episode is
+    200).
     """
     fixed = cfg.randomize == 0 and cfg.randomize_coefficients == 0
     key = (mt_length.shape[0], mt_length.device, mt_length.dtype)
-    starts = _derived(cfg).setdefault("starts", {})
-    kept = starts.get(key)
-    if not (fixed and kept is not None and torch.equal(kept[0], mt_length) and torch.equal(kept[1], activation)):
+    starts = kept.setdefault("starts", {})
+    start = starts.get(key)
+    if not (fixed and start is not None and torch.equal(start[0], mt_length) and torch.equal(start[1], activation)):
         muscle, out = at_rest(mt_length, activation, m, get_model(cfg.plant_spec.model), coeffs)
-        kept = (mt_length.clone(), activation.clone(), muscle, out.force)
+        start = (mt_length.clone(), activation.clone(), muscle, out.force)
         if fixed:
-            starts[key] = kept
+            starts[key] = start
     # Copies: a caller may change its state in place, and the next episode must not see it.
-    return MuscleState(*(x.clone() for x in kept[2])), kept[3].clone()
+    return MuscleState(*(x.clone() for x in start[2])), start[3].clone()
 
 
 @torch.no_grad()
@@ -638,7 +639,8 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     )
     displacement = choices[torch.randint(len(choices), (n,), generator=gen)].to(device)[:, None] * 1e-3
     lmt_all = cfg.reference_length + displacement * _smooth(gen, n, t, cfg.length_change_hz, device, dtype)
-    target = _profiles(gen, n, t, cfg, device, dtype) * _reachable_force(cfg, lmt_all)
+    kept = _derived(cfg)  # once: the config's repr is most of its cost
+    target = _profiles(gen, n, t, cfg, device, dtype) * _reachable_force(cfg, lmt_all, kept)
     lmt = lmt_all[:, : cfg.episode_steps + 1]
     plant_m, plant_c, plant_d = _plant(cfg, gen, n, device, dtype)
     action = torch.zeros(n, len(cfg.drive.action_names), device=device, dtype=dtype)
@@ -646,7 +648,7 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     # The undriven muscle's activation input and coefficients: a step of no length.
     _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
     _, rest = cfg.drive.steps(drive, action, 0.0, plant_m, plant_d, 1)
-    muscle, force = _start(cfg, lmt[:, 0], rest[0], plant_m, rest_coeffs)
+    muscle, force = _start(cfg, lmt[:, 0], rest[0], plant_m, rest_coeffs, kept)
     return TaskState(
         muscle,
         drive,
