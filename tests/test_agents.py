@@ -5,19 +5,16 @@ import dataclasses
 import json
 import signal
 import pickle
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "agents"))
 
-import aflc_gym  # noqa: E402
-import baselines  # noqa: E402
-import evaluate  # noqa: E402
-import train  # noqa: E402
+import aflc_gym
+import baselines
+import evaluate
+import train
 
 
 def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVectorEnv):

@@ -224,10 +224,6 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
     many; with the stimulation drive's own, few."""
     import dataclasses
 
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "agents"))
     import baselines
 
     n = 32

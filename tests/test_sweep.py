@@ -11,9 +11,8 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("ray.tune")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "agents"))
 
-import sweep  # noqa: E402
+import sweep  # noqa: E402 - after the importorskip
 
 pytestmark = pytest.mark.slow  # starts Ray
 
