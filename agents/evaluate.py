@@ -83,9 +83,9 @@ class Learned:
         self.env = args.get("env", "force")
         self.name = args["algo"] if self.env == "force" else f"stim-{args['algo']}"
         self.model = (PPO if args["algo"] == "ppo" else SAC).load(path / "model.zip", device="cpu")
-        self.norm = pickle.loads((path / "vecnormalize.pkl").read_bytes())
-        files = (path / "model.zip").read_bytes() + (path / "vecnormalize.pkl").read_bytes()
-        self._digest = hashlib.sha256(files).hexdigest()[:16]
+        norm = (path / "vecnormalize.pkl").read_bytes()
+        self.norm = pickle.loads(norm)
+        self._digest = hashlib.sha256((path / "model.zip").read_bytes() + norm).hexdigest()[:16]
 
     def __repr__(self):  # what a kept rollout of this policy is keyed on: the trained files, not where they are
         return f"Learned({self.name}, sha256 {self._digest})"
