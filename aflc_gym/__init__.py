@@ -6,7 +6,7 @@ import gymnasium as _gym
 from . import curves
 from .models import MODELS
 from .params import MuscleParams
-from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, simulate
+from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, inverse_activation, simulate
 from .envs import (
     ForceTrackingEnv,
     ForceTrackingVectorEnv,
@@ -24,6 +24,7 @@ __all__ = [
     "Trajectory",
     "equilibrium",
     "Equilibrium",
+    "inverse_activation",
     "BACKENDS",
     "ForceTrackingEnv",
     "ForceTrackingVectorEnv",

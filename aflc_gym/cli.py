@@ -2,35 +2,24 @@
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
-from pathlib import Path
 
 _COMMANDS = {
-    "benchmark": ("aflc_gym.benchmark.cli:benchmark_main", "the paper's RMSE, run-time and gamma tables and figures"),
-    "generate-data": ("aflc_gym.benchmark.cli:generate_main", "regenerate the synthetic benchmark data set"),
-    "accuracy": ("aflc_gym.accuracy", "error of the implicit step against OpenSim 4.6 by step size"),
-    "speed": ("aflc_gym.speed", "speed of the batched core against OpenSim 4.6"),
-    "env-speed": ("aflc_gym.envs.speed", "throughput of the force-tracking environments"),
-    "validate": ("aflc_gym.validate", "the models against real cat-soleus measurements (fits, tables, figures)"),
+    "benchmark": (
+        "aflc_gym.harness.benchmark.cli:benchmark_main",
+        "the paper's RMSE, run-time and gamma tables and figures",
+    ),
+    "generate-data": ("aflc_gym.harness.benchmark.cli:generate_main", "regenerate the synthetic benchmark data set"),
+    "accuracy": ("aflc_gym.harness.accuracy", "error of the implicit step against OpenSim 4.6 by step size"),
+    "speed": ("aflc_gym.harness.speed", "speed of the batched core against OpenSim 4.6"),
+    "env-speed": ("aflc_gym.harness.env_speed", "throughput of the force-tracking environments"),
+    "validate": (
+        "aflc_gym.harness.validate",
+        "the models against real cat-soleus measurements (fits, tables, figures)",
+    ),
     "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
     "warmup": ("aflc_gym.warmup", "compile, once, the compiled env steps a configuration uses (backend='compile')"),
 }
-
-
-def writable_dir(path, flag: str = "--out") -> Path:
-    """Create ``path`` and check that a file can be written in it, before any
-    work starts; a clear ``SystemExit`` otherwise."""
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise SystemExit(f"error: {flag} {path} is not a writable folder: {e.strerror or e}") from None
-    return path
 
 
 def _usage() -> str:

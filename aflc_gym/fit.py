@@ -331,8 +331,24 @@ class _Problem:
         f = equilibrium(self.model, L, A, params=p, **c).force
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
         if bool(active_only.any()):
-            f = torch.where(active_only, f - passive_force(self.model, L, p, **c), f)
+            f = torch.where(active_only, f - self._passive(L, p, c), f)
         return self._split(f, which, R)
+
+    def _passive(self, L, p, c):
+        """:func:`passive_force` at the columns of L, each distinct column (its
+        MT lengths, parameters and coefficients) solved once: the passive
+        force does not depend on the activation, so the Jacobian's
+        perturbations of the activations share one solve. Each column's
+        equilibrium is solved on its own, so the result is the same."""
+        batched = lambda v: isinstance(v, torch.Tensor) and v.dim() == 1  # noqa: E731
+        fields = {n: getattr(p, n) for n in p.numeric_fields() if batched(getattr(p, n))}
+        per_column = [v for v in (*fields.values(), *c.values()) if batched(v)]
+        _, inverse = torch.unique(torch.cat([L, *(v[None] for v in per_column)]), dim=1, return_inverse=True)
+        M = L.shape[1]
+        first = torch.full((int(inverse.max()) + 1,), M).scatter_reduce(0, inverse, torch.arange(M), "amin")
+        pick = lambda v: v.index_select(0, first) if batched(v) else v  # noqa: E731
+        sub = p.replace(**{n: pick(v) for n, v in fields.items()})
+        return passive_force(self.model, L[:, first], sub, **{n: pick(v) for n, v in c.items()})[:, inverse]
 
     def _dynamic(self, which, R, params, coeffs, acts, offset, K):
         T = self.T

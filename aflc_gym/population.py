@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from . import fit as fitting
 from .cache import part_path, written_beside
-from .cli import writable_dir
+from .results import writable_dir
 from .params import MuscleParams
 
 __all__ = ["load_trials", "save_trials", "fit_many", "ray_session", "error_text", "RAY_MISSING", "COLUMNS"]

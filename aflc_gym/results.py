@@ -18,6 +18,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from .cache import written_beside
@@ -80,3 +81,17 @@ def write_run(out: Path, prog: str, argv: list[str] | None, tables: dict[str, st
     }
     with written_beside(Path(out) / "run.json") as tmp:
         Path(tmp).write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def writable_dir(path, flag: str = "--out") -> Path:
+    """Create ``path`` and check that a file can be written in it, before any
+    work starts; a clear ``SystemExit`` otherwise."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SystemExit(f"error: {flag} {path} is not a writable folder: {e.strerror or e}") from None
+    return path

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import numbers
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -12,7 +14,9 @@ import torch
 
 from .models import (
     MuscleState,
+    _increasing_root,
     _rigid_step,
+    active_force,
     activation_step,
     at_rest,
     get_model,
@@ -29,7 +33,9 @@ __all__ = [
     "Trajectory",
     "equilibrium",
     "Equilibrium",
+    "inverse_activation",
     "BACKENDS",
+    "compile_supported",
     "coupling_coefficients",
     "check_dtype",
     "as_seconds",
@@ -126,8 +132,34 @@ def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
         return force, fiber_length, fiber_velocity, *pennation_and_tendon_length(fiber_length, lmt, m)
 
 
+#: The torch releases (major.minor) that ``backend="compile"`` was tested
+#: with. It builds on Inductor internals (:mod:`aflc_gym.compiled`,
+#: :mod:`aflc_gym.exported`, :mod:`aflc_gym.codegen`) that change between
+#: releases, so on any other it is not imported.
+COMPILE_TESTED_TORCH = ("2.13",)
+
+
+@functools.cache
+def compile_supported() -> bool:
+    """Whether ``backend="compile"`` compiles on this torch. On a release it
+    was not tested with, it warns once (one line) and the eager backend,
+    which uses public torch alone, runs in its place."""
+    release = ".".join(torch.__version__.split("+")[0].split(".")[:2])
+    if release in COMPILE_TESTED_TORCH:
+        return True
+    warnings.warn(
+        f"aflc-gym: backend='compile' was tested with torch {', '.join(COMPILE_TESTED_TORCH)}, "
+        f"not {torch.__version__}; running backend='eager' instead",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return False
+
+
 def _compiled_trial(*args):
     """The trial as compiled scans (:func:`aflc_gym.compiled.fused_trial`), loaded on first use."""
+    if not compile_supported():
+        return _eager_trial(*args)
     from .compiled import fused_trial
 
     return fused_trial(*args)
@@ -471,3 +503,60 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     _, out = at_rest(L, torch.maximum(A, m.minimum_activation), m, mdl, coeffs)
     pennation, tendon_length = pennation_and_tendon_length(out.fiber_length, L, m)
     return Equilibrium(out.force, out.fiber_length, pennation, tendon_length)
+
+
+def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """x in [lo, hi] with f(x) = target for f increasing (elementwise), by
+    ``value_and_slope(x) -> (f, f')``: Newton on the bracket, falling back to
+    Illinois false position (:func:`~aflc_gym.models._increasing_root`), to
+    ~1e-14 in f; the nearer end where the target is outside [f(lo), f(hi)].
+    A few rounds of f where bisection took 50-60: a feedforward controller
+    inverts its model every control step."""
+
+    def residual(x):
+        f, slope = value_and_slope(x)
+        return f - target, slope
+
+    r_lo, r_hi = residual(lo)[0], residual(hi)[0]
+    low, high = r_lo >= 0, r_hi < 0
+    eps = torch.finfo(target.dtype).eps
+    x = _increasing_root(
+        residual,
+        0.5 * (lo + hi),
+        lo,
+        hi,
+        r_lo,
+        low | high,
+        lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= 4 * eps * b.abs().clamp_min(1.0)),
+    )
+    return torch.where(low, lo, torch.where(high, hi, x))
+
+
+def inverse_activation(model: str, force, mt_length, params: MuscleParams, **coefficients) -> torch.Tensor:
+    """Activation in [0, 1] that makes ``model`` hold ``force`` (N) at
+    ``mt_length`` (m) in static equilibrium (fiber velocity zero), elementwise.
+
+    Tendon length from the inverse tendon curve, fiber length from the
+    geometry, then the activation from a·f_L (as the model couples them) =
+    f_T / cos α − f_PE (its slope in a by a forward difference); clipped to
+    [0, 1] where noise asks for more or less.
+    """
+    mdl = get_model(model)
+    force = torch.as_tensor(force, dtype=torch.float64)
+    lmt = torch.as_tensor(mt_length, dtype=torch.float64)
+    m = muscle_tensors(params, mdl, torch.float64, "cpu")
+    coeffs = coupling_coefficients(model, None, torch.float64, "cpu", **coefficients)
+    c = m.curves
+    ft = (force / m.max_isometric_force).clamp_min(0.0)
+    tendon = _inverse(c.tendon_force_length.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft)
+    along = (lmt - tendon * m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
+    norm = torch.sqrt(along**2 + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
+    cos = torch.sqrt(1.0 - (m.sin_pennation_at_optimal / norm) ** 2)
+    need = ft / cos - c.passive_force_length(norm)
+    active = lambda a: active_force(norm, a, m, mdl, coeffs)[0]  # noqa: E731
+
+    def active_and_slope(a):
+        f = active(a)
+        return f, (active(a + 1e-7) - f) / 1e-7
+
+    return _inverse(active_and_slope, torch.zeros_like(need), torch.ones_like(need), need)

@@ -49,7 +49,7 @@ import torch
 from tqdm import tqdm
 
 import aflc_gym
-from aflc_gym.benchmark.pipeline import inverse_activation
+from aflc_gym.simulation import inverse_activation
 from aflc_gym.envs.force_tracking import VECTOR_ENVS
 from aflc_gym.envs import task
 from aflc_gym.envs.task import LENGTH_SCALE, StimulationConfig

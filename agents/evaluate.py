@@ -49,7 +49,7 @@ import aflc_gym
 from aflc_gym.cache import part_path, written_beside
 from aflc_gym.curves import TendonForceLengthCurve
 from aflc_gym.envs import Plant
-from aflc_gym.cli import writable_dir
+from aflc_gym.results import writable_dir
 from aflc_gym.envs.force_tracking import record
 from aflc_gym.envs.task import TARGET_KINDS, TaskConfig
 from aflc_gym.results import write_run

@@ -13,9 +13,10 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym import accuracy, cli, curves, oracle, speed
-from aflc_gym.benchmark import cli as bench_cli
-from aflc_gym.benchmark import dataset, pipeline
+from aflc_gym import cli, curves, results
+from aflc_gym.harness import accuracy, oracle, speed
+from aflc_gym.harness.benchmark import cli as bench_cli
+from aflc_gym.harness.benchmark import dataset, pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 P = aflc_gym.MuscleParams.cat_soleus()
@@ -222,7 +223,7 @@ def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
         bench_cli.benchmark_main(["--out", str(blocker / "sub")])
     with pytest.raises(SystemExit, match="is not a writable folder"):
         bench_cli.generate_main(["--out", str(blocker)])
-    assert cli.writable_dir(tmp_path / "a" / "b").is_dir()
+    assert results.writable_dir(tmp_path / "a" / "b").is_dir()
 
 
 def test_a_bad_data_folder_fails_before_out_is_made(tmp_path):

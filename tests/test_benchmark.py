@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym.benchmark import cli, dataset, pipeline, protocol
+from aflc_gym.harness.benchmark import cli, dataset, pipeline, protocol
 from aflc_gym.models import get_model, muscle_tensors, muscle_step, static_equilibrium
 from aflc_gym.simulation import coupling_coefficients
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aflc_gym import curves as C
-from aflc_gym.oracle import opensim_curves
+from aflc_gym.harness.oracle import opensim_curves
 from aflc_gym.params import MuscleParams
 
 NON_DEFAULT = MuscleParams(

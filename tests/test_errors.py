@@ -13,10 +13,10 @@ import pytest
 import torch
 
 import aflc_gym
-from aflc_gym import MuscleParams, fit, population, validate, warmup
+from aflc_gym import MuscleParams, fit, population, warmup
 from aflc_gym.curves import ActiveForceLengthCurve
 from aflc_gym.envs import Plant
-from aflc_gym.envs import speed as env_speed
+from aflc_gym.harness import env_speed, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLEUS = MuscleParams.cat_soleus()

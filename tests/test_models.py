@@ -9,7 +9,7 @@ import torch
 import aflc_gym
 from aflc_gym import models, simulation
 from aflc_gym.models import MODELS, get_model, muscle_step, muscle_tensors, static_equilibrium
-from aflc_gym.oracle import opensim_trial
+from aflc_gym.harness.oracle import opensim_trial
 from aflc_gym.simulation import coupling_coefficients
 from conftest import DT
 

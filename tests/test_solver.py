@@ -107,9 +107,10 @@ def test_window_gradients_match_finite_differences(soleus):
         assert torch.isclose(got, want, rtol=1e-5), (float(got), float(want))
 
 
-def test_import_loads_no_compiler_no_peer_and_no_plotting():
+def test_import_loads_no_compiler_no_harness_no_peer_and_no_plotting():
     """``import aflc_gym`` loads what the core needs: torch's compiler, the
-    oracle, the peers, Ray, matplotlib and SB3 load only when used."""
+    harness (benchmark, validate, speed, the oracle), the peers, Ray,
+    matplotlib and SB3 load only when used."""
     code = (
         "import sys, torch; before = set(sys.modules); import aflc_gym; "
         "print(sorted(m for m in set(sys.modules) - before))"
@@ -127,5 +128,43 @@ def test_import_loads_no_compiler_no_peer_and_no_plotting():
         "aflc_gym.compiled",
         "aflc_gym.exported",
         "aflc_gym.codegen",
+        "aflc_gym.harness",
     )
+    assert "aflc_gym.simulation" in loaded
     assert not [m for m in loaded if m.startswith(forbidden)]
+
+
+def test_compile_on_an_untested_torch_warns_once_and_runs_eagerly():
+    """``backend="compile"`` builds on Inductor internals: on a torch release
+    it was not tested with, the trial and the env step run eagerly, with
+    one warning, and the compiler is not imported."""
+    code = """
+import sys, warnings, torch
+torch.__version__ = "2.99.0"
+import aflc_gym
+from aflc_gym.envs import ForceTrackingVectorEnv
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    lmt = 0.0605 + 0.002 * torch.sin(torch.linspace(0, 6, 40, dtype=torch.float64))
+    act = torch.full_like(lmt, 0.5)
+    compiled = aflc_gym.simulate("aflc1", lmt, act, dt=1e-3, backend="compile").force
+    eager = aflc_gym.simulate("aflc1", lmt, act, dt=1e-3).force
+    out = {}
+    for backend in ("compile", "eager"):
+        env = ForceTrackingVectorEnv(3, backend=backend)
+        env.reset(seed=4)
+        out[backend] = env.step(torch.full((3, 1), 0.4).numpy())[0]
+print(repr((
+    bool(torch.equal(compiled, eager)),
+    bool((out["compile"] == out["eager"]).all()),
+    [str(w.message) for w in caught if "backend='compile'" in str(w.message)],
+    sorted(m for m in sys.modules if m.startswith(("torch._inductor", "torch._dynamo", "aflc_gym.compiled"))),
+)))
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    same_trial, same_step, warned, compiler = eval(run.stdout.strip().splitlines()[-1])
+    assert same_trial and same_step
+    assert warned == [
+        "aflc-gym: backend='compile' was tested with torch 2.13, not 2.99.0; running backend='eager' instead"
+    ]
+    assert compiler == []

@@ -5,8 +5,7 @@ import platform
 import numpy as np
 import pytest
 
-from aflc_gym import oracle, speed
-from aflc_gym.envs import speed as env_speed
+from aflc_gym.harness import env_speed, oracle, speed
 from aflc_gym.params import MuscleParams
 
 L0 = MuscleParams.cat_soleus().reference_mt_length()

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import aflc_gym
+from aflc_gym import drives, models
 from aflc_gym.envs import StimulationConfig, task
 
 ID = "aflc_gym/StimulationTracking-v0"
@@ -120,13 +121,13 @@ def test_pulses_honour_any_rate_within_one_pulse(rate_hz):
     # The pulse train alone: phase accumulator and calcium, no muscle.
     cfg = StimulationConfig()
     dt, seconds = cfg.physics_dt, 3.0
-    p = task.PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, torch.zeros(1, 1), torch.zeros(1, 1))
-    state = task._stimulation_initial(None, 1, "cpu", torch.float64)
+    p = drives.PulseParams(cfg.max_rate_hz, cfg.release_s, cfg.calcium_rate, torch.zeros(1, 1), torch.zeros(1, 1))
+    state = drives._stimulation_initial(None, 1, "cpu", torch.float64)
     action = torch.tensor([[rate_hz / cfg.max_rate_hz, 1.0]], dtype=torch.float64)
-    state, _ = task._stimulation_control(state, action, {}, p, cfg.control_dt)
+    state, _ = drives._stimulation_control(state, action, {}, p, cfg.control_dt)
     pulses, calcium = 0, []
     for _ in range(round(seconds / dt)):
-        new = task._stimulation_substep(state, action, dt, p)
+        new = drives._stimulation_substep(state, action, dt, p)
         pulses += int(new.phase[0] < state.phase[0])
         state = new
         calcium.append(float(new.calcium[0, 0]))
@@ -233,17 +234,17 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
     controller.reset(n, env.config)
     stepped = task._stepped_muscle(task._loop)
     model = task.get_model(env.config.plant_spec.model)
-    own = task.DRIVES["stimulation"]
-    fewer = dataclasses.replace(own, newton_iterations=task.MAX_NEWTON_ITERATIONS)
+    own = drives.DRIVES["stimulation"]
+    fewer = dataclasses.replace(own, newton_iterations=models.MAX_NEWTON_ITERATIONS)
     unconverged = {own.newton_iterations: 0, fewer.newton_iterations: 0}
     for _ in range(60):
         action = torch.from_numpy(controller(obs.numpy()))
         for drive in (own, fewer):
-            monkeypatch.setitem(task.DRIVES, "stimulation", drive)
+            monkeypatch.setitem(drives.DRIVES, "stimulation", drive)
             unconverged[drive.newton_iterations] += int(
                 task._step(env.config, model, env.state, action, stepped)[-1].sum()
             )
-        monkeypatch.setitem(task.DRIVES, "stimulation", own)
+        monkeypatch.setitem(drives.DRIVES, "stimulation", own)
         obs, *_ = env.step(action)
-    assert own.newton_iterations > task.MAX_NEWTON_ITERATIONS
-    assert unconverged[task.MAX_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])
+    assert own.newton_iterations > models.MAX_NEWTON_ITERATIONS
+    assert unconverged[models.MAX_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])

@@ -5,7 +5,7 @@ import csv
 import numpy as np
 import pytest
 
-from aflc_gym import validate
+from aflc_gym.harness import validate
 
 
 def _rows(path):

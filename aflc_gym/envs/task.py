@@ -51,27 +51,22 @@ from typing import Callable, ClassVar, NamedTuple
 
 import torch
 
-from ..benchmark.virtual_soleus import CALCIUM_RATE, RELEASE_S
+from ..drives import CALCIUM_RATE, DRIVES, RELEASE_S, Drive, PulseParams, PulseState
 from ..models import (
-    MAX_NEWTON_ITERATIONS,
     MuscleState,
-    activation_steps,
     at_rest,
     get_model,
     muscle_tensors,
     newton_step,
 )
 from ..params import MuscleParams
-from ..simulation import as_seconds, coupling_coefficients, solve_trial
+from ..simulation import as_seconds, compile_supported, coupling_coefficients, solve_trial
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
 PROFILE_RANGE = (0.05, 0.8)
 #: Normalisation of the MT length deviation, m.
 LENGTH_SCALE = 0.01
-#: Motor units of the stimulation task, in bins of equal size ordered by
-#: threshold: a pulse of recruitment r excites the first r · BINS bins.
-RECRUITMENT_BINS = 10
 
 
 @dataclass(frozen=True)
@@ -322,161 +317,6 @@ class StimulationConfig(TaskConfig):
         return PulseParams(
             self.max_rate_hz, self.release_s, self.calcium_rate, per_env(self.fatigue_rate), per_env(self.recovery_rate)
         )
-
-
-# --------------------------------------------------------------------------
-# Drives: how an action reaches the muscle model
-# --------------------------------------------------------------------------
-
-
-class PulseState(NamedTuple):
-    """State of the stimulated muscle's drive: ``phase`` (N,), the rest (N, RECRUITMENT_BINS)."""
-
-    phase: torch.Tensor  # fraction of the inter-pulse interval elapsed; 1: a pulse is due
-    release_left: torch.Tensor  # s of calcium release left from each bin's last pulse
-    calcium: torch.Tensor  # free calcium γ in each bin's excited fibers, in [0, 1]
-    excited: torch.Tensor  # fraction of each bin that its last pulses excited
-    targeted: torch.Tensor  # bool: the bins this control step's pulses excite
-    fitness: torch.Tensor  # fresh fraction μ of each bin's fibers
-
-
-class PulseParams(NamedTuple):
-    """Constants of the stimulation drive ((N, 1) tensors where randomised)."""
-
-    max_rate: float  # Hz
-    release: float  # s
-    calcium_rate: float  # 1/s
-    fatigue_rate: torch.Tensor  # 1/s
-    recovery_rate: torch.Tensor  # 1/s
-
-
-def _excitation_initial(m, n, device, dtype):
-    return m.minimum_activation * torch.ones(n, device=device, dtype=dtype)
-
-
-def _excitation_control(state, action, coeffs, p, control_dt):
-    return state, coeffs
-
-
-def _excitation_steps(activation, action, dt, m, p, substeps):
-    a = activation_steps(activation, action[:, 0], dt, m, substeps)
-    return a[-1], a
-
-
-def _stimulation_initial(m, n, device, dtype):
-    # Distinct tensors: the compiled step guards on aliasing, and a later step's state has none.
-    zeros = lambda: torch.zeros(n, RECRUITMENT_BINS, device=device, dtype=dtype)  # noqa: E731
-    return PulseState(torch.ones(n, device=device, dtype=dtype), zeros(), zeros(), zeros(), zeros() > 0, zeros() + 1.0)
-
-
-def _excited(recruitment):
-    """(N, BINS) fraction of each bin a pulse of recruitment r (N,) excites."""
-    bins = torch.arange(RECRUITMENT_BINS, device=recruitment.device, dtype=recruitment.dtype)
-    return (recruitment[:, None] * RECRUITMENT_BINS - bins).clamp(0.0, 1.0)
-
-
-def _stimulation_control(state: PulseState, action, coeffs, p: PulseParams, control_dt):
-    now = _excited(action[:, 1])
-    # A bin left out of the train keeps its fibers' share while their calcium
-    # decays; a bin taken in makes force once its first pulse releases calcium.
-    excited = torch.where(now > 0, now, state.excited)
-    coeffs = {**coeffs, "recruitment": excited * state.fitness / RECRUITMENT_BINS}
-    # Fresh fraction of each bin: dμ/dt = −F x μ + R (1 − μ), exact for x constant over the step.
-    rate = p.fatigue_rate * now * action[:, :1] + p.recovery_rate
-    steady = p.recovery_rate / rate.clamp_min(1e-30)
-    fitness = steady + (state.fitness - steady) * torch.exp(-rate * control_dt)
-    return state._replace(excited=excited, targeted=now > 0, fitness=fitness), coeffs
-
-
-def _stimulation_steps(state: PulseState, action, dt, m, p: PulseParams, substeps):
-    """The pulse train over a control step: the state, and the calcium of each bin at the end
-    of each physics step, (substeps, N, RECRUITMENT_BINS)."""
-    calcium = []
-    for _ in range(substeps):
-        state = _stimulation_substep(state, action, dt, p)
-        calcium.append(state.calcium)
-    return state, torch.stack(calcium)
-
-
-def _stimulation_substep(state: PulseState, action, dt, p: PulseParams) -> PulseState:
-    rate = action[:, 0] * p.max_rate
-    phase = state.phase + rate * dt
-    pulse = (phase >= 1.0) & (rate > 0)
-    # Time of the pulse within the step, s (dt: no pulse).
-    at = torch.where(pulse, ((1.0 - state.phase) / rate.clamp_min(1e-30)).clamp(0.0, dt), torch.full_like(rate, dt))
-    phase = torch.where(pulse, phase - 1.0, phase)
-    hit = pulse[:, None] & state.targeted
-    at = at[:, None]
-    # Release is on over [0, on] (the last pulse's) and, in a bin this step's
-    # pulse hits, [at, dt] (a release outlasts a step, release_s >= dt); each
-    # on-interval [a, b] adds exp(−k (dt − b)) − exp(−k (dt − a)) to γ(dt).
-    k = p.calcium_rate
-    on = state.release_left.clamp(max=dt)
-    decay = math.exp(-k * dt)
-    g = state.calcium * decay + (torch.exp(-k * (dt - on)) - decay)
-    g = torch.where(hit, g + 1.0 - torch.exp(-k * (dt - torch.maximum(on, at))), g)
-    left = torch.where(hit, torch.maximum(state.release_left, at + p.release), state.release_left) - dt
-    return state._replace(phase=phase, release_left=left.clamp_min(0.0), calcium=g)
-
-
-@dataclass(frozen=True)
-class Drive:
-    """How an action reaches the muscle model: a row of :data:`DRIVES`.
-
-    - ``initial(m, n, device, dtype)``: the drive's state at rest;
-    - ``control(state, action, coeffs, drive_params, control_dt)``: once per
-      control step, before the physics sub-steps: the state and the coupling
-      coefficients the muscle uses over the step;
-    - ``steps(state, action, dt, m, drive_params, substeps)``: the physics
-      steps of a control step, which do not depend on the muscle: the state
-      and the muscle model's activation input at the end of each, (substeps, N);
-    - ``effort(action)``: (N,) cost of the action in the reward;
-    - ``newton_iterations``: the Newton iterations of a compiled physics step
-      (:func:`~aflc_gym.models.newton_step`); environments still unconverged
-      after them take their control step again eagerly.
-    """
-
-    action_names: tuple
-    models: tuple  # plant models whose activation input this drive makes
-    sets: tuple  # coupling coefficients the drive sets every step
-    initial: Callable
-    control: Callable
-    steps: Callable
-    effort: Callable
-    newton_iterations: int
-
-
-#: Newton iterations of the stimulation task's compiled physics step (see
-#: ``DRIVES``): with 4, most control steps of a 32-env batch moved by 8 mm had
-#: an environment to take again eagerly; with 6, about 1 %; more cost every
-#: step more than they save.
-STIMULATION_NEWTON_ITERATIONS = 6
-
-DRIVES = {
-    "excitation": Drive(
-        ("excitation",),
-        ("millard", "aflc1", "aflc2"),
-        (),
-        _excitation_initial,
-        _excitation_control,
-        _excitation_steps,
-        lambda action: action[:, 0] * action[:, 0],
-        MAX_NEWTON_ITERATIONS,
-    ),
-    # A pulse steps the activation input within a physics step, and with the
-    # MT length moving the fiber crosses the force-velocity knee: from the
-    # previous step's increment Newton needs more iterations there.
-    "stimulation": Drive(
-        ("rate / max_rate_hz", "recruitment"),
-        ("hatze",),
-        ("recruitment",),
-        _stimulation_initial,
-        _stimulation_control,
-        _stimulation_steps,
-        lambda action: action[:, 0] * action[:, 1],
-        STIMULATION_NEWTON_ITERATIONS,
-    ),
-}
 
 
 class TaskState(NamedTuple):
@@ -848,7 +688,10 @@ def _fused_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
     steps are :func:`~aflc_gym.models.newton_step`, which runs the drive's
     ``newton_iterations`` Newton iterations and nothing else;
     environments where a physics step did not converge take the control
-    step again eagerly."""
+    step again eagerly. On a torch it was not tested with
+    (:func:`~aflc_gym.simulation.compile_supported`), the eager step."""
+    if not compile_supported():
+        return _eager_step(cfg, model, s, action)
     *result, unconverged = _compiled_step()(cfg, model, s, action)
     # One env's flag is read as it is: any() is an operation (~5 µs).
     if not bool(unconverged if unconverged.numel() == 1 else unconverged.any()):

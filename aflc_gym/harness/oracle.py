@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from .params import MuscleParams
+from ..params import MuscleParams
 
 __all__ = ["opensim_trial", "opensim_one_call", "opensim_curves", "available", "MISSING"]
 

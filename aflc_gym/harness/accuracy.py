@@ -19,14 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import models
+from .. import models
 from . import oracle
-from .cli import writable_dir
+from ..results import writable_dir
 from .oracle import opensim_trial
-from .params import MuscleParams
-from .results import Report, write_run
-from .simulation import simulate
-from .trials import random_trial
+from ..params import MuscleParams
+from ..results import Report, write_run
+from ..simulation import simulate
+from ..trials import random_trial
 
 
 def main(argv=None):

@@ -1,4 +1,4 @@
-"""The benchmark pipeline: inverse activation, batched forward runs, RMSE, γ sweep.
+"""The benchmark pipeline: activation from the isometric trials, batched forward runs, RMSE, γ sweep.
 
 As in the paper, activation is computed from each isometric trial with the
 static (ṽ = 0) equilibrium of the ``millard`` model, then drives ``millard``,
@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..models import _increasing_root, active_force, get_model, muscle_tensors
-from ..params import MuscleParams
-from ..simulation import coupling_coefficients, simulate
+from ...params import MuscleParams
+from ...simulation import inverse_activation, simulate
 from .dataset import DataError, Recording
 
 MODELS = ("millard", "aflc1", "aflc2")
@@ -32,63 +31,6 @@ PAPER_BOUNDS = {
     8.0: {"millard": 16.59, "aflc1": 13.98, "aflc2": 13.81},
 }
 PAPER_AFLC2_OVER_AFLC1 = 17.0
-
-
-def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """x in [lo, hi] with f(x) = target for f increasing (elementwise), by
-    ``value_and_slope(x) -> (f, f')``: Newton on the bracket, falling back to
-    Illinois false position (:func:`~aflc_gym.models._increasing_root`), to
-    ~1e-14 in f; the nearer end where the target is outside [f(lo), f(hi)].
-    A few rounds of f where bisection took 50-60: a feedforward controller
-    inverts its model every control step."""
-
-    def residual(x):
-        f, slope = value_and_slope(x)
-        return f - target, slope
-
-    r_lo, r_hi = residual(lo)[0], residual(hi)[0]
-    low, high = r_lo >= 0, r_hi < 0
-    eps = torch.finfo(target.dtype).eps
-    x = _increasing_root(
-        residual,
-        0.5 * (lo + hi),
-        lo,
-        hi,
-        r_lo,
-        low | high,
-        lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= 4 * eps * b.abs().clamp_min(1.0)),
-    )
-    return torch.where(low, lo, torch.where(high, hi, x))
-
-
-def inverse_activation(model: str, force, mt_length, params: MuscleParams, **coefficients) -> torch.Tensor:
-    """Activation in [0, 1] that makes ``model`` hold ``force`` (N) at
-    ``mt_length`` (m) in static equilibrium (fiber velocity zero), elementwise.
-
-    Tendon length from the inverse tendon curve, fiber length from the
-    geometry, then the activation from a·f_L (as the model couples them) =
-    f_T / cos α − f_PE (its slope in a by a forward difference); clipped to
-    [0, 1] where noise asks for more or less.
-    """
-    mdl = get_model(model)
-    force = torch.as_tensor(force, dtype=torch.float64)
-    lmt = torch.as_tensor(mt_length, dtype=torch.float64)
-    m = muscle_tensors(params, mdl, torch.float64, "cpu")
-    coeffs = coupling_coefficients(model, None, torch.float64, "cpu", **coefficients)
-    c = m.curves
-    ft = (force / m.max_isometric_force).clamp_min(0.0)
-    tendon = _inverse(c.tendon_force_length.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft)
-    along = (lmt - tendon * m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
-    norm = torch.sqrt(along**2 + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
-    cos = torch.sqrt(1.0 - (m.sin_pennation_at_optimal / norm) ** 2)
-    need = ft / cos - c.passive_force_length(norm)
-    active = lambda a: active_force(norm, a, m, mdl, coeffs)[0]  # noqa: E731
-
-    def active_and_slope(a):
-        f = active(a)
-        return f, (active(a + 1e-7) - f) / 1e-7
-
-    return _inverse(active_and_slope, torch.zeros_like(need), torch.ones_like(need), need)
 
 
 def rmse_percent(simulated, measured, scale) -> np.ndarray:

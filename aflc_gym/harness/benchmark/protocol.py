@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..params import MuscleParams
-from ..trials import smooth_random
+from ...params import MuscleParams
+from ...trials import smooth_random
 
 #: Sampling interval of every trial, s (1 kHz).
 DT = 1e-3

@@ -45,12 +45,12 @@ import torch
 from tqdm import tqdm
 
 from . import oracle
-from .cli import writable_dir
-from .models import MODELS
-from .params import MuscleParams
-from .results import Report, write_run
-from .simulation import simulate
-from .trials import random_trial
+from ..results import writable_dir
+from ..models import MODELS
+from ..params import MuscleParams
+from ..results import Report, write_run
+from ..simulation import simulate
+from ..trials import random_trial
 
 DT = 1e-3
 #: OpenSim integrator accuracies swept for the matched-accuracy comparison.
@@ -174,7 +174,7 @@ def kept_memory_speed(n: int, steps: int, repeats: int, backends) -> dict:
     freed. A first call, then the median of ``repeats``, each round over
     the backends in turn."""
     code = (
-        "import json; from aflc_gym import speed; "
+        "import json; from aflc_gym.harness import speed; "
         f"runs = speed.core_runs(['millard'], [{n}], {steps}, {list(backends)!r}, ['cpu']); "
         f"_, s = speed.rounds(runs, {repeats}, 'kept memory'); "
         f"print(json.dumps({{key[2]: {n * steps} / sec for key, sec in s.items()}}))"
@@ -219,7 +219,7 @@ def first_call_seconds(empty_cache: bool) -> float:
     with ``empty_cache``, one whose cache directory is new and empty (the
     tables built, as on a new install)."""
     code = (
-        "import time, numpy as np, aflc_gym; from aflc_gym.speed import _trial; lmt, act = _trial(2); "
+        "import time, numpy as np, aflc_gym; from aflc_gym.harness.speed import _trial; lmt, act = _trial(2); "
         "t = time.perf_counter(); aflc_gym.simulate('millard', lmt, act, dt=1e-3); print(time.perf_counter() - t)"
     )
     with tempfile.TemporaryDirectory() as empty:

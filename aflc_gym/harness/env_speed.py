@@ -42,11 +42,16 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..cli import writable_dir
+from ..results import writable_dir
 from ..results import Report, write_run
-from ..speed import against_baseline, rounds
-from .force_tracking import ForceTrackingEnv, ForceTrackingVectorEnv, StimulationTrackingVectorEnv, make_sb3_vec_env
-from .task import TaskConfig
+from .speed import against_baseline, rounds
+from ..envs.force_tracking import (
+    ForceTrackingEnv,
+    ForceTrackingVectorEnv,
+    StimulationTrackingVectorEnv,
+    make_sb3_vec_env,
+)
+from ..envs.task import TaskConfig
 
 #: The force task's episode: a timing of the single env must fit in one.
 EPISODE_STEPS = TaskConfig.episode_steps
@@ -58,7 +63,7 @@ def _rates(jobs, steps, repeats, steps_one=None):
     timing (compilation, for a compiled step), each keyed like ``jobs``:
     ``{(name, num_envs): (make, torch_actions)}``.
 
-    Every env is made first, then timed by :func:`aflc_gym.speed.rounds`.
+    Every env is made first, then timed by :func:`aflc_gym.harness.speed.rounds`.
     Each is reset, untimed, before every timing: a single env must not step
     past its episode.
     """

@@ -45,14 +45,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import fit as fitting
-from .cache import written_beside
-from .cli import writable_dir
-from .models import get_model
-from .params import MuscleParams
-from .realdata import SOURCES, load_digitized
-from .results import write_run
-from .simulation import equilibrium
+from .. import fit as fitting
+from ..cache import written_beside
+from ..results import writable_dir
+from ..models import get_model
+from ..params import MuscleParams
+from ..realdata import SOURCES, load_digitized
+from ..results import write_run
+from ..simulation import equilibrium, inverse_activation, simulate
 
 KG = 9.80665  # N per kg-force
 
@@ -521,8 +521,6 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     end relative to the isometric force at 0 mm (force depression after
     shortening, enhancement after stretching), measured beside predicted.
     """
-    from .benchmark.pipeline import inverse_activation
-    from .simulation import simulate
 
     tick = progress or (lambda label: None)
     forces = load_digitized("fig_HerzogLeonard1997Fig1A_forces")
@@ -676,8 +674,6 @@ def kirsch(out: Path, progress=None) -> Experiment:
     gain matches Fig. 3 best, a choice among the simulated levels), and K and B
     against tonic force with Fig. 12's soleus points (the 90 Hz trials).
     """
-    from .benchmark.pipeline import inverse_activation
-    from .simulation import simulate
 
     tick = progress or (lambda label: None)
     gain = load_digitized("fig_KirschBoskovRymer1994_Fig3_gain")

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import folder as data_folder
-from ..params import MuscleParams
-from ..simulation import unit_hint
+from ...data import folder as data_folder
+from ...params import MuscleParams
+from ...simulation import unit_hint
 
 COLUMNS = ("time_s", "mt_length_m", "force_n", "stimulus")
 _FORMATS = ("{:.3f}", "{:.9f}", "{:.6f}", "{:d}")

@@ -32,17 +32,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..curves import ActiveForceLengthCurve, FiberForceLengthCurve
-from ..params import MuscleParams
-from ..simulation import simulate
+from ...curves import ActiveForceLengthCurve, FiberForceLengthCurve
+from ...drives import CALCIUM_RATE, RELEASE_S
+from ...params import MuscleParams
+from ...simulation import simulate
 from .protocol import DISPLACEMENTS_MM, DT, Trial
 
 # 2: the implicit step solves every step to its tolerance (version 1's two
 # fixed Newton iterations left force errors of up to 0.7 f_o in some steps
 # of the 8 mm trials, where pulses change calcium abruptly).
 GENERATOR_VERSION = "2"
-RELEASE_S = 0.010
-CALCIUM_RATE = 11.25  # m, 1/s
 FATIGUE_PER_GROUP = 0.03
 FATIGUE_PER_TRIAL = 0.05
 NOISE_FO = 0.002
