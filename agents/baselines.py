@@ -231,6 +231,14 @@ class StimFeedforwardPI(StimPID):
         return np.stack([rate, recruitment], 1).astype(np.float32)
 
 
+def episodes(env: str, seed: int, n: int, **env_kwargs) -> task.TaskState:
+    """The state of ``n`` batched envs of task ``env`` just reset with ``seed``:
+    the episodes :func:`rollout` runs with that seed."""
+    venv = VECTOR_ENVS[env](n, **env_kwargs)
+    venv.reset(seed=seed)
+    return venv.state
+
+
 def rollout(controller, seed, episodes, env="force", repeat: int | None = None, **env_kwargs):
     """One episode in each of ``episodes`` batched envs of task ``env``:
     force and target (N) and the action's effort (u², or the delivered

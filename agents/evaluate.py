@@ -8,11 +8,13 @@ The suite: every target kind (step, ramp, sine, smooth), MT length held still
 or moved by 1 mm and 8 mm, on the default plant (the task's ``aflc1`` cat
 soleus) and on a different plant (``millard-variant``: the Millard model, no
 coupling, with a 10 % longer optimal fiber length, 20 % slower fibers and a
-softer tendon). Each condition runs ``--episodes`` episodes as one batched
-env per seed in ``--seeds`` (default 101 and 102: held out from training,
-seed 0, and from the baselines' tuning seeds 1-3), with the default eager
-step: at these batch sizes (32 envs) it is no slower than the compiled one,
-which would first compile for minutes per task.
+softer tendon). Each condition has ``--episodes`` episodes per seed in
+``--seeds`` (default 101 and 102: held out from training, seed 0, and from
+the baselines' tuning seeds 1-3): those of a batched env of that many
+episodes reset with that seed. Every controller, condition, seed and
+episode of a plant runs as one batch of the native vector env
+(:func:`suite_batch`; 2 304 envs by default), each controller acting on its
+own part, with the default eager step.
 
 The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
 target kind mixed in one batch (each episode draws one), MT length still or
@@ -26,11 +28,11 @@ episode, first half or second half; rmse_percent: RMS of force − target in
 % of f_o; effort: mean squared excitation, or mean delivered charge rate /
 max rate × recruitment) and ``episodes_<controller>.png`` under ``--out``,
 and prints the tables (also written as ``tables/*.md``, with the run's
-``run.json``: see ``aflc_gym.results``). Each finished rollout's result is kept in
+``run.json``: see ``aflc_gym.results``). Each finished batch's result is kept in
 ``--out``/rollouts, named by a hash of everything that determines it (the
-controller with its gains or checkpoint, plant, condition, seed, episodes,
-backend, env keywords): ``--resume`` takes those and runs only the rest, so
-an interrupted evaluation loses at most the rollout it was in.
+controllers with their gains or checkpoints, plant, conditions, seeds,
+episodes, backend, env keywords): ``--resume`` takes those and runs only the
+rest, so an interrupted evaluation loses at most the batch it was in.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ import pickle
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 import aflc_gym
@@ -50,8 +53,9 @@ from aflc_gym.cache import part_path, written_beside
 from aflc_gym.curves import TendonForceLengthCurve
 from aflc_gym.envs import Plant
 from aflc_gym.results import writable_dir
-from aflc_gym.envs.force_tracking import record
-from aflc_gym.envs.task import TARGET_KINDS, TaskConfig
+from aflc_gym.envs import task
+from aflc_gym.envs.force_tracking import VECTOR_ENVS, record
+from aflc_gym.envs.task import TARGET_KINDS, StimulationConfig, TaskConfig
 from aflc_gym.results import write_run
 
 import baselines
@@ -111,6 +115,60 @@ def kept(folder: Path, resume: bool, key: dict, compute) -> dict:
     return result
 
 
+def suite_batch(controllers, env: str, conditions, seeds, episodes, bar, traced=(), **task_kwargs) -> dict:
+    """Every controller on every condition and seed, as one batch of the
+    native vector env of task ``env``: the episodes of each (condition, seed)
+    are those of ``episodes`` envs reset with that seed under that condition
+    (``conditions``: env keywords that only a reset reads, such as the
+    displacement and the targets), repeated for each controller, which acts
+    on its own part of the batch. ``task_kwargs``: the keywords every
+    condition shares (the plant, the backend, ...).
+
+    Returns force, target (N) and effort, each (steps, controllers,
+    conditions, seeds, episodes), and for each index (condition, seed) in
+    ``traced``, the :func:`record` of each controller's first episode of it
+    after every step but the last (the last would show the next episode),
+    (controllers, steps - 1, 6)."""
+    block = task.concat(
+        [
+            baselines.episodes(env, seed, episodes, **task_kwargs, **condition)
+            for condition in conditions
+            for seed in seeds
+        ]
+    )
+    m = block.step.shape[0]
+    venv = VECTOR_ENVS[env](len(controllers) * m, **task_kwargs)
+    venv.reset(seed=0)
+    venv.state = task.concat([block] * len(controllers))
+    cfg = venv.config
+    obs = task.observe(cfg, venv.state).numpy()
+    for c in controllers:
+        c.reset(m, cfg)
+    fo, at = cfg.params.max_isometric_force, cfg.observation_layout
+    first = [[(c * m + (k * len(seeds) + j) * episodes) for c in range(len(controllers))] for k, j in traced]
+    force, target, effort, traces = [], [], [], [[[] for _ in controllers] for _ in traced]
+    for step in range(cfg.episode_steps):
+        action = np.concatenate([c(obs[i * m : (i + 1) * m]) for i, c in enumerate(controllers)])
+        obs, _, _, _, info = venv.step(action)
+        last = info.get("final_obs", obs)
+        force.append(last[:, at["force"]] * fo)
+        target.append(last[:, at["target"]] * fo)
+        sent = np.clip(np.asarray(action, dtype=np.float32).reshape(len(action), -1), 0, 1)
+        effort.append(cfg.drive.effort(torch.from_numpy(sent)).numpy())
+        if step < cfg.episode_steps - 1:
+            for rows, kept_rows in zip(first, traces):
+                for i, trace in zip(rows, kept_rows):
+                    trace.append(record(cfg, venv.state, i))
+        bar.update()
+    shape = (cfg.episode_steps, len(controllers), len(conditions), len(seeds), episodes)
+    return {
+        "force": np.array(force).reshape(shape),
+        "target": np.array(target).reshape(shape),
+        "effort": np.array(effort).reshape(shape),
+        **{f"trace_{k}_{j}": np.array(t) for (k, j), t in zip(traced, traces)},
+    }
+
+
 def evaluate(
     controllers,
     seeds=SEEDS,
@@ -121,62 +179,53 @@ def evaluate(
     targets=TARGET_KINDS,
     backend=BACKEND,
     resume=False,
-    **task,
+    **task_kwargs,
 ):
-    """The force suite's rows, and episode plots; ``task``: further ForceTracking
-    keywords. Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
+    """The force suite's rows, and episode plots; ``task_kwargs``: further
+    ForceTracking keywords. Each plant is one batch (:func:`suite_batch`),
+    kept under ``out``/rollouts (see :func:`kept`)."""
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
+    conditions = [{"displacement_mm": d, "targets": (kind,)} for d in displacements for kind in targets]
+    steps = TaskConfig(**task_kwargs).episode_steps
+    bar = tqdm(total=len(plants) * steps, desc="evaluate", unit="step")
     rows, examples = [], {}
-    runs = len(controllers) * len(plants) * len(displacements) * len(targets) * len(seeds)
-    bar = tqdm(total=runs, desc="evaluate", unit="rollout")
-    for c in controllers:
-        for plant_name, plant in plants.items():
+    for done, (plant_name, plant) in enumerate(plants.items(), 1):
+        bar.set_postfix_str(f"{plant_name} plant: {len(controllers)} controllers x {len(conditions)} conditions")
+        key = {
+            "env": "force",
+            "controllers": [repr(c) for c in controllers],
+            "plant": repr(plant),
+            "conditions": conditions,
+            "seeds": seeds,
+            "episodes": episodes,
+            "backend": backend,
+            "task": task_kwargs,
+        }
+
+        def run():
+            r = suite_batch(
+                controllers, "force", conditions, seeds, episodes, bar, plant=plant, backend=backend, **task_kwargs
+            )
+            return {
+                "sq": ((r["force"] - r["target"]) ** 2).mean((0, 3, 4), dtype=np.float64),  # (controllers, conditions)
+                "effort": r["effort"].mean((0, 3, 4), dtype=np.float64),
+                "force": r["force"][:, :, :, 0, 0],  # each condition's first episode of the first seed, for the plots
+                "target": r["target"][:, :, :, 0, 0],
+            }
+
+        r = kept(out / "rollouts", resume, key, run)
+        bar.update(done * steps - bar.n)  # a kept batch did not step
+        for i, c in enumerate(controllers):
             for d in displacements:
-                sq, eff = [], []
-                for kind in targets:
-                    for seed in seeds:
-                        bar.set_postfix_str(f"{c.name}, {plant_name}, {d:g} mm, {kind}, seed {seed}")
-
-                        def run():
-                            f, t, u = baselines.rollout(
-                                c,
-                                seed,
-                                episodes,
-                                targets=(kind,),
-                                displacement_mm=d,
-                                plant=plant,
-                                backend=backend,
-                                **task,
-                            )
-                            # rollout's effort is already u²; the first episode is kept for the plots
-                            return {
-                                "sq": ((f - t) ** 2).mean(),
-                                "effort": u.mean(),
-                                "force": f[:, 0],
-                                "target": t[:, 0],
-                            }
-
-                        key = {
-                            "env": "force",
-                            "controller": repr(c),
-                            "plant": repr(plant),
-                            "displacement_mm": d,
-                            "target": kind,
-                            "seed": seed,
-                            "episodes": episodes,
-                            "backend": backend,
-                            "task": task,
-                        }
-                        r = kept(out / "rollouts", resume, key, run)
-                        bar.update()
-                        sq.append(r["sq"])
-                        eff.append(r["effort"])
-                        if plant_name == next(iter(plants)) and seed == seeds[0]:
-                            examples.setdefault(c.name, []).append((f"{kind}, {d:g} mm", r["force"], r["target"]))
-                rows.append(
-                    ("force", c.name, plant_name, d, "episode", 100 * np.sqrt(np.mean(sq)) / fo, float(np.mean(eff)))
-                )
+                mine = [k for k, cond in enumerate(conditions) if cond["displacement_mm"] == d]
+                rmse = 100 * np.sqrt(r["sq"][i, mine].mean()) / fo
+                rows.append(("force", c.name, plant_name, d, "episode", rmse, float(r["effort"][i, mine].mean())))
+            if plant_name == next(iter(plants)):
+                examples[c.name] = [
+                    (f"{cond['targets'][0]}, {cond['displacement_mm']:g} mm", r["force"][:, i, k], r["target"][:, i, k])
+                    for k, cond in enumerate(conditions)
+                ]
     bar.close()
     _plots(examples, out, next(iter(plants)), seeds[0])
     return rows
@@ -190,44 +239,49 @@ def evaluate_stimulation(
     displacements=DISPLACEMENTS,
     backend=BACKEND,
     resume=False,
-    **task,
+    **task_kwargs,
 ):
-    """The stimulation suite's rows, and an episode plot per controller;
-    ``task``: further StimulationTracking keywords (e.g. a shorter
-    ``episode_steps``). Each rollout is kept under ``out``/rollouts (see :func:`kept`)."""
+    """The stimulation suite's rows, and an episode plot per controller (the
+    first episode of the first seed at 1 mm, or the first displacement);
+    ``task_kwargs``: further StimulationTracking keywords (e.g. a shorter
+    ``episode_steps``). The suite is one batch (:func:`suite_batch`), kept
+    under ``out``/rollouts (see :func:`kept`)."""
     out.mkdir(parents=True, exist_ok=True)
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
+    conditions = [{"displacement_mm": d} for d in displacements]
+    shown = list(displacements).index(1.0) if 1.0 in displacements else 0
+    steps = StimulationConfig(**task_kwargs).episode_steps
+    bar = tqdm(total=steps, desc="evaluate stimulation", unit="step")
+    bar.set_postfix_str(f"{len(controllers)} controllers x {len(conditions)} displacements x {len(seeds)} seeds")
+    key = {
+        "env": "stimulation",
+        "controllers": [repr(c) for c in controllers],
+        "conditions": conditions,
+        "seeds": seeds,
+        "episodes": episodes,
+        "backend": backend,
+        "task": task_kwargs,
+    }
+
+    def run():
+        r = suite_batch(
+            controllers, "stimulation", conditions, seeds, episodes, bar, [(shown, 0)], backend=backend, **task_kwargs
+        )
+        # per step, over the seeds and episodes: (steps, controllers, displacements)
+        return {
+            "sq": ((r["force"] - r["target"]) ** 2).mean((3, 4), dtype=np.float64),
+            "effort": r["effort"].mean((3, 4), dtype=np.float64),
+            "trace": r[f"trace_{shown}_0"],
+        }
+
+    r = kept(out / "rollouts", resume, key, run)
+    bar.update(steps - bar.n)  # a kept batch did not step
+    bar.close()
     rows = []
-    bar = tqdm(total=len(controllers) * len(displacements) * len(seeds), desc="evaluate stimulation", unit="rollout")
-    for c in controllers:
-        for d in displacements:
-            err, eff = [], []
-            for seed in seeds:
-                bar.set_postfix_str(f"{c.name}, {d:g} mm, seed {seed}")
-
-                def run():
-                    f, t, u = baselines.rollout(
-                        c, seed, episodes, env="stimulation", displacement_mm=d, backend=backend, **task
-                    )
-                    # per step, over the episodes
-                    return {"sq": ((f - t) ** 2).mean(1, dtype=np.float64), "effort": u.mean(1, dtype=np.float64)}
-
-                key = {
-                    "env": "stimulation",
-                    "controller": repr(c),
-                    "displacement_mm": d,
-                    "seed": seed,
-                    "episodes": episodes,
-                    "backend": backend,
-                    "task": task,
-                }
-                r = kept(out / "rollouts", resume, key, run)
-                bar.update()
-                err.append(r["sq"])
-                eff.append(r["effort"])
-            # Every seed has as many episodes: the mean over all episodes is the mean of the seeds' means.
-            err, eff = np.mean(err, 0), np.mean(eff, 0)
-            half = len(err) // 2
+    half = steps // 2
+    for i, c in enumerate(controllers):
+        for k, d in enumerate(displacements):
+            err, eff = r["sq"][:, i, k], r["effort"][:, i, k]
             for period, part in (
                 ("episode", slice(None)),
                 ("first half", slice(None, half)),
@@ -244,39 +298,18 @@ def evaluate_stimulation(
                         float(eff[part].mean()),
                     )
                 )
-        _stim_plot(c, out, seeds[0], resume=resume, backend=backend, **task)
-    bar.close()
+        _stim_plot(c, out, seeds[0], r["trace"][i], displacements[shown])
     return rows
 
 
-def _stim_plot(controller, out: Path, seed: int, displacement=1.0, resume=False, **task):
-    """One stimulation episode: target and force, rate, recruitment, fatigue
-    (its trace kept under ``out``/rollouts as the suite's rollouts are)."""
+def _stim_plot(controller, out: Path, seed: int, trace: np.ndarray, displacement: float):
+    """One stimulation episode of the suite: target and force, rate, recruitment, fatigue."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def run():
-        env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=displacement, **task)
-        obs, _ = env.reset(seed=seed)
-        controller.reset(1, env.config)
-        trace = []
-        for _ in range(env.config.episode_steps - 1):  # the last step would show the next episode (autoreset)
-            obs, *_ = env.step(controller(obs))
-            trace.append(
-                record(env.config, env.state)
-            )  # what the env renders: time, target, force, rate, recruitment, fatigue
-        return {"trace": np.array(trace)}
-
-    key = {
-        "plot": "stimulation",
-        "controller": repr(controller),
-        "displacement_mm": displacement,
-        "seed": seed,
-        "task": task,
-    }
-    time, target, force, rate, recruitment, fatigued = kept(out / "rollouts", resume, key, run)["trace"].T
+    time, target, force, rate, recruitment, fatigued = trace.T
     fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
     axes[0].plot(time, target, "k--", lw=1, label="target")
     axes[0].plot(time, force, "C0", lw=1, label="force")
@@ -444,7 +477,7 @@ def main(argv=None):
     ap.add_argument(
         "--resume",
         action="store_true",
-        help="take the rollouts an earlier run in --out finished with the same settings (--out/rollouts), run the rest",
+        help="take the batches an earlier run in --out finished with the same settings (--out/rollouts), run the rest",
     )
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -517,7 +550,7 @@ def main(argv=None):
             )
     except KeyboardInterrupt:
         raise SystemExit(
-            f"\ninterrupted: the finished rollouts are kept in {args.out / 'rollouts'}; "
+            f"\ninterrupted: the finished batches are kept in {args.out / 'rollouts'}; "
             "run again with --resume to run the rest"
         ) from None
     write_csv(rows, args.out)

@@ -9,6 +9,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from tqdm import tqdm
 
 
 import aflc_gym
@@ -72,6 +73,26 @@ def test_force_effort_is_the_mean_squared_excitation(tmp_path):
         backend="eager",
     )
     assert rows[0][-1] == pytest.approx(0.16, rel=1e-6)
+
+
+def test_a_suite_batch_runs_each_rollouts_episodes():
+    """Each (controller, condition, seed) of the batch has the episodes of its
+    own rollout: the same targets, and under open-loop actions the same
+    forces to float32 round-off (batched kernels round apart)."""
+    controllers = [baselines.Constant(0.4), baselines.Constant(0.7)]
+    conditions = [{"displacement_mm": d, "targets": (k,)} for d in (0.0, 8.0) for k in ("sine", "step")]
+    seeds = (7, 8)
+    r = evaluate.suite_batch(controllers, "force", conditions, seeds, 2, tqdm(disable=True), [(1, 1)], backend="eager")
+    assert r["force"].shape == (200, 2, 4, 2, 2) and r["trace_1_1"].shape == (2, 199, 3 + 1)
+    for i, c in enumerate(controllers):
+        for k, condition in enumerate(conditions):
+            for j, seed in enumerate(seeds):
+                f, t, u = baselines.rollout(c, seed, 2, backend="eager", **condition)
+                assert np.array_equal(t, r["target"][:, i, k, j])
+                assert np.array_equal(u, r["effort"][:, i, k, j])
+                assert np.abs(f - r["force"][:, i, k, j]).max() < 1e-3  # N, of f_o = 22 N
+    f, _, _ = baselines.rollout(controllers[1], seeds[1], 2, backend="eager", **conditions[1])
+    assert np.abs(r["trace_1_1"][1, :, 2] - f[:-1, 0]).max() < 1e-3  # the traced episode's force
 
 
 @pytest.mark.slow  # trains or evaluates
@@ -305,8 +326,8 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
         "savefig",
         lambda self, *a, **k: (titles.append(self._suptitle.get_text()), real(self, *a, **k))[1],
     )
-    rollout, calls = baselines.rollout, []
-    monkeypatch.setattr(baselines, "rollout", lambda *a, **k: (calls.append(k), rollout(*a, **k))[1])
+    episodes, calls = baselines.episodes, []
+    monkeypatch.setattr(baselines, "episodes", lambda *a, **k: (calls.append(k), episodes(*a, **k))[1])
     rows = evaluate.main(
         [
             "--checkpoint",
@@ -336,13 +357,13 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     )  # --env-kwargs reach the env
     assert len(rows) == 4  # the four baselines
     err = capsys.readouterr().err
-    assert "evaluate" in err and "4/4" in err  # the progress bar
+    assert "evaluate" in err and "60/60" in err  # the progress bar, in control steps
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)
 
 
-def test_an_interrupted_evaluation_keeps_its_rollouts_and_resumes(tmp_path, monkeypatch, capsys):
-    """Stopped after two of four rollouts: eval.csv of an earlier run is left as
-    it was, and --resume runs only the other two, to the same rows as one
+def test_an_interrupted_evaluation_keeps_its_batches_and_resumes(tmp_path, monkeypatch, capsys):
+    """Stopped in the second plant's batch: eval.csv of an earlier run is left
+    as it was, and --resume runs only that batch, to the same rows as one
     uninterrupted run."""
     flags = [
         "--checkpoint",
@@ -352,8 +373,6 @@ def test_an_interrupted_evaluation_keeps_its_rollouts_and_resumes(tmp_path, monk
         "5",
         "--episodes",
         "1",
-        "--plants",
-        "default",
         "--displacements",
         "0",
         "--targets",
@@ -367,24 +386,25 @@ def test_an_interrupted_evaluation_keeps_its_rollouts_and_resumes(tmp_path, monk
     out = tmp_path / "out"
     out.mkdir()
     (out / "eval.csv").write_text("an earlier result\n")
-    rollout, calls = baselines.rollout, []
+    batch, calls = evaluate.suite_batch, []
 
-    def stopped_after_two(*a, **k):
+    def stopped_in_the_second(*a, **k):
+        calls.append(repr(k["plant"]))
         if len(calls) == 2:
             raise KeyboardInterrupt
-        calls.append(a[0].name)
-        return rollout(*a, **k)
+        return batch(*a, **k)
 
-    monkeypatch.setattr(baselines, "rollout", stopped_after_two)
+    monkeypatch.setattr(evaluate, "suite_batch", stopped_in_the_second)
     with pytest.raises(SystemExit, match="interrupted: .* --resume"):
         evaluate.main(flags + ["--out", str(out)])
     assert (out / "eval.csv").read_text() == "an earlier result\n"
-    assert len(list((out / "rollouts").glob("*.npz"))) == 2
-    monkeypatch.setattr(baselines, "rollout", lambda *a, **k: (calls.append(a[0].name), rollout(*a, **k))[1])
+    assert len(list((out / "rollouts").glob("*.npz"))) == 1
+    monkeypatch.setattr(evaluate, "suite_batch", lambda *a, **k: (calls.append(repr(k["plant"])), batch(*a, **k))[1])
     resumed = evaluate.main(flags + ["--out", str(out), "--resume"])
-    assert calls == ["pid", "feedforward-pi", "constant", "zero"]  # the first two were not run again
+    plants = [repr(p) for p in evaluate.PLANTS.values()]
+    assert calls == [plants[0], plants[1], plants[1]]  # the first plant's batch was not run again
     assert resumed == whole
     assert (out / "eval.csv").read_text() == (tmp_path / "whole" / "eval.csv").read_text()
     capsys.readouterr()
     changed = evaluate.main(flags[:-1] + ['{"episode_steps": 21}', "--out", str(out), "--resume"])
-    assert len(calls) == 8 and changed != whole  # other settings: nothing is taken from the earlier rollouts
+    assert len(calls) == 5 and changed != whole  # other settings: nothing is taken from the earlier batches

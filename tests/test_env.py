@@ -366,3 +366,24 @@ def test_observation_layout_names_each_quantity(env, preview_steps):
     )
     torch.testing.assert_close(obs[:, at["previous_action"]], torch.full((3, len(cfg.drive.action_names)), 0.7))
     assert obs.shape[1] == cfg.observation_size == at["previous_action"].stop
+
+
+def test_concat_and_take_keep_the_batch_curve_tables_whatever_the_batch_size():
+    """Batches of 4 envs (as many as a curve bank has curves): concat joins
+    the per-env state and keeps the shared tables, and the joined batch
+    steps each part's episodes (to float32 round-off: kernels of other
+    sizes round apart)."""
+    cfg = TaskConfig(displacement_mm=8.0)
+    parts = [task.reset(cfg, torch.Generator().manual_seed(seed), 4, "cpu") for seed in (1, 2)]
+    joined = task.concat(parts)
+    m = joined.plant[0]
+    assert m.bank is parts[0].plant[0].bank and m.bank.scale.shape[0] == 4
+    assert torch.equal(joined.target, torch.cat([p.target for p in parts]))
+    action = torch.full((8, 1), 0.6)
+    for _ in range(5):
+        joined = task.step(cfg, joined, action)[0]
+        parts = [task.step(cfg, p, action[:4])[0] for p in parts]
+    assert torch.allclose(joined.force, torch.cat([p.force for p in parts]), atol=1e-4)
+    assert torch.equal(task.take(joined, torch.arange(4, 8)).target, parts[1].target)
+    with pytest.raises(ValueError, match="one size"):
+        task.concat([parts[0], task.take(parts[1], torch.arange(3))])

@@ -53,7 +53,9 @@ import torch
 
 from ..drives import CALCIUM_RATE, DRIVES, RELEASE_S, Drive, PulseParams, PulseState
 from ..models import (
+    _SHARED_FIELDS,
     MuscleState,
+    MuscleTensors,
     at_rest,
     get_model,
     muscle_tensors,
@@ -730,6 +732,10 @@ def _map(fn, n: int, *states):
     a = states[0]
     if isinstance(a, torch.Tensor):
         return fn(*states) if a.dim() and a.shape[0] == n else a
+    if isinstance(a, MuscleTensors):  # its curve tables are the batch's, whatever their shape
+        return a._replace(
+            **{f: _map(fn, n, *(getattr(s, f) for s in states)) for f in a._fields if f not in _SHARED_FIELDS}
+        )
     if isinstance(a, dict):
         return {key: _map(fn, n, *(s[key] for s in states)) for key in a}
     if isinstance(a, tuple):
@@ -741,6 +747,17 @@ def _map(fn, n: int, *states):
 def merge(mask: torch.Tensor, fresh: TaskState, old: TaskState) -> TaskState:
     """Take ``fresh`` where ``mask`` (N,) is true, ``old`` elsewhere."""
     return _map(lambda a, b: torch.where(mask.reshape(-1, *([1] * (a.dim() - 1))), a, b), mask.shape[0], fresh, old)
+
+
+def concat(states) -> TaskState:
+    """Batches of one config, each of N environments, as one batch in order:
+    e.g. episodes drawn under other seeds, displacements or targets (which
+    only a reset reads), stepped together. Unbatched parts (a plant that is
+    not randomised) are the first batch's."""
+    n = states[0].step.shape[0]
+    if any(s.step.shape[0] != n for s in states):
+        raise ValueError(f"concat takes batches of one size, got {[s.step.shape[0] for s in states]}")
+    return _map(lambda *parts: torch.cat(parts), n, *states)
 
 
 def take(s: TaskState, index: torch.Tensor) -> TaskState:
