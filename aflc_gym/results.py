@@ -45,6 +45,18 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
+def _changed_outside(out: Path) -> bool:
+    """Whether a tracked file outside ``out`` differs from the commit: a run
+    kept in the repository (``docs/results``) changes its own files."""
+    root, status = _git("rev-parse", "--show-toplevel"), _git("status", "--porcelain", "--untracked-files=no")
+    if root is None or status is None:
+        return True
+    out = out.resolve()
+    # Porcelain paths are relative to the repository's root; a rename lists "old -> new".
+    paths = [Path(root, path) for line in status.splitlines() for path in line[3:].split(" -> ")]
+    return any(not path.resolve().is_relative_to(out) for path in paths)
+
+
 class Report(dict):
     """Tables by name, kept as a command prints them: ``say(name, text)``
     prints ``text`` and adds it, as a line, to table ``name``."""
@@ -76,7 +88,7 @@ def write_run(out: Path, prog: str, argv: list[str] | None, tables: dict[str, st
         "torch": torch.__version__,
         "machine": machine(),
         "commit": commit,
-        "uncommitted_changes": None if commit is None else bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "uncommitted_changes": None if commit is None else _changed_outside(Path(out)),
         "tables": sorted(tables),
     }
     with written_beside(Path(out) / "run.json") as tmp:

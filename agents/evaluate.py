@@ -228,7 +228,8 @@ def evaluate(
                 ]
     bar.close()
     _plots(examples, out, next(iter(plants)), seeds[0])
-    return rows
+    names = [c.name for c in controllers]
+    return sorted(rows, key=lambda row: names.index(row[1]))  # by controller, then plant and displacement
 
 
 def evaluate_stimulation(
@@ -311,7 +312,7 @@ def _stim_plot(controller, out: Path, seed: int, trace: np.ndarray, displacement
 
     time, target, force, rate, recruitment, fatigued = trace.T
     fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
-    axes[0].plot(time, target, "k--", lw=1, label="target")
+    axes[0].plot(time, target, "k--", lw=1, label="target", zorder=3)  # above a force that pulses
     axes[0].plot(time, force, "C0", lw=1, label="force")
     axes[0].set_ylabel("tendon force (N)")
     axes[0].legend(loc="upper right", fontsize=8)

@@ -88,3 +88,19 @@ def test_a_run_records_its_command_versions_and_machine(tmp_path):
     assert meta["aflc_gym"] == __version__ and meta["torch"] == torch.__version__
     assert "cores" in meta["machine"] and meta["date"].endswith("UTC")
     assert (tmp_path / "tables" / "t.md").read_text() == "| a |\n|---|\n| 1 |\n"
+
+
+def test_a_run_kept_in_the_repository_does_not_count_its_own_files_as_changes(tmp_path, monkeypatch):
+    from aflc_gym import results
+
+    out = tmp_path / "docs" / "results" / "eval"
+    status = {
+        "rev-parse": str(tmp_path),
+        "status": " M docs/results/eval/eval.csv\nR  docs/results/eval/a -> docs/results/eval/b",
+    }
+    monkeypatch.setattr(results, "_git", lambda *args: status[args[0]])
+    assert not results._changed_outside(out)
+    status["status"] += "\n M aflc_gym/models.py"
+    assert results._changed_outside(out)
+    status["status"] = "R  aflc_gym/x.py -> docs/results/eval/x.py"
+    assert results._changed_outside(out)
