@@ -42,6 +42,7 @@ import csv
 import hashlib
 import json
 import pickle
+import time
 from pathlib import Path
 
 import numpy as np
@@ -517,7 +518,7 @@ def main(argv=None):
             ap.error(f"--env-kwargs for --env {env}: {e}")
     writable_dir(args.out)
     learned = [Learned(p) for p in args.checkpoint]
-    rows = []
+    rows, start = [], time.perf_counter()
     try:
         if "force" in args.env:
             controllers = [c for c in learned if c.env == "force"]
@@ -570,7 +571,9 @@ def main(argv=None):
         )
     print("\n" + "\n\n".join(tables.values()))
     write_run(args.out, "python agents/evaluate.py", argv, tables)
-    print(f"\nwrote eval.csv, episodes_*.png, tables/*.md and run.json to {args.out}")
+    print(
+        f"\nwrote eval.csv, episodes_*.png, tables/*.md and run.json to {args.out} in {time.perf_counter() - start:.1f} s"
+    )
     return rows
 
 
