@@ -18,6 +18,8 @@ shape (N, 2):
 
 - ``stim-constant``: one rate and recruitment for every step (tuned).
 - ``stim-pid``: the PID above on the rate, at a fixed recruitment (tuned).
+- ``stim-recruitment-pid``: the PID above on the recruitment, at a fixed rate
+  high enough that twitches fuse (tuned).
 - ``stim-feedforward-pi``: the AFLC 1 static model inverted for the previewed
   target at the current MT length gives an activation; a rate-to-activation
   map, fitted to the plant's fresh steady state at the reference length
@@ -35,7 +37,9 @@ defaults below are its output, printed in the README: force: constant 0.4;
 PID kp 4, ki 320, kd 0.01; feedforward-PI kp 4, ki 20, lead 2 (tuned before
 grid points shared their episodes); stimulation (``--episodes 8``): constant
 rate 0.8, recruitment 0.4; PID kp 4, ki 0.5, kd 0.02, recruitment 0.6;
-feedforward-PI kp 2, ki 0, lead 2, recruitment 0.8.
+recruitment PID kp 4, ki 128, kd 0, rate 0.6 (30 Hz; ``--controllers
+stim-recruitment-pid --backend eager``); feedforward-PI kp 2, ki 0, lead 2,
+recruitment 0.8.
 """
 
 from __future__ import annotations
@@ -174,6 +178,23 @@ class StimPID(PID):
         return np.stack([rate, np.broadcast_to(self.recruitment, rate.shape)], 1).astype(np.float32)
 
 
+@dataclass
+class StimRecruitmentPID(PID):
+    """PID on the recruitment at a fixed rate, fast enough that twitches fuse:
+    the force is then nearly proportional to the recruited fraction."""
+
+    kp: float | np.ndarray = 4.0
+    ki: float | np.ndarray = 128.0
+    kd: float | np.ndarray = 0.0
+    rate: float | np.ndarray = 0.6
+    dt: float = StimulationConfig.control_dt
+    name = "stim-recruitment-pid"
+
+    def __call__(self, obs):
+        recruitment = super().__call__(obs)[:, 0]
+        return np.stack([np.broadcast_to(self.rate, recruitment.shape), recruitment], 1).astype(np.float32)
+
+
 def rate_activation_map(recruitment: float, rates=np.linspace(0.0, 1.0, 41), seconds=1.5):
     """(rates, activations): the AFLC 1 activation that explains the fresh
     plant's mean steady force at each rate (a fraction of the maximum), at
@@ -239,11 +260,12 @@ def episodes(env: str, seed: int, n: int, **env_kwargs) -> task.TaskState:
     return venv.state
 
 
-def rollout(controller, seed, episodes, env="force", repeat: int | None = None, **env_kwargs):
+def rollout(controller, seed, episodes, env="force", repeat: int | None = None, bar=None, **env_kwargs):
     """One episode in each of ``episodes`` batched envs of task ``env``:
     force and target (N) and the action's effort (u², or the delivered
     charge), each of shape (steps, episodes). ``repeat``: the first
-    ``repeat`` episodes, repeated to fill the batch."""
+    ``repeat`` episodes, repeated to fill the batch; ``bar``: a progress
+    bar, advanced once per control step."""
     venv = VECTOR_ENVS[env](episodes, **env_kwargs)
     obs, _ = venv.reset(seed=seed)
     if repeat is not None:
@@ -261,15 +283,17 @@ def rollout(controller, seed, episodes, env="force", repeat: int | None = None, 
         target.append(last[:, at["target"]] * fo)
         sent = np.clip(np.asarray(action, dtype=np.float32).reshape(episodes, -1), 0, 1)
         effort.append(venv.config.drive.effort(torch.from_numpy(sent)).numpy())
+        if bar is not None:
+            bar.update()
     return np.array(force), np.array(target), np.array(effort)
 
 
-def mean_error(controller, env_kwargs, seeds, n_per_seed, env="force", repeat=None):
+def mean_error(controller, env_kwargs, seeds, n_per_seed, env="force", repeat=None, bar=None):
     """Mean |force − target| / f_o per environment over one episode per seed."""
     fo = aflc_gym.MuscleParams.cat_soleus().max_isometric_force
     errors = [
         np.abs(f - t).mean(0) / fo
-        for f, t, _ in (rollout(controller, s, n_per_seed, env, repeat, **env_kwargs) for s in seeds)
+        for f, t, _ in (rollout(controller, s, n_per_seed, env, repeat, bar, **env_kwargs) for s in seeds)
     ]
     return np.mean(errors, axis=0)
 
@@ -280,7 +304,9 @@ def tune(make, grid: dict, env_kwargs, episodes=16, env="force"):
     points = list(itertools.product(*grid.values()))
     n = len(points) * episodes
     gains = {k: np.repeat([p[i] for p in points], episodes) for i, k in enumerate(grid)}
-    err = mean_error(make(**gains), env_kwargs, TRAIN_SEEDS, n, env, repeat=episodes)
+    steps = VECTOR_ENVS[env].config_class(**env_kwargs).episode_steps
+    with tqdm(total=len(TRAIN_SEEDS) * steps, desc=f"{len(points)} grid points", unit="step", leave=False) as bar:
+        err = mean_error(make(**gains), env_kwargs, TRAIN_SEEDS, n, env, episodes, bar)
     err = err.reshape(len(points), episodes).mean(1)
     best = int(np.argmin(err))
     return dict(zip(grid, points[best])), float(err[best])
@@ -302,6 +328,11 @@ GRIDS = {
             "stim-pid",
             StimPID,
             {"kp": [2, 4, 8, 16, 32], "ki": [0, 0.5, 1, 2, 5], "kd": [0.0, 0.02], "recruitment": [0.6, 0.8, 1.0]},
+        ),
+        (
+            "stim-recruitment-pid",
+            StimRecruitmentPID,
+            {"kp": [2, 4, 8], "ki": [16, 32, 64, 128, 256], "kd": [0.0], "rate": [0.5, 0.6, 0.8]},
         ),
         (
             "stim-feedforward-pi",
@@ -344,6 +375,15 @@ def main(argv=None):
     )
     ap.add_argument("--env", choices=list(VECTOR_ENVS), default="force", help="the task (default: force)")
     ap.add_argument(
+        "--controllers",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="the controllers to tune (default: every one of the task's: "
+        + "; ".join(f"{env}: {' '.join(name for name, *_ in grids)}" for env, grids in GRIDS.items())
+        + ")",
+    )
+    ap.add_argument(
         "--backend",
         choices=list(aflc_gym.BACKENDS),
         default="compile",
@@ -356,6 +396,11 @@ def main(argv=None):
     env_kwargs = {"displacement_mm": tuple(args.displacements), "backend": args.backend}
     print("tuning on training seeds", TRAIN_SEEDS, "with", env_kwargs, "on", args.env)
     grids = GRIDS[args.env]
+    names = [name for name, *_ in grids]
+    unknown = sorted(set(args.controllers or ()) - set(names))
+    if unknown:
+        ap.error(f"--controllers: {', '.join(unknown)}: not a controller of --env {args.env} ({', '.join(names)})")
+    grids = [g for g in grids if args.controllers is None or g[0] in args.controllers]
     for name, make, grid in tqdm(grids, desc="tuning", unit="controller"):
         gains, err = tune(make, grid, env_kwargs, args.episodes, args.env)
         tqdm.write(f"{name}: {gains}  mean error {err:.4f} f_o")

@@ -539,7 +539,12 @@ def main(argv=None):
         if "stimulation" in args.env:
             controllers = [c for c in learned if c.env == "stimulation"]
             if not args.no_baselines:
-                controllers += [baselines.StimPID(), baselines.StimFeedforwardPI(), baselines.StimConstant()]
+                controllers += [
+                    baselines.StimPID(),
+                    baselines.StimRecruitmentPID(),
+                    baselines.StimFeedforwardPI(),
+                    baselines.StimConstant(),
+                ]
             rows += evaluate_stimulation(
                 controllers,
                 tuple(args.seeds),

@@ -47,6 +47,16 @@ def test_stimulation_feedback_controllers_hold_a_constant_target(controller):
     assert hold(baselines.StimConstant(0.0, 0.0), steps=100, env=aflc_gym.StimulationTrackingVectorEnv) > 3 * error
 
 
+def test_recruitment_pid_at_a_fused_rate_holds_a_constant_target_closer_than_the_rate_pid():
+    # At a fused rate the force hardly ripples, and it is nearly proportional to the recruited fraction.
+    stim = dict(steps=100, env=aflc_gym.StimulationTrackingVectorEnv)
+    error = hold(baselines.StimRecruitmentPID(), **stim)
+    assert error < 0.03 and error < 0.5 * hold(baselines.StimPID(), **stim)
+    controller, cfg = baselines.StimRecruitmentPID(), aflc_gym.envs.StimulationConfig()
+    controller.reset(3, cfg)
+    assert (controller(np.zeros((3, cfg.observation_size), np.float32))[:, 0] == controller.rate).all()
+
+
 def test_rate_activation_map_is_monotone_from_rest_to_tetanus():
     rates, activation = baselines.rate_activation_map(1.0, rates=np.linspace(0, 1, 6), seconds=1.0)
     assert activation[0] < 0.05 and activation[-1] > 0.9
