@@ -48,13 +48,12 @@ def _git(*args: str) -> str | None:
 def _changed_outside(out: Path) -> bool:
     """Whether a tracked file outside ``out`` differs from the commit: a run
     kept in the repository (``docs/results``) changes its own files."""
-    root, status = _git("rev-parse", "--show-toplevel"), _git("status", "--porcelain", "--untracked-files=no")
-    if root is None or status is None:
+    root, changed = _git("rev-parse", "--show-toplevel"), _git("diff", "--name-only", "--no-renames", "HEAD")
+    if root is None or changed is None:
         return True
     out = out.resolve()
-    # Porcelain paths are relative to the repository's root; a rename lists "old -> new".
-    paths = [Path(root, path) for line in status.splitlines() for path in line[3:].split(" -> ")]
-    return any(not path.resolve().is_relative_to(out) for path in paths)
+    # The names are relative to the repository's root; a rename is its two ends.
+    return any(not Path(root, name).resolve().is_relative_to(out) for name in changed.splitlines())
 
 
 class Report(dict):

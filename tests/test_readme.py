@@ -94,13 +94,10 @@ def test_a_run_kept_in_the_repository_does_not_count_its_own_files_as_changes(tm
     from aflc_gym import results
 
     out = tmp_path / "docs" / "results" / "eval"
-    status = {
-        "rev-parse": str(tmp_path),
-        "status": " M docs/results/eval/eval.csv\nR  docs/results/eval/a -> docs/results/eval/b",
-    }
-    monkeypatch.setattr(results, "_git", lambda *args: status[args[0]])
+    git = {"rev-parse": str(tmp_path), "diff": "docs/results/eval/eval.csv\ndocs/results/eval/tables/force.md"}
+    monkeypatch.setattr(results, "_git", lambda *args: git[args[0]])
     assert not results._changed_outside(out)
-    status["status"] += "\n M aflc_gym/models.py"
+    git["diff"] += "\naflc_gym/models.py"
     assert results._changed_outside(out)
-    status["status"] = "R  aflc_gym/x.py -> docs/results/eval/x.py"
-    assert results._changed_outside(out)
+    git["diff"] = ""
+    assert not results._changed_outside(out)
