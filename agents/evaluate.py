@@ -170,6 +170,21 @@ def suite_batch(controllers, env: str, conditions, seeds, episodes, bar, traced=
     }
 
 
+def _key(env, controllers, conditions, seeds, episodes, backend, task_kwargs, **more) -> dict:
+    """What determines a suite batch's result (:func:`kept`): the controllers as
+    their reprs (gains, or a policy's files), ``more`` (the plant)."""
+    return {
+        "env": env,
+        "controllers": [repr(c) for c in controllers],
+        **more,
+        "conditions": conditions,
+        "seeds": seeds,
+        "episodes": episodes,
+        "backend": backend,
+        "task": task_kwargs,
+    }
+
+
 def evaluate(
     controllers,
     seeds=SEEDS,
@@ -193,16 +208,7 @@ def evaluate(
     rows, examples = [], {}
     for done, (plant_name, plant) in enumerate(plants.items(), 1):
         bar.set_postfix_str(f"{plant_name} plant: {len(controllers)} controllers x {len(conditions)} conditions")
-        key = {
-            "env": "force",
-            "controllers": [repr(c) for c in controllers],
-            "plant": repr(plant),
-            "conditions": conditions,
-            "seeds": seeds,
-            "episodes": episodes,
-            "backend": backend,
-            "task": task_kwargs,
-        }
+        key = _key("force", controllers, conditions, seeds, episodes, backend, task_kwargs, plant=repr(plant))
 
         def run():
             r = suite_batch(
@@ -255,15 +261,7 @@ def evaluate_stimulation(
     steps = StimulationConfig(**task_kwargs).episode_steps
     bar = tqdm(total=steps, desc="evaluate stimulation", unit="step")
     bar.set_postfix_str(f"{len(controllers)} controllers x {len(conditions)} displacements x {len(seeds)} seeds")
-    key = {
-        "env": "stimulation",
-        "controllers": [repr(c) for c in controllers],
-        "conditions": conditions,
-        "seeds": seeds,
-        "episodes": episodes,
-        "backend": backend,
-        "task": task_kwargs,
-    }
+    key = _key("stimulation", controllers, conditions, seeds, episodes, backend, task_kwargs)
 
     def run():
         r = suite_batch(
