@@ -328,27 +328,32 @@ class _Problem:
         p, c, L = self._batch(which, R, params, coeffs, offset, K, T)
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
-        f = equilibrium(self.model, L, A, params=p, **c).force
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
-        if bool(active_only.any()):
-            f = torch.where(active_only, f - self._passive(L, p, c), f)
-        return self._split(f, which, R)
-
-    def _passive(self, L, p, c):
-        """:func:`passive_force` at the columns of L, each distinct column (its
-        MT lengths, parameters and coefficients) solved once: the passive
-        force does not depend on the activation, so the Jacobian's
-        perturbations of the activations share one solve. Each column's
-        equilibrium is solved on its own, so the result is the same."""
+        if not bool(active_only.any()):
+            return self._split(equilibrium(self.model, L, A, params=p, **c).force, which, R)
+        # The passive forces to subtract (activation 0, the minimum-activation
+        # clamp lifted: passive_force) are solved in the same call, once per
+        # distinct column (its MT lengths, parameters and coefficients): the
+        # passive force does not depend on the activation, so the Jacobian's
+        # perturbations of the activations share one solve. Each column's
+        # equilibrium is solved on its own, so the result is the same.
         batched = lambda v: isinstance(v, torch.Tensor) and v.dim() == 1  # noqa: E731
         fields = {n: getattr(p, n) for n in p.numeric_fields() if batched(getattr(p, n))}
         per_column = [v for v in (*fields.values(), *c.values()) if batched(v)]
         _, inverse = torch.unique(torch.cat([L, *(v[None] for v in per_column)]), dim=1, return_inverse=True)
         M = L.shape[1]
         first = torch.full((int(inverse.max()) + 1,), M).scatter_reduce(0, inverse, torch.arange(M), "amin")
-        pick = lambda v: v.index_select(0, first) if batched(v) else v  # noqa: E731
-        sub = p.replace(**{n: pick(v) for n, v in fields.items()})
-        return passive_force(self.model, L[:, first], sub, **{n: pick(v) for n, v in c.items()})[:, inverse]
+        both = lambda v: torch.cat([v, v.index_select(0, first)]) if batched(v) else v  # noqa: E731
+        minimum = torch.as_tensor(p.minimum_activation, dtype=L.dtype).expand(M)
+        p = p.replace(
+            **{n: both(v) for n, v in fields.items()},
+            minimum_activation=torch.cat([minimum, torch.zeros_like(first, dtype=L.dtype)]),
+        )
+        L = torch.cat([L, L[:, first]], 1)
+        A = torch.cat([A, torch.zeros_like(L[:, M:])], 1)
+        f = equilibrium(self.model, L, A, params=p, **{n: both(v) for n, v in c.items()}).force
+        f = torch.where(active_only, f[:, :M] - f[:, M:][:, inverse], f[:, :M])
+        return self._split(f, which, R)
 
     def _dynamic(self, which, R, params, coeffs, acts, offset, K):
         T = self.T
