@@ -46,7 +46,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
-from functools import cached_property, partial
+from functools import partial
 from typing import Callable, ClassVar, NamedTuple
 
 import torch
@@ -122,11 +122,15 @@ class TaskConfig:
     randomize_coefficients: float = 0.0
     plant: Plant | None = None
     backend: str = "eager"
+    #: The plant that produces the force: ``plant``, or the task's own model
+    #: (derived from the fields above when the config is made).
+    plant_spec: Plant = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "coefficients", dict(self.coefficients))
         if self.plant is not None and not isinstance(self.plant, Plant):
             raise ValueError("plant must be an aflc_gym.envs.Plant")
+        object.__setattr__(self, "plant_spec", self.plant or Plant(self.model, self.params, self.coefficients))
         for role, name in (("model", self.model), ("plant model", self.plant_spec.model)):
             get_model(name)
             if name not in self.drive.models:
@@ -211,11 +215,6 @@ class TaskConfig:
             "mt_velocity": 3 + p,
             "previous_action": slice(4 + p, 4 + p + a),
         }
-
-    @cached_property
-    def plant_spec(self) -> Plant:
-        """The plant that produces the force: ``plant``, or the task's own model."""
-        return self.plant or Plant(self.model, self.params, self.coefficients)
 
     @property
     def reference_length(self) -> float:
