@@ -13,8 +13,8 @@ softer tendon). Each condition has ``--episodes`` episodes per seed in
 the baselines' tuning seeds 1-3): those of a batched env of that many
 episodes reset with that seed. Every controller, condition, seed and
 episode of a plant runs as one batch of the native vector env
-(:func:`suite_batch`; 2 304 envs by default), each controller acting on its
-own part, with the default eager step.
+(:func:`suite_batch`; 3 840 envs per plant by default), each controller
+acting on its own part, with the default eager step.
 
 The stimulation suite (``StimulationTracking-v0``, 60 s episodes): every
 target kind mixed in one batch (each episode draws one), MT length still or
@@ -129,7 +129,7 @@ def suite_batch(controllers, env: str, conditions, seeds, episodes, bar, traced=
     conditions, seeds, episodes), and for each index (condition, seed) in
     ``traced``, the :func:`record` of each controller's first episode of it
     after every step but the last (the last would show the next episode),
-    (controllers, steps - 1, 6)."""
+    (controllers, steps - 1, fields of a record)."""
     block = task.concat(
         [
             baselines.episodes(env, seed, episodes, **task_kwargs, **condition)
