@@ -344,11 +344,9 @@ class _Problem:
         M = L.shape[1]
         first = torch.full((int(inverse.max()) + 1,), M).scatter_reduce(0, inverse, torch.arange(M), "amin")
         both = lambda v: torch.cat([v, v.index_select(0, first)]) if batched(v) else v  # noqa: E731
-        minimum = torch.as_tensor(p.minimum_activation, dtype=L.dtype).expand(M)
-        p = p.replace(
-            **{n: both(v) for n, v in fields.items()},
-            minimum_activation=torch.cat([minimum, torch.zeros_like(first, dtype=L.dtype)]),
-        )
+        minimum = torch.as_tensor(p.minimum_activation, dtype=L.dtype).expand(M)  # a free quantity, or not
+        fields["minimum_activation"] = torch.cat([minimum, torch.zeros_like(first, dtype=L.dtype)])
+        p = p.replace(**{n: v if n == "minimum_activation" else both(v) for n, v in fields.items()})
         L = torch.cat([L, L[:, first]], 1)
         A = torch.cat([A, torch.zeros_like(L[:, M:])], 1)
         f = equilibrium(self.model, L, A, params=p, **{n: both(v) for n, v in c.items()}).force

@@ -188,6 +188,27 @@ def test_fit_gradient_from_the_jacobian_agrees_with_autograd_and_finite_differen
         torch.testing.assert_close(g[:, j], fd, rtol=1e-5, atol=1e-7)
 
 
+def test_active_tension_trials_subtract_each_rows_own_passive_force():
+    """The passive forces that active-only trials subtract are solved in the
+    forces' own call, once per distinct column: each row still gets the
+    total minus the passive force of its own quantities, also with the
+    minimum activation free (the passive force lifts it to 0)."""
+    lmt = np.linspace(L0 - 0.004, L0 + 0.004, 5)
+    trials = [F.Trial(lmt, np.zeros(5), activation=np.full(5, a), active_only=True, name=f"a={a}") for a in (0.3, 0.7)]
+    free = {"gamma": (0, 1), "minimum_activation": (0, 0.5), "max_isometric_force": (5, 80)}
+    problem = F._Problem("aflc1", trials, F._slots("aflc1", free, F._groups(trials), P), P, {})
+    x = torch.tensor([[0.2, 0.01, 20.0], [0.2, 0.4, 20.0], [0.6, 0.01, 30.0]], dtype=torch.float64)
+    got = problem.forces(x)
+    for row, (gamma, minimum, fo) in zip(got, x.tolist()):
+        q = P.replace(minimum_activation=minimum, max_isometric_force=fo)
+        want = [
+            aflc_gym.equilibrium("aflc1", lmt, t.activation, params=q, gamma=gamma).force
+            - F.passive_force("aflc1", torch.as_tensor(lmt), q, gamma=gamma)
+            for t in trials
+        ]
+        torch.testing.assert_close(row, torch.cat(want), rtol=0, atol=1e-12)
+
+
 def test_fit_time_series_with_an_offset_and_a_curve_parameter():
     t = np.arange(81) * 1e-3
     lmt = L0 + 0.006 * np.sin(2 * np.pi * 6 * t)
