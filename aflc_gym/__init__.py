@@ -4,6 +4,7 @@ behind a Gymnasium force-tracking environment."""
 import gymnasium as _gym
 
 from . import curves
+from .drives import Stimulator
 from .models import MODELS
 from .params import MuscleParams
 from .simulation import BACKENDS, Equilibrium, Trajectory, equilibrium, inverse_activation, simulate
@@ -25,6 +26,7 @@ __all__ = [
     "equilibrium",
     "Equilibrium",
     "inverse_activation",
+    "Stimulator",
     "BACKENDS",
     "ForceTrackingEnv",
     "ForceTrackingVectorEnv",

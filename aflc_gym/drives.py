@@ -24,7 +24,18 @@ import torch
 
 from .models import MAX_NEWTON_ITERATIONS, activation_steps
 
-__all__ = ["DRIVES", "Drive", "PulseParams", "PulseState", "RECRUITMENT_BINS", "RELEASE_S", "CALCIUM_RATE"]
+__all__ = [
+    "DRIVES",
+    "Drive",
+    "PulseParams",
+    "PulseState",
+    "Stimulator",
+    "RECRUITMENT_BINS",
+    "RELEASE_S",
+    "CALCIUM_RATE",
+    "FATIGUE_RATE",
+    "RECOVERY_RATE",
+]
 
 #: Motor units of the stimulation drive, in bins of equal size ordered by
 #: threshold: a pulse of recruitment r excites the first r · BINS bins.
@@ -34,6 +45,11 @@ RECRUITMENT_BINS = 10
 RELEASE_S = 0.010
 #: Rate m of free calcium, dγ/dt = m (σ − γ), 1/s (Hatze 1977).
 CALCIUM_RATE = 11.25
+#: Fatigue F and recovery R of the fresh fraction μ of the fibers, dμ/dt =
+#: −F x μ + R (1 − μ), 1/s: Frey-Law, Looft & Heitsman (2012)'s ankle values,
+#: fitted to voluntary endurance times (mild for evoked contractions).
+FATIGUE_RATE = 0.00589
+RECOVERY_RATE = 0.0182
 
 
 class PulseState(NamedTuple):
@@ -55,6 +71,66 @@ class PulseParams(NamedTuple):
     calcium_rate: float  # 1/s
     fatigue_rate: torch.Tensor  # 1/s
     recovery_rate: torch.Tensor  # 1/s
+
+
+@dataclass(frozen=True)
+class Stimulator:
+    """Constants of the stimulation drive (each stage is described in
+    :class:`~aflc_gym.envs.task.StimulationConfig`).
+
+    - ``max_rate_hz`` [Hz]: the highest pulse rate; a unit's fatigue
+      activity is its excited fraction × rate / ``max_rate_hz``;
+    - ``release_s`` [s]: calcium release per pulse;
+    - ``calcium_rate`` [1/s]: rate m of free calcium, dγ/dt = m (σ − γ);
+    - ``fatigue_rate``, ``recovery_rate`` [1/s]: :data:`FATIGUE_RATE` and
+      :data:`RECOVERY_RATE` by default; floats, or (N,) tensors, one per muscle.
+    """
+
+    max_rate_hz: float = 50.0
+    release_s: float = RELEASE_S
+    calcium_rate: float = CALCIUM_RATE
+    fatigue_rate: float | torch.Tensor = FATIGUE_RATE
+    recovery_rate: float | torch.Tensor = RECOVERY_RATE
+
+    def __post_init__(self):
+        for name, lo, hi in (
+            ("max_rate_hz", 1.0, 200.0),
+            ("release_s", 1e-4, 0.1),
+            ("calcium_rate", 0.1, 1000.0),
+            ("fatigue_rate", 0.0, 1.0),
+            ("recovery_rate", 0.0, 1.0),
+        ):
+            v = getattr(self, name)
+            ok = isinstance(v, torch.Tensor) and v.dim() <= 1 and v.is_floating_point()
+            if ok:
+                v = v.detach()
+                ok = bool((torch.isfinite(v) & (v >= lo) & (v <= hi)).all())
+            elif not isinstance(v, bool) and isinstance(v, (int, float)):
+                ok = math.isfinite(v) and lo <= v <= hi
+            if not ok:
+                per = " (or a float tensor of shape (N,))" if name.endswith("_rate") and name != "calcium_rate" else ""
+                raise ValueError(f"{name} must be a finite number in [{lo}, {hi}]{per}, got {v!r}")
+
+    def check_step(self, dt: float) -> None:
+        """Refuse a physics step ``dt`` (s) that the pulse train cannot be solved at."""
+        if self.max_rate_hz * dt > 1:
+            raise ValueError(f"max_rate_hz ({self.max_rate_hz}) allows more than one pulse per physics step ({dt} s)")
+        if self.release_s < dt:
+            raise ValueError(f"release_s ({self.release_s}) must last at least one physics step ({dt} s)")
+
+    def pulse_params(self, n: int, device, dtype) -> PulseParams:
+        """The drive's constants for a batch of ``n`` muscles."""
+
+        def per_muscle(value):
+            return torch.as_tensor(value, dtype=torch.float64).expand(n).to(device=device, dtype=dtype)[:, None]
+
+        return PulseParams(
+            self.max_rate_hz,
+            self.release_s,
+            self.calcium_rate,
+            per_muscle(self.fatigue_rate),
+            per_muscle(self.recovery_rate),
+        )
 
 
 def _excitation_initial(m, n, device, dtype):

@@ -25,6 +25,7 @@ from .models import (
     pennation_and_tendon_length,
     static_equilibrium,
 )
+from .drives import DRIVES, Stimulator
 from .solver import windowed, windowed_trial
 from .params import MuscleParams
 
@@ -310,6 +311,8 @@ def simulate(
     excitation: torch.Tensor | np.ndarray | None = None,
     *,
     dt: float,
+    stimulation: tuple | None = None,
+    stimulator: Stimulator | None = None,
     params: MuscleParams | None = None,
     backend: str = "eager",
     out: Trajectory | None = None,
@@ -323,9 +326,22 @@ def simulate(
         activation: activation in [0, 1], (T,) or (T, N); or
         excitation: excitation in [0, 1], (T,) or (T, N), turned into activation
             by OpenSim 4.6's Millard activation dynamics, starting at steady
-            state (a(0) = u(0)). Give exactly one of the two. Both are clamped
-            below at ``params.minimum_activation``, as in OpenSim.
+            state (a(0) = u(0)). Both are clamped below at
+            ``params.minimum_activation``, as in OpenSim.
         dt: sample interval, s.
+        stimulation: or a pair (rate, recruitment), each (T,) or (T, N): an
+            electrical stimulator's pulse rate (Hz, in [0,
+            ``stimulator.max_rate_hz``]) and the fraction of motor units
+            its pulses excite (in [0, 1]), the command at sample t held
+            until sample t + 1 (the last sample's is not used). The pulse
+            train releases calcium per motor-unit bin, and the units fatigue,
+            as in the stimulation task (:mod:`aflc_gym.drives`); the muscle
+            starts at rest, unstimulated and fresh. For ``model="hatze"``,
+            whose activation input is the free calcium. Give exactly one of
+            ``activation``, ``excitation`` and ``stimulation``.
+        stimulator: the constants of the pulse train, calcium and fatigue
+            (default: a :class:`~aflc_gym.drives.Stimulator` of defaults),
+            with ``stimulation`` only.
         params: the muscles (default :meth:`MuscleParams.cat_soleus`); fields of
             shape (N,) make a batch of different muscles.
         backend: a key of :data:`BACKENDS`: "eager" (windows of steps solved
@@ -344,7 +360,9 @@ def simulate(
             ``gamma`` for aflc1; ``gamma`` and ``slack_shift_ratio`` for aflc2;
             defaults and ranges in ``MODELS[model].coupling.coefficients``.
 
-    Returns a :class:`Trajectory` of tensors. Tensors follow the dtype and device
+    Returns a :class:`Trajectory` of tensors (with ``stimulation``, its
+    ``activation`` is the free calcium of the excited, fresh fibers, as a
+    fraction of the muscle: Σ over bins of share × calcium). Tensors follow the dtype and device
     of the tensor inputs (float64 on CPU for numpy input); with the eager
     backend, gradients flow from every output to ``lmt``, the activation, the
     parameters and the coefficients.
@@ -357,36 +375,58 @@ def simulate(
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends are {', '.join(BACKENDS)}")
     dt = as_seconds("dt", dt)
-    if (activation is None) == (excitation is None):
-        raise ValueError("give exactly one of activation= or excitation=")
+    given = {
+        name: x
+        for name, x in (("activation", activation), ("excitation", excitation), ("stimulation", stimulation))
+        if x is not None
+    }
+    if len(given) != 1:
+        raise ValueError("give exactly one of activation=, excitation= or stimulation=")
+    (drive_name, drive), *_ = given.items()
     params = MuscleParams.cat_soleus() if params is None else params
     if not isinstance(params, MuscleParams):
         raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
+    if drive_name == "stimulation":
+        stimulator = _check_stimulation(model, drive, stimulator, backend, coupling, dt)
+        drive_names: tuple[str, ...] = ("rate", "recruitment")
+        drives = tuple(drive)
+    elif stimulator is not None:
+        raise ValueError("stimulator= sets the constants of stimulation=; give it with stimulation= only")
+    else:
+        drive_names, drives = (drive_name,), (drive,)
 
-    drive_name = "activation" if activation is not None else "excitation"
-    drive = activation if activation is not None else excitation
-    like = lmt if isinstance(lmt, torch.Tensor) else drive if isinstance(drive, torch.Tensor) else None
+    like = next((x for x in (lmt, *drives) if isinstance(x, torch.Tensor)), None)
     lmt, lmt_min, lmt_max = _as_tensor("lmt", lmt, like)
-    drive, drive_min, drive_max = _as_tensor(drive_name, drive, lmt)
     _check_lengths(lmt_min, lmt_max, params)
-    if drive_min < 0 or drive_max > 1:
-        raise ValueError(f"{drive_name} must be in [0, 1]")
-    if drive.shape[0] != lmt.shape[0]:
-        raise ValueError(f"lmt has {lmt.shape[0]} samples but {drive_name} has {drive.shape[0]}")
+    checked = []
+    for name, x in zip(drive_names, drives):
+        x, lo, hi = _as_tensor(name, x, lmt)
+        top = stimulator.max_rate_hz if name == "rate" and stimulator is not None else 1
+        if lo < 0 or hi > top:
+            raise ValueError(f"{name} must be in [0, {top}]" + (" Hz (stimulator.max_rate_hz)" if top != 1 else ""))
+        if x.shape[0] != lmt.shape[0]:
+            raise ValueError(f"lmt has {lmt.shape[0]} samples but {name} has {x.shape[0]}")
+        checked.append(x)
 
-    sizes = {t.shape[1] for t in (lmt, drive) if t.dim() == 2}
+    sizes = {t.shape[1] for t in (lmt, *checked) if t.dim() == 2}
+    rates = () if stimulator is None else (stimulator.fatigue_rate, stimulator.recovery_rate)
+    per_muscle = [r for r in rates if isinstance(r, torch.Tensor) and r.dim() == 1]
+    sizes.update(r.shape[0] for r in per_muscle)
     pn = params.batch_size()
     if pn is not None:
         sizes.add(pn)
     sizes.discard(1)
     if len(sizes) > 1:
-        transposed = pn is not None and any(t.dim() == 2 and t.shape[0] == pn for t in (lmt, drive))
+        transposed = pn is not None and any(t.dim() == 2 and t.shape[0] == pn for t in (lmt, *checked))
+        shapes = ", ".join(f"{name} {tuple(t.shape)}" for name, t in zip(drive_names, checked))
+        shapes += "".join(f", stimulator rates N={r.shape[0]}" for r in per_muscle[:1])
         raise ValueError(
-            f"batch sizes do not match: lmt {tuple(lmt.shape)}, {drive_name} {tuple(drive.shape)}, params N={pn}"
+            f"batch sizes do not match: lmt {tuple(lmt.shape)}, {shapes}, params N={pn}"
             + ("; trials are (T, N), time first: transpose them (.T)" if transposed else "")
         )
     batch = sizes.pop() if sizes else None
     coeffs = coupling_coefficients(model, batch, lmt.dtype, lmt.device, **coupling)
+    drive = checked[0]
     if batch is None and lmt.dim() == drive.dim() == 1 and lmt.shape[0] > 1:
         per_step = [name for name, c in coeffs.items() if c.dim() == 1 and c.shape[0] == lmt.shape[0]]
         if per_step:
@@ -394,22 +434,36 @@ def simulate(
                 f"{per_step[0]} has shape ({lmt.shape[0]},), the trial's length T: coefficients are per "
                 f"muscle, not per step; to run {lmt.shape[0]} muscles on this trial, pass lmt of shape (T, 1)"
             )
-    batched = lmt.dim() == 2 or drive.dim() == 2 or pn is not None or any(c.dim() == 1 for c in coeffs.values())
+    batched = (
+        lmt.dim() == 2
+        or any(x.dim() == 2 for x in checked)
+        or bool(per_muscle)
+        or pn is not None
+        or any(c.dim() == 1 for c in coeffs.values())
+    )
     for c in coeffs.values():
         if c.dim() == 1 and c.shape[0] > 1:
             batch = c.shape[0] if batch is None else batch
     # A batch of one stays a batch: (T, 1) in, (T, 1) out.
     shape = (lmt.shape[0], batch or 1) if batched else (lmt.shape[0],)
-    lmt, drive = (
-        lmt.reshape(lmt.shape[0], -1).expand(shape[0], batch or 1),
-        drive.reshape(drive.shape[0], -1).expand(shape[0], batch or 1),
-    )
+    lmt, *checked = (x.reshape(x.shape[0], -1).expand(shape[0], batch or 1) for x in (lmt, *checked))
+    drive = checked[0]
 
     steps = shape[0]
     if out is not None:
-        # lmt and drive are views of the inputs here, in their storage.
-        _check_out(out, shape, lmt, (lmt, drive))
+        # lmt and the drive are views of the inputs here, in their storage.
+        _check_out(out, shape, lmt, (lmt, *checked))
     m = muscle_tensors(params, mdl, lmt.dtype, lmt.device)
+    if drive_name == "stimulation":
+        assert stimulator is not None
+        pulses = stimulator.pulse_params(batch or 1, lmt.device, lmt.dtype)
+        traj = _stimulated_trial(lmt, checked[0], checked[1], dt, m, mdl, coeffs, pulses)
+        traj = Trajectory(*(x.reshape(shape) if i else x for i, x in enumerate(traj)))
+        if out is None:
+            return traj
+        for full, part in zip(out, traj):
+            full.copy_(part)
+        return out
     if drive_name == "excitation":
         acts = [torch.maximum(drive[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(lmt[0])]
         for t in range(1, steps):
@@ -445,6 +499,59 @@ def simulate(
         x.reshape(shape) for x in BACKENDS[backend](state, inputs, dt, m, mdl, coeffs)
     )
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
+
+
+def _check_stimulation(model: str, stimulation, stimulator, backend: str, coupling: dict, dt: float) -> Stimulator:
+    """Refuse a ``simulate(stimulation=...)`` call that cannot run; its stimulator."""
+    drive = DRIVES["stimulation"]
+    if model not in drive.models:
+        raise ValueError(
+            f"stimulation= drives {', '.join(map(repr, drive.models))}, whose activation input is free calcium; "
+            f"got model {model!r} (give it activation= or excitation=)"
+        )
+    if not isinstance(stimulation, (tuple, list)) or len(stimulation) != 2:
+        raise TypeError(f"stimulation must be a pair (rate in Hz, recruitment), got {type(stimulation).__name__}")
+    stimulator = Stimulator() if stimulator is None else stimulator
+    if not isinstance(stimulator, Stimulator):
+        raise TypeError(f"stimulator must be an aflc_gym.Stimulator, got {type(stimulator).__name__}")
+    stimulator.check_step(dt)
+    taken = sorted(set(coupling) & set(drive.sets))
+    if taken:
+        raise ValueError(f"{', '.join(taken)} is set by the stimulation (its excited, fresh fibers) at every step")
+    if backend != "eager":
+        raise ValueError(f"stimulation= runs on the eager backend only, got backend={backend!r}")
+    return stimulator
+
+
+def _stimulated_trial(lmt, rate, recruitment, dt, m, model, coeffs, pulses) -> Trajectory:
+    """``simulate(stimulation=...)`` on (T, N) inputs, step by step as the
+    stimulation task runs a control step of one physics step: the drive's
+    control and pulse train (:data:`~aflc_gym.drives.DRIVES`), then the
+    muscle as :func:`solve_trial` solves it, with the step's recruitment."""
+    drive = DRIVES["stimulation"]
+    action = torch.stack([rate / pulses.max_rate, recruitment], dim=-1)
+    differentiable = torch.is_grad_enabled() and any(
+        t.requires_grad for t in _tensors((lmt, action, m, coeffs, pulses))
+    )
+    with contextlib.nullcontext() if differentiable else torch.no_grad():
+        state = drive.initial(m, lmt.shape[1], lmt.device, lmt.dtype)
+        undriven = torch.zeros_like(action[0])
+        _, rest_coeffs = drive.control(state, undriven, coeffs, pulses, 0.0)
+        _, calcium = drive.steps(state, undriven, 0.0, m, pulses, 1)
+        muscle, out = at_rest(lmt[0], calcium[0], m, model, rest_coeffs)
+        rows = [out.force], [muscle.fiber_length], [torch.zeros_like(out.force)], [torch.zeros_like(out.force)]
+        for t in range(1, lmt.shape[0]):
+            state, step_coeffs = drive.control(state, action[t - 1], coeffs, pulses, dt)
+            state, calcium = drive.steps(state, action[t - 1], dt, m, pulses, 1)
+            muscle, *outs = solve_trial(muscle, (lmt[t : t + 1], calcium), dt, m, model, step_coeffs, differentiable)
+            outs.append((calcium * step_coeffs["recruitment"]).sum(-1))
+            for row, y in zip(rows, outs):
+                row.append(y[0])
+        force, fiber_length, fiber_velocity, activation = (torch.stack(row) for row in rows)
+        time = torch.arange(lmt.shape[0], dtype=lmt.dtype, device=lmt.device) * dt
+        return Trajectory(
+            time, force, fiber_length, fiber_velocity, activation, *pennation_and_tendon_length(fiber_length, lmt, m)
+        )
 
 
 def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:

@@ -248,3 +248,105 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
         obs, *_ = env.step(action)
     assert own.newton_iterations > models.MAX_NEWTON_ITERATIONS
     assert unconverged[models.MAX_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])
+
+
+def _env_trial(cfg, n, steps, seed=0):
+    """The env's actions, each held over its physics steps (steps * substeps
+    + 1, N, 2), its measured forces (steps + 1, N) and the MT length (steps *
+    substeps + 1, N) its physics steps see."""
+    gen = torch.Generator().manual_seed(seed)
+    s = task.reset(cfg, gen, n, "cpu")
+    # On a grid of 1/1024: the rate in Hz and back to a fraction of the maximum are exact.
+    actions = torch.randint(0, 1025, (steps, n, 2), generator=gen).float() / 1024
+    forces = [s.force]
+    for a in actions:
+        s, *_ = task.step(cfg, s, a)
+        forces.append(s.force)
+    k = cfg.substeps
+    fractions = torch.arange(1, k + 1, dtype=torch.float32)[:, None] / k  # as the control step interpolates
+    l0, l1 = s.mt_length[:, :steps].T, s.mt_length[:, 1 : steps + 1].T
+    inner = (l0[:, None] + (l1 - l0)[:, None] * fractions).reshape(steps * k, n)
+    # simulate reads the command at sample t over the step to t + 1: the last sample's is not used.
+    commands = torch.cat([actions.repeat_interleave(k, dim=0), actions[-1:]])
+    return commands, torch.stack(forces), torch.cat([s.mt_length[:, :1].T, inner])
+
+
+def test_simulate_runs_the_stimulation_envs_pulse_train_bit_for_bit():
+    # One physics step per control step: the env's control step is then one of simulate's steps.
+    cfg = StimulationConfig(**FINE, episode_steps=400, displacement_mm=4.0, fatigue_rate=0.5)
+    actions, forces, lmt = _env_trial(cfg, 3, 400)
+    sim = aflc_gym.simulate(
+        "hatze",
+        lmt,
+        stimulation=(actions[..., 0] * cfg.max_rate_hz, actions[..., 1]),
+        dt=cfg.physics_dt,
+        stimulator=cfg.stimulator(),
+    )
+    assert torch.equal(sim.force, forces)
+    assert float(forces.max()) > 0.3 * cfg.params.max_isometric_force  # the train made force
+
+
+def test_simulate_holding_the_command_matches_the_default_stimulation_env():
+    # The env holds a command over 8 physics steps and updates fatigue once per
+    # control step; simulate updates it every step, and solves step by step.
+    # Without fatigue the two differ by ~1e-5 f_o (float32), with the default
+    # mild fatigue by ~7e-5 f_o (the fitness within a control step).
+    cfg = StimulationConfig(episode_steps=100, displacement_mm=4.0)
+    held, forces, lmt = _env_trial(cfg, 2, 100, seed=1)
+    sim = aflc_gym.simulate(
+        "hatze",
+        lmt,
+        stimulation=(held[..., 0] * cfg.max_rate_hz, held[..., 1]),
+        dt=cfg.physics_dt,
+        stimulator=cfg.stimulator(),
+    )
+    fo = cfg.params.max_isometric_force
+    error = (sim.force[:: cfg.substeps] - forces).abs().max() / fo
+    assert error < 2e-4, float(error)
+
+
+def test_simulate_stimulation_fatigues_and_batches_heterogeneous_rates():
+    t = torch.arange(4001, dtype=torch.float64) * 0.0025  # 10 s of 40 Hz at full recruitment
+    lmt = torch.full_like(t, aflc_gym.MuscleParams.cat_soleus().reference_mt_length())
+    fatigue = torch.tensor([0.0, 0.2])
+    sim = aflc_gym.simulate(
+        "hatze",
+        lmt,
+        stimulation=(torch.full_like(t, 40.0), torch.ones_like(t)),
+        dt=0.0025,
+        stimulator=aflc_gym.Stimulator(fatigue_rate=fatigue),
+    )
+    assert sim.force.shape == (4001, 2)
+    late = sim.force[-400:].mean(0)
+    # μ after 10 s of activity 0.8 at F = 0.2: R/(R+Fx) + Fx/(R+Fx) e^(−(R+Fx) t) ≈ 0.22
+    assert 0.15 < float(late[1] / late[0]) < 0.3
+    assert 0.0 <= float(sim.activation.min()) and float(sim.activation.max()) <= 1.0
+
+
+@pytest.mark.parametrize(
+    "kwargs,error,match",
+    [
+        (dict(model="millard"), ValueError, "stimulation= drives 'hatze'"),
+        (dict(recruitment=0.5), ValueError, "recruitment is set by the stimulation"),
+        (dict(backend="compile"), ValueError, "eager backend only"),
+        (dict(rate=60.0), ValueError, r"rate must be in \[0, 50.0\] Hz"),
+        (dict(dt=0.05), ValueError, "more than one pulse per physics step"),
+        (dict(activation=np.full(10, 0.5)), ValueError, "exactly one of"),
+        (dict(stimulation=np.ones(10)), TypeError, "must be a pair"),
+        (dict(stimulator=dict(max_rate_hz=50)), TypeError, "must be an aflc_gym.Stimulator"),
+    ],
+)
+def test_simulate_stimulation_refuses_bad_calls(kwargs, error, match):
+    lmt = np.full(10, aflc_gym.MuscleParams.cat_soleus().reference_mt_length())
+    call = dict(model="hatze", dt=0.0025, stimulation=(np.full(10, kwargs.pop("rate", 20.0)), np.ones(10)))
+    call.update(kwargs)
+    with pytest.raises(error, match=match):
+        aflc_gym.simulate(call.pop("model"), lmt, **call)
+
+
+def test_stimulator_without_stimulation_and_bad_constants_are_refused():
+    lmt = np.full(10, aflc_gym.MuscleParams.cat_soleus().reference_mt_length())
+    with pytest.raises(ValueError, match="with stimulation= only"):
+        aflc_gym.simulate("hatze", lmt, np.full(10, 0.5), dt=0.001, stimulator=aflc_gym.Stimulator())
+    with pytest.raises(ValueError, match=r"fatigue_rate must be a finite number in \[0.0, 1.0\]"):
+        aflc_gym.Stimulator(fatigue_rate=torch.tensor([0.1, float("nan")]))

@@ -51,7 +51,7 @@ from typing import Callable, ClassVar, NamedTuple
 
 import torch
 
-from ..drives import CALCIUM_RATE, DRIVES, RELEASE_S, Drive, PulseParams, PulseState
+from ..drives import DRIVES, FATIGUE_RATE, RECOVERY_RATE, Drive, PulseParams, PulseState, Stimulator
 from ..models import (
     _SHARED_FIELDS,
     MuscleState,
@@ -282,28 +282,22 @@ class StimulationConfig(TaskConfig):
     physics_dt: float = 0.0025
     episode_steps: int = 3000
     effort_weight: float = 0.01
-    max_rate_hz: float = 50.0
-    release_s: float = RELEASE_S
-    calcium_rate: float = CALCIUM_RATE
-    fatigue_rate: float = 0.00589
-    recovery_rate: float = 0.0182
+    max_rate_hz: float = Stimulator.max_rate_hz
+    release_s: float = Stimulator.release_s
+    calcium_rate: float = Stimulator.calcium_rate
+    fatigue_rate: float = FATIGUE_RATE
+    recovery_rate: float = RECOVERY_RATE
 
     def __post_init__(self):
         super().__post_init__()
-        for name, lo, hi in (
-            ("max_rate_hz", 1.0, 200.0),
-            ("release_s", 1e-4, 0.1),
-            ("calcium_rate", 0.1, 1000.0),
-            ("fatigue_rate", 0.0, 1.0),
-            ("recovery_rate", 0.0, 1.0),
-        ):
-            _check_number(name, getattr(self, name), lo, hi)
-        if self.max_rate_hz * self.physics_dt > 1:
-            raise ValueError(
-                f"max_rate_hz ({self.max_rate_hz}) allows more than one pulse per physics step ({self.physics_dt} s)"
-            )
-        if self.release_s < self.physics_dt:
-            raise ValueError(f"release_s ({self.release_s}) must last at least one physics step ({self.physics_dt} s)")
+        for name in ("fatigue_rate", "recovery_rate"):
+            _check_number(name, getattr(self, name), 0.0, 1.0)  # one value: the task randomises it per env
+        self.stimulator().check_step(self.physics_dt)
+
+    def stimulator(self, **per_env) -> Stimulator:
+        """The drive's constants, ``per_env`` replacing some by (N,) tensors."""
+        names = ("max_rate_hz", "release_s", "calcium_rate", "fatigue_rate", "recovery_rate")
+        return Stimulator(**{name: per_env.get(name, getattr(self, name)) for name in names})
 
     @property
     def full_drive(self) -> float:
@@ -311,13 +305,10 @@ class StimulationConfig(TaskConfig):
         return min(1.0, self.max_rate_hz * self.release_s)
 
     def drive_params(self, spread, n: int, device, dtype) -> "PulseParams":
-        def per_env(value):
-            value = value * (spread() if self.randomize > 0 else torch.ones(n, dtype=torch.float64))
-            return value.to(device=device, dtype=dtype)[:, None]
-
-        return PulseParams(
-            self.max_rate_hz, self.release_s, self.calcium_rate, per_env(self.fatigue_rate), per_env(self.recovery_rate)
-        )
+        if self.randomize == 0:
+            return self.stimulator().pulse_params(n, device, dtype)
+        rates = {name: getattr(self, name) * spread() for name in ("fatigue_rate", "recovery_rate")}
+        return self.stimulator(**rates).pulse_params(n, device, dtype)
 
 
 class TaskState(NamedTuple):
