@@ -596,6 +596,16 @@ def read_curves(bank: CurveBank, xs) -> tuple[tuple, tuple]:
     return value.unbind(0), slope.unbind(0)
 
 
+def read_curvature(bank: CurveBank, index: int, x: torch.Tensor) -> torch.Tensor:
+    """Second derivative of the bank's curve ``index`` at ``x``: the slope
+    of its table's slope (piecewise linear; 0 beyond the ends)."""
+    start, x0, inv_h, k, _ = bank.layout[index]
+    u = (x - x0) * inv_h
+    cell = u.detach().floor().clamp(-1, k)
+    rows = bank.rows[(cell + start).long().clamp(start - 1, start + k)]
+    return (rows[..., 5] + 2.0 * (u - cell) * rows[..., 6]) * inv_h
+
+
 def _read_one(coefficients: torch.Tensor, spec: tuple, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One curve of a bank at ``x``, for compiled code: the layout's numbers
     are constants of the kernel, and each coefficient is an embedding of

@@ -1,0 +1,598 @@
+"""VEXAT: the three-filament muscle model of Millard, Franklin & Herzog (2024), batched.
+
+Millard, M., Franklin, D. W. & Herzog, W. (2024). A three filament
+mechanistic model of musculotendon force and impedance. eLife 12:RP88344,
+doi:10.7554/eLife.88344.3. Reference code (MIT; a few OpenSim-derived files
+Apache-2.0): github.com/mjhmilla/Millard2023VexatMuscle, branch ``elife2023``,
+doi:10.5281/zenodo.15551209. Written here from the equations (no code
+copied), as ``VEXAT-NOTES.md`` of the project specifies them.
+
+A half-sarcomere stands for the fibre. Its crossbridges are one lumped
+spring-damper (XE), scaled by the attached fraction a·f_L, whose attachment
+point slides on actin so that the XE force tracks the Hill force a·f_L·f_V
+over a time constant τ; titin is two nonlinear springs in series whose
+joint (in the PEVK segment) binds to actin through an activation-gated
+damper; the extracellular matrix is a parallel spring; the tendon a
+Kelvin-Voigt element. The fibre velocity enters the force balance only
+linearly, so it has a closed form: no inner solve, and no singularity at
+zero activation.
+
+State, per muscle, normalised (lengths by the optimal fibre length l_opt,
+forces by f_o, time in s):
+
+- elastic tendon, ``(N, 4)``: fibre length l̃ (1), sliding velocity of
+  the XE's attachment on actin ṽ_aH (1/s, half-sarcomere), XE strain
+  l̃_x (half-sarcomere), proximal titin segment length l̃_1;
+- rigid tendon, ``(N, 3)``: the last three (the fibre length follows the
+  path).
+
+The reference's state ``[lce, dlaH, laH, l1H]`` maps to it by l̃ = lce/l_opt,
+ṽ_aH = dlaH/l_opt, l̃_x = lce/(2 l_opt) − L̃_mH − laH/l_opt, l̃_1 = l1H/l_opt:
+the XE strain (~0.02) is stored, not laH (~0.15), so that it is not formed
+by cancellation in float32.
+
+Where this module departs from the reference, and why, is said at each
+curve (:meth:`VexatParams.curves`) and in ``docs/models.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import torch
+
+from .curves import (
+    ActiveForceLengthCurve,
+    FiberForceLengthCurve,
+    ForceVelocityCurve,
+    TendonForceLengthCurve,
+    curve_bank,
+    read_curvature,
+    read_curves,
+)
+from .simulation import Trajectory, _as_tensor, as_seconds
+
+__all__ = ["VexatParams", "VexatOutput", "derivative", "jacobian", "equilibrium", "simulate", "TENDONS"]
+
+TENDONS = ("elastic", "rigid")
+
+# Filament geometry of the cat soleus, as fractions of l_opt (a sarcomere of
+# 2.425 µm at the optimum; VEXAT-NOTES §3.1, derived there from the active
+# force-length key points [1.27, 1.70, 2.34, 2.51, 3.94] µm).
+_SARCOMERE_UM = 2.425
+_KEY_POINTS_UM = (1.27, 1.70, 2.34, 2.51, 3.94)
+#: Actin length (Z-line to its tip), half-myosin length and the rigid
+#: Z-line-to-T12 part of titin.
+ACTIN, HALF_MYOSIN, T12 = 0.4619, 0.3299, 0.1 / _SARCOMERE_UM
+# Contour lengths of the cat titin segments (IgP, PEVK, free IgD), l_opt.
+_IGP, _PEVK, _IGD = 0.624, 0.303, 0.202
+
+
+def _concentric_curviness(curve: ForceVelocityCurve, at: float, value: float) -> ForceVelocityCurve:
+    """``curve`` with the concentric curviness that puts f_V(at) at ``value`` (bisection)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        f = float(ForceVelocityCurve(**{**_fields(curve), "concentric_curviness": mid}).exact(at)[0])
+        # More curviness bends the concentric side down towards its corners.
+        lo, hi = (lo, mid) if f < value else (mid, hi)
+    return ForceVelocityCurve(**{**_fields(curve), "concentric_curviness": 0.5 * (lo + hi)})
+
+
+def _fields(obj) -> dict:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+#: Closed ranges of the parameters that may be zero; the others must be positive.
+_RANGES = {"titin_bond_point": (0.0, 1.0), "pennation_angle": (0.0, 1.5)}
+
+
+@dataclass(frozen=True)
+class VexatParams:
+    """Parameters of a VEXAT muscle, cat soleus by default (VEXAT-NOTES §3.1).
+
+    Numeric fields are floats or (N,) tensors (a batch may mix muscles);
+    ``passive_strain_at_one`` and the curve constants are shared. Units: SI
+    for the geometry; normalised (f_o, l_opt, s) for the rest.
+    """
+
+    #: f_o, N: (maximum isometric − passive force)/cos α of Herzog & Leonard
+    #: 2002's isometric data; the reference computes it at run time, its
+    #: LS-DYNA documentation gives 21.5 N.
+    max_isometric_force: float | torch.Tensor = 21.5
+    #: l_opt, m: 27 mm / 0.63 (Herzog & Leonard 2002, p. 1277).
+    optimal_fiber_length: float | torch.Tensor = 0.027 / 0.63
+    #: l_s, m: Scott & Loeb's tendon-to-fibre ratio, 27 mm × l_opt / 38 mm.
+    tendon_slack_length: float | torch.Tensor = 0.027 * (0.027 / 0.63) / 0.038
+    #: α_opt, rad: 7°.
+    pennation_angle: float | torch.Tensor = math.radians(7.0)
+    #: v_max, l_opt/s (Scott, Brown & Loeb 1996).
+    max_contraction_velocity: float | torch.Tensor = 4.65
+    #: k̃_x,max and β̃_x,max: XE stiffness (f_o per l_opt of half-sarcomere
+    #: stretch) and damping (f_o s / l_opt) with every crossbridge attached:
+    #: the reference's defaults before it fits them to Kirsch et al. 1994.
+    crossbridge_stiffness: float | torch.Tensor = 47.9
+    crossbridge_damping: float | torch.Tensor = 0.35
+    #: τ, s: how fast the XE force tracks the Hill force.
+    sliding_time_constant: float | torch.Tensor = 1e-3
+    #: β̃_C: damping of the sliding acceleration per unit v̂_a.
+    cycling_damping: float | torch.Tensor = 1.0
+    #: g and a_T: at low activation the attachment point follows the fibre
+    #: with gain g, gated by exp(−(a/a_T)²).
+    low_activation_gain: float | torch.Tensor = 1000.0
+    low_activation_threshold: float | torch.Tensor = 0.05
+    #: Q: where in PEVK titin binds to actin (0: the IgP end, 1: the IgD end);
+    #: the reference's default before it fits it to Herzog & Leonard 2002.
+    titin_bond_point: float = 0.5
+    #: β̃_1,P and β̃_1,A: damping of the titin-actin bond, passive and at full
+    #: activation (the latter the reference's default before its fit).
+    passive_bond_damping: float | torch.Tensor = 0.1
+    active_bond_damping: float | torch.Tensor = 65.0
+    #: a_Ti: activation at which the bond saturates (Fukutani & Herzog 2018).
+    bond_activation_threshold: float | torch.Tensor = 0.1
+    #: r: width of the smooth steps of the bond's gates, l_opt.
+    smooth_step_radius: float | torch.Tensor = 0.01
+    #: λ_ECM: the extracellular matrix's share of the passive force (Prado 2005).
+    ecm_fraction: float | torch.Tensor = 0.56
+    #: β̃_T: tendon damping per unit tendon stiffness, s (Netti 1996).
+    tendon_damping: float | torch.Tensor = 0.0565
+    #: β̃_num: a small damping of the fibre and the tendon, so that the fibre
+    #: velocity's closed form never divides by zero.
+    numerical_damping: float | torch.Tensor = 1e-4
+    #: Passive force-length: strain at f_PE = 1 (hand-tuned to Herzog &
+    #: Leonard 2002's passive data in the reference: 0.3677 for the elastic
+    #: tendon, 0.4214 for the rigid one).
+    passive_strain_at_one: float = 0.3677
+    #: Tendon strain at f_o (Scott & Loeb 1995; stiffness 1.375 / strain).
+    tendon_strain_at_one: float = 0.0458
+    #: Hill's a/f_o of the concentric force-velocity hyperbola (it sets
+    #: f_V'(0) = 6.94 per v_max and f_V(−v_max/2) = 0.126; Scott, Brown & Loeb 1996).
+    hill_a: float = 0.168
+    #: f_V at v_max lengthening.
+    max_eccentric_force: float = 1.55
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            v = value.detach().double() if isinstance(value, torch.Tensor) else torch.tensor(float(value))
+            lo, hi = _RANGES.get(f.name, (0.0, math.inf))
+            ok = (v >= lo) & (v <= hi) if f.name in _RANGES else v > 0
+            if v.dim() > 1 or not bool((torch.isfinite(v) & ok).all()):
+                where = f"in [{lo:g}, {hi:g}]" if f.name in _RANGES else "positive"
+                raise ValueError(f"VexatParams.{f.name} must be a finite float or (N,) tensor, {where}; got {value!r}")
+
+    @classmethod
+    def cat_soleus(cls, tendon: str = "elastic", **overrides) -> "VexatParams":
+        """The reference's cat soleus; the rigid tendon's passive curve is its own."""
+        if tendon not in TENDONS:
+            raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
+        kw: dict = {"passive_strain_at_one": 0.3677 if tendon == "elastic" else 0.4214}
+        kw.update(overrides)
+        return cls(**kw)
+
+    def curves(self) -> tuple:
+        """The model's curves: active force-length, force-velocity, passive
+        force-length and tendon force-length (OpenSim's curve families),
+        built once per set of curve constants.
+
+        - f_L passes through the VEXAT key points (0.52, 0.70, 1.62 l_opt
+          as the minimum, transition and maximum active lengths), with
+          OpenSim's plateau corner and shallow-limb slope and no floor; the
+          reference builds its own quintic corners from the same points.
+        - f_V: the concentric side is Hill's hyperbola with a/f_o =
+          ``hill_a`` (its slopes at −v_max and −0.9 v_max, and the
+          curviness that puts f_V(−v_max/2) on it); the eccentric side rises
+          to ``max_eccentric_force`` with end slope 0.15 and curviness 0.9,
+          as in the reference.
+        - f_PE: zero force at l_opt, f_PE = 1 at 1 + ``passive_strain_at_one``,
+          slopes 0.2 and 2/strain, curviness 0.75, as in the reference.
+        - f_T: strain ``tendon_strain_at_one`` at f_o, stiffness 1.375/strain,
+          toe to 2/3 f_o, curviness 0.5, as in the reference.
+        """
+        return _curves(self.passive_strain_at_one, self.tendon_strain_at_one, self.hill_a, self.max_eccentric_force)
+
+    def bank(self, device, dtype):
+        """The curves as one lookup: f_L, f_V, f_PE three times (ECM and the
+        two titin segments), f_T."""
+        active, velocity, passive, tendon = self.curves()
+        return curve_bank([active, velocity, passive, passive, passive, tendon], device, dtype)
+
+    @property
+    def titin_shares(self) -> tuple[float, float]:
+        """Each titin segment's share of titin's stretch (they sum to 1).
+
+        Segment 1 is IgP and the fraction Q of PEVK, segment 2 the rest of
+        PEVK and the free IgD. In series they carry one force; here each
+        stretches in proportion to its contour length, so at rest (f_1 =
+        f_2) titin's force is (1 − λ_ECM) f_PE of the fibre length. The
+        reference splits the stiffness by stretch rates measured in human
+        soleus titin (Trombitas 1998) instead, which VEXAT-NOTES does not
+        give.
+        """
+        q = self.titin_bond_point
+        proximal = _IGP + q * _PEVK
+        return proximal / (_IGP + _PEVK + _IGD), (_IGD + (1.0 - q) * _PEVK) / (_IGP + _PEVK + _IGD)
+
+
+@functools.lru_cache(maxsize=16)
+def _curves(passive_strain_at_one: float, tendon_strain_at_one: float, hill_a: float, max_eccentric_force: float):
+    """:meth:`VexatParams.curves` of these constants."""
+    lengths = [x / _SARCOMERE_UM for x in _KEY_POINTS_UM]
+    active = ActiveForceLengthCurve(
+        min_active_norm_fiber_length=lengths[0],
+        transition_norm_fiber_length=lengths[1],
+        max_active_norm_fiber_length=lengths[4],
+        minimum_value=0.0,
+    )
+
+    def hyperbola_slope(v):
+        return (1.0 - v / hill_a + (1.0 + v) / hill_a) / (1.0 - v / hill_a) ** 2
+
+    velocity = _concentric_curviness(
+        ForceVelocityCurve(
+            concentric_slope_at_vmax=hyperbola_slope(-1.0),
+            concentric_slope_near_vmax=hyperbola_slope(-0.9),
+            isometric_slope=hyperbola_slope(0.0),
+            eccentric_slope_at_vmax=0.15,
+            eccentric_slope_near_vmax=0.15,
+            max_eccentric_velocity_force_multiplier=max_eccentric_force,
+            eccentric_curviness=0.9,
+        ),
+        -0.5,
+        0.5 / (1.0 + 0.5 / hill_a),
+    )
+    e = passive_strain_at_one
+    passive = FiberForceLengthCurve(0.0, e, 0.2, 2.0 / e, 0.75)
+    tendon = TendonForceLengthCurve(tendon_strain_at_one, 1.375 / tendon_strain_at_one, 2.0 / 3.0, 0.5)
+    return active, velocity, passive, tendon
+
+
+class VexatOutput(NamedTuple):
+    """What a state gives beside its derivative; each (N,)."""
+
+    tendon_force: torch.Tensor  # N
+    fiber_length: torch.Tensor  # m
+    fiber_velocity: torch.Tensor  # m/s, positive lengthening
+    pennation_angle: torch.Tensor  # rad
+    tendon_length: torch.Tensor  # m
+
+
+def _p(params: VexatParams, name: str, like: torch.Tensor) -> torch.Tensor | float:
+    value = getattr(params, name)
+    return value.to(device=like.device, dtype=like.dtype) if isinstance(value, torch.Tensor) else value
+
+
+def _titin_slack(p: VexatParams) -> tuple[float, float]:
+    """Segment lengths at l̃ = 1, where titin is slack: titin spans the
+    half-sarcomere from T12 to the tip of myosin, shared as the stretch is."""
+    span = 0.5 - T12 - HALF_MYOSIN
+    w1, w2 = p.titin_shares
+    return w1 * span, w2 * span
+
+
+def derivative(
+    state: torch.Tensor,
+    path_length: torch.Tensor,
+    path_velocity: torch.Tensor,
+    activation: torch.Tensor,
+    params: VexatParams,
+    tendon: str = "elastic",
+) -> tuple[torch.Tensor, VexatOutput]:
+    """The state's time derivative and the muscle's outputs.
+
+    Args:
+        state: (N, 4) for the elastic tendon, (N, 3) for the rigid one (see the module).
+        path_length: musculotendon length, m, (N,).
+        path_velocity: its rate, m/s, (N,).
+        activation: in [0, 1], (N,).
+        params: the muscles.
+        tendon: "elastic" or "rigid".
+
+    Returns the derivative (the state's shape, per second) and a
+    :class:`VexatOutput`. Differentiable; dtype and device follow ``state``.
+    """
+    rate, out, _ = _evaluate(state, path_length, path_velocity, activation, params, tendon, False)
+    return rate, out
+
+
+def jacobian(state, path_length, path_velocity, activation, params: VexatParams, tendon: str = "elastic"):
+    """(N, S, S) ∂ derivative / ∂ state at ``state``, from the equations'
+    own derivatives (the curves' slopes, and the tendon's curvature)."""
+    return _evaluate(state, path_length, path_velocity, activation, params, tendon, True)[2]
+
+
+def _evaluate(state, path_length, path_velocity, a, params: VexatParams, tendon: str, with_jacobian: bool):
+    """:func:`derivative`'s derivative and outputs, and with
+    ``with_jacobian`` its Jacobian (else None). ``d_*`` are the partial
+    derivatives of a quantity, as (N, S) rows over the state."""
+    if tendon not in TENDONS:
+        raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
+    like = state
+    lopt = _p(params, "optimal_fiber_length", like)
+    ls = _p(params, "tendon_slack_length", like)
+    vmax = _p(params, "max_contraction_velocity", like)
+    kx_max = _p(params, "crossbridge_stiffness", like)
+    bx_max = _p(params, "crossbridge_damping", like)
+    lam = _p(params, "ecm_fraction", like)
+    b_num = _p(params, "numerical_damping", like)
+    tau = _p(params, "sliding_time_constant", like)
+    cycling = _p(params, "cycling_damping", like)
+    gain = _p(params, "low_activation_gain", like)
+    radius = _p(params, "smooth_step_radius", like)
+    active_bond = _p(params, "active_bond_damping", like)
+    height = torch.sin(torch.as_tensor(_p(params, "pennation_angle", like), dtype=like.dtype, device=like.device))
+    elastic = tendon == "elastic"
+
+    if elastic:
+        fiber, v_slide, strain, titin1 = state.unbind(-1)
+    else:
+        v_slide, strain, titin1 = state.unbind(-1)
+        along = ((path_length - ls) / lopt).clamp_min(1e-3)
+        fiber = torch.sqrt(along * along + height * height)
+    along = torch.sqrt((fiber * fiber - height * height).clamp_min(1e-12))
+    cos = along / fiber
+    w1, w2 = params.titin_shares
+    slack1, slack2 = _titin_slack(params)
+    titin2 = fiber * 0.5 - titin1 - (T12 + HALF_MYOSIN)
+    tendon_length = (path_length - lopt * along) / ls
+    slide_norm = 2.0 * v_slide / vmax  # v̂_a: the fibre's sliding velocity, v_max
+    bank = params.bank(like.device, like.dtype)
+    (fl, fv, ecm, f1, f2, ft), (dfl, dfv, decm, df1, df2, kt) = read_curves(
+        bank,
+        (
+            fiber - 2.0 * strain + 2.0 / kx_max,  # calibrated f_L: f_L(l̃) at the isometric XE strain 1/k̃_x,max
+            slide_norm,
+            fiber,
+            1.0 + 2.0 * (titin1 - slack1) / w1,
+            1.0 + 2.0 * (titin2 - slack2) / w2,
+            tendon_length,
+        ),
+    )
+    passive = 1.0 - lam
+    f1, f2, ecm = passive * f1, passive * f2, lam * ecm
+    attached = a * fl
+    kx, bx = attached * kx_max, attached * bx_max
+    tendon_damping = _p(params, "tendon_damping", like) * kt + b_num
+
+    if elastic:
+        # Force balance at the fibre-tendon junction, linear in the fibre velocity ṽ:
+        # f_T,k + β_T (v_P − l_opt ṽ / cos α) / l_s = cos α (k_x l_x + β_x (ṽ/2 − ṽ_aH) + f_2 + f_ECM + β_num ṽ/2).
+        fiber_load = kx * strain - bx * v_slide + f2 + ecm
+        rhs = ft + tendon_damping * path_velocity / ls - cos * fiber_load
+        slope = cos * (bx + b_num) * 0.5 + tendon_damping * lopt / (ls * cos)
+        fiber_rate = rhs / slope
+    else:
+        fiber_rate = path_velocity * cos / lopt
+    xe_rate = 0.5 * fiber_rate - v_slide
+    xe_force = kx * strain + bx * xe_rate
+    gate = torch.exp(-((a / _p(params, "low_activation_threshold", like)) ** 2))
+    slide_accel = (xe_force - attached * fv) / tau - cycling * slide_norm + gain * gate * (strain + xe_rate)
+    tanh_actin = torch.tanh((ACTIN - (titin1 + T12)) / radius)
+    tanh_long = torch.tanh((fiber - 1.0) / (2.0 * radius))
+    on_actin, long_enough = 0.5 + 0.5 * tanh_actin, 0.5 + 0.5 * tanh_long
+    bonded = 1.0 - torch.exp(-((a / _p(params, "bond_activation_threshold", like)) ** 2))
+    bond = _p(params, "passive_bond_damping", like) + active_bond * bonded * on_actin * long_enough
+    titin_rate = (f2 - f1) / bond
+
+    fiber_force = xe_force + f2 + ecm + b_num * 0.5 * fiber_rate
+    if elastic:
+        force = ft + tendon_damping * (path_velocity - lopt * fiber_rate / cos) / ls
+        rate = torch.stack([fiber_rate, slide_accel, xe_rate, titin_rate], -1)
+    else:
+        force = fiber_force * cos
+        rate = torch.stack([slide_accel, xe_rate, titin_rate], -1)
+    fo = _p(params, "max_isometric_force", like)
+    out = VexatOutput(
+        force * fo,
+        fiber * lopt,
+        fiber_rate * lopt,
+        torch.atan2(height * torch.ones_like(along), along),
+        tendon_length * ls,
+    )
+    if not with_jacobian:
+        return rate, out, None
+
+    # The Jacobian, by the chain rule through the quantities above.
+    size = state.shape[-1]
+    basis = torch.eye(size, dtype=like.dtype, device=like.device)
+    zero = torch.zeros_like(state)
+    e_v, e_x, e_t = (basis[i].expand_as(state) for i in (size - 3, size - 2, size - 1))
+    e_l = basis[0].expand_as(state) if elastic else zero
+    col = lambda t: t[..., None]  # noqa: E731
+    d_titin2 = 0.5 * e_l - e_t
+    d_fl = col(dfl) * (e_l - 2.0 * e_x)
+    d_att = col(a) * d_fl
+    d_f1 = col(passive * df1 * 2.0 / w1) * e_t
+    d_f2 = col(passive * df2 * 2.0 / w2) * d_titin2
+    d_ecm = col(lam * decm) * e_l
+    d_fv = col(dfv * 2.0 / vmax) * e_v
+    if elastic:
+        d_along = col(fiber / along) * e_l
+        d_cos = col(height * height / (along * fiber * fiber)) * e_l
+        d_tendon_length = -lopt / ls * d_along
+        curvature = read_curvature(bank, 5, tendon_length)
+        d_damping = col(_p(params, "tendon_damping", like) * curvature) * d_tendon_length
+        d_load = d_att * col(kx_max * strain - bx_max * v_slide) - col(bx) * e_v + col(kx) * e_x + d_f2 + d_ecm
+        d_rhs = col(kt) * d_tendon_length + d_damping * col(path_velocity / ls) - d_cos * col(fiber_load)
+        d_rhs = d_rhs - col(cos) * d_load
+        d_slope = d_cos * col((bx + b_num) * 0.5) + col(cos * bx_max * 0.5) * d_att
+        d_slope = d_slope + (lopt / ls) * (d_damping / col(cos) - col(tendon_damping / (cos * cos)) * d_cos)
+        d_fiber_rate = (d_rhs - col(fiber_rate) * d_slope) / col(slope)
+    else:
+        d_fiber_rate = zero
+    d_xe_rate = 0.5 * d_fiber_rate - e_v
+    d_xe_force = d_att * col(kx_max * strain + bx_max * xe_rate) + col(kx) * e_x + col(bx) * d_xe_rate
+    d_slide = (d_xe_force - d_att * col(fv) - col(attached) * d_fv) / tau
+    d_slide = d_slide - (2.0 * cycling / vmax) * e_v + col(gain * gate) * (e_x + d_xe_rate)
+    d_on_actin = col(-0.5 * (1.0 - tanh_actin * tanh_actin) / radius) * e_t
+    d_long = col(0.25 * (1.0 - tanh_long * tanh_long) / radius) * e_l
+    d_bond = col(active_bond * bonded) * (d_on_actin * col(long_enough) + col(on_actin) * d_long)
+    d_titin = (d_f2 - d_f1 - col(titin_rate) * d_bond) / col(bond)
+    rows = [d_fiber_rate, d_slide, d_xe_rate, d_titin] if elastic else [d_slide, d_xe_rate, d_titin]
+    return rate, out, torch.stack(rows, -2)
+
+
+def _state_size(tendon: str) -> int:
+    if tendon not in TENDONS:
+        raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
+    return 4 if tendon == "elastic" else 3
+
+
+def _scale(state: torch.Tensor) -> torch.Tensor:
+    """Typical size of each state component, for convergence tests: 1 for
+    lengths of the fibre and velocities, 0.01 for the XE strain, 0.1 for titin."""
+    scales = (1.0, 1.0, 0.01, 0.1) if state.shape[-1] == 4 else (1.0, 0.01, 0.1)
+    return torch.tensor(scales, dtype=state.dtype, device=state.device)
+
+
+def equilibrium(
+    path_length: torch.Tensor,
+    activation: torch.Tensor,
+    params: VexatParams,
+    tendon: str = "elastic",
+) -> tuple[torch.Tensor, VexatOutput]:
+    """The state at rest (zero derivative) at a fixed path length (m) and
+    activation, each (N,), by Newton's method on the derivative with its
+    Jacobian; and its outputs. Raises RuntimeError if a muscle's Newton
+    step has not shrunk to round-off within ``EQUILIBRIUM_ITERATIONS``.
+    Differentiable with respect to the inputs and tensor parameters."""
+    size = _state_size(tendon)
+    # In float64 whatever the inputs: the Jacobian's fibre rows are ~1e4 times
+    # its titin rows, so in float32 least squares would drop titin's direction.
+    dtype, path_length, activation = path_length.dtype, path_length.double(), activation.double()
+    like = path_length
+    height = torch.sin(torch.as_tensor(_p(params, "pennation_angle", like), dtype=like.dtype, device=like.device))
+    # From the Hill model's balance (bisection between a slack and a taut
+    # tendon), the XE at its isometric strain and titin at rest.
+    fiber = _hill_fiber_length(path_length, activation, params, height)
+    slack1, _ = _titin_slack(params)
+    w1, _ = params.titin_shares
+    titin1 = slack1 + w1 * (fiber - 1.0) * 0.5
+    strain = torch.ones_like(fiber) / _p(params, "crossbridge_stiffness", like)
+    zero = torch.zeros_like(fiber)
+    y = torch.stack([fiber, zero, strain, titin1] if size == 4 else [zero, strain, titin1], -1)
+    velocity = torch.zeros_like(path_length)
+    tol = 64 * torch.finfo(y.dtype).eps * (y.detach().abs() + _scale(y))
+    for _ in range(EQUILIBRIUM_ITERATIONS):
+        rate, _, J = _evaluate(y, path_length, velocity, activation, params, tendon, True)
+        # Least squares: a slack titin segment (or a slack musculotendon) leaves
+        # its length free, and the step then leaves it where it was.
+        step = torch.linalg.lstsq(J, rate[..., None], driver="gelsd").solution[..., 0]
+        y = y - step
+        if bool((step.detach().abs() <= tol).all()):
+            break
+    else:
+        bad = int((step.detach().abs() > tol).any(-1).nonzero()[0, 0])
+        raise RuntimeError(
+            f"vexat.equilibrium did not converge for muscle {bad} in {EQUILIBRIUM_ITERATIONS} Newton iterations"
+        )
+    y = y.to(dtype)
+    return y, derivative(y, path_length.to(dtype), velocity.to(dtype), activation.to(dtype), params, tendon)[1]
+
+
+def _hill_fiber_length(path_length, activation, params: VexatParams, height) -> torch.Tensor:
+    """Normalised fibre length where the tendon carries cos α (a f_L + f_PE),
+    by bisection: the balance of the Hill model that VEXAT tracks at rest."""
+    like = path_length
+    lopt = _p(params, "optimal_fiber_length", like)
+    ls = _p(params, "tendon_slack_length", like)
+    active, _, passive, tendon = params.curves()
+    bank = curve_bank([active, passive, tendon], like.device, like.dtype)
+    along_slack = ((path_length - ls) / lopt).clamp_min(1e-3)
+    lo = torch.full_like(path_length, 1e-3)  # the tendon taut: its force wins
+    hi = along_slack  # the tendon slack: the fibre's force wins
+    with torch.no_grad():
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            fiber = torch.sqrt(mid * mid + height * height)
+            (fl, fpe, ft), _ = read_curves(bank, (fiber, fiber, (path_length - lopt * mid) / ls))
+            taut = ft > (activation * fl + fpe) * mid / fiber
+            lo, hi = torch.where(taut, mid, lo), torch.where(taut, hi, mid)
+    along = 0.5 * (lo + hi)
+    return torch.sqrt(along * along + height * height)
+
+
+#: Newton iterations of the equilibrium solve, and simplified-Newton
+#: iterations of a TR-BDF2 stage, at most.
+EQUILIBRIUM_ITERATIONS = 60
+STAGE_ITERATIONS = 12
+#: TR-BDF2's γ: both stages then share one matrix, I − (γ h / 2) J.
+_GAMMA = 2.0 - math.sqrt(2.0)
+
+
+def _stage(c, beta, guess, inputs, lu, params, tendon):
+    """Solve y = c + beta · derivative(y) by simplified Newton (the
+    factorised matrix ``lu`` of I − beta J), from ``guess``."""
+    y = guess
+    eps = torch.finfo(y.dtype).eps
+    scale = _scale(y)
+    for _ in range(STAGE_ITERATIONS):
+        rate, _ = derivative(y, *inputs, params, tendon)
+        step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
+        y = y - step
+        if bool((step.detach().abs() <= 8 * eps * (y.detach().abs() + scale)).all()):
+            break
+    return y
+
+
+def simulate(
+    lmt,
+    activation,
+    *,
+    dt: float,
+    params: VexatParams | None = None,
+    tendon: str = "elastic",
+):
+    """Simulate VEXAT muscles driven by a prescribed path length and activation.
+
+    Args:
+        lmt: musculotendon path length, m, (T, N) (or (T,)), sampled every ``dt``.
+        activation: in [0, 1], the shape of ``lmt``.
+        dt: sample interval, s; each interval is one TR-BDF2 step (second
+            order and L-stable: the sliding mode is stiff, λ ≈ −3000/s).
+        params: the muscles (default :meth:`VexatParams.cat_soleus` for ``tendon``).
+        tendon: "elastic" or "rigid".
+
+    Returns a :class:`~aflc_gym.simulation.Trajectory` (its ``activation``
+    the input), from rest at the first sample (:func:`equilibrium`). Between
+    samples the path length and activation are linear. Differentiable with
+    respect to the inputs and tensor parameters.
+    """
+    dt = as_seconds("dt", dt)
+    params = VexatParams.cat_soleus(tendon) if params is None else params
+    if not isinstance(params, VexatParams):
+        raise TypeError(f"params must be a VexatParams, got {type(params).__name__}")
+    lmt_t, lo, _ = _as_tensor("lmt", lmt, lmt if isinstance(lmt, torch.Tensor) else None)
+    act, a_lo, a_hi = _as_tensor("activation", activation, lmt_t)
+    if lo <= 0:
+        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    if a_lo < 0 or a_hi > 1:
+        raise ValueError("activation must be in [0, 1]")
+    if act.shape != lmt_t.shape:
+        raise ValueError(f"lmt {tuple(lmt_t.shape)} and activation {tuple(act.shape)} must have one shape")
+    shape = lmt_t.shape
+    path, act = lmt_t.reshape(shape[0], -1), act.reshape(shape[0], -1)
+    y, out = equilibrium(path[0], act[0], params, tendon)
+    outs = [out]
+    size = y.shape[-1]
+    eye = torch.eye(size, dtype=y.dtype, device=y.device)
+    beta = 0.5 * _GAMMA * dt
+    for n in range(shape[0] - 1):
+        velocity = (path[n + 1] - path[n]) / dt
+        start = (path[n], velocity, act[n])
+        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity, act[n] + _GAMMA * (act[n + 1] - act[n]))
+        end = (path[n + 1], velocity, act[n + 1])
+        rate, _, jac = _evaluate(y, *start, params, tendon, True)
+        lu = torch.linalg.lu_factor(eye - beta * jac.detach())
+        y_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, params, tendon)
+        c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
+        y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, params, tendon)
+        outs.append(derivative(y, *end, params, tendon)[1])
+    force, fiber_length, fiber_velocity, pennation, tendon_length = (
+        torch.stack(column).reshape(shape) for column in zip(*outs)
+    )
+    time = torch.arange(shape[0], dtype=path.dtype, device=path.device) * dt
+    return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)

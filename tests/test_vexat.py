@@ -1,0 +1,162 @@
+"""The VEXAT model (aflc_gym.vexat): rest is the Hill balance and stays put, the Jacobian is
+the derivative's, TR-BDF2 matches a float64 Radau reference, gradients flow, bad input is refused."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from aflc_gym import vexat
+
+TENDONS = vexat.TENDONS
+
+
+def params(tendon):
+    return vexat.VexatParams.cat_soleus(tendon)
+
+
+def path_lengths(p, fibers, tendon_strain=0.02):
+    """Path lengths (m) that put the fibre near ``fibers`` (l_opt) with the tendon about this strained."""
+    fibers = torch.as_tensor(fibers, dtype=torch.float64)
+    along = torch.sqrt(fibers**2 - math.sin(p.pennation_angle) ** 2)
+    return p.optimal_fiber_length * along + p.tendon_slack_length * (1 + tendon_strain)
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_rest_is_the_hill_balance(tendon, dtype):
+    # At rest the XE sits at its isometric strain and titin's segments share one force, so the
+    # tendon carries cos α (a f_L(l̃) + f_PE(l̃)) of the fibre length (the calibrated f_L); the
+    # low-activation term, exp(−(a/0.05)²), moves it by ~1e-8 f_o at a = 0.2.
+    p = params(tendon)
+    active, _, passive, _ = p.curves()
+    fibers = torch.linspace(0.6, 1.6, 11)
+    for a in (0.2, 0.5, 1.0):
+        lmt = path_lengths(p, fibers).to(dtype)
+        act = torch.full_like(lmt, a)
+        state, out = vexat.equilibrium(lmt, act, p, tendon)
+        lce = (out.fiber_length / p.optimal_fiber_length).double()
+        hill = (a * active.exact(lce)[0] + passive.exact(lce)[0]) * torch.cos(out.pennation_angle.double())
+        err = (out.tendon_force.double() / p.max_isometric_force - hill).abs().max()
+        assert err < (1e-7 if dtype == torch.float64 else 1e-5), (a, float(err))
+        rate, _ = vexat.derivative(state, lmt, torch.zeros_like(lmt), act, p, tendon)
+        # The residual as a force: the XE force's rate over 1 ms, in f_o.
+        assert float(rate.abs().max()) * 1e-3 < (1e-9 if dtype == torch.float64 else 1e-3)
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_rest_stays_at_rest_for_a_second(tendon):
+    p = params(tendon)
+    lmt = path_lengths(p, [0.8, 1.0, 1.2]).float()
+    act = torch.tensor([0.0, 0.3, 1.0])
+    steps = 501  # 1 s at 2 ms
+    trial = vexat.simulate(lmt.repeat(steps, 1), act.repeat(steps, 1), dt=0.002, params=p, tendon=tendon)
+    drift = (trial.force - trial.force[0]).abs().max() / p.max_isometric_force
+    assert drift < 1e-4, float(drift)
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_jacobian_is_the_derivatives_by_finite_differences(tendon):
+    p = params(tendon)
+    gen = torch.Generator().manual_seed(0)
+    n = 32
+    lmt = path_lengths(p, 0.7 + 0.8 * torch.rand(n, generator=gen, dtype=torch.float64), 0.03)
+    act = torch.rand(n, generator=gen, dtype=torch.float64)
+    act[:3] = torch.tensor([0.0, 0.04, 1.0], dtype=torch.float64)
+    velocity = 0.2 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)
+    state, _ = vexat.equilibrium(lmt, act, p, tendon)
+    spread = torch.tensor([0.02, 0.3, 0.002, 0.01][4 - state.shape[1] :], dtype=torch.float64)
+    state = state + spread * torch.randn(state.shape, generator=gen, dtype=torch.float64)
+    J = vexat.jacobian(state, lmt, velocity, act, p, tendon)
+    h = 1e-7 * torch.tensor([1.0, 1.0, 0.01, 0.1][4 - state.shape[1] :], dtype=torch.float64)
+    columns = []
+    for i in range(state.shape[1]):
+        e = torch.zeros_like(state)
+        e[:, i] = h[i]
+        up, _ = vexat.derivative(state + e, lmt, velocity, act, p, tendon)
+        down, _ = vexat.derivative(state - e, lmt, velocity, act, p, tendon)
+        columns.append((up - down) / (2 * h[i]))
+    fd = torch.stack(columns, -1)
+    rel = (J - fd).abs() / fd.abs().amax(-1, keepdim=True).clamp_min(1e-12)
+    assert float(rel.max()) < 1e-6, float(rel.max())
+
+
+def _trials(p, steps, dt):
+    """Three trials (T, 3): an isometric activation step, a 3 mm stretch at 30 mm/s under
+    activation, a 35 + 90 Hz length perturbation of 1.2 mm at a = 0.25."""
+    t = torch.arange(steps, dtype=torch.float64) * dt
+    l0 = float(path_lengths(p, [1.0]))
+    ramp = 0.003 * torch.clamp((t - 0.05) / 0.1, 0, 1)
+    wobble = 0.0008 * torch.sin(2 * math.pi * 35 * t) + 0.0004 * torch.sin(2 * math.pi * 90 * t + 1.0)
+    lmt = torch.stack([torch.full_like(t, l0), l0 + ramp, l0 + wobble], 1)
+    act = torch.stack([0.05 + 0.9 * (t > 0.02), torch.full_like(t, 0.6), torch.full_like(t, 0.25)], 1)
+    return lmt, act
+
+
+@pytest.mark.slow  # Radau in float64, ~1 min
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_tr_bdf2_at_half_a_millisecond_matches_a_float64_radau_reference(tendon):
+    pytest.importorskip("scipy")
+    from aflc_gym.harness.vexat_oracle import radau_trial
+
+    p, dt = params(tendon), 5e-4
+    lmt, act = _trials(p, 401, dt)
+    reference = radau_trial(lmt.numpy(), act.numpy(), dt=dt, params=p, tendon=tendon)
+    for dtype in (torch.float64, torch.float32):
+        force = vexat.simulate(lmt.to(dtype), act.to(dtype), dt=dt, params=p, tendon=tendon).force
+        rms = np.sqrt(((force.double().numpy() - reference) ** 2).mean(0)) / p.max_isometric_force
+        assert (rms < 1e-3).all(), (dtype, rms)
+
+
+def test_gradients_flow_to_activation_and_tensor_parameters():
+    base = params("elastic")
+    stiffness = torch.tensor([47.9, 30.0], dtype=torch.float64, requires_grad=True)
+    p = vexat.VexatParams(crossbridge_stiffness=stiffness)
+    lmt, act = _trials(base, 201, 1e-3)
+    act = act[:, 1:].clone().requires_grad_(True)
+    force = vexat.simulate(lmt[:, 1:], act, dt=1e-3, params=p).force
+    force.sum().backward()
+    assert torch.isfinite(stiffness.grad).all() and (stiffness.grad != 0).all()
+    assert torch.isfinite(act.grad).all() and act.grad.abs().sum() > 0
+
+
+def test_derivative_is_finite_over_the_input_box():
+    # Zero to full activation, slack to taut tendon, short to long fibres, fast shortening and lengthening.
+    for tendon in TENDONS:
+        p = params(tendon)
+        gen = torch.Generator().manual_seed(1)
+        n = 4096
+        fibers = 0.3 + 1.7 * torch.rand(n, generator=gen, dtype=torch.float64)
+        lmt = path_lengths(p, fibers, 0.0) + p.tendon_slack_length * 0.08 * (torch.rand(n, generator=gen) - 0.3)
+        speed = 2 * p.max_contraction_velocity * p.optimal_fiber_length
+        velocity = speed * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
+        act = torch.rand(n, generator=gen, dtype=torch.float64)
+        act[::7] = 0.0
+        v_slide = 0.5 * p.max_contraction_velocity * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
+        strain = 0.05 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)
+        titin1 = 0.3 * torch.rand(n, generator=gen, dtype=torch.float64)
+        parts = [fibers, v_slide, strain, titin1] if tendon == "elastic" else [v_slide, strain, titin1]
+        state = torch.stack(parts, 1)
+        for dtype in (torch.float64, torch.float32):
+            rate, out = vexat.derivative(state.to(dtype), lmt.to(dtype), velocity.to(dtype), act.to(dtype), p, tendon)
+            J = vexat.jacobian(state.to(dtype), lmt.to(dtype), velocity.to(dtype), act.to(dtype), p, tendon)
+            assert torch.isfinite(rate).all() and torch.isfinite(out.tendon_force).all() and torch.isfinite(J).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs,error,match",
+    [
+        (dict(tendon="stiff"), ValueError, "tendon must be one of elastic, rigid"),
+        (dict(activation=np.full(5, 1.5)), ValueError, r"activation must be in \[0, 1\]"),
+        (dict(activation=np.full(4, 0.5)), ValueError, "must have one shape"),
+        (dict(lmt=-np.ones(5)), ValueError, "lmt must be positive"),
+        (dict(params=object()), TypeError, "params must be a VexatParams"),
+        (dict(dt=0.0), ValueError, "dt must be a positive number of seconds"),
+    ],
+)
+def test_bad_input_is_refused(kwargs, error, match):
+    call = dict(lmt=np.full(5, float(path_lengths(params("elastic"), [1.0]))), activation=np.full(5, 0.5), dt=1e-3)
+    call.update(kwargs)
+    with pytest.raises(error, match=match):
+        vexat.simulate(call.pop("lmt"), call.pop("activation"), **call)
