@@ -1,4 +1,5 @@
-"""Real cat-soleus measurements digitized from published figures.
+"""Real cat-soleus measurements digitized from published figures, and one
+sampled recording (Herzog & Leonard 2002, :func:`load_recording`).
 
 The files live in ``data/real/`` of the repository and are installed with the
 package (``aflc_gym.data``); ``data/real/PROVENANCE.md`` names the papers,
@@ -20,7 +21,7 @@ import numpy as np
 
 from .data import folder as data_folder
 
-__all__ = ["DigitizedDataError", "real_data_dir", "load_digitized", "SOURCES"]
+__all__ = ["DigitizedDataError", "real_data_dir", "load_digitized", "load_recording", "SOURCES"]
 
 #: File stem -> the paper it was digitized from (cite it with any result).
 SOURCES = {
@@ -39,6 +40,7 @@ SOURCES = {
     "fig_KirschBoskovRymer1994_Fig3_coherence": "Kirsch, Boskov & Rymer 1994, IEEE Trans Biomed Eng 41:758-770, Fig. 3",
     "fig_KirschBoskovRymer1994_Fig12_K": "Kirsch, Boskov & Rymer 1994, IEEE Trans Biomed Eng 41:758-770, Fig. 12",
     "fig_KirschBoskovRymer1994_Fig12_D": "Kirsch, Boskov & Rymer 1994, IEEE Trans Biomed Eng 41:758-770, Fig. 12",
+    "dataHerzogLeonard2002Figure7B": "Herzog & Leonard 2002, J Exp Biol 205:1275-1283, Fig. 7B (recordings)",
 }
 
 
@@ -98,3 +100,18 @@ def load_digitized(path) -> dict[str, np.ndarray]:
         if not rows:
             raise DigitizedDataError(f"{path}: series {n!r} has no rows")
     return {n: np.array(rows, dtype=float) for n, rows in series.items()}
+
+
+def load_recording(stem: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A shipped recording (sampled, not digitized; :data:`SOURCES`): its
+    time (s) and each column by the name in its header, without the unit
+    (``"F51 (N)"`` is ``"F51"``)."""
+    path = real_data_dir() / f"{stem}.csv"
+    if stem not in SOURCES or not path.is_file():
+        raise DigitizedDataError(f"{path}: not a shipped recording")
+    with open(path, newline="") as f:
+        names = [cell.split(" (")[0].strip() for cell in f.readline().split(",")]
+        values = np.loadtxt(f, delimiter=",", ndmin=2)
+    if values.shape[1] != len(names) or names[0] != "Time":
+        raise DigitizedDataError(f"{path}: expected a Time column and {len(names) - 1} more, got {values.shape[1]}")
+    return values[:, 0], dict(zip(names[1:], values[:, 1:].T))

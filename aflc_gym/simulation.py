@@ -465,11 +465,7 @@ def simulate(
             full.copy_(part)
         return out
     if drive_name == "excitation":
-        acts = [torch.maximum(drive[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(lmt[0])]
-        for t in range(1, steps):
-            # OpenSim interpolates the excitation linearly between samples.
-            acts.append(activation_step(acts[-1], 0.5 * (drive[t - 1] + drive[t]), dt, m))
-        act = torch.stack(acts)
+        act = activation_of(drive, dt, m)
         if out is not None:
             act = out.activation.view(steps, -1).copy_(act)
     elif out is None:
@@ -552,6 +548,17 @@ def _stimulated_trial(lmt, rate, recruitment, dt, m, model, coeffs, pulses) -> T
         return Trajectory(
             time, force, fiber_length, fiber_velocity, activation, *pennation_and_tendon_length(fiber_length, lmt, m)
         )
+
+
+def activation_of(excitation: torch.Tensor, dt: float, m) -> torch.Tensor:
+    """Activation (T, N) under an excitation (T, N) sampled every ``dt`` s,
+    by OpenSim 4.6's Millard activation dynamics (:func:`~aflc_gym.models.activation_step`,
+    time constants from the muscle tensors ``m``), from steady state at the first sample."""
+    acts = [torch.maximum(excitation[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(excitation[0])]
+    for t in range(1, excitation.shape[0]):
+        # OpenSim interpolates the excitation linearly between samples.
+        acts.append(activation_step(acts[-1], 0.5 * (excitation[t - 1] + excitation[t]), dt, m))
+    return torch.stack(acts)
 
 
 def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:

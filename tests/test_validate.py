@@ -83,6 +83,35 @@ def test_herzog_leonard_on_one_model(tmp_path, monkeypatch):
     assert (tmp_path / "herzog_leonard.png").is_file()
 
 
+def test_herzog_leonard_2002_on_one_model(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "HL2_MODELS", ("millard",))
+    exp = validate.herzog_leonard_2002(tmp_path)
+    rows = {(q.split(", ")[0], q.split(", ")[1]): (m, p) for e, model, q, m, p, _ in exp.rows}
+    # The recordings give VEXAT-NOTES' numbers: force enhanced after each stretch, and the peaks.
+    measured_rfe = [rows[("residual force enhancement N", f"{mm} mm stretch")][0] for mm in (3, 6, 9)]
+    np.testing.assert_allclose(measured_rfe, [1.82, 3.52, 4.15], atol=0.02)
+    peaks = [rows[("peak force N", f"{mm} mm stretch")][0] for mm in (3, 6, 9)]
+    np.testing.assert_allclose(peaks, [31.5, 34.9, 36.6], atol=0.06)
+    # A Hill-type model returns to its isometric force after the stretch.
+    assert all(
+        abs(rows[(q, f"{mm} mm stretch")][1]) < 0.5 for mm in (3, 6, 9) for q in ("residual force enhancement N",)
+    )
+    assert (tmp_path / "herzog_leonard_2002.png").is_file()
+
+
+@pytest.mark.slow  # VEXAT over 13.5 s of six trials, ~45 s
+def test_herzog_leonard_2002_vexat_enhances_force_after_stretch_and_hill_does_not(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "HL2_MODELS", ("millard", "vexat"))
+    exp = validate.herzog_leonard_2002(tmp_path)
+    rfe = {
+        (model, q.split(", ")[1]): p for e, model, q, m, p, _ in exp.rows if q.startswith("residual force enhancement")
+    }
+    vexat = [rfe[("vexat", f"{mm} mm stretch")] for mm in (3, 6, 9)]
+    # The titin-actin bond holds force after the stretch, more after a longer one; a Hill model does not.
+    assert 0.5 < vexat[0] < vexat[1] < vexat[2]
+    assert all(abs(rfe[("millard", f"{mm} mm stretch")]) < 0.1 for mm in (3, 6, 9))
+
+
 def test_digitized_traces_go_on_the_grid_sorted_and_averaged():
     xy = np.array([[0.0, 1.0], [2.0, 3.0], [1.0, 2.0], [1.0, 4.0]])
     np.testing.assert_allclose(validate._on_grid(xy, np.array([0.0, 0.5, 1.0, 1.5, 2.0])), [1.0, 2.0, 3.0, 3.0, 3.0])

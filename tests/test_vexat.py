@@ -82,6 +82,55 @@ def test_jacobian_is_the_derivatives_by_finite_differences(tendon):
     assert float(rel.max()) < 1e-6, float(rel.max())
 
 
+def test_tendon_and_fibre_carry_one_force_along_the_tendon():
+    # The fibre velocity's closed form is the force balance at the junction, solved: the tendon's
+    # force (spring and damper) equals the fibre's (XE, titin, ECM and their dampers) times cos α,
+    # at any state and path velocity.
+    p = params("elastic")
+    gen = torch.Generator().manual_seed(2)
+    n = 256
+    lmt = path_lengths(p, 0.7 + 0.8 * torch.rand(n, generator=gen, dtype=torch.float64), 0.03)
+    act = torch.rand(n, generator=gen, dtype=torch.float64)
+    velocity = 0.3 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)
+    state, _ = vexat.equilibrium(lmt, act, p)
+    state = state + torch.tensor([0.02, 0.3, 0.002, 0.01], dtype=torch.float64) * torch.randn(
+        state.shape, generator=gen, dtype=torch.float64
+    )
+    rate, out = vexat.derivative(state, lmt, velocity, act, p)
+    fiber, v_slide, strain, titin1 = state.unbind(-1)
+    active, _, passive, _ = p.curves()
+    kx_max, bx_max, lam = p.crossbridge_stiffness, p.crossbridge_damping, p.ecm_fraction
+    attached = act * active.exact(fiber - 2 * strain + 2 / kx_max)[0]
+    xe = attached * (kx_max * strain + bx_max * (0.5 * rate[:, 0] - v_slide))
+    w2 = p.titin_shares[1]
+    slack2 = w2 * (0.5 - vexat.T12 - vexat.HALF_MYOSIN)
+    titin2 = 0.5 * fiber - titin1 - (vexat.T12 + vexat.HALF_MYOSIN)
+    f2 = (1 - lam) * passive.exact(1 + 2 * (titin2 - slack2) / w2)[0]
+    ecm = lam * passive.exact(fiber)[0] + p.numerical_damping * 0.5 * rate[:, 0]
+    fiber_force = (xe + f2 + ecm) * torch.cos(out.pennation_angle) * p.max_isometric_force
+    assert torch.allclose(out.tendon_force, fiber_force, rtol=0, atol=1e-6 * p.max_isometric_force)
+
+
+def test_steady_shortening_follows_the_force_velocity_curve():
+    # Under a constant fibre velocity the attachment slides with the fibre, and the XE force
+    # settles at a f_L f_V (to τ β_C v̂ ~ 1e-3 f_o): the Hill model VEXAT tracks at long range.
+    # Shortening from 0.95 l_opt, where titin and the ECM are slack: lengthening stretches
+    # titin's distal segment while its bond holds the proximal one, which is the model's point.
+    p = params("rigid")
+    active, velocity_curve, _, _ = p.curves()
+    dt, steps = 5e-4, 241
+    speeds = torch.tensor([-0.6, -0.3, -0.1], dtype=torch.float64)  # v_max
+    lopt, vmax = p.optimal_fiber_length, p.max_contraction_velocity
+    t = torch.arange(steps, dtype=torch.float64)[:, None] * dt
+    cos = math.cos(p.pennation_angle)  # the path moves by about cos α times the fibre
+    lmt = path_lengths(p, torch.full_like(speeds, 0.95), 0.0) + cos * speeds * vmax * lopt * t
+    trial = vexat.simulate(lmt, torch.full_like(lmt, 0.8), dt=dt, params=p, tendon="rigid")
+    fiber = trial.fiber_length[-1] / lopt
+    fv = velocity_curve.exact(trial.fiber_velocity[-1] / (vmax * lopt))[0]
+    hill = 0.8 * active.exact(fiber)[0] * fv * torch.cos(trial.pennation_angle[-1]) * p.max_isometric_force
+    assert (trial.force[-1] - hill).abs().max() < 0.02 * p.max_isometric_force, (trial.force[-1], hill)
+
+
 def _trials(p, steps, dt):
     """Three trials (T, 3): an isometric activation step, a 3 mm stretch at 30 mm/s under
     activation, a 35 + 90 Hz length perturbation of 1.2 mm at a = 0.25."""

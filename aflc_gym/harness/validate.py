@@ -12,6 +12,9 @@ Experiments (``--experiments``):
   Herzog & Leonard 1997 (:func:`herzog_leonard`).
 - ``kirsch``: stiffness and damping under stochastic length perturbations,
   Kirsch, Boskov & Rymer 1994 (:func:`kirsch`).
+- ``herzog-leonard-2002``: force enhancement after active stretch, Herzog &
+  Leonard 2002 Fig. 7B (recordings, not digitized), with VEXAT beside the
+  Hill models (:func:`herzog_leonard_2002`).
 - ``rack-westbury``: rate-dependent active force-length, Rack & Westbury
   1969 Fig. 8 (the continuous curves d03..d60, distributed stimulation at 3, 5,
   10, 35 and 60 impulses/s). The figure's length ticks are unlabelled; they sit
@@ -43,16 +46,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from .. import fit as fitting
+from .. import vexat
 from ..cache import written_beside
 from ..results import writable_dir
-from ..models import get_model
+from ..models import get_model, muscle_tensors
 from ..params import MuscleParams
-from ..realdata import SOURCES, load_digitized
+from ..realdata import SOURCES, load_digitized, load_recording
 from ..results import write_run
-from ..simulation import equilibrium, inverse_activation, simulate
+from ..simulation import activation_of, equilibrium, inverse_activation, simulate
 
 KG = 9.80665  # N per kg-force
 
@@ -620,6 +625,158 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     return exp
 
 
+#: Herzog & Leonard 2002, Fig. 7B: the recording, its trials (force column, stretch in mm; 0: the
+#: isometric references at the short and the long length, None: the passive stretch), the models,
+#: the time step of the simulations, and the deactivation time the windows count back from
+#: (VEXAT-NOTES §4.2).
+HL2_FILE = "dataHerzogLeonard2002Figure7B"
+HL2_TRIALS = {"F51": 0, "F52": 0, "F53": 3, "F55": 6, "F57": 9, "F58": None}
+HL2_MODELS = ("millard", "aflc1", "aflc2", "vexat")
+#: 2 ms: at 1 ms the table is the same to its printed digits, in twice the time.
+HL2_DT = 2e-3
+HL2_DEACTIVATION = 8.60
+#: The reference's fibre length at 0 mm, at rest and unstimulated (l_opt).
+HL2_FIBER_AT_ZERO = 0.9607
+#: First-order activation time constants (s) of the reference's cat soleus.
+HL2_TAU = (0.113, 0.142)
+
+
+def _hl2_ramps(t: np.ndarray, t_data: np.ndarray, columns: dict) -> dict[str, np.ndarray]:
+    """Each trial's length (mm) on ``t`` as a clean ramp, from the recorded lengths
+    (sampled at ``t_data``): the held lengths before and after (means over 0-2 s
+    and 4-8 s), joined at the measured speed (between 5 % and 95 % of the
+    change); the isometric trials held at 0 and 9 mm."""
+    lengths = {"F51": np.zeros_like(t), "F52": np.full_like(t, 9.0)}
+    for name in ("F53", "F55", "F57", "F58"):
+        length = columns["L" + name[1:]]
+        before, after = length[t_data < 2.0].mean(), length[(t_data > 4.0) & (t_data < 8.0)].mean()
+        change = after - before
+        t5 = t_data[np.argmax(length > before + 0.05 * change)]
+        t95 = t_data[np.argmax(length > before + 0.95 * change)]
+        speed = 0.9 * change / (t95 - t5)
+        start = t5 - 0.05 * change / speed
+        # Held lengths as the trial's nominal ones (0, 3 or 6 mm, then 9 mm), at the measured times.
+        low, high = 9.0 - round(change), 9.0
+        lengths[name] = low + np.clip((t - start) * speed, 0.0, high - low)
+    return lengths
+
+
+def _hl2_drive(t: np.ndarray, isometric_long: np.ndarray) -> np.ndarray:
+    """Activation on ``t``: the excitation is 1 between the stimulation's start and end,
+    taken from the isometric trace at the long length (its force 5 % of the way up from
+    rest, and 5 % of the way down from its plateau), through first-order activation
+    dynamics with :data:`HL2_TAU` (OpenSim's form, as the reference's)."""
+    rest, plateau = isometric_long[t < 0.9].mean(), isometric_long[(t > 2.0) & (t < 8.0)].mean()
+    on = t[np.argmax(isometric_long > rest + 0.05 * (plateau - rest))]
+    off = t[np.argmax((t > 4.0) & (isometric_long < plateau - 0.05 * (plateau - rest)))]
+    excitation = torch.as_tensor(((t >= on) & (t < off)).astype(np.float64))[:, None]
+    p = MuscleParams.cat_soleus(
+        activation_time_constant=HL2_TAU[0], deactivation_time_constant=HL2_TAU[1], minimum_activation=1e-4
+    )
+    m = muscle_tensors(p, get_model("millard"), torch.float64, "cpu")
+    return activation_of(excitation, float(t[1] - t[0]), m)[:, 0].numpy()
+
+
+def _hl2_path(p, displacement: np.ndarray) -> torch.Tensor:
+    """Path lengths (m) of a model's parameters ``p`` for displacements (m) from 0 mm, where
+    the fibre is at :data:`HL2_FIBER_AT_ZERO` and the tendon slack (no passive force there)."""
+    along = np.sqrt(HL2_FIBER_AT_ZERO**2 - np.sin(p.pennation_angle) ** 2)
+    return torch.as_tensor(p.optimal_fiber_length * along + p.tendon_slack_length + displacement)
+
+
+def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
+    """Force enhancement after active stretch: Herzog & Leonard 2002, Fig. 7B (recordings).
+
+    Three active stretches at 9 mm/s, of 3, 6 and 9 mm, all ending at +9 mm,
+    against the isometric force at +9 mm; and a passive stretch. Each model,
+    with its default parameters (no fit: VEXAT's crossbridge and titin
+    parameters are the reference's defaults before its fits), starts at
+    rest and unstimulated with its fibre at 0.9607 l_opt at 0 mm (the
+    reference's choice), is driven by the trials' lengths as clean ramps
+    (:func:`_hl2_ramps`) and by one activation from the recorded
+    stimulation times (:func:`_hl2_drive`). Reported as in VEXAT-NOTES §4.2:
+    residual force enhancement (mean force 0.75-0.25 s before deactivation,
+    8.60 s, minus the isometric trial's), passive force enhancement (mean
+    over the last second, minus the isometric trial's) and peak force;
+    measured beside predicted.
+    """
+    tick = progress or (lambda label: None)
+    t_data, columns = load_recording(HL2_FILE)
+    t = np.arange(round(t_data[-1] / HL2_DT) + 1) * HL2_DT
+    force = {name: np.interp(t, t_data, columns[name]) for name in HL2_TRIALS}
+    lengths = _hl2_ramps(t, t_data, columns)
+    act = _hl2_drive(t, force["F52"])
+    names = list(HL2_TRIALS)
+    drive = np.stack([np.zeros_like(t) if HL2_TRIALS[n] is None else act for n in names], 1)
+    disp = np.stack([lengths[n] for n in names], 1) * 1e-3  # m
+    rfe_window = (t >= HL2_DEACTIVATION - 0.75) & (t <= HL2_DEACTIVATION - 0.25)
+    pfe_window = t >= t[-1] - 1.0
+
+    def measures(traces: dict) -> dict:
+        iso = traces["F52"]
+        return {
+            n: (
+                float(traces[n][rfe_window].mean() - iso[rfe_window].mean()),
+                float(traces[n][pfe_window].mean() - iso[pfe_window].mean()),
+                float(traces[n].max()),
+            )
+            for n in ("F53", "F55", "F57")
+        }
+
+    measured = measures(force)
+    exp = Experiment("herzog-leonard-2002", SOURCES[HL2_FILE])
+    predicted = {}
+    for model in HL2_MODELS:
+        if model == "vexat":
+            vp = vexat.VexatParams.cat_soleus()
+            sim = vexat.simulate(_hl2_path(vp, disp), torch.as_tensor(drive), dt=HL2_DT, params=vp)
+        else:
+            mp = MuscleParams.cat_soleus()
+            sim = simulate(model, _hl2_path(mp, disp), torch.as_tensor(drive), dt=HL2_DT, params=mp)
+        traces = dict(zip(names, sim.force.detach().numpy().T))
+        predicted[model] = (traces, measures(traces))
+        tick(f"herzog-leonard-2002: {model}")
+
+    for n, mm in ((n, HL2_TRIALS[n]) for n in ("F53", "F55", "F57")):
+        for model, (_, values) in predicted.items():
+            for quantity, m_value, p_value in zip(
+                ("residual force enhancement N", "passive force enhancement N", "peak force N"), measured[n], values[n]
+            ):
+                exp.rows.append((exp.name, model, f"{quantity}, {mm} mm stretch", m_value, p_value, p_value - m_value))
+    lines = [
+        "Herzog & Leonard 2002 Fig. 7B (REAL recordings, cat soleus): active stretches at 9 mm/s ending at +9 mm; "
+        "residual force enhancement (RFE: force 0.75-0.25 s before deactivation minus the isometric trial's at "
+        "+9 mm), passive force enhancement (PFE: the last second, minus the isometric trial's) and peak force, N. "
+        "Every model with its default parameters, not fitted to these data; vexat's crossbridge and titin "
+        "parameters are the reference's defaults before its fits\n",
+        "| stretch | measured: RFE / PFE / peak | " + " | ".join(f"{m}: RFE / PFE / peak" for m in HL2_MODELS) + " |",
+        "|---|---|" + "---|" * len(HL2_MODELS),
+    ]
+    for n in ("F53", "F55", "F57"):
+        cells = [measured[n]] + [predicted[m][1][n] for m in HL2_MODELS]
+        lines.append(
+            f"| {HL2_TRIALS[n]} mm | " + " | ".join(f"{a:+.2f} / {b:+.2f} / {c:.1f}" for a, b, c in cells) + " |"
+        )
+    exp.tables.append("\n".join(lines))
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(HL2_MODELS), figsize=(4.2 * len(HL2_MODELS), 3.4), sharey=True, squeeze=False)
+    for ax, (model, (traces, _)) in zip(axes[0], predicted.items()):
+        for j, n in enumerate(names):
+            ax.plot(t, force[n], color="k", lw=0.7, alpha=0.5)
+            ax.plot(t, traces[n], color=f"C{j}", lw=0.8)
+        ax.set_title(f"{model} (colours) and measured (black)", fontsize=8)
+        ax.set_xlabel("time (s)")
+    axes[0, 0].set_ylabel("force (N)")
+    _save(
+        fig,
+        exp,
+        out / "herzog_leonard_2002.png",
+        "REAL recordings: Herzog & Leonard 2002 Fig. 7B (cat soleus) and models with default parameters",
+    )
+    return exp
+
+
 #: Kirsch, Boskov & Rymer 1994: perturbation amplitude (m), bandwidths (Hz), trial and analysis.
 KBR_AMPLITUDE = 1.6e-3
 KBR_BANDWIDTHS = (15.0, 90.0)
@@ -819,13 +976,20 @@ def kirsch(out: Path, progress=None) -> Experiment:
     return exp
 
 
-EXPERIMENTS = {"rack-westbury": rack_westbury, "tetanic": tetanic, "herzog-leonard": herzog_leonard, "kirsch": kirsch}
+EXPERIMENTS = {
+    "rack-westbury": rack_westbury,
+    "tetanic": tetanic,
+    "herzog-leonard": herzog_leonard,
+    "kirsch": kirsch,
+    "herzog-leonard-2002": herzog_leonard_2002,
+}
 #: Fits each experiment runs (for the progress bar).
 FITS = {
     "rack-westbury": len(RW_MODELS),
     "tetanic": len(TETANIC_FREE),
     "herzog-leonard": len(HL_MODELS),
     "kirsch": len(HL_MODELS),
+    "herzog-leonard-2002": len(HL2_MODELS),
 }
 
 
