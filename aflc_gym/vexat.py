@@ -311,18 +311,23 @@ def _evaluate(state, path_length, path_velocity, a, params: VexatParams, tendon:
     if tendon not in TENDONS:
         raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
     like = state
-    lopt = _p(params, "optimal_fiber_length", like)
-    ls = _p(params, "tendon_slack_length", like)
-    vmax = _p(params, "max_contraction_velocity", like)
-    kx_max = _p(params, "crossbridge_stiffness", like)
-    bx_max = _p(params, "crossbridge_damping", like)
-    lam = _p(params, "ecm_fraction", like)
-    b_num = _p(params, "numerical_damping", like)
-    tau = _p(params, "sliding_time_constant", like)
-    cycling = _p(params, "cycling_damping", like)
-    gain = _p(params, "low_activation_gain", like)
-    radius = _p(params, "smooth_step_radius", like)
-    active_bond = _p(params, "active_bond_damping", like)
+    lopt, ls, vmax, kx_max, bx_max, lam, b_num, tau, cycling, gain, radius, active_bond = (
+        _p(params, name, like)
+        for name in (
+            "optimal_fiber_length",
+            "tendon_slack_length",
+            "max_contraction_velocity",
+            "crossbridge_stiffness",
+            "crossbridge_damping",
+            "ecm_fraction",
+            "numerical_damping",
+            "sliding_time_constant",
+            "cycling_damping",
+            "low_activation_gain",
+            "smooth_step_radius",
+            "active_bond_damping",
+        )
+    )
     height = torch.sin(torch.as_tensor(_p(params, "pennation_angle", like), dtype=like.dtype, device=like.device))
     elastic = tendon == "elastic"
 

@@ -100,6 +100,21 @@ def _pyplot():
     return plt
 
 
+def _trace_panels(t, measured, simulated: dict, color, legend: str):
+    """One panel per model of its force traces (T, K) over the measured ones
+    (black): the figure and its panels."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(simulated), figsize=(4.2 * len(simulated), 3.4), sharey=True, squeeze=False)
+    for ax, (model, sim) in zip(axes[0], simulated.items()):
+        for j in range(measured.shape[1]):
+            ax.plot(t, measured[:, j], color="k", lw=0.8, alpha=0.6)
+            ax.plot(t, sim[:, j], color=color(j), lw=0.8)
+        ax.set_title(f"{model} {legend}", fontsize=8)
+        ax.set_xlabel("time (s)")
+    axes[0, 0].set_ylabel("force (N)")
+    return fig, axes[0]
+
+
 def _save(fig, exp: Experiment, path: Path, title: str) -> None:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -606,16 +621,15 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     )
     exp.tables.append("\n".join(lines))
 
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, len(HL_MODELS), figsize=(4.2 * len(HL_MODELS), 3.4), sharey=True, squeeze=False)
-    for ax, (model, (sim, *_)) in zip(axes[0], predicted.items()):
-        for j in range(10):
-            ax.plot(t, force[:, j], color="k", lw=0.8, alpha=0.6)
-            ax.plot(t, sim[:, j], color="C0" if j < 5 else "C3", lw=0.8)
+    fig, axes = _trace_panels(
+        t,
+        force,
+        {model: sim for model, (sim, *_) in predicted.items()},
+        lambda j: "C0" if j < 5 else "C3",
+        "(blue: shortening, red: stretching; black: measured)",
+    )
+    for ax in axes:
         ax.axhline(iso_force, color="k", ls="--", lw=0.6)
-        ax.set_title(f"{model} (blue: shortening, red: stretching; black: measured)", fontsize=8)
-        ax.set_xlabel("time (s)")
-    axes[0, 0].set_ylabel("force (N)")
     _save(
         fig,
         exp,
@@ -759,15 +773,13 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
         )
     exp.tables.append("\n".join(lines))
 
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, len(HL2_MODELS), figsize=(4.2 * len(HL2_MODELS), 3.4), sharey=True, squeeze=False)
-    for ax, (model, (traces, _)) in zip(axes[0], predicted.items()):
-        for j, n in enumerate(names):
-            ax.plot(t, force[n], color="k", lw=0.7, alpha=0.5)
-            ax.plot(t, traces[n], color=f"C{j}", lw=0.8)
-        ax.set_title(f"{model} (colours) and measured (black)", fontsize=8)
-        ax.set_xlabel("time (s)")
-    axes[0, 0].set_ylabel("force (N)")
+    fig, _ = _trace_panels(
+        t,
+        np.stack([force[n] for n in names], 1),
+        {model: np.stack([traces[n] for n in names], 1) for model, (traces, _) in predicted.items()},
+        lambda j: f"C{j}",
+        "(colours) and measured (black)",
+    )
     _save(
         fig,
         exp,
