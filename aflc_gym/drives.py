@@ -97,8 +97,9 @@ class Stimulator:
             ("max_rate_hz", 1.0, 200.0),
             ("release_s", 1e-4, 0.1),
             ("calcium_rate", 0.1, 1000.0),
-            ("fatigue_rate", 0.0, 1.0),
-            ("recovery_rate", 0.0, 1.0),
+            # Wider than the tasks' [0, 1]: a task randomises them per environment.
+            ("fatigue_rate", 0.0, 10.0),
+            ("recovery_rate", 0.0, 10.0),
         ):
             v = getattr(self, name)
             ok = isinstance(v, torch.Tensor) and v.dim() <= 1 and v.is_floating_point()

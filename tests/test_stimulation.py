@@ -348,5 +348,5 @@ def test_stimulator_without_stimulation_and_bad_constants_are_refused():
     lmt = np.full(10, aflc_gym.MuscleParams.cat_soleus().reference_mt_length())
     with pytest.raises(ValueError, match="with stimulation= only"):
         aflc_gym.simulate("hatze", lmt, np.full(10, 0.5), dt=0.001, stimulator=aflc_gym.Stimulator())
-    with pytest.raises(ValueError, match=r"fatigue_rate must be a finite number in \[0.0, 1.0\]"):
+    with pytest.raises(ValueError, match=r"fatigue_rate must be a finite number in \[0.0, 10.0\]"):
         aflc_gym.Stimulator(fatigue_rate=torch.tensor([0.1, float("nan")]))
