@@ -192,13 +192,15 @@ class VexatParams:
         - f_T: strain ``tendon_strain_at_one`` at f_o, stiffness 1.375/strain,
           toe to 2/3 f_o, curviness 0.5, as in the reference.
         """
-        return _curves(self.passive_strain_at_one, self.tendon_strain_at_one, self.hill_a, self.max_eccentric_force)
+        return _curves(*self._curve_constants())
+
+    def _curve_constants(self) -> tuple:
+        return self.passive_strain_at_one, self.tendon_strain_at_one, self.hill_a, self.max_eccentric_force
 
     def bank(self, device, dtype):
         """The curves as one lookup: f_L, f_V, f_PE three times (ECM and the
         two titin segments), f_T."""
-        active, velocity, passive, tendon = self.curves()
-        return curve_bank([active, velocity, passive, passive, passive, tendon], device, dtype)
+        return _bank(self._curve_constants(), torch.device(device), dtype)
 
     @property
     def titin_shares(self) -> tuple[float, float]:
@@ -248,6 +250,13 @@ def _curves(passive_strain_at_one: float, tendon_strain_at_one: float, hill_a: f
     passive = FiberForceLengthCurve(0.0, e, 0.2, 2.0 / e, 0.75)
     tendon = TendonForceLengthCurve(tendon_strain_at_one, 1.375 / tendon_strain_at_one, 2.0 / 3.0, 0.5)
     return active, velocity, passive, tendon
+
+
+@functools.lru_cache(maxsize=16)
+def _bank(constants: tuple, device: torch.device, dtype: torch.dtype):
+    """:meth:`VexatParams.bank`, kept: finding a bank by its curves' parameters costs more than reading it."""
+    active, velocity, passive, tendon = _curves(*constants)
+    return curve_bank([active, velocity, passive, passive, passive, tendon], device, dtype)
 
 
 class VexatOutput(NamedTuple):
