@@ -293,11 +293,12 @@ def derivative(
     """The state's time derivative and the muscle's outputs.
 
     Args:
-        state: (N, 4) for the elastic tendon, (N, 3) for the rigid one (see the module).
-        path_length: musculotendon length, m, (N,).
+        state: (N, 4) for the elastic tendon, (N, 3) for the rigid one (see
+            the module); any leading dimensions (such as (T, N, 4)) work alike.
+        path_length: musculotendon length, m, (N,) (the state's leading shape).
         path_velocity: its rate, m/s, (N,).
         activation: in [0, 1], (N,).
-        params: the muscles.
+        params: the muscles ((N,) tensor fields broadcast over the last leading dimension).
         tendon: "elastic" or "rigid".
 
     Returns the derivative (the state's shape, per second) and a
@@ -589,24 +590,28 @@ def simulate(
         raise ValueError(f"lmt {tuple(lmt_t.shape)} and activation {tuple(act.shape)} must have one shape")
     shape = lmt_t.shape
     path, act = lmt_t.reshape(shape[0], -1), act.reshape(shape[0], -1)
-    y, out = equilibrium(path[0], act[0], params, tendon)
-    outs = [out]
+    y, _ = equilibrium(path[0], act[0], params, tendon)
+    states = [y]
     size = y.shape[-1]
     eye = torch.eye(size, dtype=y.dtype, device=y.device)
     beta = 0.5 * _GAMMA * dt
+    velocity = torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])  # over the step to each sample
     for n in range(shape[0] - 1):
-        velocity = (path[n + 1] - path[n]) / dt
-        start = (path[n], velocity, act[n])
-        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity, act[n] + _GAMMA * (act[n + 1] - act[n]))
-        end = (path[n + 1], velocity, act[n + 1])
+        start = (path[n], velocity[n + 1], act[n])
+        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity[n + 1], act[n] + _GAMMA * (act[n + 1] - act[n]))
+        end = (path[n + 1], velocity[n + 1], act[n + 1])
         rate, _, jac = _evaluate(y, *start, params, tendon, True)
         lu = torch.linalg.lu_factor(eye - beta * jac.detach())
         y_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, params, tendon)
         c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
         y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, params, tendon)
-        outs.append(derivative(y, *end, params, tendon)[1])
+        states.append(y)
+    # The outputs of every sample in one call: the derivative is elementwise over its leading dimensions.
+    _, (force, fiber_length, fiber_velocity, pennation, tendon_length) = derivative(
+        torch.stack(states), path, velocity, act, params, tendon
+    )
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
-        torch.stack(column).reshape(shape) for column in zip(*outs)
+        x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)
     )
     time = torch.arange(shape[0], dtype=path.dtype, device=path.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)
