@@ -260,7 +260,7 @@ def _bank(constants: tuple, device: torch.device, dtype: torch.dtype):
 
 
 class VexatOutput(NamedTuple):
-    """What a state gives beside its derivative; each (N,)."""
+    """What a state gives beside its derivative; each of the state's leading shape, (N,) or (T, N)."""
 
     tendon_force: torch.Tensor  # N
     fiber_length: torch.Tensor  # m
