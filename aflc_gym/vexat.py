@@ -55,7 +55,16 @@ from .curves import (
 )
 from .simulation import Trajectory, _as_tensor, as_seconds
 
-__all__ = ["VexatParams", "VexatOutput", "derivative", "jacobian", "equilibrium", "simulate", "TENDONS"]
+__all__ = [
+    "VexatParams",
+    "VexatOutput",
+    "derivative",
+    "jacobian",
+    "equilibrium",
+    "inverse_activation",
+    "simulate",
+    "TENDONS",
+]
 
 TENDONS = ("elastic", "rigid")
 
@@ -506,6 +515,22 @@ def equilibrium(
         )
     y = y.to(dtype)
     return y, derivative(y, path_length.to(dtype), velocity.to(dtype), activation.to(dtype), params, tendon)[1]
+
+
+def inverse_activation(force, path_length, params: VexatParams, tendon: str = "elastic") -> torch.Tensor:
+    """The activation (N,) at which a muscle at rest at ``path_length`` (m,
+    (N,)) carries ``force`` (N, (N,)), by bisection on :func:`equilibrium`'s
+    tendon force (it rises with activation); 0 or 1 where the force is out
+    of reach."""
+    path_length = torch.as_tensor(path_length, dtype=torch.float64)
+    force = torch.as_tensor(force, dtype=torch.float64).expand_as(path_length)
+    lo, hi = torch.zeros_like(path_length), torch.ones_like(path_length)
+    with torch.no_grad():
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            below = equilibrium(path_length, mid, params, tendon)[1].tendon_force < force
+            lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    return 0.5 * (lo + hi)
 
 
 def _hill_fiber_length(path_length, activation, params: VexatParams, height) -> torch.Tensor:

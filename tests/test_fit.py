@@ -20,10 +20,15 @@ L0 = P.reference_mt_length()
 
 def test_every_shipped_real_file_loads_and_is_cited():
     files = sorted(realdata.real_data_dir().glob("*.csv"))
-    assert len(files) == len(realdata.SOURCES) == 15
+    assert len(files) == len(realdata.SOURCES) == 16
+    recordings = {"dataHerzogLeonard2002Figure7B"}  # sampled, not digitized
     for path in files:
-        series = realdata.load_digitized(path)
         assert path.stem in realdata.SOURCES
+        if path.stem in recordings:
+            t, columns = realdata.load_recording(path.stem)
+            assert t.ndim == 1 and len(t) > 1000 and all(c.shape == t.shape for c in columns.values())
+            continue
+        series = realdata.load_digitized(path)
         assert series and all(a.ndim == 2 and a.shape[1] == 2 and len(a) > 0 for a in series.values())
     rw = realdata.load_digitized("RackWestbury1969_Figure8")
     assert {"d03", "d05", "d10", "d35", "d60"} <= set(rw)

@@ -29,7 +29,7 @@ def test_unknown_model_lists_valid_names():
         (dict(lmt=LMT, activation=ACT + 1), ValueError, r"activation must be in \[0, 1\]"),
         (dict(lmt=LMT, activation=ACT, dt=0.0), ValueError, "dt must be a positive"),
         (dict(lmt=LMT, activation=ACT, dt=-1e-3), ValueError, "dt must be a positive"),
-        (dict(lmt=LMT), ValueError, "exactly one of activation= or excitation="),
+        (dict(lmt=LMT), ValueError, "exactly one of activation=, excitation= or stimulation="),
         (dict(lmt=LMT, activation=ACT, excitation=ACT), ValueError, "exactly one"),
         (dict(lmt=["a"] * 10, activation=ACT), TypeError, "lmt must be numeric"),
         (dict(lmt=LMT, activation=ACT, params="soleus"), TypeError, "params must be a MuscleParams"),

@@ -138,7 +138,7 @@ def test_the_shipped_scott1996_preset_is_what_the_tetanic_experiment_writes(tmp_
 
 
 def test_kirsch_on_one_model(tmp_path, monkeypatch):
-    monkeypatch.setattr(validate, "HL_MODELS", ("millard",))
+    monkeypatch.setattr(validate, "KBR_MODELS", ("millard",))
     monkeypatch.setattr(validate, "KBR_TONIC_N", (2.0, 6.0))
     exp = validate.kirsch(tmp_path)
     k = [(q, m, p) for e, model, q, m, p, _ in exp.rows if q.startswith("K N/mm")]
@@ -149,6 +149,18 @@ def test_kirsch_on_one_model(tmp_path, monkeypatch):
     assert "Peak MT velocity" in exp.tables[0] and (tmp_path / "kirsch.png").is_file()
     coherence = [(m, p) for e, model, q, m, p, _ in exp.rows if "coherence2" in q]
     assert len(coherence) == 2 and all(0 < p <= 1 and 0 < m <= 1 for m, p in coherence)
+
+
+@pytest.mark.slow  # VEXAT over four 4 s trials, ~25 s
+def test_kirsch_runs_vexat_and_its_stiffness_grows_with_force(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "KBR_MODELS", ("vexat",))
+    monkeypatch.setattr(validate, "KBR_TONIC_N", (2.0, 6.0))
+    exp = validate.kirsch(tmp_path)
+    k = [(m, p) for e, model, q, m, p, _ in exp.rows if q.startswith("K N/mm")]
+    b = [p for e, model, q, m, p, _ in exp.rows if q.startswith("B N s/mm")]
+    assert len(k) == len(b) == 2 and k[1][1] > k[0][1] > 0 and b[1] > b[0] > 0
+    # Within a factor of two of the soleus data (the Hill models are 2.4-2.6x too stiff).
+    assert all(0.5 < p / m < 2.0 for m, p in k)
 
 
 def test_welch_recovers_a_known_spring_damper():

@@ -799,6 +799,8 @@ KBR_SEGMENT = 512  # samples per Welch segment (1.95 Hz resolution)
 KBR_FIT_FROM = 3.0  # Hz: the paper's lower frequency limit for its fits (Fig. 3, dashed line)
 #: Tonic forces (N) of the simulated trials, covering Fig. 12's soleus range.
 KBR_TONIC_N = (1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 11.5)
+#: The Hill models, and VEXAT (:mod:`aflc_gym.vexat`, its parameters the reference's defaults before its fits).
+KBR_MODELS = (*HL_MODELS, "vexat")
 
 
 def _band_limited(rng, n: int, cutoff_hz: float, dt: float) -> np.ndarray:
@@ -842,6 +844,9 @@ def kirsch(out: Path, progress=None) -> Experiment:
     trial's tonic force is not given, so each model is shown at the level whose
     gain matches Fig. 3 best, a choice among the simulated levels), and K and B
     against tonic force with Fig. 12's soleus points (the 90 Hz trials).
+    VEXAT (:data:`KBR_MODELS`) runs the same perturbations around its own
+    muscle's reference length (the fibre at l_opt, the tendon at 1.03 l_s),
+    its activations inverted the same way (:func:`aflc_gym.vexat.inverse_activation`).
     """
 
     tick = progress or (lambda label: None)
@@ -867,9 +872,20 @@ def kirsch(out: Path, progress=None) -> Experiment:
     keep = slice(round(KBR_SKIP / KBR_DT), None)
     exp = Experiment("kirsch", SOURCES["fig_KirschBoskovRymer1994_Fig3_gain"] + " and Fig. 12")
     results = {}
-    for model in HL_MODELS:
-        act = inverse_activation(model, np.array([f for _, f in columns]), np.full(len(columns), l_ref), params).numpy()
-        force = simulate(model, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=params).force.detach().numpy()
+    tonic = np.array([f for _, f in columns])
+    for model in KBR_MODELS:
+        if model == "vexat":
+            vp = vexat.VexatParams.cat_soleus()
+            # As MuscleParams.reference_mt_length: the fibre at l_opt, the tendon at 1.03 l_s.
+            v_ref = vp.optimal_fiber_length * np.cos(vp.pennation_angle) + 1.03 * vp.tendon_slack_length
+            act = vexat.inverse_activation(tonic, np.full(len(columns), v_ref), vp).numpy()
+            sim = vexat.simulate(
+                torch.as_tensor(v_ref + disp), torch.as_tensor(np.tile(act, (n, 1))), dt=KBR_DT, params=vp
+            )
+        else:
+            act = inverse_activation(model, tonic, np.full(len(columns), l_ref), params).numpy()
+            sim = simulate(model, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=params)
+        force = sim.force.detach().numpy()
         freq, H, coh = _welch(1e3 * disp[keep], force[keep], KBR_DT, KBR_SEGMENT)  # H in N/mm
         fits = []
         for c, (bw, _) in enumerate(columns):
@@ -1000,7 +1016,7 @@ FITS = {
     "rack-westbury": len(RW_MODELS),
     "tetanic": len(TETANIC_FREE),
     "herzog-leonard": len(HL_MODELS),
-    "kirsch": len(HL_MODELS),
+    "kirsch": len(KBR_MODELS),
     "herzog-leonard-2002": len(HL2_MODELS),
 }
 
