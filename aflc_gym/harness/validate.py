@@ -974,7 +974,8 @@ def kirsch(out: Path, progress=None) -> Experiment:
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
-    freq, H, coh, fits, tonic = results["millard"]
+    shown = next(iter(results))  # the gain and phase panels: the first model's
+    freq, H, coh, fits, tonic = results[shown]
     for bw, style in ((15.0, "C1"), (90.0, "C0")):
         g, p, _ = measured[bw]
         axes[0].plot(g[:, 0], g[:, 1], "k.", ms=3)
@@ -984,7 +985,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
                 band = freq <= bw
                 axes[0].plot(freq[band], np.abs(H[band, c]), style, lw=0.6, alpha=0.7)
                 axes[1].plot(freq[band], np.degrees(np.angle(H[band, c])), style, lw=0.6, alpha=0.7)
-    axes[0].set(title="gain (millard; black: Fig. 3)", xlabel="Hz", ylabel="N/mm")
+    axes[0].set(title=f"gain ({shown}; black: Fig. 3)", xlabel="Hz", ylabel="N/mm")
     axes[1].set(title="phase (orange 15 Hz, blue 90 Hz)", xlabel="Hz", ylabel="deg")
     axes[2].plot(k12[:, 0], k12[:, 1], "ks", ms=3, mfc="none", label="soleus (Fig. 12)")
     axes[3].plot(b12[:, 0], b12[:, 1], "ks", ms=3, mfc="none")
