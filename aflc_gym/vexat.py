@@ -42,6 +42,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from .curves import (
@@ -579,8 +580,8 @@ def _stage(c, beta, guess, inputs, lu, params, tendon):
 
 
 def simulate(
-    lmt,
-    activation,
+    lmt: torch.Tensor | np.ndarray,
+    activation: torch.Tensor | np.ndarray,
     *,
     dt: float,
     params: VexatParams | None = None,
