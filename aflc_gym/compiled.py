@@ -13,7 +13,7 @@ from torch._higher_order_ops.scan import scan
 from .codegen import KERNEL_CODEGEN
 from .exported import Exported, _describe
 from .models import MuscleState, _subset, muscle_step, newton_step
-from .simulation import _drive, _outputs, _tensors
+from .simulation import _drive, _needs_grad, _outputs, _tensors
 
 _log = logging.getLogger(__name__)
 
@@ -203,7 +203,7 @@ def fused_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     of the batch. The entries solved again are solved together, each at its
     own step, until none is left.
     """
-    if torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, inputs, m, coeffs))):
+    if _needs_grad(state, inputs, m, coeffs):
         # It works, and matches eager to 1e-13 in float64, but its backward
         # took 12 min to compile for one model on 2 cores.
         raise ValueError(

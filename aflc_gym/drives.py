@@ -229,6 +229,16 @@ class Drive:
     effort: Callable
     newton_iterations: int
 
+    def at_rest(self, m, n: int, coeffs: dict, drive_params, device, dtype):
+        """The undriven drive of ``n`` muscles: its initial state, and the
+        coefficients and the model's activation input (N, ...) of a step of
+        no length with no action, from which the muscle starts at rest."""
+        state = self.initial(m, n, device, dtype)
+        action = torch.zeros(n, len(self.action_names), device=device, dtype=dtype)
+        _, rest_coeffs = self.control(state, action, coeffs, drive_params, 0.0)
+        _, activation = self.steps(state, action, 0.0, m, drive_params, 1)
+        return state, rest_coeffs, activation[0]
+
 
 #: Newton iterations of the stimulation task's compiled physics step (see
 #: ``DRIVES``): with 4, most control steps of a 32-env batch moved by 8 mm had

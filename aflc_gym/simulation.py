@@ -73,6 +73,12 @@ def _tensors(x):
             yield from _tensors(item)
 
 
+def _needs_grad(*xs) -> bool:
+    """Whether autograd is on and a tensor in ``xs`` (nested) requires grad:
+    a trial then keeps its graph, else it runs without one."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in _tensors(xs))
+
+
 def _drive(inputs):
     """MT length, MT velocity and activation of a trial's (or a step's)
     ``inputs``: (MT length, activation), and the MT velocity only for the
@@ -123,7 +129,7 @@ def _eager_trial(state: MuscleState, inputs, dt, m, model, coeffs, into=None):
     written into ``into`` (five such tensors) if given. Without autograd
     unless a tensor of the call requires grad."""
     lmt = inputs[0]
-    differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in _tensors((state, inputs, m, coeffs)))
+    differentiable = _needs_grad(state, inputs, m, coeffs)
     with contextlib.nullcontext() if differentiable else torch.no_grad():
         _, force, fiber_length, fiber_velocity = solve_trial(state, inputs, dt, m, model, coeffs, differentiable)
         if into:
@@ -526,15 +532,10 @@ def _stimulated_trial(lmt, rate, recruitment, dt, m, model, coeffs, pulses) -> T
     muscle as :func:`solve_trial` solves it, with the step's recruitment."""
     drive = DRIVES["stimulation"]
     action = torch.stack([rate / pulses.max_rate, recruitment], dim=-1)
-    differentiable = torch.is_grad_enabled() and any(
-        t.requires_grad for t in _tensors((lmt, action, m, coeffs, pulses))
-    )
+    differentiable = _needs_grad(lmt, action, m, coeffs, pulses)
     with contextlib.nullcontext() if differentiable else torch.no_grad():
-        state = drive.initial(m, lmt.shape[1], lmt.device, lmt.dtype)
-        undriven = torch.zeros_like(action[0])
-        _, rest_coeffs = drive.control(state, undriven, coeffs, pulses, 0.0)
-        _, calcium = drive.steps(state, undriven, 0.0, m, pulses, 1)
-        muscle, out = at_rest(lmt[0], calcium[0], m, model, rest_coeffs)
+        state, rest_coeffs, calcium = drive.at_rest(m, lmt.shape[1], coeffs, pulses, lmt.device, lmt.dtype)
+        muscle, out = at_rest(lmt[0], calcium, m, model, rest_coeffs)
         rows = [out.force], [muscle.fiber_length], [torch.zeros_like(out.force)], [torch.zeros_like(out.force)]
         for t in range(1, lmt.shape[0]):
             state, step_coeffs = drive.control(state, action[t - 1], coeffs, pulses, dt)

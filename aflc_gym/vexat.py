@@ -177,8 +177,7 @@ class VexatParams:
     @classmethod
     def cat_soleus(cls, tendon: str = "elastic", **overrides) -> "VexatParams":
         """The reference's cat soleus; the rigid tendon's passive curve is its own."""
-        if tendon not in TENDONS:
-            raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
+        _state_size(tendon)  # refuses an unknown tendon
         kw: dict = {"passive_strain_at_one": 0.3677 if tendon == "elastic" else 0.4214}
         kw.update(overrides)
         return cls(**kw)
@@ -328,8 +327,7 @@ def _evaluate(state, path_length, path_velocity, a, params: VexatParams, tendon:
     """:func:`derivative`'s derivative and outputs, and with
     ``with_jacobian`` its Jacobian (else None). ``d_*`` are the partial
     derivatives of a quantity, as (N, S) rows over the state."""
-    if tendon not in TENDONS:
-        raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
+    _state_size(tendon)  # refuses an unknown tendon
     like = state
     lopt, ls, vmax, kx_max, bx_max, lam, b_num, tau, cycling, gain, radius, active_bond = (
         _p(params, name, like)
@@ -461,6 +459,7 @@ def _evaluate(state, path_length, path_velocity, a, params: VexatParams, tendon:
 
 
 def _state_size(tendon: str) -> int:
+    """The state's size for ``tendon``; an unknown tendon is refused."""
     if tendon not in TENDONS:
         raise ValueError(f"tendon must be one of {', '.join(TENDONS)}, got {tendon!r}")
     return 4 if tendon == "elastic" else 3

@@ -476,11 +476,8 @@ def reset(cfg: TaskConfig, gen: torch.Generator, n: int, device, dtype=torch.flo
     lmt = lmt_all[:, : cfg.episode_steps + 1]
     plant_m, plant_c, plant_d = _plant(cfg, gen, n, device, dtype)
     action = torch.zeros(n, len(cfg.drive.action_names), device=device, dtype=dtype)
-    drive = cfg.drive.initial(plant_m, n, device, dtype)
-    # The undriven muscle's activation input and coefficients: a step of no length.
-    _, rest_coeffs = cfg.drive.control(drive, action, plant_c, plant_d, 0.0)
-    _, rest = cfg.drive.steps(drive, action, 0.0, plant_m, plant_d, 1)
-    muscle, force = _start(cfg, lmt[:, 0], rest[0], plant_m, rest_coeffs, kept)
+    drive, rest_coeffs, rest = cfg.drive.at_rest(plant_m, n, plant_c, plant_d, device, dtype)
+    muscle, force = _start(cfg, lmt[:, 0], rest, plant_m, rest_coeffs, kept)
     return TaskState(
         muscle,
         drive,
