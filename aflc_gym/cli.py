@@ -17,6 +17,10 @@ _COMMANDS = {
         "aflc_gym.harness.validate",
         "the models against real cat-soleus measurements (fits, tables, figures)",
     ),
+    "fit-fatigue": (
+        "aflc_gym.harness.fatigue",
+        "fit the stimulation task's evoked-fatigue preset to Ding et al. 2003's model",
+    ),
     "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
     "warmup": ("aflc_gym.warmup", "compile, once, the compiled env steps a configuration uses (backend='compile')"),
 }

@@ -6,7 +6,7 @@
   electrical stimulator sets them. Pulses release calcium in the motor units
   they excite (Hatze 1977; Rockenfeller et al. 2015: a release of
   ``RELEASE_S`` per pulse, free calcium relaxing at ``CALCIUM_RATE``), and the
-  units fatigue and recover (Xia & Frey-Law 2008). The stimulation task's
+  units fatigue and recover (Xia & Frey-Law 2008; rates in :data:`FATIGUE_PRESETS`). The stimulation task's
   config (:class:`~aflc_gym.envs.task.StimulationConfig`) documents each stage.
 
 Each drive is pure functions of (state, action, constants) over a batch of
@@ -33,6 +33,7 @@ __all__ = [
     "RECRUITMENT_BINS",
     "RELEASE_S",
     "CALCIUM_RATE",
+    "FATIGUE_PRESETS",
     "FATIGUE_RATE",
     "RECOVERY_RATE",
 ]
@@ -46,10 +47,22 @@ RELEASE_S = 0.010
 #: Rate m of free calcium, dγ/dt = m (σ − γ), 1/s (Hatze 1977).
 CALCIUM_RATE = 11.25
 #: Fatigue F and recovery R of the fresh fraction μ of the fibers, dμ/dt =
-#: −F x μ + R (1 − μ), 1/s: Frey-Law, Looft & Heitsman (2012)'s ankle values,
-#: fitted to voluntary endurance times (mild for evoked contractions).
-FATIGUE_RATE = 0.00589
-RECOVERY_RATE = 0.0182
+#: −F x μ + R (1 − μ), 1/s, by name:
+#:
+#: - ``"evoked"`` (the default): electrically evoked contractions. R = 1/127 s,
+#:   the recovery time constant τ_fat of Ding, Wexler & Binder-Macleod (2003)'s
+#:   force-fatigue model of stimulated human quadriceps; F fitted so that the
+#:   stimulation task's muscle, held at 50 Hz and full recruitment, loses its
+#:   force as that model's does (``aflc-gym fit-fatigue``: a fit to a model).
+#:   Force falls to ~20 % of its peak in 60 s.
+#: - ``"voluntary"``: Frey-Law, Looft & Heitsman (2012)'s ankle values, fitted
+#:   to voluntary endurance times; mild for evoked contractions (~15 % lost in 60 s).
+FATIGUE_PRESETS = {
+    "evoked": {"fatigue_rate": 0.046, "recovery_rate": 1 / 127},
+    "voluntary": {"fatigue_rate": 0.00589, "recovery_rate": 0.0182},
+}
+FATIGUE_RATE = FATIGUE_PRESETS["evoked"]["fatigue_rate"]
+RECOVERY_RATE = FATIGUE_PRESETS["evoked"]["recovery_rate"]
 
 
 class PulseState(NamedTuple):
@@ -82,8 +95,9 @@ class Stimulator:
       activity is its excited fraction × rate / ``max_rate_hz``;
     - ``release_s`` [s]: calcium release per pulse;
     - ``calcium_rate`` [1/s]: rate m of free calcium, dγ/dt = m (σ − γ);
-    - ``fatigue_rate``, ``recovery_rate`` [1/s]: :data:`FATIGUE_RATE` and
-      :data:`RECOVERY_RATE` by default; floats, or (N,) tensors, one per muscle.
+    - ``fatigue_rate``, ``recovery_rate`` [1/s]: the ``"evoked"`` preset of
+      :data:`FATIGUE_PRESETS` by default (``Stimulator(**FATIGUE_PRESETS["voluntary"])``
+      for the mild one); floats, or (N,) tensors, one per muscle.
     """
 
     max_rate_hz: float = 50.0

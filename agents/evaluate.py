@@ -79,14 +79,18 @@ PLANTS = {
 
 
 class Learned:
-    """A trained SB3 policy with its observation normaliser."""
+    """A trained SB3 policy with its observation normaliser, fed the last
+    ``frame_stack`` observations as SB3's ``VecFrameStack`` stacks them (zeros
+    before the episode's first; every episode of a suite starts together)."""
 
     def __init__(self, path: Path):
         from stable_baselines3 import PPO, SAC
 
         args = json.loads((path / "args.json").read_text())
         self.env = args.get("env", "force")
-        self.name = args["algo"] if self.env == "force" else f"stim-{args['algo']}"
+        self.frame_stack = args.get("frame_stack", 1)
+        stacked = f"-stack{self.frame_stack}" if self.frame_stack > 1 else ""
+        self.name = (args["algo"] if self.env == "force" else f"stim-{args['algo']}") + stacked
         self.model = (PPO if args["algo"] == "ppo" else SAC).load(path / "model.zip", device="cpu")
         norm = (path / "vecnormalize.pkl").read_bytes()
         self.norm = pickle.loads(norm)
@@ -96,10 +100,11 @@ class Learned:
         return f"Learned({self.name}, sha256 {self._digest})"
 
     def reset(self, n, config):
-        pass
+        self.frames = np.zeros((n, self.frame_stack * config.observation_size), np.float32)
 
     def __call__(self, obs):
-        return self.model.predict(self.norm.normalize_obs(obs), deterministic=True)[0]
+        self.frames = np.concatenate([self.frames[:, obs.shape[1] :], obs], 1)
+        return self.model.predict(self.norm.normalize_obs(self.frames), deterministic=True)[0]
 
 
 def kept(folder: Path, resume: bool, key: dict, compute) -> dict:

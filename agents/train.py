@@ -8,7 +8,8 @@
 Every hyperparameter is a field of ``Args`` and a flag of the same name
 (``--help`` lists them with their defaults). Observations are normalised by
 a running ``VecNormalize`` over a ``VecMonitor`` (episode return and length
-in the logs). Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
+in the logs); with ``--frame_stack K`` the policy sees the last K observations
+(SB3's ``VecFrameStack``, under the normaliser). Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
 model (weights, optimiser, step count), the normaliser and, for SAC, the
 replay buffer are written atomically (temporary file, then rename) under
 ``--out``; the checkpoint before it is kept in ``OUT/previous``.
@@ -39,7 +40,7 @@ from aflc_gym.envs.force_tracking import VECTOR_ENVS
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
 
 def arg(default, help: str):  # noqa: A002 - argparse's word
@@ -68,6 +69,10 @@ class Args:
         0.98, "discount; 0.98 looks ~50 control steps ahead: 0.5 s at 100 Hz (force), 1 s at 50 Hz (stimulation)"
     )
     net_arch: tuple = arg((128, 128), "hidden layer sizes of policy and value networks")
+    frame_stack: int = arg(
+        1,
+        "observations the policy sees, the latest last (1: the current one); fatigue is hidden, past frames hint at it",
+    )
     # PPO
     n_steps: int = arg(64, "PPO: rollout length per environment")
     batch_size: int = arg(4096, "PPO: minibatch size")
@@ -167,6 +172,7 @@ def parse(argv=None) -> Args:
         "sac_batch_size",
         "train_freq",
         "gradient_steps",
+        "frame_stack",
     ):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be positive, got {getattr(args, name)}")
@@ -220,7 +226,10 @@ def task_kwargs(args: Args) -> dict:
 def make_env(args: Args, training: bool = True):
     venv = aflc_gym.make_sb3_vec_env(args.num_envs, task=args.env, device=args.env_device, **task_kwargs(args))
     venv.seed(args.seed)
-    return VecNormalize(VecMonitor(venv), training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
+    venv = VecMonitor(venv)
+    if args.frame_stack > 1:
+        venv = VecFrameStack(venv, args.frame_stack)
+    return VecNormalize(venv, training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
 
 
 def new_model(args: Args, env):

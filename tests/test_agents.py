@@ -159,6 +159,26 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     assert "| stim-pid |" in evaluate.stimulation_table(rows)
 
 
+def test_a_frame_stacked_policy_is_evaluated_on_the_frames_sb3_trained_it_on(tmp_path):
+    run = tmp_path / "run"
+    train.main(TINY + ["--env", "stimulation", "--frame_stack", "3", "--total_timesteps", "256", "--out", str(run)])
+    learned = evaluate.Learned(run)
+    assert learned.name == "stim-ppo-stack3"
+    # SB3's own stacker on a vector env, and the evaluator fed its newest frames.
+    args = train.parse(TINY + ["--env", "stimulation", "--frame_stack", "3", "--out", str(tmp_path / "other")])
+    stacker = train.make_env(args, training=False).venv
+    size = aflc_gym.envs.StimulationConfig().observation_size
+    stacked = stacker.reset()
+    assert stacked.shape == (2, 3 * size)
+    learned.reset(2, aflc_gym.envs.StimulationConfig())
+    for step in range(5):
+        ours = learned(stacked[:, -size:])
+        np.testing.assert_array_equal(learned.frames, stacked)
+        theirs = learned.model.predict(learned.norm.normalize_obs(stacked), deterministic=True)[0]
+        np.testing.assert_array_equal(ours, theirs)
+        stacked = stacker.step(np.full((2, 2), 0.3 + 0.1 * step, np.float32))[0]
+
+
 @pytest.mark.slow  # trains or evaluates
 def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     flags = [

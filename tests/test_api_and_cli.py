@@ -417,7 +417,7 @@ def test_unknown_command_and_version(capsys):
 
 
 @pytest.mark.parametrize(
-    "command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed", "validate", "fit-many"]
+    "command", ["benchmark", "generate-data", "accuracy", "speed", "env-speed", "validate", "fit-many", "fit-fatigue"]
 )
 def test_every_option_has_help(command, capsys):
     with pytest.raises(SystemExit):

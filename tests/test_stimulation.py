@@ -286,12 +286,18 @@ def test_simulate_runs_the_stimulation_envs_pulse_train_bit_for_bit():
     assert float(forces.max()) > 0.3 * cfg.params.max_isometric_force  # the train made force
 
 
-def test_simulate_holding_the_command_matches_the_default_stimulation_env():
+@pytest.mark.parametrize(
+    "rates, tolerance",
+    [(dict(fatigue_rate=0.0), 3e-5), (drives.FATIGUE_PRESETS["voluntary"], 2e-4), ({}, 1e-3)],
+    ids=["no fatigue", "voluntary", "evoked (default)"],
+)
+def test_simulate_holding_the_command_matches_the_default_stimulation_env(rates, tolerance):
     # The env holds a command over 8 physics steps and updates fatigue once per
     # control step; simulate updates it every step, and solves step by step.
-    # Without fatigue the two differ by ~1e-5 f_o (float32), with the default
-    # mild fatigue by ~7e-5 f_o (the fitness within a control step).
-    cfg = StimulationConfig(episode_steps=100, displacement_mm=4.0)
+    # Without fatigue the two differ by ~1e-5 f_o (float32); with fatigue by
+    # the fitness's change within a control step: ~7e-5 f_o (voluntary) and
+    # ~5e-4 f_o (evoked, the default: F × 20 ms ≈ 1e-3 of the fibers a step).
+    cfg = StimulationConfig(episode_steps=100, displacement_mm=4.0, **rates)
     held, forces, lmt = _env_trial(cfg, 2, 100, seed=1)
     sim = aflc_gym.simulate(
         "hatze",
@@ -302,7 +308,7 @@ def test_simulate_holding_the_command_matches_the_default_stimulation_env():
     )
     fo = cfg.params.max_isometric_force
     error = (sim.force[:: cfg.substeps] - forces).abs().max() / fo
-    assert error < 2e-4, float(error)
+    assert error < tolerance, float(error)
 
 
 def test_simulate_stimulation_fatigues_and_batches_heterogeneous_rates():
@@ -350,3 +356,17 @@ def test_stimulator_without_stimulation_and_bad_constants_are_refused():
         aflc_gym.simulate("hatze", lmt, np.full(10, 0.5), dt=0.001, stimulator=aflc_gym.Stimulator())
     with pytest.raises(ValueError, match=r"fatigue_rate must be a finite number in \[0.0, 10.0\]"):
         aflc_gym.Stimulator(fatigue_rate=torch.tensor([0.1, float("nan")]))
+
+
+@pytest.mark.slow  # two 60 s episodes, ~30 s
+def test_the_evoked_fatigue_preset_bites_within_an_episode_and_the_voluntary_one_is_kept():
+    # Constant 50 Hz at full recruitment for a default 60 s episode, length held still.
+    left = {}
+    for name in ("evoked", "voluntary"):
+        env = aflc_gym.StimulationTrackingVectorEnv(1, displacement_mm=0.0, **drives.FATIGUE_PRESETS[name])
+        env.reset(seed=0)
+        force = drive(env, torch.ones(1, 2), env.config.episode_steps - 1)[:, 0]  # the last step resets
+        left[name] = float(force[-1] / force.max())
+    assert StimulationConfig().fatigue_rate == drives.FATIGUE_PRESETS["evoked"]["fatigue_rate"]
+    assert left["evoked"] < 0.7  # the bar: at least 30 % lost in one episode
+    assert left["voluntary"] > 0.75  # mild, as before

@@ -44,8 +44,11 @@ these (:class:`~aflc_gym.envs.task.StimulationConfig` describes the plant):
   recruitment, in the reward.
 - ``max_rate_hz`` [Hz]: 50; ``release_s`` [s]: 0.010, calcium release per
   pulse; ``calcium_rate`` [1/s]: 11.25.
-- ``fatigue_rate``, ``recovery_rate`` [1/s]: 0.00589 and 0.0182 (Frey-Law
-  et al. 2012, ankle); ``randomize`` spreads them too.
+- ``fatigue_rate``, ``recovery_rate`` [1/s]: 0.046 and 1/127, the evoked
+  preset (``aflc_gym.drives.FATIGUE_PRESETS``: fitted to Ding et al. 2003's
+  model of stimulated quadriceps; at 50 Hz and full recruitment the force
+  falls to ~20 % of its peak in an episode); ``**FATIGUE_PRESETS["voluntary"]``
+  gives Frey-Law et al. (2012)'s mild ankle rates; ``randomize`` spreads them too.
 
 Fatigue is hidden: the observation shows only its effect on force.
 

@@ -259,11 +259,15 @@ class StimulationConfig(TaskConfig):
        R (1 − μ) for the fresh fraction μ of a bin driven at activity x (its
        excited fraction × rate / ``max_rate_hz``: fatigue builds with the
        pulses delivered and recovers at rest). F = ``fatigue_rate``, R =
-       ``recovery_rate``: Frey-Law, Looft & Heitsman (2012)'s ankle values,
-       fitted to voluntary endurance times. Electrically evoked contractions
-       fatigue faster, so these are mild. Solved exactly per control step
-       (the command is constant over it); forces within a step use the
-       fitness at its start (it changes by ~1e-4 per step).
+       ``recovery_rate``: by default the ``"evoked"`` preset of
+       :data:`~aflc_gym.drives.FATIGUE_PRESETS`, R = 1/τ_fat of Ding, Wexler
+       & Binder-Macleod (2003)'s force-fatigue model of stimulated human
+       quadriceps and F fitted to that model's force under a constant 50 Hz
+       train (``aflc-gym fit-fatigue``); ``"voluntary"`` holds Frey-Law,
+       Looft & Heitsman (2012)'s ankle values, fitted to voluntary endurance
+       times, which are mild for evoked contractions. Solved exactly per
+       control step (the command is constant over it); forces within a step
+       use the fitness at its start (it changes by under 1e-3 per step).
     5. **Force.** Hatze's length-dependent active state q(γ_k, l̃) of each
        bin (model ``"hatze"``), weighted by the bin's excited, fresh share of
        the fibers, in the damped elastic-tendon contraction of the other
@@ -271,6 +275,9 @@ class StimulationConfig(TaskConfig):
 
     Xia, T. & Frey Law, L. A. (2008). A theoretical approach for modeling
     peripheral muscle fatigue and recovery. J. Biomech. 41, 3046-3052.
+    Ding, J., Wexler, A. S. & Binder-Macleod, S. A. (2003). Mathematical
+    models for fatigue minimization during functional electrical stimulation.
+    J. Electromyogr. Kinesiol. 13, 575-588.
     Frey-Law, L. A., Looft, J. M. & Heitsman, J. (2012). A three-compartment
     muscle fatigue model accurately predicts joint-specific maximum endurance
     times for sustained isometric tasks. J. Biomech. 45, 1803-1808.
