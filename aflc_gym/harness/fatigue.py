@@ -181,7 +181,7 @@ def main(argv=None):
     report.say(
         "fatigue",
         f"Constant {rate:g} Hz, full recruitment, isometric at the reference length, for {EPISODE_S:g} s. "
-        f"Force left in % of its peak; RMS of the force / peak after {SKIP_S:g} s against the Ding model fitted to (the voluntary preset: against τ2 = 100 ms).\n",
+        f"Force left, in % of its peak. RMS of force / peak after {SKIP_S:g} s, against the Ding curve each row was fitted to (the voluntary preset: against τ2 = 100 ms).\n",
     )
     report.say("fatigue", "| force | F, 1/s | R, 1/s | left at 30 s, % | left at 60 s, % | RMS vs Ding, % |")
     report.say("fatigue", "|---|---|---|---|---|---|")
