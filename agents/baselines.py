@@ -35,11 +35,11 @@ one batched vector env, so a whole grid is one rollout (``tune``).
 Run ``python agents/baselines.py`` (``--env stimulation``) to re-tune; the
 defaults below are its output, printed in the README: force: constant 0.4;
 PID kp 4, ki 320, kd 0.01; feedforward-PI kp 4, ki 20, lead 2 (tuned before
-grid points shared their episodes); stimulation (``--episodes 8``): constant
-rate 0.8, recruitment 0.4; PID kp 4, ki 0.5, kd 0.02, recruitment 0.6;
-recruitment PID kp 4, ki 128, kd 0, rate 0.6 (30 Hz; ``--controllers
-stim-recruitment-pid --backend eager``); feedforward-PI kp 2, ki 0, lead 2,
-recruitment 0.8.
+grid points shared their episodes); stimulation, under the evoked fatigue
+preset (``--env stimulation --episodes 8 --backend eager``): constant rate
+0.4, recruitment 0.8; PID kp 2, ki 0.5, kd 0.02, recruitment 1.0;
+recruitment PID kp 4, ki 128, kd 0, rate 0.6 (30 Hz); feedforward-PI kp 2,
+ki 0, lead 2, recruitment 1.0.
 """
 
 from __future__ import annotations
@@ -150,8 +150,8 @@ class FeedforwardPI(PID):
 
 @dataclass
 class StimConstant:
-    rate: float | np.ndarray = 0.8
-    recruitment: float | np.ndarray = 0.4
+    rate: float | np.ndarray = 0.4
+    recruitment: float | np.ndarray = 0.8
     name = "stim-constant"
 
     def reset(self, n, config):
@@ -166,10 +166,10 @@ class StimConstant:
 class StimPID(PID):
     """PID on the rate (fraction of the maximum) at a fixed recruitment."""
 
-    kp: float | np.ndarray = 4.0
+    kp: float | np.ndarray = 2.0
     ki: float | np.ndarray = 0.5
     kd: float | np.ndarray = 0.02
-    recruitment: float | np.ndarray = 0.6
+    recruitment: float | np.ndarray = 1.0
     dt: float = StimulationConfig.control_dt
     name = "stim-pid"
 
@@ -228,7 +228,7 @@ class StimFeedforwardPI(StimPID):
     ki: float | np.ndarray = 0.0
     kd: float | np.ndarray = 0.0
     lead: int = 2
-    recruitment: float | np.ndarray = 0.8
+    recruitment: float | np.ndarray = 1.0
     name = "stim-feedforward-pi"
 
     def __post_init__(self):

@@ -104,7 +104,8 @@ def test_a_killed_sweep_resumes_on_both_nodes_without_redoing_finished_trials(tm
 
     sweep.main(["--out", str(out), "--address", cluster.address, "--resume"])
     rows = _read(out)
-    assert len(rows) == 4 and all(r["status"] == "done" and int(r["timesteps"]) == 1024 for r in rows)
+    # (Seen once under load: some trials not done after the resume. The rows say which state they were left in.)
+    assert len(rows) == 4 and all(r["status"] == "done" and int(r["timesteps"]) == 1024 for r in rows), rows
     # Two trials start at once, one per 1-CPU node. (With quick failures
     # among them, as above, all good trials may land on one node.)
     assert len({r["node"] for r in rows}) == 2
