@@ -304,7 +304,51 @@ def evaluate_stimulation(
                     )
                 )
         _stim_plot(c, out, seeds[0], r["trace"][i], displacements[shown])
+    _stim_comparison(controllers, rows, r["trace"], out, seeds[0], displacements[shown])
     return rows
+
+
+def _stim_comparison(controllers, rows, traces, out: Path, seed: int, displacement: float):
+    """``episodes_learned_vs_best.png``: the shown episode of the learned
+    policy (the first) beside the baseline of the lowest episode-mean RMSE:
+    force against target for each, then both one's rate, recruitment and
+    hidden fatigued fraction."""
+    learned = [i for i, c in enumerate(controllers) if isinstance(c, Learned)]
+    others = [i for i, c in enumerate(controllers) if not isinstance(c, Learned)]
+    if not learned or not others:
+        return
+    mean = {
+        c: np.mean([r for _, cc, _, _, p, r, _ in rows if cc == c and p == "episode"]) for c in {r[1] for r in rows}
+    }
+    pair = [learned[0], min(others, key=lambda i: mean[controllers[i].name])]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(5, 1, figsize=(10, 9), sharex=True, height_ratios=[2, 2, 1, 1, 1])
+    for k, i in enumerate(pair):
+        time, target, force, rate, recruitment, fatigued = traces[i].T
+        name = f"{controllers[i].name} (episode mean {mean[controllers[i].name]:.2f} % f_o)"
+        axes[k].plot(time, target, "k--", lw=1, label="target", zorder=3)
+        axes[k].plot(time, force, f"C{k}", lw=1, label=f"force, {name}")
+        axes[k].set_ylabel("tendon force (N)", fontsize=8)
+        axes[k].legend(loc="upper right", fontsize=7)
+        for ax, y in zip(axes[2:], (rate, recruitment, fatigued)):
+            ax.plot(time, y, f"C{k}", lw=1, label=controllers[i].name)
+    for ax, label in zip(axes[2:], ("rate (Hz)", "recruitment", "fatigued fraction\n(hidden)")):
+        ax.set_ylabel(label, fontsize=8)
+    axes[2].legend(loc="upper right", fontsize=7)
+    axes[3].set_ylim(0, 1.05)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(
+        f"The learned policy and the best baseline on one StimulationTracking-v0 episode (simulated plant: "
+        f"Hatze calcium, Xia & Frey-Law flows; seed {seed}, {displacement:g} mm)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(out / "episodes_learned_vs_best.png", dpi=80)
+    plt.close(fig)
 
 
 def _stim_plot(controller, out: Path, seed: int, trace: np.ndarray, displacement: float):
@@ -330,7 +374,7 @@ def _stim_plot(controller, out: Path, seed: int, trace: np.ndarray, displacement
     axes[2].set_ylim(0, 1.05)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(
-        f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law fatigue; "
+        f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law flows; "
         f"seed {seed}, {displacement:g} mm)",
         fontsize=9,
     )

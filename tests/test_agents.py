@@ -155,7 +155,7 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     assert rmse[("stim-pid", "second half")] < 0.5 * rmse[("stim-constant", "second half")]
     charge = {(c, p): e for _, c, _, _, p, _, e in rows}
     assert charge[("stim-constant", "episode")] == 0.0 and charge[("stim-pid", "episode")] > 0
-    assert (tmp_path / "episodes_stim-pid.png").exists()
+    assert (tmp_path / "episodes_stim-pid.png").exists() and (tmp_path / "episodes_learned_vs_best.png").exists()
     assert "| stim-pid |" in evaluate.stimulation_table(rows)
 
 
