@@ -565,6 +565,10 @@ def main(argv=None):
             ap.error(f"--env-kwargs for --env {env}: {e}")
     writable_dir(args.out)
     learned = [Learned(p) for p in args.checkpoint]
+    names = [c.name for c in learned]
+    for c, path in zip(learned, args.checkpoint):
+        if names.count(c.name) > 1:  # two runs of one algorithm: told apart by their folders
+            c.name = f"{c.name} ({Path(path).name})"
     rows, start = [], time.perf_counter()
     try:
         if "force" in args.env:

@@ -391,6 +391,17 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)
 
 
+def test_two_runs_of_one_algorithm_are_told_apart_by_their_folders(tmp_path):
+    for name in ("a", "b"):
+        train.main(TINY + ["--total_timesteps", "128", "--out", str(tmp_path / name)])
+    flags = ["--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "default", "--displacements", "0"]
+    rows = evaluate.main(
+        ["--checkpoint", str(tmp_path / "a"), str(tmp_path / "b"), "--no-baselines", *flags]
+        + ["--out", str(tmp_path / "eval"), "--env-kwargs", '{"episode_steps": 20}']
+    )
+    assert sorted({r[1] for r in rows}) == ["ppo (a)", "ppo (b)"]
+
+
 def test_an_interrupted_evaluation_keeps_its_batches_and_resumes(tmp_path, monkeypatch, capsys):
     """Stopped in the second plant's batch: eval.csv of an earlier run is left
     as it was, and --resume runs only that batch, to the same rows as one
