@@ -303,84 +303,59 @@ def evaluate_stimulation(
                         float(eff[part].mean()),
                     )
                 )
-        _stim_plot(c, out, seeds[0], r["trace"][i], displacements[shown])
-    _stim_comparison(controllers, rows, r["trace"], out, seeds[0], displacements[shown])
+    _stim_plots(controllers, rows, r["trace"], out, seeds[0], displacements[shown])
     return rows
 
 
-def _stim_comparison(controllers, rows, traces, out: Path, seed: int, displacement: float):
-    """``episodes_learned_vs_best.png``: the shown episode of the learned
-    policy (the first) beside the baseline of the lowest episode-mean RMSE:
-    force against target for each, then both one's rate, recruitment and
-    hidden fatigued fraction."""
+def _stim_figure(named_traces, path: Path, title: str):
+    """Stimulation episodes (``named_traces``: (name, trace) pairs, a trace as
+    :func:`record` rows): target and force in a panel per controller, then
+    each one's rate, recruitment and hidden fatigued fraction in shared panels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(named_traces)
+    fig, axes = plt.subplots(n + 3, 1, figsize=(10, 4 + 2.5 * n), sharex=True, height_ratios=[3] * n + [1, 1, 1])
+    for k, (name, trace) in enumerate(named_traces):
+        time, target, force, rate, recruitment, fatigued = trace.T
+        axes[k].plot(time, target, "k--", lw=1, label="target", zorder=3)  # above a force that pulses
+        axes[k].plot(time, force, f"C{k}", lw=1, label=f"force, {name}")
+        axes[k].set_ylabel("tendon force (N)", fontsize=8)
+        axes[k].legend(loc="upper right", fontsize=7)
+        for ax, y in zip(axes[n:], (rate, recruitment, fatigued)):
+            ax.plot(time, y, f"C{k}", lw=1, label=name)
+    for ax, label in zip(axes[n:], ("rate (Hz)", "recruitment", "fatigued fraction\n(hidden)")):
+        ax.set_ylabel(label, fontsize=8)
+    if n > 1:
+        axes[n].legend(loc="upper right", fontsize=7)
+    axes[n + 1].set_ylim(0, 1.05)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _stim_plots(controllers, rows, traces, out: Path, seed: int, displacement: float):
+    """``episodes_<controller>.png`` for each controller: the shown episode;
+    and ``episodes_learned_vs_best.png``: the learned policy's (the first)
+    beside the baseline's of the lowest episode-mean RMSE."""
+    plant = f"simulated plant: Hatze calcium, Xia & Frey-Law flows; seed {seed}, {displacement:g} mm"
+    for c, trace in zip(controllers, traces):
+        _stim_figure([(c.name, trace)], out / f"episodes_{c.name}.png", f"{c.name} on StimulationTracking-v0 ({plant})")
     learned = [i for i, c in enumerate(controllers) if isinstance(c, Learned)]
     others = [i for i, c in enumerate(controllers) if not isinstance(c, Learned)]
     if not learned or not others:
         return
-    mean = {
-        c: np.mean([r for _, cc, _, _, p, r, _ in rows if cc == c and p == "episode"]) for c in {r[1] for r in rows}
-    }
+    mean = {c.name: np.mean([r[5] for r in rows if r[1] == c.name and r[4] == "episode"]) for c in controllers}
     pair = [learned[0], min(others, key=lambda i: mean[controllers[i].name])]
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(5, 1, figsize=(10, 9), sharex=True, height_ratios=[2, 2, 1, 1, 1])
-    for k, i in enumerate(pair):
-        time, target, force, rate, recruitment, fatigued = traces[i].T
-        name = f"{controllers[i].name} (episode mean {mean[controllers[i].name]:.2f} % f_o)"
-        axes[k].plot(time, target, "k--", lw=1, label="target", zorder=3)
-        axes[k].plot(time, force, f"C{k}", lw=1, label=f"force, {name}")
-        axes[k].set_ylabel("tendon force (N)", fontsize=8)
-        axes[k].legend(loc="upper right", fontsize=7)
-        for ax, y in zip(axes[2:], (rate, recruitment, fatigued)):
-            ax.plot(time, y, f"C{k}", lw=1, label=controllers[i].name)
-    for ax, label in zip(axes[2:], ("rate (Hz)", "recruitment", "fatigued fraction\n(hidden)")):
-        ax.set_ylabel(label, fontsize=8)
-    axes[2].legend(loc="upper right", fontsize=7)
-    axes[3].set_ylim(0, 1.05)
-    axes[-1].set_xlabel("time (s)")
-    fig.suptitle(
-        f"The learned policy and the best baseline on one StimulationTracking-v0 episode (simulated plant: "
-        f"Hatze calcium, Xia & Frey-Law flows; seed {seed}, {displacement:g} mm)",
-        fontsize=9,
+    _stim_figure(
+        [(f"{controllers[i].name} (episode mean {mean[controllers[i].name]:.2f} % f_o)", traces[i]) for i in pair],
+        out / "episodes_learned_vs_best.png",
+        f"The learned policy and the best baseline on one StimulationTracking-v0 episode ({plant})",
     )
-    fig.tight_layout()
-    fig.savefig(out / "episodes_learned_vs_best.png", dpi=80)
-    plt.close(fig)
-
-
-def _stim_plot(controller, out: Path, seed: int, trace: np.ndarray, displacement: float):
-    """One stimulation episode of the suite: target and force, rate, recruitment, fatigue."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    time, target, force, rate, recruitment, fatigued = trace.T
-    fig, axes = plt.subplots(4, 1, figsize=(10, 7), sharex=True, height_ratios=[3, 1, 1, 1])
-    axes[0].plot(time, target, "k--", lw=1, label="target", zorder=3)  # above a force that pulses
-    axes[0].plot(time, force, "C0", lw=1, label="force")
-    axes[0].set_ylabel("tendon force (N)")
-    axes[0].legend(loc="upper right", fontsize=8)
-    for ax, y, label, k in (
-        (axes[1], rate, "rate (Hz)", 1),
-        (axes[2], recruitment, "recruitment", 2),
-        (axes[3], fatigued, "fatigued fraction\n(hidden)", 3),
-    ):
-        ax.plot(time, y, f"C{k}", lw=1)
-        ax.set_ylabel(label, fontsize=8)
-    axes[2].set_ylim(0, 1.05)
-    axes[-1].set_xlabel("time (s)")
-    fig.suptitle(
-        f"{controller.name} on StimulationTracking-v0 (simulated plant: Hatze calcium, Xia & Frey-Law flows; "
-        f"seed {seed}, {displacement:g} mm)",
-        fontsize=9,
-    )
-    fig.tight_layout()
-    fig.savefig(out / f"episodes_{controller.name}.png", dpi=80)
-    plt.close(fig)
 
 
 def write_csv(rows, out: Path):
