@@ -61,7 +61,9 @@ from aflc_gym.results import write_run
 
 import baselines
 
-CHECKPOINTS = [Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo")]
+CHECKPOINTS = [
+    Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo", "stim-ppo-stack4")
+]
 SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)
 BACKEND = "eager"
@@ -340,8 +342,8 @@ def _stim_figure(named_traces, path: Path, title: str):
 
 def _stim_plots(controllers, rows, traces, out: Path, seed: int, displacement: float):
     """``episodes_<controller>.png`` for each controller: the shown episode;
-    and ``episodes_learned_vs_best.png``: the learned policy's (the first)
-    beside the baseline's of the lowest episode-mean RMSE."""
+    and ``episodes_learned_vs_best.png``: the learned policy's and the
+    baseline's of the lowest episode-mean RMSE, one above the other."""
     plant = f"simulated plant: Hatze calcium, Xia & Frey-Law flows; seed {seed}, {displacement:g} mm"
     for c, trace in zip(controllers, traces):
         _stim_figure([(c.name, trace)], out / f"episodes_{c.name}.png", f"{c.name} on StimulationTracking-v0 ({plant})")
@@ -350,7 +352,7 @@ def _stim_plots(controllers, rows, traces, out: Path, seed: int, displacement: f
     if not learned or not others:
         return
     mean = {c.name: np.mean([r[5] for r in rows if r[1] == c.name and r[4] == "episode"]) for c in controllers}
-    pair = [learned[0], min(others, key=lambda i: mean[controllers[i].name])]
+    pair = [min(group, key=lambda i: mean[controllers[i].name]) for group in (learned, others)]
     _stim_figure(
         [(f"{controllers[i].name} (episode mean {mean[controllers[i].name]:.2f} % f_o)", traces[i]) for i in pair],
         out / "episodes_learned_vs_best.png",
