@@ -54,9 +54,9 @@ CALCIUM_RATE = 11.25
 #:   force-fatigue model of stimulated human quadriceps; F fitted so that the
 #:   stimulation task's muscle, held at 50 Hz and full recruitment, loses its
 #:   force as that model's does (``aflc-gym fit-fatigue``: a fit to a model).
-#:   Force falls to ~20 % of its peak in 60 s.
+#:   Force falls to 18 % of its peak in 60 s.
 #: - ``"voluntary"``: Frey-Law, Looft & Heitsman (2012)'s ankle values, fitted
-#:   to voluntary endurance times; mild for evoked contractions (~15 % lost in 60 s).
+#:   to voluntary endurance times; mild for evoked contractions (82 % left after 60 s).
 FATIGUE_PRESETS = {
     "evoked": {"fatigue_rate": 0.046, "recovery_rate": 1 / 127},
     "voluntary": {"fatigue_rate": 0.00589, "recovery_rate": 0.0182},
