@@ -230,7 +230,9 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
     n = 32
     env = aflc_gym.StimulationTrackingVectorEnv(n, displacement_mm=8.0, output="torch")
     obs, _ = env.reset(seed=101)
-    controller = baselines.StimPID()
+    # The gains this was measured with (the rate PID's before its re-tuning under evoked fatigue):
+    # with its re-tuned gains (full recruitment) the counts are 40 against 127 of 1920 env-steps.
+    controller = baselines.StimPID(kp=4.0, ki=0.5, kd=0.02, recruitment=0.6)
     controller.reset(n, env.config)
     stepped = task._stepped_muscle(task._loop)
     model = task.get_model(env.config.plant_spec.model)
