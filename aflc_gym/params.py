@@ -39,6 +39,14 @@ def _curve_key(curve) -> tuple:
     return (type(curve), dataclasses.astuple(curve))
 
 
+def _reference_mt_length(p, tendon_stretch: float) -> float:
+    """MT length (m) of a single muscle ``p`` (fields ``optimal_fiber_length``,
+    ``pennation_angle``, ``tendon_slack_length``) with the fiber at l_opt and
+    the tendon at ``tendon_stretch`` × l_s."""
+    along = float(p.optimal_fiber_length) * math.cos(float(p.pennation_angle))
+    return along + tendon_stretch * float(p.tendon_slack_length)
+
+
 @dataclass(eq=False, frozen=True)
 class MuscleParams:
     """Parameters of one muscle or of a batch of N different muscles.
@@ -197,9 +205,7 @@ class MuscleParams:
         where the benchmark trials and the environment's MT length sit."""
         if self.batch_size() is not None:
             raise ValueError("reference_mt_length needs a single muscle (float fields)")
-        return float(self.optimal_fiber_length) * math.cos(float(self.pennation_angle)) + tendon_stretch * float(
-            self.tendon_slack_length
-        )
+        return _reference_mt_length(self, tendon_stretch)
 
     def numeric_fields(self) -> list[str]:
         return list(_RANGES)

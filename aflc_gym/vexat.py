@@ -54,7 +54,11 @@ from .curves import (
     read_curvature,
     read_curves,
 )
+from .params import _reference_mt_length
 from .simulation import Trajectory, _as_tensor, as_seconds
+
+#: The fields that set a muscle's reference length.
+_LENGTH_FIELDS = ("optimal_fiber_length", "pennation_angle", "tendon_slack_length")
 
 __all__ = [
     "VexatParams",
@@ -181,6 +185,14 @@ class VexatParams:
         kw: dict = {"passive_strain_at_one": 0.3677 if tendon == "elastic" else 0.4214}
         kw.update(overrides)
         return cls(**kw)
+
+    def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
+        """MT length (m) with the fibre at l_opt and the tendon at
+        ``tendon_stretch`` × l_s, as :meth:`MuscleParams.reference_mt_length
+        <aflc_gym.params.MuscleParams.reference_mt_length>`; a single muscle's."""
+        if any(isinstance(getattr(self, f), torch.Tensor) and getattr(self, f).numel() > 1 for f in _LENGTH_FIELDS):
+            raise ValueError("reference_mt_length needs a single muscle (float fields)")
+        return _reference_mt_length(self, tendon_stretch)
 
     def curves(self) -> tuple:
         """The model's curves: active force-length, force-velocity, passive

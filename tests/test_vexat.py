@@ -209,3 +209,11 @@ def test_bad_input_is_refused(kwargs, error, match):
     call.update(kwargs)
     with pytest.raises(error, match=match):
         vexat.simulate(call.pop("lmt"), call.pop("activation"), **call)
+
+
+def test_reference_length_puts_the_fibre_at_optimum_and_needs_one_muscle():
+    p = params("elastic")
+    lmt = p.reference_mt_length()
+    assert lmt == pytest.approx(float(path_lengths(p, [1.0], tendon_strain=0.03)), rel=1e-12)
+    with pytest.raises(ValueError, match="single muscle"):
+        vexat.VexatParams(optimal_fiber_length=torch.tensor([0.04, 0.05])).reference_mt_length()

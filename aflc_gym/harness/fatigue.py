@@ -47,6 +47,8 @@ GRID = np.round(np.arange(0.020, 0.0805, 0.001), 4)
 #: The fit compares the curves from this time on, s.
 SKIP_S = 1.0
 EPISODE_S = 60.0
+#: Ding's model's RK4 step, s: it divides the pulse interval and the task's physics step.
+DING_DT = 5e-4
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ class DingParams:
     tau_fat_s: float = 127.0
 
 
-def ding_force(rate_hz: float, seconds: float, dt: float = 5e-4, p: DingParams = DingParams()) -> np.ndarray:
+def ding_force(rate_hz: float, seconds: float, dt: float = DING_DT, p: DingParams = DingParams()) -> np.ndarray:
     """Force, N, every ``dt`` s from 0 to ``seconds``, of Ding's model under a
     constant pulse train at ``rate_hz``, the first pulse at t = 0: classical RK4,
     with the pulse sum integrated exactly (it decays with τc between pulses)."""
@@ -161,7 +163,7 @@ def main(argv=None):
     rate = cfg.max_rate_hz
     dt = cfg.physics_dt
     ding = {tau2: ding_force(rate, EPISODE_S, p=DingParams(tau2_s=tau2)) for tau2 in (0.100, 0.060)}
-    stride = round(dt / 5e-4)
+    stride = round(dt / DING_DT)
     ding = {tau2: f[::stride] for tau2, f in ding.items()}
     recovery = 1.0 / DingParams().tau_fat_s
     voluntary = FATIGUE_PRESETS["voluntary"]

@@ -876,8 +876,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
     for model in KBR_MODELS:
         if model == "vexat":
             vp = vexat.VexatParams.cat_soleus()
-            # As MuscleParams.reference_mt_length: the fibre at l_opt, the tendon at 1.03 l_s.
-            v_ref = vp.optimal_fiber_length * np.cos(vp.pennation_angle) + 1.03 * vp.tendon_slack_length
+            v_ref = vp.reference_mt_length()
             act = vexat.inverse_activation(tonic, np.full(len(columns), v_ref), vp).numpy()
             sim = vexat.simulate(
                 torch.as_tensor(v_ref + disp), torch.as_tensor(np.tile(act, (n, 1))), dt=KBR_DT, params=vp
