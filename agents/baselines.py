@@ -2,7 +2,9 @@
 
 Each controller reads the same observation as the learned policy, where
 the env's ``config.observation_layout`` says its quantities are (given at
-``reset(n, config)``, before each batch of episodes). For
+``reset(n, config, episodes)``, before each batch of episodes; ``episodes``,
+the batch's :class:`~aflc_gym.envs.task.TaskState` at its start, is read by
+the oracle alone). For
 ``ForceTracking-v0`` they return excitations of shape (N, 1):
 
 - ``zero``: no stimulation.
@@ -12,6 +14,13 @@ the env's ``config.observation_layout`` says its quantities are (given at
 - ``feedforward-pi``: the nominal model inverted for the previewed target at
   the current MT length (static equilibrium, activation ≈ excitation), plus
   PI feedback on the force error.
+- ``mpc``: model-predictive control through the differentiable core: the
+  excitations of the next steps planned by gradient steps through the
+  nominal model's physics (:func:`~aflc_gym.envs.task.predict`), with the
+  measured force as feedback.
+- ``oracle-mpc``: the same on the true plant, knowing its state and the
+  MT lengths and targets ahead: an error that can be achieved in each
+  condition, to compare every controller with.
 
 For ``StimulationTracking-v0`` they return (rate / max rate, recruitment),
 shape (N, 2):
@@ -65,7 +74,7 @@ TRAIN_SEEDS = (1, 2, 3)
 class Zero:
     name = "zero"
 
-    def reset(self, n, config):
+    def reset(self, n, config, episodes=None):
         pass
 
     def __call__(self, obs):
@@ -77,7 +86,7 @@ class Constant:
     level: float = 0.4
     name = "constant"
 
-    def reset(self, n, config):
+    def reset(self, n, config, episodes=None):
         pass
 
     def __call__(self, obs):
@@ -96,7 +105,7 @@ class PID:
     dt: float = 0.01
     name = "pid"
 
-    def reset(self, n, config):
+    def reset(self, n, config, episodes=None):
         self._integral = np.zeros(n)
         self._last = None
         self._at = config.observation_layout
@@ -154,7 +163,7 @@ class StimConstant:
     recruitment: float | np.ndarray = 0.8
     name = "stim-constant"
 
-    def reset(self, n, config):
+    def reset(self, n, config, episodes=None):
         pass
 
     def __call__(self, obs):
@@ -252,6 +261,149 @@ class StimFeedforwardPI(StimPID):
         return np.stack([rate, recruitment], 1).astype(np.float32)
 
 
+@dataclass
+class MPC:
+    """Model-predictive control through the differentiable core.
+
+    Every control step, the excitations of the next ``horizon`` steps are
+    planned to minimise the squared error of the predicted force to the
+    previewed targets: ``iterations`` projected gradient steps through
+    :func:`~aflc_gym.envs.task.predict` on the nominal model (the task's own
+    muscle), from the last plan shifted by one step (its new last step, and
+    the first plan, from the static inverse of the model). The first is sent.
+
+    - State: the model's own prediction under the excitations the env
+      applied (the observation's previous action) and the observed MT
+      lengths, from rest at the episode's first length.
+    - Feedback: the measured minus the predicted force, held over the
+      horizon (an output disturbance), so that a plant other than the model
+      is tracked without offset.
+    - MT length: the observation's velocity gives the next control
+      instant's; beyond it, extrapolated at that velocity.
+    - Step size: a Barzilai-Borwein step per environment after a first
+      step of ``step`` (excitation per unit of gradient).
+
+    The defaults did best for their cost on training seed 1 among horizons
+    of 2-8 steps and 1-8 iterations: each iteration is a forward and a
+    backward pass of the horizon's physics.
+    """
+
+    horizon: int = 2
+    iterations: int = 3
+    step: float = 2.0
+    name = "mpc"
+
+    def reset(self, n, config, episodes=None):
+        self._cfg, self._at, self._t = config, config.observation_layout, 0
+        self._model, self._known = config.model, (config.params, config.coefficients)
+        self._plant = task.nominal_plant(config, n, "cpu")
+        # Excitation below the minimum activation acts as the minimum, and has no gradient.
+        self._low = config.params.minimum_activation
+
+    def _feedforward(self, targets, lengths):
+        """(steps, N, 1) excitations that hold ``targets`` (steps, N) N at ``lengths`` (steps, N) m
+        in static equilibrium: the plan's first guess, away from where the force does not
+        move with the excitation (a slack tendon)."""
+        params, coefficients = self._known
+        a = inverse_activation(self._model, targets.flatten(), lengths.flatten(), params, **coefficients)
+        return a.reshape(targets.shape).float()[..., None].clamp(self._low, 1.0)
+
+    def _start(self, mt_length):
+        """The model's muscle state, drive state and force (N,) N at the episode's first MT length (N,) m."""
+        return task.at_rest_state(self._cfg, self._model, self._plant, mt_length)
+
+    def _ahead(self, obs):
+        """MT length (horizon + 1, N) m and targets (horizon, N) N over the plan."""
+        cfg, at = self._cfg, self._at
+        p = cfg.params
+        here = cfg.reference_length + obs[:, at["mt_length"]].double() * LENGTH_SCALE
+        velocity = obs[:, at["mt_velocity"]].double() * p.max_contraction_velocity * p.optimal_fiber_length
+        k = torch.arange(self.horizon + 1, dtype=torch.float64)[:, None]
+        lengths = here + velocity * cfg.control_dt * k
+        previews = min(self.horizon, cfg.preview_steps)
+        targets = obs[:, at["target"] + 1 : at["target"] + 1 + previews].T * p.max_isometric_force
+        # Past the preview, the last previewed target is held.
+        targets = torch.cat([targets, targets[-1:].expand(self.horizon - previews, -1)])
+        return lengths.float(), targets
+
+    def __call__(self, obs):
+        obs = torch.as_tensor(obs)
+        cfg = self._cfg
+        lengths, targets = self._ahead(obs)
+        with torch.no_grad():
+            if self._t == 0:
+                self._muscle, self._drive, force = self._start(lengths[0])
+            else:
+                self._muscle, self._drive, force = task.predict(
+                    cfg,
+                    self._model,
+                    self._muscle,
+                    self._drive,
+                    obs[:, self._at["previous_action"]][None],
+                    torch.stack([self._length, lengths[0]]),
+                    self._plant,
+                )
+                force = force[-1]
+        disturbance = obs[:, self._at["force"]] * cfg.params.max_isometric_force - force
+        if self._t == 0:
+            plan = self._feedforward(targets, lengths[1:])
+        else:  # the last plan, one step on, and a first guess for its new last step
+            plan = torch.cat([self._plan, self._feedforward(targets[-1:], lengths[-1:])])
+        plan = self._optimise(plan, lengths, targets, disturbance)
+        self._plan, self._length, self._t = plan[1:], lengths[0], self._t + 1
+        return plan[0].numpy()
+
+    def _optimise(self, plan, lengths, targets, disturbance):
+        fo = self._cfg.params.max_isometric_force
+        last_plan = last_grad = None
+        for _ in range(self.iterations):
+            plan = plan.detach().requires_grad_()
+            *_, force = task.predict(self._cfg, self._model, self._muscle, self._drive, plan, lengths, self._plant)
+            loss = (((force + disturbance - targets) / fo) ** 2).sum()
+            (grad,) = torch.autograd.grad(loss, plan)
+            with torch.no_grad():
+                if last_plan is None:
+                    step = torch.full((plan.shape[1], 1), self.step)
+                else:
+                    s, y = plan - last_plan, grad - last_grad
+                    sy = (s * y).sum(0)
+                    step = torch.where(sy > 0, (s * s).sum(0) / sy.clamp_min(1e-12), self.step).clamp(max=100.0)
+                last_plan, last_grad = plan, grad
+                plan = (plan - step * grad).clamp(self._low, 1.0)
+        return plan.detach()
+
+
+@dataclass
+class OracleMPC(MPC):
+    """:class:`MPC` on the true plant, knowing everything the episodes hold:
+    the plant's own muscle and its exact state, the MT length and the
+    targets ahead. Not a controller one could build: its error is one that
+    can be achieved in each condition, and so a bound on how far any
+    controller is from the best possible. It is not the least possible
+    error: a short horizon and few gradient steps are a local optimiser."""
+
+    name = "oracle-mpc"
+
+    def reset(self, n, config, episodes=None):
+        if episodes is None:
+            raise ValueError("OracleMPC needs the episodes it controls: reset(n, config, episodes)")
+        super().reset(n, config)
+        plant = config.plant_spec
+        self._episodes = episodes
+        self._model, self._known, self._plant = plant.model, (plant.params, plant.coefficients), episodes.plant
+
+    def _start(self, mt_length):
+        e = self._episodes
+        return e.muscle, e.drive, e.force
+
+    def _ahead(self, obs):
+        e, k = self._episodes, self._t + torch.arange(self.horizon + 1)
+        # Past the episode's end, its last length and target are held.
+        lengths = e.mt_length[:, k.clamp(max=e.mt_length.shape[1] - 1)].T
+        targets = e.target[:, k[1:].clamp(max=e.target.shape[1] - 1)].T
+        return lengths, targets
+
+
 def episodes(env: str, seed: int, n: int, **env_kwargs) -> task.TaskState:
     """The state of ``n`` batched envs of task ``env`` just reset with ``seed``:
     the episodes :func:`rollout` runs with that seed."""
@@ -271,7 +423,7 @@ def rollout(controller, seed, episodes, env="force", repeat: int | None = None, 
     if repeat is not None:
         venv.state = task.take(venv.state, torch.arange(episodes) % repeat)
         obs = task.observe(venv.config, venv.state).numpy()
-    controller.reset(episodes, venv.config)
+    controller.reset(episodes, venv.config, venv.state)
     fo = venv.config.params.max_isometric_force
     at = venv.config.observation_layout
     force, target, effort = [], [], []

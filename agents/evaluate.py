@@ -101,7 +101,7 @@ class Learned:
     def __repr__(self):  # what a kept rollout of this policy is keyed on: the trained files, not where they are
         return f"Learned({self.name}, sha256 {self._digest})"
 
-    def reset(self, n, config):
+    def reset(self, n, config, episodes=None):
         self.frames = np.zeros((n, self.frame_stack * config.observation_size), np.float32)
 
     def __call__(self, obs):
@@ -151,7 +151,7 @@ def suite_batch(controllers, env: str, conditions, seeds, episodes, bar, traced=
     cfg = venv.config
     obs = task.observe(cfg, venv.state).numpy()
     for c in controllers:
-        c.reset(m, cfg)
+        c.reset(m, cfg, block)
     fo, at = cfg.params.max_isometric_force, cfg.observation_layout
     first = [[(c * m + (k * len(seeds) + j) * episodes) for c in range(len(controllers))] for k, j in traced]
     force, target, effort, traces = [], [], [], [[[] for _ in controllers] for _ in traced]
@@ -551,7 +551,14 @@ def main(argv=None):
         if "force" in args.env:
             controllers = [c for c in learned if c.env == "force"]
             if not args.no_baselines:
-                controllers += [baselines.PID(), baselines.FeedforwardPI(), baselines.Constant(), baselines.Zero()]
+                controllers += [
+                    baselines.PID(),
+                    baselines.FeedforwardPI(),
+                    baselines.MPC(),
+                    baselines.Constant(),
+                    baselines.Zero(),
+                    baselines.OracleMPC(),
+                ]
             rows += evaluate(
                 controllers,
                 tuple(args.seeds),

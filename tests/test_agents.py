@@ -25,7 +25,7 @@ def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVector
     target = torch.full_like(env.state.target, level * env.state.target.max().item() / 0.8)
     env.state = env.state._replace(target=target)
     obs = aflc_gym.envs.task.observe(env.config, env.state).numpy()
-    controller.reset(n, env.config)
+    controller.reset(n, env.config, env.state)
     errors = []
     for _ in range(steps - 1):
         obs = env.step(controller(obs))[0]
@@ -33,7 +33,15 @@ def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVector
     return float(np.mean(errors[steps // 2 :]))
 
 
-@pytest.mark.parametrize("controller,bound", [(baselines.PID(), 0.01), (baselines.FeedforwardPI(), 0.01)])
+@pytest.mark.parametrize(
+    "controller,bound",
+    [
+        (baselines.PID(), 0.01),
+        (baselines.FeedforwardPI(), 0.01),
+        (baselines.MPC(), 0.001),  # measured 2e-6
+        (baselines.OracleMPC(), 0.001),
+    ],
+)
 def test_feedback_controllers_hold_a_constant_target(controller, bound):
     assert hold(controller) < bound  # within 1 % of f_o once settled
 
@@ -61,6 +69,64 @@ def test_rate_activation_map_is_monotone_from_rest_to_tetanus():
     rates, activation = baselines.rate_activation_map(1.0, rates=np.linspace(0, 1, 6), seconds=1.0)
     assert activation[0] < 0.05 and activation[-1] > 0.9
     assert (np.diff(activation) >= 0).all() and activation[2] > 0.5  # 20 Hz is most of the way: fusion
+
+
+def test_the_mpcs_gradient_through_the_task_physics_matches_finite_differences():
+    """d loss / d plan through task.predict, float64, against central differences
+    of the same loss: the gradient the MPC steps along."""
+    cfg = aflc_gym.envs.TaskConfig(displacement_mm=8.0)
+    s = aflc_gym.envs.task.reset(cfg, torch.Generator().manual_seed(3), 3, "cpu", torch.float64)
+    lengths = s.mt_length[:, :5].T
+    targets = s.target[:, 1:5].T
+    plan = torch.rand(4, 3, 1, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 0.8 + 0.1
+
+    def loss(actions):
+        *_, force = aflc_gym.envs.task.predict(cfg, cfg.model, s.muscle, s.drive, actions, lengths, s.plant)
+        return (((force - targets) / cfg.params.max_isometric_force) ** 2).sum()
+
+    x = plan.clone().requires_grad_()
+    (grad,) = torch.autograd.grad(loss(x), x)
+    numeric = torch.zeros_like(plan)
+    h = 1e-6
+    with torch.no_grad():
+        for index in np.ndindex(*plan.shape):
+            up, down = plan.clone(), plan.clone()
+            up[index] += h
+            down[index] -= h
+            numeric[index] = (loss(up) - loss(down)) / (2 * h)
+    assert grad.abs().max() > 1e-2  # the excitations move the force
+    assert torch.allclose(grad, numeric, rtol=1e-4, atol=1e-7)
+
+
+def test_the_oracle_mpc_predicts_the_plants_force_and_the_mpc_only_its_model():
+    """On a plant other than the task's model, each MPC's state is its model
+    under the excitations the env applied: the oracle's (the plant) predicts
+    the plant's force, the nominal MPC's (the task's aflc1) does not; its
+    disturbance term is what keeps it on target."""
+    env = aflc_gym.ForceTrackingVectorEnv(3, plant=evaluate.PLANTS["millard-variant"], displacement_mm=1.0)
+    obs, _ = env.reset(seed=5)
+    oracle, mpc = baselines.OracleMPC(), baselines.MPC()
+    oracle.reset(3, env.config, env.state)
+    mpc.reset(3, env.config)
+    for _ in range(20):
+        mpc(obs)  # its actions are not sent: its model follows the ones the env reports
+        obs = env.step(oracle(obs))[0]
+    sent = torch.as_tensor(obs[:, env.config.observation_layout["previous_action"]])[None]
+    errors = []
+    for c in (oracle, mpc):
+        with torch.no_grad():
+            *_, force = aflc_gym.envs.task.predict(
+                env.config,
+                c._model,
+                c._muscle,
+                c._drive,
+                sent,
+                torch.stack([c._length, env.state.mt_length[:, 20]]),
+                c._plant,
+            )
+        errors.append(float((force[-1] - env.state.force).abs().max()))
+    assert errors[0] < 1e-3 < 0.05 < errors[1]  # N, of f_o = 22 N
+    assert (oracle._model, mpc._model) == ("millard", "aflc1")
 
 
 def test_open_loop_baselines():
@@ -108,7 +174,7 @@ def test_a_suite_batch_runs_each_rollouts_episodes():
 @pytest.mark.slow  # trains or evaluates
 def test_evaluate_on_a_tiny_suite(tmp_path):
     rows = evaluate.evaluate(
-        [baselines.PID(), baselines.Zero()],
+        [baselines.PID(), baselines.Zero(), baselines.OracleMPC()],
         seeds=(7,),
         episodes=2,
         out=tmp_path,
@@ -121,12 +187,15 @@ def test_evaluate_on_a_tiny_suite(tmp_path):
         ("force", "pid", "default", 8.0),
         ("force", "zero", "default", 0.0),
         ("force", "zero", "default", 8.0),
+        ("force", "oracle-mpc", "default", 0.0),
+        ("force", "oracle-mpc", "default", 8.0),
     ]
     evaluate.write_csv(rows, tmp_path)
     header = (tmp_path / "eval.csv").read_text().splitlines()[0]
     assert header == "env,controller,plant,displacement_mm,period,rmse_percent,effort"
     rmse = {(c, d): r for _, c, _, d, _, r, _ in rows}
     assert rmse[("pid", 0.0)] < 0.5 * rmse[("zero", 0.0)]
+    assert rmse[("oracle-mpc", 0.0)] < rmse[("pid", 0.0)]  # it knows the plant and the targets ahead
     assert {r[-1] for r in rows if r[1] == "zero"} == {0.0}
     assert (tmp_path / "episodes_pid.png").exists()
     assert "| pid |" in evaluate.table(rows)
@@ -385,7 +454,7 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     assert calls and all(
         k["episode_steps"] == 60 and k["effort_weight"] == 0.02 for k in calls
     )  # --env-kwargs reach the env
-    assert len(rows) == 4  # the four baselines
+    assert len(rows) == 6  # the six baselines
     err = capsys.readouterr().err
     assert "evaluate" in err and "60/60" in err  # the progress bar, in control steps
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Callable, ClassVar, NamedTuple
 
@@ -547,9 +547,10 @@ def _eager_muscle(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations)
     """The muscle over a control step's physics steps, ``inputs`` as
     :func:`~aflc_gym.simulation.solve_trial`'s, solved as ``simulate`` solves a
     trial (as many iterations as each step needs, so ``iterations`` is not
-    used): the muscle state, the force (N) of the last step, and no
-    unconverged step (every step is solved)."""
-    muscle, force, *_ = solve_trial(muscle, inputs, dt, m, model, coeffs, False)
+    used), differentiable where grad mode is on (:func:`step` turns it off,
+    :func:`predict` leaves it to its caller): the muscle state, the force (N)
+    of the last step, and no unconverged step (every step is solved)."""
+    muscle, force, *_ = solve_trial(muscle, inputs, dt, m, model, coeffs, torch.is_grad_enabled())
     return muscle, force[-1], torch.zeros_like(force[-1], dtype=torch.bool)
 
 
@@ -718,6 +719,62 @@ def step(
     """
     with torch.no_grad():
         return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
+
+
+def nominal_plant(cfg: TaskConfig, n: int, device, dtype=torch.float32) -> tuple:
+    """The task's own muscle (``cfg.model``, ``cfg.params``, ``cfg.coefficients``,
+    the drive's constants, none randomised) as a :class:`TaskState`'s
+    ``plant`` for ``n`` environments: the model a controller may know."""
+    nominal = replace(cfg, plant=None, randomize=0.0, randomize_coefficients=0.0)
+    return _plant(nominal, None, n, device, dtype)
+
+
+def at_rest_state(cfg: TaskConfig, model: str, plant: tuple, mt_length: torch.Tensor) -> tuple:
+    """The undriven muscle ``plant`` (of ``model``) at rest at ``mt_length``
+    (N,) m, as an episode starts: its muscle state, drive state and tendon force (N,), N."""
+    m, coeffs, drive_params = plant
+    n = mt_length.shape[0]
+    drive, rest_coeffs, rest = cfg.drive.at_rest(m, n, coeffs, drive_params, mt_length.device, mt_length.dtype)
+    muscle, out = at_rest(mt_length, rest, m, get_model(model), rest_coeffs)
+    return muscle, drive, out.force
+
+
+def predict(
+    cfg: TaskConfig, model: str, muscle: MuscleState, drive_state, actions: torch.Tensor, mt_length, plant: tuple
+):
+    """The task's physics alone over H control steps from ``muscle`` and
+    ``drive_state``: what a model-predictive controller shoots through.
+
+    ``actions`` (H, N, action size), clipped to [0, 1] as :func:`step`
+    clips them; ``mt_length`` (H + 1, N) m at the control instants (the
+    length moves linearly between them); ``plant`` a :class:`TaskState`'s
+    plant (tensors, coefficients, drive constants, e.g.
+    :func:`nominal_plant`) of the muscle model named ``model``. Returns the
+    muscle and drive states after the last step and the tendon force (H, N),
+    N, at the end of each step. Differentiable in the actions, MT lengths
+    and plant where grad mode is on, as ``simulate`` is (each physics step's
+    solution carries the implicit function theorem's gradient)."""
+    m, coeffs, drive_params = plant
+    muscle_model = get_model(model)
+    forces = []
+    for k in range(actions.shape[0]):
+        muscle, drive_state, force, _ = _control_step(
+            muscle,
+            drive_state,
+            actions[k].clamp(0.0, 1.0),
+            mt_length[k],
+            mt_length[k + 1],
+            m,
+            coeffs,
+            drive_params,
+            muscle_model,
+            cfg.drive,
+            cfg.substeps,
+            cfg.physics_dt,
+            _eager_muscle,
+        )
+        forces.append(force)
+    return muscle, drive_state, torch.stack(forces)
 
 
 def _map(fn, n: int, *states):
