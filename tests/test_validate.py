@@ -4,6 +4,7 @@ import csv
 
 import numpy as np
 import pytest
+import torch
 
 from aflc_gym.harness import validate
 
@@ -81,6 +82,28 @@ def test_herzog_leonard_on_one_model(tmp_path, monkeypatch):
     rmse = [p for e, m, q, _, p, _ in exp.rows if q.startswith("rmse")]
     assert len(rmse) == 20 and all(0 < r < 15 for r in rmse)
     assert (tmp_path / "herzog_leonard.png").is_file()
+
+
+def test_vexats_static_fit_recovers_the_force_and_offset_it_was_made_with():
+    vp = validate.vexat.VexatParams.cat_soleus()
+    made = validate.dataclasses.replace(vp, max_isometric_force=31.0)
+    d = np.array([4e-3, -4e-3, 0.0])
+    lmt = torch.as_tensor(made.reference_mt_length() + 2.5e-3 + d)
+    f = validate.vexat.equilibrium(lmt, torch.ones(3, dtype=torch.float64), made)[1].tendon_force.numpy()
+    fitted, offset, rmse = validate._vexat_static_fit(list(zip(d, f)), vp)
+    assert fitted.max_isometric_force == pytest.approx(31.0, rel=1e-6)
+    assert offset == pytest.approx(2.5e-3, abs=1e-9) and rmse < 1e-6
+
+
+@pytest.mark.slow  # VEXAT over ten 3 s traces
+def test_vexat_runs_herzog_leonard_1997_as_the_hill_models_do(tmp_path, monkeypatch):
+    monkeypatch.setattr(validate, "HL_MODELS", ("vexat",))
+    exp = validate.herzog_leonard(tmp_path)
+    left = {q.split(", ")[1]: p for e, model, q, m, p, _ in exp.rows if q.startswith("force left")}
+    assert len(left) == 10 and all(abs(p) < 0.5 for p in left.values())  # measured: -2.8 to +4.8 N
+    rmse = [p for e, m, q, _, p, _ in exp.rows if q.startswith("rmse")]
+    assert len(rmse) == 20 and all(0 < r < 15 for r in rmse)
+    assert "vexat: f_o" in exp.tables[0]
 
 
 def test_herzog_leonard_2002_on_one_model(tmp_path, monkeypatch):

@@ -506,7 +506,11 @@ def tetanic(out: Path, progress=None) -> Experiment:
 
 
 #: Models driven with Herzog & Leonard's measured lengths, at their default coefficients.
-HL_MODELS = ("millard", "aflc1", "aflc2")
+#: The Hill models, and VEXAT (:mod:`aflc_gym.vexat`, its crossbridge and titin parameters the
+#: reference's defaults before its fits).
+HL_MODELS = ("millard", "aflc1", "aflc2", "vexat")
+#: Offsets of 0 mm from VEXAT's reference MT length searched by its static fit, m.
+HL_VEXAT_OFFSETS = np.arange(-0.02, 0.02 + 1e-9, 1e-4)
 HL_DT = 1e-3  # s, the uniform grid the digitized traces are put on
 HL_START = 1.0  # s: simulations start in the isometric hold before the ramps
 HL_END = 4.15  # s: the last time every digitized force trace reaches
@@ -524,6 +528,28 @@ def _on_grid(xy: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.interp(t, ux, uy)
 
 
+def _vexat_static_fit(iso, vp: vexat.VexatParams) -> tuple[vexat.VexatParams, float, float]:
+    """VEXAT's f_o and the offset of 0 mm from its reference MT length that fit the isometric
+    forces ``iso`` ((displacement m, force N) pairs) at activation 1, and the fit's RMSE (N).
+    Every force of the model is f_o times a function of the lengths, so for each offset of
+    :data:`HL_VEXAT_OFFSETS` f_o is the least-squares scale, and the offset of least RMSE is
+    taken (the Hill models' :func:`aflc_gym.fit` does not take VEXAT)."""
+    d = np.array([x for x, _ in iso])
+    f = np.array([y for _, y in iso])
+    lmt = vp.reference_mt_length() + HL_VEXAT_OFFSETS[:, None] + d[None]  # (offsets, points)
+    unit = dataclasses.replace(vp, max_isometric_force=1.0)
+    shape = vexat.equilibrium(torch.as_tensor(lmt.ravel()), torch.ones(lmt.size, dtype=torch.float64), unit)[1]
+    g = shape.tendon_force.numpy().reshape(lmt.shape)
+    scale = (g @ f) / (g * g).sum(1)
+    rmse = np.sqrt(((scale[:, None] * g - f) ** 2).mean(1))
+    best = int(np.argmin(rmse))
+    return (
+        dataclasses.replace(vp, max_isometric_force=float(scale[best])),
+        float(HL_VEXAT_OFFSETS[best]),
+        float(rmse[best]),
+    )
+
+
 def herzog_leonard(out: Path, progress=None) -> Experiment:
     """History dependence after isokinetic ramps: Herzog & Leonard 1997, Fig. 1A.
 
@@ -536,7 +562,10 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     isometric forces at −4, 0 (the dashed line, c11) and +4 mm. Then, as the
     AFLC paper's protocol does, each trace's activation is inverted from its
     own isometric hold just before the ramp (mean force over 1.3-1.5 s), and
-    each model is driven from 1.0 s with the measured length. Reported: RMSE
+    each model is driven from 1.0 s with the measured length (VEXAT's f_o
+    and offset by :func:`_vexat_static_fit`, its activations by its own
+    inverse; its crossbridge and titin parameters are its defaults, not
+    fitted to any of these data). Reported: RMSE
     during the ramp and during the hold after it, and the force left at the
     end relative to the isometric force at 0 mm (force depression after
     shortening, enhancement after stretching), measured beside predicted.
@@ -560,18 +589,29 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     exp = Experiment("herzog-leonard", SOURCES["fig_HerzogLeonard1997Fig1A_forces"])
     predicted = {}
     for model in HL_MODELS:
-        static = fitting.fit(
-            model,
-            [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]), activation=1.0)],
-            {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)},
-            params=params,
-        )
-        p, offset = static.params, static.values["length_offset"]
-        lmt = l_ref + offset + disp
-        act = inverse_activation(model, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
-        sim = simulate(model, lmt, np.tile(act, (len(t), 1)), dt=HL_DT, params=p).force.detach().numpy()
-        iso_model = equilibrium(model, l_ref + offset, act, params=p).force.numpy()
-        predicted[model] = (sim, iso_model, static, act)
+        if model == "vexat":
+            vp, offset, rmse = _vexat_static_fit(iso, vexat.VexatParams.cat_soleus())
+            lmt = vp.reference_mt_length() + offset + disp
+            act = vexat.inverse_activation(force[hold].mean(0), lmt[hold].mean(0), vp).numpy()
+            drive = torch.as_tensor(np.tile(act, (len(t), 1)))
+            sim = vexat.simulate(torch.as_tensor(lmt), drive, dt=HL_DT, params=vp).force.detach().numpy()
+            zero = torch.full((len(names),), vp.reference_mt_length() + offset, dtype=torch.float64)
+            iso_model = vexat.equilibrium(zero, torch.as_tensor(act), vp)[1].tendon_force.numpy()
+            fitted = (vp.max_isometric_force, offset, rmse)
+        else:
+            static = fitting.fit(
+                model,
+                [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]), activation=1.0)],
+                {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)},
+                params=params,
+            )
+            p, offset = static.params, static.values["length_offset"]
+            lmt = l_ref + offset + disp
+            act = inverse_activation(model, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
+            sim = simulate(model, lmt, np.tile(act, (len(t), 1)), dt=HL_DT, params=p).force.detach().numpy()
+            iso_model = equilibrium(model, l_ref + offset, act, params=p).force.numpy()
+            fitted = (static.values["max_isometric_force"], offset, static.rmse)
+        predicted[model] = (sim, iso_model, fitted, act)
         tick(f"herzog-leonard: {model}")
 
     end = t >= HL_END - 0.05
@@ -614,10 +654,11 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     lines.append(
         "\nFitted to the three isometric forces (activation 1): "
         + "; ".join(
-            f"{m}: f_o {st.values['max_isometric_force']:.1f} N, offset {1e3 * st.values['length_offset']:.1f} mm, "
-            f"RMSE {st.rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
-            for m, (_, _, st, a) in predicted.items()
+            f"{m}: f_o {fo:.1f} N, offset {1e3 * offset:.1f} mm, "
+            f"RMSE {rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
+            for m, (_, _, (fo, offset, rmse), a) in predicted.items()
         )
+        + ". vexat's crossbridge and titin parameters are the reference's defaults before its fits."
     )
     exp.tables.append("\n".join(lines))
 
@@ -799,8 +840,7 @@ KBR_SEGMENT = 512  # samples per Welch segment (1.95 Hz resolution)
 KBR_FIT_FROM = 3.0  # Hz: the paper's lower frequency limit for its fits (Fig. 3, dashed line)
 #: Tonic forces (N) of the simulated trials, covering Fig. 12's soleus range.
 KBR_TONIC_N = (1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 11.5)
-#: The Hill models, and VEXAT (:mod:`aflc_gym.vexat`, its parameters the reference's defaults before its fits).
-KBR_MODELS = (*HL_MODELS, "vexat")
+KBR_MODELS = HL_MODELS
 
 
 def _band_limited(rng, n: int, cutoff_hz: float, dt: float) -> np.ndarray:
