@@ -284,8 +284,9 @@ class MPC:
       step of ``step`` (excitation per unit of gradient).
 
     The defaults did best for their cost on training seed 1 among horizons
-    of 2-8 steps and 1-8 iterations: each iteration is a forward and a
-    backward pass of the horizon's physics.
+    of 2 and 3 steps, 2-4 iterations and first steps of 0.5 and 2 (each
+    iteration is a forward and a backward pass of the horizon's physics);
+    horizons up to 8 did no better in a first look on other seeds.
     """
 
     horizon: int = 2
@@ -354,6 +355,7 @@ class MPC:
         return plan[0].numpy()
 
     def _optimise(self, plan, lengths, targets, disturbance):
+        """``plan`` (horizon, N, planned values) after the gradient steps, within its bounds."""
         fo = self._cfg.params.max_isometric_force
         last_plan = last_grad = None
         for _ in range(self.iterations):
@@ -367,6 +369,8 @@ class MPC:
                 else:
                     s, y = plan - last_plan, grad - last_grad
                     sy = (s * y).sum(0)
+                    # Capped: where the gradient hardly changes along the last step (a flat
+                    # stretch of the force), the secant step would leave the bounds at once.
                     step = torch.where(sy > 0, (s * s).sum(0) / sy.clamp_min(1e-12), self.step).clamp(max=100.0)
                 last_plan, last_grad = plan, grad
                 plan = (plan - step * grad).clamp(self._low, 1.0)
