@@ -62,7 +62,7 @@ from aflc_gym.results import write_run
 import baselines
 
 CHECKPOINTS = [
-    Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "stim-ppo", "stim-ppo-stack4")
+    Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "sac", "stim-ppo", "stim-ppo-stack4")
 ]
 SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)
