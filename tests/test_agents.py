@@ -460,6 +460,21 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)
 
 
+def test_every_shipped_checkpoint_loads_and_acts_on_its_task():
+    for path in evaluate.CHECKPOINTS:
+        policy = evaluate.Learned(path)
+        config = (aflc_gym.envs.TaskConfig if policy.env == "force" else aflc_gym.envs.StimulationConfig)()
+        policy.reset(3, config)
+        action = policy(np.zeros((3, config.observation_size), np.float32))
+        assert action.shape == (3, len(config.drive.action_names)) and np.isfinite(action).all()
+    assert sorted(evaluate.Learned(p).name for p in evaluate.CHECKPOINTS) == [
+        "ppo",
+        "sac",
+        "stim-ppo",
+        "stim-ppo-stack4",
+    ]
+
+
 def test_two_runs_of_one_algorithm_are_told_apart_by_their_folders(tmp_path):
     for name in ("a", "b"):
         train.main(TINY + ["--total_timesteps", "128", "--out", str(tmp_path / name)])
