@@ -322,9 +322,9 @@ class MPC:
         k = torch.arange(self.horizon + 1, dtype=torch.float64)[:, None]
         lengths = here + velocity * cfg.control_dt * k
         previews = min(self.horizon, cfg.preview_steps)
-        targets = obs[:, at["target"] + 1 : at["target"] + 1 + previews].T * p.max_isometric_force
-        # Past the preview, the last previewed target is held.
-        targets = torch.cat([targets, targets[-1:].expand(self.horizon - previews, -1)])
+        seen = obs[:, at["target"] : at["target"] + 1 + previews].T * p.max_isometric_force  # now, and previewed
+        # Past the preview, the last target seen is held.
+        targets = torch.cat([seen[1:], seen[-1:].expand(self.horizon - previews, -1)])
         return lengths.float(), targets
 
     def __call__(self, obs):

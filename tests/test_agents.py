@@ -18,9 +18,9 @@ import evaluate
 import train
 
 
-def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVectorEnv):
+def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVectorEnv, **env_kwargs):
     """Track a constant target of ``level`` × the reachable force; mean |error| / f_o over the last half."""
-    env = env(n, episode_steps=steps)
+    env = env(n, episode_steps=steps, **env_kwargs)
     obs, _ = env.reset(seed=0)
     target = torch.full_like(env.state.target, level * env.state.target.max().item() / 0.8)
     env.state = env.state._replace(target=target)
@@ -44,6 +44,11 @@ def hold(controller, level=0.4, steps=200, n=4, env=aflc_gym.ForceTrackingVector
 )
 def test_feedback_controllers_hold_a_constant_target(controller, bound):
     assert hold(controller) < bound  # within 1 % of f_o once settled
+
+
+def test_the_mpc_plans_beyond_the_preview_on_the_last_target_seen():
+    assert hold(baselines.MPC(horizon=3), preview_steps=1) < 0.001
+    assert hold(baselines.MPC(), preview_steps=0) < 0.001
 
 
 @pytest.mark.parametrize("controller", [baselines.StimPID(), baselines.StimFeedforwardPI()])
