@@ -80,6 +80,31 @@ PLANTS = {
 }
 
 
+#: Each task's baselines, by name, in the order the tables list them (the oracle last: it is a bound).
+BASELINES = {
+    "force": {
+        c.name: c
+        for c in (
+            baselines.PID,
+            baselines.FeedforwardPI,
+            baselines.MPC,
+            baselines.Constant,
+            baselines.Zero,
+            baselines.OracleMPC,
+        )
+    },
+    "stimulation": {
+        c.name: c
+        for c in (
+            baselines.StimPID,
+            baselines.StimRecruitmentPID,
+            baselines.StimFeedforwardPI,
+            baselines.StimConstant,
+        )
+    },
+}
+
+
 class Learned:
     """A trained SB3 policy with its observation normaliser, fed the last
     ``frame_stack`` observations as SB3's ``VecFrameStack`` stacks them (zeros
@@ -501,6 +526,15 @@ def main(argv=None):
     )
     ap.add_argument("--no-baselines", action="store_true", help="evaluate only the checkpoints")
     ap.add_argument(
+        "--baselines",
+        nargs="+",
+        metavar="NAME",
+        default=None,
+        help="the baselines to run (default: every one of each task: "
+        + "; ".join(f"{env}: {' '.join(names)}" for env, names in BASELINES.items())
+        + "); the MPC rows cost most of the force suite's time",
+    )
+    ap.add_argument(
         "--resume",
         action="store_true",
         help="take the batches an earlier run in --out finished with the same settings (--out/rollouts), run the rest",
@@ -508,8 +542,23 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
+    if args.baselines is not None and args.no_baselines:
+        ap.error("--baselines and --no-baselines: give one")
     if not args.checkpoint and args.no_baselines:
         ap.error("nothing to evaluate: no --checkpoint and --no-baselines")
+    if args.baselines is not None:
+        known = {name for env in args.env for name in BASELINES[env]}
+        unknown = sorted(set(args.baselines) - known)
+        if unknown:
+            ap.error(
+                f"--baselines: {', '.join(unknown)}: not a baseline of --env {' '.join(args.env)} ({', '.join(sorted(known))})"
+            )
+    chosen = {
+        env: []
+        if args.no_baselines
+        else [make() for name, make in BASELINES[env].items() if args.baselines is None or name in args.baselines]
+        for env in BASELINES
+    }
     baselines.use_threads(ap, args.threads)
     if min(args.seeds) < 0:
         ap.error(f"--seeds must be non-negative integers, got {min(args.seeds)}")
@@ -542,6 +591,9 @@ def main(argv=None):
             ap.error(f"--env-kwargs for --env {env}: {e}")
     writable_dir(args.out)
     learned = [Learned(p) for p in args.checkpoint]
+    for env in args.env:
+        if not chosen[env] and not any(c.env == env for c in learned):
+            ap.error(f"nothing to evaluate on --env {env}: no checkpoint of it, and none of its baselines chosen")
     names = [c.name for c in learned]
     for c, path in zip(learned, args.checkpoint):
         if names.count(c.name) > 1:  # two runs of one algorithm: told apart by their folders
@@ -549,16 +601,7 @@ def main(argv=None):
     rows, start = [], time.perf_counter()
     try:
         if "force" in args.env:
-            controllers = [c for c in learned if c.env == "force"]
-            if not args.no_baselines:
-                controllers += [
-                    baselines.PID(),
-                    baselines.FeedforwardPI(),
-                    baselines.MPC(),
-                    baselines.Constant(),
-                    baselines.Zero(),
-                    baselines.OracleMPC(),
-                ]
+            controllers = [c for c in learned if c.env == "force"] + chosen["force"]
             rows += evaluate(
                 controllers,
                 tuple(args.seeds),
@@ -572,14 +615,7 @@ def main(argv=None):
                 **args.env_kwargs,
             )
         if "stimulation" in args.env:
-            controllers = [c for c in learned if c.env == "stimulation"]
-            if not args.no_baselines:
-                controllers += [
-                    baselines.StimPID(),
-                    baselines.StimRecruitmentPID(),
-                    baselines.StimFeedforwardPI(),
-                    baselines.StimConstant(),
-                ]
+            controllers = [c for c in learned if c.env == "stimulation"] + chosen["stimulation"]
             rows += evaluate_stimulation(
                 controllers,
                 tuple(args.seeds),

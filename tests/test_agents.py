@@ -465,6 +465,21 @@ def test_evaluate_command_line_chooses_the_suite_and_shows_progress(tmp_path, ca
     assert titles and all("seed 5" in t and "millard-variant plant" in t for t in titles)
 
 
+def test_evaluate_runs_the_baselines_it_is_given(tmp_path, capsys):
+    flags = ["--checkpoint", "--env", "force", "--seeds", "5", "--episodes", "1", "--plants", "default"]
+    flags += ["--displacements", "0", "--targets", "step", "--out", str(tmp_path)]
+    rows = evaluate.main(flags + ["--baselines", "zero", "pid", "--env-kwargs", '{"episode_steps": 10}'])
+    assert [r[1] for r in rows] == ["pid", "zero"]  # in the tables' order
+    for extra, message in (
+        (["--baselines", "stim-pid"], "not a baseline of --env force"),
+        (["--baselines", "pid", "--no-baselines"], "give one"),
+        (["--env", "force", "stimulation", "--baselines", "pid"], "nothing to evaluate on --env stimulation"),
+    ):
+        with pytest.raises(SystemExit):
+            evaluate.main(flags + extra)
+        assert message in capsys.readouterr().err
+
+
 def test_every_shipped_checkpoint_loads_and_acts_on_its_task():
     for path in evaluate.CHECKPOINTS:
         policy = evaluate.Learned(path)
