@@ -296,10 +296,14 @@ class MPC:
 
     def reset(self, n, config, episodes=None):
         self._cfg, self._at, self._t = config, config.observation_layout, 0
-        self._model, self._known = config.model, (config.params, config.coefficients)
-        self._plant = task.nominal_plant(config, n, "cpu")
+        self._model, self._known, self._plant = self._planned_muscle(n, config, episodes)
         # Excitation below the minimum activation acts as the minimum, and has no gradient.
         self._low = config.params.minimum_activation
+
+    def _planned_muscle(self, n, config, episodes):
+        """The muscle planned on: its model's name, its (params, coefficients) and its plant
+        (:func:`~aflc_gym.envs.task.predict`'s); here the task's own."""
+        return config.model, (config.params, config.coefficients), task.nominal_plant(config, n, "cpu")
 
     def _feedforward(self, targets, lengths):
         """(steps, N, 1) excitations that hold ``targets`` (steps, N) N at ``lengths`` (steps, N) m
@@ -391,10 +395,12 @@ class OracleMPC(MPC):
     def reset(self, n, config, episodes=None):
         if episodes is None:
             raise ValueError("OracleMPC needs the episodes it controls: reset(n, config, episodes)")
-        super().reset(n, config)
-        plant = config.plant_spec
         self._episodes = episodes
-        self._model, self._known, self._plant = plant.model, (plant.params, plant.coefficients), episodes.plant
+        super().reset(n, config, episodes)
+
+    def _planned_muscle(self, n, config, episodes):
+        plant = config.plant_spec
+        return plant.model, (plant.params, plant.coefficients), episodes.plant
 
     def _start(self, mt_length):
         e = self._episodes
