@@ -22,7 +22,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from .models import MAX_NEWTON_ITERATIONS, activation_steps
+from .models import COMPILED_NEWTON_ITERATIONS, activation_steps
 
 __all__ = [
     "DRIVES",
@@ -269,7 +269,7 @@ DRIVES = {
         _excitation_control,
         _excitation_steps,
         lambda action: action[:, 0] * action[:, 0],
-        MAX_NEWTON_ITERATIONS,
+        COMPILED_NEWTON_ITERATIONS,
     ),
     # A pulse steps the activation input within a physics step, and with the
     # MT length moving the fiber crosses the force-velocity knee: from the

@@ -69,10 +69,20 @@ Tensor = torch.Tensor
 NEWTON_ITERATIONS = 2
 #: Under random excitations or pulse trains, whose activation changes
 #: faster than the predictor assumes, 2 iterations leave residuals above
-#: NEWTON_TOLERANCE in 13-28 % of steps and 4 in ~0.01 %: :func:`muscle_step`
-#: iterates up to this many times while any entry is unconverged, and the
-#: compiled paths (:func:`newton_step`) always do.
-MAX_NEWTON_ITERATIONS = 4
+#: NEWTON_TOLERANCE in 13-28 % of steps and 4 in ~0.01 %: the compiled
+#: steps (:func:`newton_step`) take this many, and their environments
+#: still unconverged run again eagerly.
+COMPILED_NEWTON_ITERATIONS = 4
+#: :func:`muscle_step` iterates while any entry is unconverged, up to this
+#: many times, before it solves the rest on a bracket. An iteration of the
+#: whole batch costs a few tensor operations; the bracket, on even one
+#: entry, a subset of every tensor and ~6 rounds. With 4, a batch of
+#: hundreds went to the bracket at nearly every physics step under a rate
+#: PID's unfused pulse trains (each such entry needed 5-6 iterations where
+#: its fiber velocity changed sign); with 8, at ~6 % of them, and stepping
+#: was 1.5-2x faster (``agents/evaluate.py``'s stimulation batch; ~1.6x for
+#: 1024 force envs under random actions; no slower at 64 or 8192).
+MAX_NEWTON_ITERATIONS = 8
 #: Newton has converged when the residual before its last update is below
 #: this (units of f_o): the last update then leaves ~10 × its square, ~1e-5.
 #: Entries still above it go to the bracketed solve: there Newton cycles
@@ -756,7 +766,7 @@ def newton_step(
     m: MuscleTensors,
     model: Model,
     coeffs: dict,
-    iterations: int = MAX_NEWTON_ITERATIONS,
+    iterations: int = COMPILED_NEWTON_ITERATIONS,
 ) -> tuple[MuscleState, StepOutput]:
     """One step of ``dt`` s with all ``iterations`` Newton iterations (at
     least ``NEWTON_ITERATIONS``) and no branch on the data, for torch.compile;

@@ -279,8 +279,10 @@ def test_out_carries_gradients_and_refuses_what_it_cannot_hold(soleus):
 def test_bracketed_steps_have_exact_gradients(soleus, monkeypatch):
     """Gradients through the steps that needed the bracketed solve match
     finite differences (the implicit-function derivative), step by step
-    (the windowed solve's are tested in test_solver)."""
+    (the windowed solve's are tested in test_solver). With Newton capped at
+    its fixed iterations, many steps of this trial go to the bracket."""
     monkeypatch.setattr(simulation, "windowed", lambda n: False)
+    monkeypatch.setattr(models, "MAX_NEWTON_ITERATIONS", models.NEWTON_ITERATIONS)
     bracketed = []
     solve = models._bracketed
     monkeypatch.setattr(models, "_bracketed", lambda *a: bracketed.append(1) or solve(*a))

@@ -237,7 +237,7 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
     stepped = task._stepped_muscle(task._loop)
     model = task.get_model(env.config.plant_spec.model)
     own = drives.DRIVES["stimulation"]
-    fewer = dataclasses.replace(own, newton_iterations=models.MAX_NEWTON_ITERATIONS)
+    fewer = dataclasses.replace(own, newton_iterations=models.COMPILED_NEWTON_ITERATIONS)
     unconverged = {own.newton_iterations: 0, fewer.newton_iterations: 0}
     for _ in range(60):
         action = torch.from_numpy(controller(obs.numpy()))
@@ -248,8 +248,8 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
             )
         monkeypatch.setitem(drives.DRIVES, "stimulation", own)
         obs, *_ = env.step(action)
-    assert own.newton_iterations > models.MAX_NEWTON_ITERATIONS
-    assert unconverged[models.MAX_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])
+    assert own.newton_iterations > models.COMPILED_NEWTON_ITERATIONS
+    assert unconverged[models.COMPILED_NEWTON_ITERATIONS] > 5 * max(1, unconverged[own.newton_iterations])
 
 
 def _env_trial(cfg, n, steps, seed=0):
