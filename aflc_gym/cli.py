@@ -21,6 +21,10 @@ _COMMANDS = {
         "aflc_gym.harness.fatigue",
         "fit the stimulation task's evoked-fatigue preset to Ding et al. 2003's model",
     ),
+    "fit-vexat": (
+        "aflc_gym.harness.vexat_fit",
+        "fit VEXAT's titin-actin bond to Herzog & Leonard 2002 Fig. 7B (its hl2002 preset)",
+    ),
     "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
     "warmup": ("aflc_gym.warmup", "compile, once, the compiled env steps a configuration uses (backend='compile')"),
 }

@@ -69,9 +69,19 @@ __all__ = [
     "inverse_activation",
     "simulate",
     "TENDONS",
+    "PRESETS",
 ]
 
 TENDONS = ("elastic", "rigid")
+
+#: Fitted parameter sets, as keywords of :meth:`VexatParams.cat_soleus`:
+#:
+#: - ``"hl2002"``: the titin-actin bond (the PEVK bond point Q and its damping
+#:   at full activation β̃_1,A) fitted to Herzog & Leonard 2002 Fig. 7B's 9 mm
+#:   stretch (REAL recordings, cat soleus), as the reference fits it, to the
+#:   force above the isometric one (``aflc-gym fit-vexat`` makes it; a fit to
+#:   these data). Q is on its search bound, half its default.
+PRESETS = {"hl2002": {"titin_bond_point": 0.25, "active_bond_damping": 50.27}}
 
 # Filament geometry of the cat soleus, as fractions of l_opt (a sarcomere of
 # 2.425 µm at the optimum; VEXAT-NOTES §3.1, derived there from the active
@@ -140,7 +150,7 @@ class VexatParams:
     low_activation_threshold: float | torch.Tensor = 0.05
     #: Q: where in PEVK titin binds to actin (0: the IgP end, 1: the IgD end);
     #: the reference's default before it fits it to Herzog & Leonard 2002.
-    titin_bond_point: float = 0.5
+    titin_bond_point: float | torch.Tensor = 0.5
     #: β̃_1,P and β̃_1,A: damping of the titin-actin bond, passive and at full
     #: activation (the latter the reference's default before its fit).
     passive_bond_damping: float | torch.Tensor = 0.1
@@ -179,7 +189,7 @@ class VexatParams:
                 raise ValueError(f"VexatParams.{f.name} must be a finite float or (N,) tensor, {where}; got {value!r}")
 
     @classmethod
-    def cat_soleus(cls, tendon: str = "elastic", **overrides) -> "VexatParams":
+    def cat_soleus(cls, tendon: str = "elastic", /, **overrides) -> "VexatParams":
         """The reference's cat soleus; the rigid tendon's passive curve is its own."""
         _state_size(tendon)  # refuses an unknown tendon
         kw: dict = {"passive_strain_at_one": 0.3677 if tendon == "elastic" else 0.4214}
@@ -224,7 +234,7 @@ class VexatParams:
         return _bank(self._curve_constants(), torch.device(device), dtype)
 
     @property
-    def titin_shares(self) -> tuple[float, float]:
+    def titin_shares(self) -> tuple[float | torch.Tensor, float | torch.Tensor]:
         """Each titin segment's share of titin's stretch (they sum to 1).
 
         Segment 1 is IgP and the fraction Q of PEVK, segment 2 the rest of
@@ -295,12 +305,15 @@ def _p(params: VexatParams, name: str, like: torch.Tensor) -> torch.Tensor | flo
     return value.to(device=like.device, dtype=like.dtype) if isinstance(value, torch.Tensor) else value
 
 
-def _titin_slack(p: VexatParams) -> tuple[float, float]:
-    """Segment lengths at l̃ = 1, where titin is slack: titin spans the
-    half-sarcomere from T12 to the tip of myosin, shared as the stretch is."""
+def _titin(p: VexatParams, like: torch.Tensor):
+    """Each titin segment's share of titin's stretch, and its length at l̃ = 1,
+    where titin is slack (titin spans the half-sarcomere from T12 to the tip
+    of myosin, shared as the stretch is): (w1, w2, slack1, slack2), tensors
+    in ``like``'s dtype where the bond point is a tensor."""
     span = 0.5 - T12 - HALF_MYOSIN
     w1, w2 = p.titin_shares
-    return w1 * span, w2 * span
+    out = (w1, w2, w1 * span, w2 * span)
+    return tuple(x.to(device=like.device, dtype=like.dtype) if isinstance(x, torch.Tensor) else x for x in out)
 
 
 def derivative(
@@ -369,8 +382,7 @@ def _evaluate(state, path_length, path_velocity, a, params: VexatParams, tendon:
         fiber = torch.sqrt(along * along + height * height)
     along = torch.sqrt((fiber * fiber - height * height).clamp_min(1e-12))
     cos = along / fiber
-    w1, w2 = params.titin_shares
-    slack1, slack2 = _titin_slack(params)
+    w1, w2, slack1, slack2 = _titin(params, like)
     titin2 = fiber * 0.5 - titin1 - (T12 + HALF_MYOSIN)
     tendon_length = (path_length - lopt * along) / ls
     slide_norm = 2.0 * v_slide / vmax  # v̂_a: the fibre's sliding velocity, v_max
@@ -504,8 +516,7 @@ def equilibrium(
     # From the Hill model's balance (bisection between a slack and a taut
     # tendon), the XE at its isometric strain and titin at rest.
     fiber = _hill_fiber_length(path_length, activation, params, height)
-    slack1, _ = _titin_slack(params)
-    w1, _ = params.titin_shares
+    w1, _, slack1, _ = _titin(params, like)
     titin1 = slack1 + w1 * (fiber - 1.0) * 0.5
     strain = torch.ones_like(fiber) / _p(params, "crossbridge_stiffness", like)
     zero = torch.zeros_like(fiber)

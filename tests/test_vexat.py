@@ -217,3 +217,30 @@ def test_reference_length_puts_the_fibre_at_optimum_and_needs_one_muscle():
     assert lmt == pytest.approx(float(path_lengths(p, [1.0], tendon_strain=0.03)), rel=1e-12)
     with pytest.raises(ValueError, match="single muscle"):
         vexat.VexatParams(optimal_fiber_length=torch.tensor([0.04, 0.05])).reference_mt_length()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_a_batch_can_mix_titin_bond_points(dtype):
+    # The bond point Q sets the titin segments' shares; as an (N,) tensor each muscle gets its own,
+    # in the state's dtype, as with a float per muscle run alone.
+    p = params("elastic")
+    t = torch.arange(300, dtype=torch.float64)[:, None] * 1e-3
+    lmt = (p.reference_mt_length() + 3e-3 * torch.clamp((t - 0.1) * 10, 0, 1)).expand(-1, 3).to(dtype)
+    act = torch.full_like(lmt, 0.8)
+    points = [0.2, 0.5, 0.9]
+    batch = vexat.simulate(
+        lmt, act, dt=1e-3, params=vexat.VexatParams.cat_soleus(titin_bond_point=torch.tensor(points))
+    )
+    assert batch.force.dtype == dtype
+    forces = []
+    for i, q in enumerate(points):
+        alone = vexat.simulate(lmt[:, i], act[:, i], dt=1e-3, params=vexat.VexatParams.cat_soleus(titin_bond_point=q))
+        forces.append(float(alone.force[-1]))
+        torch.testing.assert_close(batch.force[:, i], alone.force, rtol=1e-5, atol=1e-4)
+    assert forces[2] > forces[0] + 1.0  # the stretch's force depends on Q: the comparison is not of equals
+
+
+def test_the_hl2002_preset_is_a_set_of_valid_parameters():
+    fitted = vexat.VexatParams.cat_soleus(**vexat.PRESETS["hl2002"])
+    assert fitted.titin_bond_point == vexat.PRESETS["hl2002"]["titin_bond_point"]
+    assert fitted.crossbridge_stiffness == vexat.VexatParams.cat_soleus().crossbridge_stiffness

@@ -505,10 +505,13 @@ def tetanic(out: Path, progress=None) -> Experiment:
     return exp
 
 
-#: Models driven with Herzog & Leonard's measured lengths, at their default coefficients.
-#: The Hill models, and VEXAT (:mod:`aflc_gym.vexat`, its crossbridge and titin parameters the
-#: reference's defaults before its fits).
-HL_MODELS = ("millard", "aflc1", "aflc2", "vexat")
+#: VEXAT (:mod:`aflc_gym.vexat`) as the experiments run it: with its crossbridge and titin
+#: parameters the reference's defaults before its fits, and with its titin-actin bond
+#: fitted to Herzog & Leonard 2002's 9 mm stretch (``aflc-gym fit-vexat``).
+VEXAT_VARIANTS = {"vexat": {}, "vexat-hl2002": vexat.PRESETS["hl2002"]}
+#: Models driven with Herzog & Leonard's measured lengths, at their default coefficients:
+#: the Hill models and the VEXAT variants.
+HL_MODELS = ("millard", "aflc1", "aflc2", *VEXAT_VARIANTS)
 #: Offsets of 0 mm from VEXAT's reference MT length searched by its static fit, m.
 HL_VEXAT_OFFSETS = np.arange(-0.02, 0.02 + 1e-9, 1e-4)
 HL_DT = 1e-3  # s, the uniform grid the digitized traces are put on
@@ -589,8 +592,8 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     exp = Experiment("herzog-leonard", SOURCES["fig_HerzogLeonard1997Fig1A_forces"])
     predicted = {}
     for model in HL_MODELS:
-        if model == "vexat":
-            vp, offset, rmse = _vexat_static_fit(iso, vexat.VexatParams.cat_soleus())
+        if model in VEXAT_VARIANTS:
+            vp, offset, rmse = _vexat_static_fit(iso, vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model]))
             lmt = vp.reference_mt_length() + offset + disp
             act = vexat.inverse_activation(force[hold].mean(0), lmt[hold].mean(0), vp).numpy()
             drive = torch.as_tensor(np.tile(act, (len(t), 1)))
@@ -658,7 +661,8 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
             f"RMSE {rmse:.2f} N, activations inverted from the holds {a.min():.3f}-{a.max():.3f}"
             for m, (_, _, (fo, offset, rmse), a) in predicted.items()
         )
-        + ". vexat's crossbridge and titin parameters are the reference's defaults before its fits."
+        + ". vexat's crossbridge and titin parameters are the reference's defaults before its fits; "
+        "vexat-hl2002's titin-actin bond is fitted to Herzog & Leonard 2002's 9 mm stretch (aflc-gym fit-vexat)."
     )
     exp.tables.append("\n".join(lines))
 
@@ -686,7 +690,7 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
 #: (VEXAT-NOTES §4.2).
 HL2_FILE = "dataHerzogLeonard2002Figure7B"
 HL2_TRIALS = {"F51": 0, "F52": 0, "F53": 3, "F55": 6, "F57": 9, "F58": None}
-HL2_MODELS = ("millard", "aflc1", "aflc2", "vexat")
+HL2_MODELS = HL_MODELS
 #: 2 ms: at 1 ms the table is the same to its printed digits, in twice the time.
 HL2_DT = 2e-3
 HL2_DEACTIVATION = 8.60
@@ -745,7 +749,9 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
     Three active stretches at 9 mm/s, of 3, 6 and 9 mm, all ending at +9 mm,
     against the isometric force at +9 mm; and a passive stretch. Each model,
     with its default parameters (no fit: VEXAT's crossbridge and titin
-    parameters are the reference's defaults before its fits), starts at
+    parameters are the reference's defaults before its fits; but
+    ``vexat-hl2002``, whose titin-actin bond is fitted to the 9 mm stretch,
+    :mod:`~aflc_gym.harness.vexat_fit`), starts at
     rest and unstimulated with its fibre at 0.9607 l_opt at 0 mm (the
     reference's choice), is driven by the trials' lengths as clean ramps
     (:func:`_hl2_ramps`) and by one activation from the recorded
@@ -782,8 +788,8 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
     exp = Experiment("herzog-leonard-2002", SOURCES[HL2_FILE])
     predicted = {}
     for model in HL2_MODELS:
-        if model == "vexat":
-            vp = vexat.VexatParams.cat_soleus()
+        if model in VEXAT_VARIANTS:
+            vp = vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model])
             sim = vexat.simulate(_hl2_path(vp, disp), torch.as_tensor(drive), dt=HL2_DT, params=vp)
         else:
             mp = MuscleParams.cat_soleus()
@@ -802,8 +808,9 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
         "Herzog & Leonard 2002 Fig. 7B (REAL recordings, cat soleus): active stretches at 9 mm/s ending at +9 mm; "
         "residual force enhancement (RFE: force 0.75-0.25 s before deactivation minus the isometric trial's at "
         "+9 mm), passive force enhancement (PFE: the last second, minus the isometric trial's) and peak force, N. "
-        "Every model with its default parameters, not fitted to these data; vexat's crossbridge and titin "
-        "parameters are the reference's defaults before its fits\n",
+        "Every model with its default parameters, not fitted to these data (vexat's crossbridge and titin "
+        "parameters are the reference's defaults before its fits), but vexat-hl2002: its titin-actin bond is "
+        "FITTED to the 9 mm stretch (aflc-gym fit-vexat), so its 9 mm row is a fit\n",
         "| stretch | measured: RFE / PFE / peak | " + " | ".join(f"{m}: RFE / PFE / peak" for m in HL2_MODELS) + " |",
         "|---|---|" + "---|" * len(HL2_MODELS),
     ]
@@ -840,7 +847,9 @@ KBR_SEGMENT = 512  # samples per Welch segment (1.95 Hz resolution)
 KBR_FIT_FROM = 3.0  # Hz: the paper's lower frequency limit for its fits (Fig. 3, dashed line)
 #: Tonic forces (N) of the simulated trials, covering Fig. 12's soleus range.
 KBR_TONIC_N = (1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 11.5)
-KBR_MODELS = HL_MODELS
+#: Kirsch's perturbations measure the crossbridges' impedance, which the hl2002 preset's fit does not
+#: target: VEXAT runs with its defaults.
+KBR_MODELS = ("millard", "aflc1", "aflc2", "vexat")
 
 
 def _band_limited(rng, n: int, cutoff_hz: float, dt: float) -> np.ndarray:
