@@ -23,7 +23,7 @@ _COMMANDS = {
     ),
     "fit-vexat": (
         "aflc_gym.harness.vexat_fit",
-        "fit VEXAT's titin-actin bond to Herzog & Leonard 2002 Fig. 7B (its hl2002 preset)",
+        "fit VEXAT to Kirsch et al. 1994 and Herzog & Leonard 2002 through simulation (its fitted preset)",
     ),
     "fit-many": ("aflc_gym.population", "fit a model to many data sets, one Ray task each (needs .[ray])"),
     "warmup": ("aflc_gym.warmup", "compile, once, the compiled env steps a configuration uses (backend='compile')"),

@@ -76,12 +76,20 @@ TENDONS = ("elastic", "rigid")
 
 #: Fitted parameter sets, as keywords of :meth:`VexatParams.cat_soleus`:
 #:
-#: - ``"hl2002"``: the titin-actin bond (the PEVK bond point Q and its damping
-#:   at full activation β̃_1,A) fitted to Herzog & Leonard 2002 Fig. 7B's 9 mm
-#:   stretch (REAL recordings, cat soleus), as the reference fits it, to the
-#:   force above the isometric one (``aflc-gym fit-vexat`` makes it; a fit to
-#:   these data). Q is on its search bound, half its default.
-PRESETS = {"hl2002": {"titin_bond_point": 0.25, "active_bond_damping": 50.27}}
+#: - ``"fitted"``: fitted through simulation to REAL cat-soleus data, as the
+#:   reference fits its own (``aflc-gym fit-vexat`` makes it; a fit to these
+#:   data): the crossbridge stiffness and damping to Kirsch, Boskov & Rymer
+#:   1994 Fig. 12 at one force, then the titin-actin bond (the PEVK bond point
+#:   Q and its damping at full activation) to Herzog & Leonard 2002 Fig. 7B's
+#:   9 mm stretch, to the force above the isometric one.
+PRESETS: dict[str, dict[str, float]] = {
+    "fitted": {
+        "crossbridge_stiffness": 48.74,
+        "crossbridge_damping": 0.3757,
+        "titin_bond_point": 0.25,
+        "active_bond_damping": 50.27,
+    }
+}
 
 # Filament geometry of the cat soleus, as fractions of l_opt (a sarcomere of
 # 2.425 µm at the optimum; VEXAT-NOTES §3.1, derived there from the active

@@ -240,7 +240,8 @@ def test_a_batch_can_mix_titin_bond_points(dtype):
     assert forces[2] > forces[0] + 1.0  # the stretch's force depends on Q: the comparison is not of equals
 
 
-def test_the_hl2002_preset_is_a_set_of_valid_parameters():
-    fitted = vexat.VexatParams.cat_soleus(**vexat.PRESETS["hl2002"])
-    assert fitted.titin_bond_point == vexat.PRESETS["hl2002"]["titin_bond_point"]
-    assert fitted.crossbridge_stiffness == vexat.VexatParams.cat_soleus().crossbridge_stiffness
+def test_the_fitted_preset_is_a_set_of_valid_parameters():
+    preset = vexat.PRESETS["fitted"]
+    fitted = vexat.VexatParams.cat_soleus(**preset)
+    assert all(getattr(fitted, k) == x for k, x in preset.items())
+    assert fitted.sliding_time_constant == vexat.VexatParams.cat_soleus().sliding_time_constant

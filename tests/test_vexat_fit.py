@@ -1,4 +1,4 @@
-"""aflc-gym fit-vexat: the titin-actin bond fitted to Herzog & Leonard 2002's 9 mm stretch."""
+"""aflc-gym fit-vexat: VEXAT fitted through simulation to Kirsch et al. 1994 and Herzog & Leonard 2002."""
 
 import json
 
@@ -31,9 +31,9 @@ def test_the_fit_searches_one_quantity_after_the_other_and_flags_a_bound(monkeyp
     assert all(np.all(c["titin_bond_point"] == 0.25) for c in calls[vexat_fit.ROUNDS :])  # Q held once found
 
 
-@pytest.mark.slow  # 4 batched VEXAT simulations of 4300 steps, about 2.5 minutes
+@pytest.mark.slow  # batched VEXAT simulations: 3 of 4000 steps, 5 of 4300; about 4 minutes
 def test_fit_vexat_reproduces_the_shipped_preset(tmp_path, capsys):
     assert vexat_fit.main(["--out", str(tmp_path)]) == 0
-    preset = ", ".join(f'"{k}": {x:.4g}' for k, x in vexat.PRESETS["hl2002"].items())
-    assert f"vexat.PRESETS['hl2002'] = {{{preset}}}" in capsys.readouterr().out
+    preset = ", ".join(f'"{k}": {x:.4g}' for k, x in vexat.PRESETS["fitted"].items())
+    assert f"vexat.PRESETS['fitted'] = {{{preset}}}" in capsys.readouterr().out
     assert json.loads((tmp_path / "run.json").read_text())["tables"] == ["vexat_fit"]

@@ -506,9 +506,9 @@ def tetanic(out: Path, progress=None) -> Experiment:
 
 
 #: VEXAT (:mod:`aflc_gym.vexat`) as the experiments run it: with its crossbridge and titin
-#: parameters the reference's defaults before its fits, and with its titin-actin bond
-#: fitted to Herzog & Leonard 2002's 9 mm stretch (``aflc-gym fit-vexat``).
-VEXAT_VARIANTS = {"vexat": {}, "vexat-hl2002": vexat.PRESETS["hl2002"]}
+#: parameters the reference's defaults before its fits, and with them fitted through
+#: simulation to Kirsch et al. 1994 and Herzog & Leonard 2002 (``aflc-gym fit-vexat``).
+VEXAT_VARIANTS = {"vexat": {}, "vexat-fitted": vexat.PRESETS["fitted"]}
 #: Models driven with Herzog & Leonard's measured lengths, at their default coefficients:
 #: the Hill models and the VEXAT variants.
 HL_MODELS = ("millard", "aflc1", "aflc2", *VEXAT_VARIANTS)
@@ -662,7 +662,7 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
             for m, (_, _, (fo, offset, rmse), a) in predicted.items()
         )
         + ". vexat's crossbridge and titin parameters are the reference's defaults before its fits; "
-        "vexat-hl2002's titin-actin bond is fitted to Herzog & Leonard 2002's 9 mm stretch (aflc-gym fit-vexat)."
+        "vexat-fitted's are fitted to Kirsch et al. 1994 and Herzog & Leonard 2002 (aflc-gym fit-vexat)."
     )
     exp.tables.append("\n".join(lines))
 
@@ -750,7 +750,7 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
     against the isometric force at +9 mm; and a passive stretch. Each model,
     with its default parameters (no fit: VEXAT's crossbridge and titin
     parameters are the reference's defaults before its fits; but
-    ``vexat-hl2002``, whose titin-actin bond is fitted to the 9 mm stretch,
+    ``vexat-fitted``, whose titin-actin bond is fitted to the 9 mm stretch,
     :mod:`~aflc_gym.harness.vexat_fit`), starts at
     rest and unstimulated with its fibre at 0.9607 l_opt at 0 mm (the
     reference's choice), is driven by the trials' lengths as clean ramps
@@ -809,8 +809,9 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
         "residual force enhancement (RFE: force 0.75-0.25 s before deactivation minus the isometric trial's at "
         "+9 mm), passive force enhancement (PFE: the last second, minus the isometric trial's) and peak force, N. "
         "Every model with its default parameters, not fitted to these data (vexat's crossbridge and titin "
-        "parameters are the reference's defaults before its fits), but vexat-hl2002: its titin-actin bond is "
-        "FITTED to the 9 mm stretch (aflc-gym fit-vexat), so its 9 mm row is a fit\n",
+        "parameters are the reference's defaults before its fits), but vexat-fitted: its titin-actin bond is "
+        "FITTED to the 9 mm stretch (and its crossbridges to Kirsch et al. 1994; aflc-gym fit-vexat), so its "
+        "9 mm row is a fit\n",
         "| stretch | measured: RFE / PFE / peak | " + " | ".join(f"{m}: RFE / PFE / peak" for m in HL2_MODELS) + " |",
         "|---|---|" + "---|" * len(HL2_MODELS),
     ]
@@ -847,9 +848,7 @@ KBR_SEGMENT = 512  # samples per Welch segment (1.95 Hz resolution)
 KBR_FIT_FROM = 3.0  # Hz: the paper's lower frequency limit for its fits (Fig. 3, dashed line)
 #: Tonic forces (N) of the simulated trials, covering Fig. 12's soleus range.
 KBR_TONIC_N = (1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 11.5)
-#: Kirsch's perturbations measure the crossbridges' impedance, which the hl2002 preset's fit does not
-#: target: VEXAT runs with its defaults.
-KBR_MODELS = ("millard", "aflc1", "aflc2", "vexat")
+KBR_MODELS = HL_MODELS
 
 
 def _band_limited(rng, n: int, cutoff_hz: float, dt: float) -> np.ndarray:
@@ -874,6 +873,20 @@ def _welch(x: np.ndarray, y: np.ndarray, dt: float, segment: int):
         fy = np.fft.rfft((ys - ys.mean(0)) * window, axis=0)
         sxx, syy, sxy = sxx + np.abs(fx) ** 2, syy + np.abs(fy) ** 2, sxy + np.conj(fx) * fy
     return np.fft.rfftfreq(segment, dt), sxy / sxx, np.abs(sxy) ** 2 / (sxx * syy)
+
+
+def _kirsch_shapes(n: int) -> dict[float, np.ndarray]:
+    """The perturbations' shapes (peak 1) of ``n`` samples, per bandwidth (fixed seed)."""
+    rng = np.random.default_rng(1994)
+    return {bw: _band_limited(rng, n, bw, KBR_DT) for bw in KBR_BANDWIDTHS}
+
+
+def _spring_damper(freq: np.ndarray, H: np.ndarray, bandwidth: float) -> tuple[float, float]:
+    """K (N/mm) and B (N s/mm) of K + jωB fitted by least squares to the response ``H``
+    (N/mm, at ``freq``, Hz) from :data:`KBR_FIT_FROM` to ``bandwidth``."""
+    band = (freq >= KBR_FIT_FROM) & (freq <= bandwidth)
+    w = 2 * np.pi * freq[band]
+    return float(H[band].real.mean()), float((w * H[band].imag).sum() / (w * w).sum())
 
 
 def kirsch(out: Path, progress=None) -> Experiment:
@@ -913,8 +926,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
     params = MuscleParams.cat_soleus()
     l_ref = params.reference_mt_length()
     n = round(KBR_SECONDS / KBR_DT) + 1
-    rng = np.random.default_rng(1994)
-    shapes = {bw: _band_limited(rng, n, bw, KBR_DT) for bw in KBR_BANDWIDTHS}
+    shapes = _kirsch_shapes(n)
     levels = np.array(KBR_TONIC_N)
     columns = [(bw, f) for bw in KBR_BANDWIDTHS for f in levels]
     disp = np.stack([KBR_AMPLITUDE * shapes[bw] for bw, _ in columns], 1)  # (T, C) m
@@ -923,8 +935,8 @@ def kirsch(out: Path, progress=None) -> Experiment:
     results = {}
     tonic = np.array([f for _, f in columns])
     for model in KBR_MODELS:
-        if model == "vexat":
-            vp = vexat.VexatParams.cat_soleus()
+        if model in VEXAT_VARIANTS:
+            vp = vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model])
             v_ref = vp.reference_mt_length()
             act = vexat.inverse_activation(tonic, np.full(len(columns), v_ref), vp).numpy()
             sim = vexat.simulate(
@@ -935,11 +947,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
             sim = simulate(model, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=params)
         force = sim.force.detach().numpy()
         freq, H, coh = _welch(1e3 * disp[keep], force[keep], KBR_DT, KBR_SEGMENT)  # H in N/mm
-        fits = []
-        for c, (bw, _) in enumerate(columns):
-            band = (freq >= KBR_FIT_FROM) & (freq <= bw)
-            w = 2 * np.pi * freq[band]
-            fits.append((float(H[band, c].real.mean()), float((w * H[band, c].imag).sum() / (w * w).sum())))
+        fits = [_spring_damper(freq, H[:, c], bw) for c, (bw, _) in enumerate(columns)]
         results[model] = (freq, H, coh, fits, force[keep].mean(0))
         tick(f"kirsch: {model}")
 
