@@ -750,7 +750,8 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
     against the isometric force at +9 mm; and a passive stretch. Each model,
     with its default parameters (no fit: VEXAT's crossbridge and titin
     parameters are the reference's defaults before its fits; but
-    ``vexat-fitted``, whose titin-actin bond is fitted to the 9 mm stretch,
+    ``vexat-fitted``, whose titin-actin bond is fitted to the 9 mm stretch
+    and its crossbridges to Kirsch et al. 1994,
     :mod:`~aflc_gym.harness.vexat_fit`), starts at
     rest and unstimulated with its fibre at 0.9607 l_opt at 0 mm (the
     reference's choice), is driven by the trials' lengths as clean ramps
