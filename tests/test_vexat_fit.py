@@ -24,10 +24,10 @@ def test_the_fit_searches_one_quantity_after_the_other_and_flags_a_bound(monkeyp
         return np.stack([ramp, hold])
 
     monkeypatch.setattr(vexat_fit, "errors", errors)
-    found, searched, on_bound = vexat_fit.fit({})
+    found, on_bound = vexat_fit.fit({})
     assert found["titin_bond_point"] == 0.25 and on_bound == {"titin_bond_point"}
     assert abs(found["active_bond_damping"] - 70.0) <= 65.0 / 128
-    assert len(searched) == 2 * vexat_fit.ROUNDS
+    assert len(calls) == 2 * vexat_fit.ROUNDS  # one simulated grid per round and quantity
     assert all(np.all(c["titin_bond_point"] == 0.25) for c in calls[vexat_fit.ROUNDS :])  # Q held once found
 
 

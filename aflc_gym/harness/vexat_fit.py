@@ -84,13 +84,14 @@ def impedance(data: dict, **values: torch.Tensor) -> tuple[np.ndarray, np.ndarra
     with torch.no_grad():
         activation = vexat.inverse_activation(torch.full((k,), KIRSCH_FORCE, dtype=torch.float64), path, params)
         disp = np.repeat(data["displacement"][:, None], k, 1)
-        force = vexat.simulate(
+        trial = vexat.simulate(
             reference + torch.as_tensor(disp), activation.expand(steps, k), dt=v.KBR_DT, params=params
         )
     keep = slice(round(v.KBR_SKIP / v.KBR_DT), None)
-    freq, H, _ = v._welch(1e3 * disp[keep], force.force.numpy()[keep], v.KBR_DT, v.KBR_SEGMENT)
+    force = trial.force.numpy()[keep]
+    freq, H, _ = v._welch(1e3 * disp[keep], force, v.KBR_DT, v.KBR_SEGMENT)
     k_fit, b_fit = np.array([v._spring_damper(freq, H[:, c], KIRSCH_BANDWIDTH) for c in range(k)]).T
-    return k_fit, b_fit, force.force.numpy()[keep].mean(0)
+    return k_fit, b_fit, force.mean(0)
 
 
 def fit_crossbridges(data: dict, progress=None) -> dict:
@@ -157,14 +158,12 @@ def errors(data: dict, **values: torch.Tensor) -> np.ndarray:
     )
 
 
-def fit(data: dict, progress=None, fixed: dict | None = None) -> tuple[dict, list, set]:
+def fit(data: dict, progress=None, fixed: dict | None = None) -> tuple[dict, set]:
     """The bond's two quantities, fitted one after the other with the parameters ``fixed``
-    (floats) held; each grid's (name, values, errors); and the quantities that ended on a
-    bound of their search."""
+    (floats) held, and the quantities that ended on a bound of their search."""
     tick = progress or (lambda: None)
     defaults = vexat.VexatParams.cat_soleus()
     found: dict = {}
-    searched = []
     on_bound = set()
     for name, window, bounds in (
         ("titin_bond_point", 0, (0.0, 1.0)),
@@ -178,14 +177,13 @@ def fit(data: dict, progress=None, fixed: dict | None = None) -> tuple[dict, lis
             held = {k: torch.full((GRID,), x, dtype=torch.float64) for k, x in {**(fixed or {}), **found}.items()}
             held.pop(name, None)
             e = errors(data, **held, **{name: torch.as_tensor(grid)})[window]
-            searched.append((name, grid, e))
             best = int(np.argmin(e))
             lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, GRID - 1)]
             found[name] = float(grid[best])
             tick()
         if found[name] in ends:
             on_bound.add(name)
-    return found, searched, on_bound
+    return found, on_bound
 
 
 def main(argv=None):
@@ -208,7 +206,7 @@ def main(argv=None):
     )
     with tqdm(total=len(KIRSCH_GRIDS) + 2 * ROUNDS, desc="fit-vexat", unit="grid") as bar:
         crossbridges = fit_crossbridges(kirsch, bar.update)
-        bond, _, on_bound = fit(hl2002, bar.update, crossbridges)
+        bond, on_bound = fit(hl2002, bar.update, crossbridges)
     found = {**crossbridges, **bond}
     defaults = vexat.VexatParams.cat_soleus()
     both = lambda names: {k: torch.tensor([getattr(defaults, k), found[k]], dtype=torch.float64) for k in names}  # noqa: E731
