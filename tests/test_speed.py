@@ -109,6 +109,31 @@ def test_speed_prints_the_peers_side_by_side(capsys, tmp_path):
             assert "cpu, eager, freed memory kept:" in out
 
 
+def test_speed_prints_a_vexat_steps_cost_in_millard_steps(capsys, tmp_path):
+    argv = [
+        "--models",
+        "millard",
+        "vexat",
+        "--sizes",
+        "1",
+        "3",
+        "--steps",
+        "5",
+        "--repeats",
+        "1",
+        "--out",
+        str(tmp_path),
+    ]
+    speed.main([*argv, "--backends", "eager", "--long-steps", "0", "--no-opensim", "--no-mujoco"])
+    out = capsys.readouterr().out
+    assert "| vexat | cpu | eager |" in out
+    (line,) = [x for x in out.splitlines() if x.startswith("- cpu: N=1: ")]
+    assert line.count("x") == 2 and ", N=3: " in line
+    assert list(speed.core_runs(["vexat"], [2], 3, ["eager", "compile"], ["cpu"])) == [("vexat", "cpu", "eager", 2)]
+    with pytest.raises(SystemExit):
+        speed.main([*argv, "--baseline", "HEAD"])
+
+
 def test_reused_runs_write_into_the_last_calls_trajectory():
     ((key, run),) = speed.reused_runs(3, 20, ["eager"], ["cpu"]).items()
     assert key == ("millard", "cpu", "eager", 3)

@@ -19,6 +19,10 @@ glibc): a batch's outputs are then written into memory the process already
 holds, as MuJoCo's are into its reused buffer, not into new pages that the
 OS faults in and zeroes as they are first written.
 
+``--models millard vexat`` adds :mod:`aflc_gym.vexat` (eager, its own
+TR-BDF2 step) on the same trial and dt, and prints what a VEXAT step costs
+in Millard steps at each N.
+
 What a step includes differs, and the output says so: ours is an elastic
 tendon, pennation and OpenSim's curves in float32 with the MT length given;
 OpenSim adds rigid-body dynamics (a prescribed slider) in float64 with error
@@ -46,6 +50,7 @@ from tqdm import tqdm
 
 from . import oracle
 from ..results import writable_dir
+from .. import vexat
 from ..models import MODELS
 from ..params import MuscleParams
 from ..results import Report, write_run
@@ -109,12 +114,19 @@ def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
         for d in devices
         for n in sizes
     }
+
+    def call(m, d, b, n):
+        if m == "vexat":  # its own simulate, eager (TR-BDF2 steps; no compiled path)
+            return torch.no_grad()(partial(vexat.simulate, *inputs[(d, n)], dt=DT))
+        return torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
+
     return {
-        (m, d, b, n): torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
+        (m, d, b, n): call(m, d, b, n)
         for d in devices
         for b in backends
         for m in models
         for n in sizes
+        if m != "vexat" or b == "eager"
     }
 
 
@@ -389,7 +401,12 @@ def main(argv=None):
         prog="aflc-gym speed", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument(
-        "--models", nargs="+", default=list(MODELS), choices=list(MODELS), help="models to time (default: all)"
+        "--models",
+        nargs="+",
+        default=list(MODELS),
+        choices=[*MODELS, "vexat"],
+        help="models to time (default: all of the models table; vexat, eager only, on request: with millard, "
+        "the run prints a vexat step's cost in millard steps at each N)",
     )
     ap.add_argument(
         "--sizes",
@@ -442,6 +459,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.repeats < 1 or args.long_steps < 0:
         ap.error("--sizes, --steps and --repeats must be positive, --long-steps not negative")
+    if args.baseline and "vexat" in args.models:
+        ap.error("--baseline times the models table's simulate; vexat is not in it")
     writable_dir(args.out)
     report = Report()
     say = report.say
@@ -588,6 +607,15 @@ def main(argv=None):
                     "aflc2_over_aflc1",
                     f"AFLC 2 / AFLC 1 run time at N={n}, {device}, {backend}: {ratio:.2f}x (paper: ~17x)",
                 )
+
+    if "vexat" in args.models and "millard" in args.models and "eager" in args.backends:
+        say("vexat_over_millard", "\nvexat step cost / millard step cost (eager, the same trial and dt):")
+        for device in devices:
+            costs = [table[("millard", device, "eager")][s] / table[("vexat", device, "eager")][s] for s in args.sizes]
+            say(
+                "vexat_over_millard",
+                f"- {device}: " + ", ".join(f"N={s}: {c:.1f}x" for s, c in zip(args.sizes, costs)),
+            )
 
     ours = {(d, b): table[("millard", d, b)][n] for d in devices for b in args.backends if ("millard", d, b) in table}
     ours.update({(d, f"{b}, out="): rate for (d, b), rate in reused.items()})
