@@ -47,6 +47,7 @@ import torch
 
 from .curves import (
     ActiveForceLengthCurve,
+    CurveBank,
     FiberForceLengthCurve,
     ForceVelocityCurve,
     TendonForceLengthCurve,
@@ -346,7 +347,7 @@ class _Muscle(NamedTuple):
     a_ti: torch.Tensor | float
     height: torch.Tensor  # sin α_opt
     titin: tuple  # :func:`_titin`
-    bank: object  # :meth:`VexatParams.bank`
+    bank: CurveBank  # :meth:`VexatParams.bank`
 
 
 _MUSCLE_FIELDS = (
@@ -375,12 +376,8 @@ def _muscle(params: VexatParams, like: torch.Tensor) -> _Muscle:
     stage evaluates the derivative many times, and each conversion here is
     a tensor operation."""
     pennation = torch.as_tensor(_p(params, "pennation_angle", like), dtype=like.dtype, device=like.device)
-    return _Muscle(
-        *(_p(params, name, like) for name in _MUSCLE_FIELDS),
-        torch.sin(pennation),
-        _titin(params, like),
-        params.bank(like.device, like.dtype),
-    )
+    values = [_p(params, name, like) for name in _MUSCLE_FIELDS]
+    return _Muscle._make([*values, torch.sin(pennation), _titin(params, like), params.bank(like.device, like.dtype)])
 
 
 def _drive(activation: torch.Tensor, m: _Muscle) -> tuple:
@@ -486,14 +483,14 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     bond = m.passive_bond + active_bond * on_actin * long_enough
     titin_rate = (f2 - f1) / bond
 
-    if elastic:
-        rate = torch.stack([fiber_rate, slide_accel, xe_rate, titin_rate], -1)
-        force = (ft + tendon_damping * (path_velocity - lopt * fiber_rate / cos) / ls) if outputs else None
-    else:
-        rate = torch.stack([slide_accel, xe_rate, titin_rate], -1)
-        force = (xe_force + f2 + ecm + b_num * 0.5 * fiber_rate) * cos if outputs else None
+    rows = [fiber_rate, slide_accel, xe_rate, titin_rate] if elastic else [slide_accel, xe_rate, titin_rate]
+    rate = torch.stack(rows, -1)
     out = None
     if outputs:
+        if elastic:
+            force = ft + tendon_damping * (path_velocity - lopt * fiber_rate / cos) / ls
+        else:
+            force = (xe_force + f2 + ecm + b_num * 0.5 * fiber_rate) * cos
         out = VexatOutput(
             force * m.fo,
             fiber * lopt,
@@ -659,11 +656,12 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
     """Solve y = c + beta · derivative(y) by simplified Newton (the
     factorised matrix ``lu`` of I − beta J), from ``guess``, at ``inputs``
     (path length, its rate and the activation's :func:`_drive`)."""
+    path, velocity, drive = inputs
     y = guess
     tol = STAGE_TOLERANCE * (guess.detach().abs() + _scale(guess))
     last = None
     for _ in range(STAGE_ITERATIONS):
-        rate = _evaluate(y, *inputs, m, tendon, False, outputs=False)[0]
+        rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
         step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
         y = y - step
         size = float((step.detach().abs() / tol).max())
