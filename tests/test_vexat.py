@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from aflc_gym import vexat
+from aflc_gym.trials import random_trial
 
 TENDONS = vexat.TENDONS
 
@@ -168,6 +169,19 @@ def test_gradients_flow_to_activation_and_tensor_parameters():
     force.sum().backward()
     assert torch.isfinite(stiffness.grad).all() and (stiffness.grad != 0).all()
     assert torch.isfinite(act.grad).all() and act.grad.abs().sum() > 0
+
+
+@pytest.mark.slow  # 10^4 steps forward and back, ~2 minutes and ~6 GB
+def test_gradients_stay_finite_through_ten_thousand_steps():
+    rng = np.random.default_rng(0)
+    trials = [random_trial(rng, 10_000, 1e-3, params("elastic").reference_mt_length(), 0.004) for _ in range(2)]
+    lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float32) for x in zip(*trials))
+    act.requires_grad_(True)
+    stiffness = torch.tensor([47.9, 30.0], requires_grad=True)
+    p = vexat.VexatParams.cat_soleus(crossbridge_stiffness=stiffness)
+    vexat.simulate(lmt, act, dt=1e-3, params=p).force.sum().backward()
+    assert torch.isfinite(stiffness.grad).all() and (stiffness.grad != 0).all()
+    assert torch.isfinite(act.grad).all() and (act.grad[-1000:] != 0).any()  # the last second still reaches the loss
 
 
 def test_derivative_is_finite_over_the_input_box():
