@@ -110,20 +110,7 @@ def test_speed_prints_the_peers_side_by_side(capsys, tmp_path):
 
 
 def test_speed_prints_a_vexat_steps_cost_in_millard_steps(capsys, tmp_path):
-    argv = [
-        "--models",
-        "millard",
-        "vexat",
-        "--sizes",
-        "1",
-        "3",
-        "--steps",
-        "5",
-        "--repeats",
-        "1",
-        "--out",
-        str(tmp_path),
-    ]
+    argv = "--models millard vexat --sizes 1 3 --steps 5 --repeats 1".split() + ["--out", str(tmp_path)]
     speed.main([*argv, "--backends", "eager", "--long-steps", "0", "--no-opensim", "--no-mujoco"])
     out = capsys.readouterr().out
     assert "| vexat | cpu | eager |" in out
