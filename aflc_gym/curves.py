@@ -565,6 +565,13 @@ def curve_bank(curves, device, dtype) -> CurveBank:
     return _remember(key, bank)
 
 
+def _rows(bank: CurveBank, row: torch.Tensor) -> torch.Tensor:
+    """The bank's rows at integer ``row`` (any shape), as ``row``'s shape × 7.
+    By index_select: on the CPU, indexing (``rows[row]``) costs 3-6x as much
+    at 10^3-10^5 entries."""
+    return bank.rows.index_select(0, row.reshape(-1)).view(*row.shape, bank.rows.shape[1])
+
+
 def read_curves(bank: CurveBank, xs) -> tuple[tuple, tuple]:
     """Values and slopes of the bank's curves, curve ``i`` at ``xs[i]``
     (tensors of shapes that broadcast, normalised inputs): ``(values,
@@ -588,8 +595,7 @@ def read_curves(bank: CurveBank, xs) -> tuple[tuple, tuple]:
     t = u - cell
     # A NaN (a diverged Newton iterate) converts to some integer: clamped into the bank.
     row = cell.add(bank.base).long().clamp(0, bank.rows.shape[0] - 1)
-    # index_select, not rows[row]: on the CPU, advanced indexing costs 3-6x as much at 10^3-10^5 entries.
-    c0, c1, c2, c3, s1, s2, s3 = bank.rows.index_select(0, row.reshape(-1)).view(*row.shape, 7).unbind(-1)
+    c0, c1, c2, c3, s1, s2, s3 = _rows(bank, row).unbind(-1)
     value = torch.maximum(torch.addcmul(c0, t, torch.addcmul(c1, t, torch.addcmul(c2, t, c3))), bank.least)
     slope = torch.addcmul(s1, t, torch.addcmul(s2, t, s3))
     if len(shape) != 2:
@@ -603,8 +609,7 @@ def read_curvature(bank: CurveBank, index: int, x: torch.Tensor) -> torch.Tensor
     start, x0, inv_h, k, _ = bank.layout[index]
     u = (x - x0) * inv_h
     cell = u.detach().floor().clamp(-1, k)
-    row = (cell + start).long().clamp(start - 1, start + k)
-    rows = bank.rows.index_select(0, row.reshape(-1)).view(*row.shape, 7)
+    rows = _rows(bank, (cell + start).long().clamp(start - 1, start + k))
     return (rows[..., 5] + 2.0 * (u - cell) * rows[..., 6]) * inv_h
 
 

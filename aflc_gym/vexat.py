@@ -731,8 +731,8 @@ def simulate(
         y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, m, tendon)
         states.append(y)
     # The outputs of every sample in one call: the derivative is elementwise over its leading dimensions.
-    _, (force, fiber_length, fiber_velocity, pennation, tendon_length) = derivative(
-        torch.stack(states), path, velocity, act, params, tendon
+    _, (force, fiber_length, fiber_velocity, pennation, tendon_length), _ = _evaluate(
+        torch.stack(states), path, velocity, _drive(act, m), m, tendon, False
     )
     force, fiber_length, fiber_velocity, pennation, tendon_length = (
         x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)

@@ -49,11 +49,10 @@ import torch
 from tqdm import tqdm
 
 from . import oracle
-from ..results import writable_dir
 from .. import vexat
 from ..models import MODELS
 from ..params import MuscleParams
-from ..results import Report, write_run
+from ..results import Report, writable_dir, write_run
 from ..simulation import simulate
 from ..trials import random_trial
 
