@@ -64,8 +64,11 @@ _LENGTH_FIELDS = ("optimal_fiber_length", "pennation_angle", "tendon_slack_lengt
 __all__ = [
     "VexatParams",
     "VexatOutput",
+    "VexatPower",
     "derivative",
     "jacobian",
+    "stored_energy",
+    "integrate",
     "equilibrium",
     "inverse_activation",
     "simulate",
@@ -299,14 +302,33 @@ def _bank(constants: tuple, device: torch.device, dtype: torch.dtype):
     return curve_bank([active, velocity, passive, passive, passive, tendon], device, dtype)
 
 
+class VexatPower(NamedTuple):
+    """Where the power that the path delivers goes, W, each of the state's
+    leading shape: ``path = passive_elastic + crossbridge_elastic +
+    dissipated + crossbridge_work`` (force balance makes it an identity).
+
+    Each element's power is its force times its own rate of stretch, both
+    half-sarcomeres of the fibre counted (VEXAT-NOTES §2.10)."""
+
+    path: torch.Tensor  # tendon force × path velocity
+    passive_elastic: torch.Tensor  # into titin's two segments, the ECM and the tendon: d/dt of stored_energy
+    crossbridge_elastic: torch.Tensor  # into the XE spring, 2 k_x l_x l̇_x (k_x follows a·f_L: no potential)
+    dissipated: torch.Tensor  # by the XE damper, the titin-actin bond, the tendon's and the numerical dampers
+    crossbridge_work: (
+        torch.Tensor
+    )  # absorbed by cycling crossbridges, 2 f_x v_aH (negative while they shorten the fibre)
+
+
 class VexatOutput(NamedTuple):
-    """What a state gives beside its derivative; each of the state's leading shape, (N,) or (T, N)."""
+    """What a state gives beside its derivative; each of the state's leading
+    shape, (N,) or (T, N), the power terms too."""
 
     tendon_force: torch.Tensor  # N
     fiber_length: torch.Tensor  # m
     fiber_velocity: torch.Tensor  # m/s, positive lengthening
     pennation_angle: torch.Tensor  # rad
     tendon_length: torch.Tensor  # m
+    power: VexatPower  # W
 
 
 def _p(params: VexatParams, name: str, like: torch.Tensor) -> torch.Tensor | float:
@@ -436,17 +458,10 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     a, gate, active_bond = drive
     elastic = tendon == "elastic"
 
-    if elastic:
-        fiber, v_slide, strain, titin1 = state.unbind(-1)
-    else:
-        v_slide, strain, titin1 = state.unbind(-1)
-        along = ((path_length - ls) / lopt).clamp_min(1e-3)
-        fiber = torch.sqrt(along * along + height * height)
-    along = torch.sqrt((fiber * fiber - height * height).clamp_min(1e-12))
+    *_, v_slide, strain, titin1 = state.unbind(-1)
+    fiber, along, titin1_arg, titin2_arg, tendon_length = _lengths(state, path_length, m, elastic)
     cos = along / fiber
-    w1, w2, slack1, slack2 = m.titin
-    titin2 = fiber * 0.5 - titin1 - (T12 + HALF_MYOSIN)
-    tendon_length = (path_length - lopt * along) / ls
+    w1, w2 = m.titin[:2]
     slide_norm = 2.0 * v_slide / vmax  # v̂_a: the fibre's sliding velocity, v_max
     (fl, fv, ecm, f1, f2, ft), (dfl, dfv, decm, df1, df2, kt) = read_curves(
         bank,
@@ -454,8 +469,8 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
             fiber - 2.0 * strain + 2.0 / kx_max,  # calibrated f_L: f_L(l̃) at the isometric XE strain 1/k̃_x,max
             slide_norm,
             fiber,
-            1.0 + 2.0 * (titin1 - slack1) / w1,
-            1.0 + 2.0 * (titin2 - slack2) / w2,
+            titin1_arg,
+            titin2_arg,
             tendon_length,
         ),
     )
@@ -488,15 +503,33 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     out = None
     if outputs:
         if elastic:
-            force = ft + tendon_damping * (path_velocity - lopt * fiber_rate / cos) / ls
+            tendon_rate = path_velocity - lopt * fiber_rate / cos  # m/s
+            force = ft + tendon_damping * tendon_rate / ls
         else:
+            tendon_rate = torch.zeros_like(fiber_rate)
             force = (xe_force + f2 + ecm + b_num * 0.5 * fiber_rate) * cos
+        # Powers in f_o l_opt / s; the factors 2 count both half-sarcomeres.
+        unit = m.fo * lopt
+        stored = (
+            2.0 * (f1 * titin_rate + f2 * (0.5 * fiber_rate - titin_rate)) + ecm * fiber_rate + ft * tendon_rate / lopt
+        )
+        dissipated = (
+            2.0 * (bx * xe_rate * xe_rate + bond * titin_rate * titin_rate) + 0.5 * b_num * fiber_rate * fiber_rate
+        )
+        power = VexatPower(
+            force * path_velocity * m.fo,
+            stored * unit,
+            2.0 * kx * strain * xe_rate * unit,
+            (dissipated + tendon_damping * tendon_rate * tendon_rate / (ls * lopt)) * unit,
+            2.0 * xe_force * v_slide * unit,
+        )
         out = VexatOutput(
             force * m.fo,
             fiber * lopt,
             fiber_rate * lopt,
             torch.atan2(height * torch.ones_like(along), along),
             tendon_length * ls,
+            power,
         )
     if not with_jacobian:
         return rate, out, None
@@ -539,6 +572,67 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     d_titin = (d_f2 - d_f1 - col(titin_rate) * d_bond) / col(bond)
     rows = [d_fiber_rate, d_slide, d_xe_rate, d_titin] if elastic else [d_slide, d_xe_rate, d_titin]
     return rate, out, torch.stack(rows, -2)
+
+
+def _lengths(state, path_length, m: _Muscle, elastic: bool) -> tuple:
+    """The springs' lengths at a state: the fibre's l̃ and its length along
+    the tendon (l_opt), titin's two segments as f_PE's argument (each at 1
+    when slack), and the tendon's l̃_T (l_s)."""
+    lopt, ls, height = m.lopt, m.ls, m.height
+    if elastic:
+        fiber = state[..., 0]
+    else:
+        along = ((path_length - ls) / lopt).clamp_min(1e-3)
+        fiber = torch.sqrt(along * along + height * height)
+    along = torch.sqrt((fiber * fiber - height * height).clamp_min(1e-12))
+    w1, w2, slack1, slack2 = m.titin
+    titin1 = state[..., -1]
+    titin2 = fiber * 0.5 - titin1 - (T12 + HALF_MYOSIN)
+    return (
+        fiber,
+        along,
+        1.0 + 2.0 * (titin1 - slack1) / w1,
+        1.0 + 2.0 * (titin2 - slack2) / w2,
+        (path_length - lopt * along) / ls,
+    )
+
+
+#: Gauss-Legendre nodes of :func:`stored_energy`'s integrals, on each side of
+#: a curve's last Bezier point (the curves are C2 inside, linear beyond):
+#: within ~1e-8 f_o l_opt of a fine trapezoid sum.
+_ENERGY_NODES = np.polynomial.legendre.leggauss(32)
+
+
+def _curve_integral(curve, x: torch.Tensor) -> torch.Tensor:
+    """∫ curve from its first Bezier point, where it is slack (zero force below), to ``x``."""
+    start, end = curve.x_range
+    nodes, weights = (torch.as_tensor(v, dtype=x.dtype, device=x.device) for v in _ENERGY_NODES)
+    total = torch.zeros_like(x)
+    for lo, hi in ((start, x.clamp(start, end)), (end, x.clamp_min(end))):
+        half = 0.5 * (hi - lo)
+        total = total + (curve(lo + half[..., None] * (nodes + 1.0)) * weights).sum(-1) * half
+    return total
+
+
+def stored_energy(state, path_length, params: VexatParams, tendon: str = "elastic") -> torch.Tensor:
+    """Elastic energy, J, held at ``state`` (shaped as for :func:`derivative`;
+    the path length in m) by the springs whose force is a function of
+    their length: titin's two segments, the ECM and the tendon. Its rate is
+    :attr:`VexatPower.passive_elastic`. The XE spring has no such energy
+    (its stiffness follows a·f_L); its power is
+    :attr:`VexatPower.crossbridge_elastic`. Differentiable."""
+    elastic = _state_size(tendon) == 4
+    m = _muscle(params, state)
+    fiber, _, titin1_arg, titin2_arg, tendon_length = _lengths(state, path_length, m, elastic)
+    _, _, passive_curve, tendon_curve = params.curves()
+    w1, w2 = m.titin[:2]
+    energy = (1.0 - m.lam) * (
+        w1 * _curve_integral(passive_curve, titin1_arg) + w2 * _curve_integral(passive_curve, titin2_arg)
+    )
+    energy = energy + m.lam * _curve_integral(passive_curve, fiber)
+    if elastic:
+        energy = energy + (m.ls / m.lopt) * _curve_integral(tendon_curve, tendon_length)
+    return energy * m.fo * m.lopt
 
 
 def _state_size(tendon: str) -> int:
@@ -673,6 +767,73 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
     return y
 
 
+def _trial(lmt, activation, dt, params, tendon):
+    """Checked inputs of a trial: dt (s), the params, and the path length
+    and activation as (T, N) tensors, with the inputs' shape."""
+    dt = as_seconds("dt", dt)
+    params = VexatParams.cat_soleus(tendon) if params is None else params
+    if not isinstance(params, VexatParams):
+        raise TypeError(f"params must be a VexatParams, got {type(params).__name__}")
+    _state_size(tendon)  # refuses an unknown tendon
+    lmt_t, lo, _ = _as_tensor("lmt", lmt, lmt if isinstance(lmt, torch.Tensor) else None)
+    act, a_lo, a_hi = _as_tensor("activation", activation, lmt_t)
+    if lo <= 0:
+        raise ValueError("lmt must be positive (musculotendon length in metres)")
+    if a_lo < 0 or a_hi > 1:
+        raise ValueError("activation must be in [0, 1]")
+    if act.shape != lmt_t.shape:
+        raise ValueError(f"lmt {tuple(lmt_t.shape)} and activation {tuple(act.shape)} must have one shape")
+    shape = lmt_t.shape
+    return dt, params, lmt_t.reshape(shape[0], -1), act.reshape(shape[0], -1), shape
+
+
+def _path_velocity(path: torch.Tensor, dt: float) -> torch.Tensor:
+    """The path's velocity over the step to each sample (zero at the first): the path is linear between samples."""
+    return torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])
+
+
+def _integrate(path, act, dt: float, params: VexatParams, tendon: str) -> torch.Tensor:
+    """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval."""
+    y, _ = equilibrium(path[0], act[0], params, tendon)
+    m = _muscle(params, y)
+    states = [y]
+    eye = torch.eye(y.shape[-1], dtype=y.dtype, device=y.device)
+    beta = 0.5 * _GAMMA * dt
+    velocity = _path_velocity(path, dt)
+    drive = _drive(act[0], m)
+    for n in range(path.shape[0] - 1):
+        start = (path[n], velocity[n + 1], drive)
+        a_mid = act[n] + _GAMMA * (act[n + 1] - act[n])
+        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity[n + 1], _drive(a_mid, m))
+        drive = _drive(act[n + 1], m)  # the end's, and the next step's start's
+        end = (path[n + 1], velocity[n + 1], drive)
+        rate, _, jac = _evaluate(y, *start, m, tendon, True, outputs=False)
+        lu = torch.linalg.lu_factor(eye - beta * jac.detach())
+        y_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
+        c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
+        y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, m, tendon)
+        states.append(y)
+    return torch.stack(states)
+
+
+def integrate(
+    lmt: torch.Tensor | np.ndarray,
+    activation: torch.Tensor | np.ndarray,
+    *,
+    dt: float,
+    params: VexatParams | None = None,
+    tendon: str = "elastic",
+) -> torch.Tensor:
+    """The state at every sample of a trial, as :func:`simulate` steps it:
+    (T, N, S) for (T, N) inputs, (T, S) for (T,) ones (S = 4 for the
+    elastic tendon, 3 for the rigid one; see the module). What
+    :func:`derivative` (with the path velocity of :func:`simulate`: constant
+    over each step) and :func:`stored_energy` read."""
+    dt, params, path, act, shape = _trial(lmt, activation, dt, params, tendon)
+    states = _integrate(path, act, dt, params, tendon)
+    return states.reshape(*shape, states.shape[-1])
+
+
 def simulate(
     lmt: torch.Tensor | np.ndarray,
     activation: torch.Tensor | np.ndarray,
@@ -694,48 +855,14 @@ def simulate(
     Returns a :class:`~aflc_gym.simulation.Trajectory` (its ``activation``
     the input), from rest at the first sample (:func:`equilibrium`). Between
     samples the path length and activation are linear. Differentiable with
-    respect to the inputs and tensor parameters.
+    respect to the inputs and tensor parameters. :func:`integrate` gives
+    the states.
     """
-    dt = as_seconds("dt", dt)
-    params = VexatParams.cat_soleus(tendon) if params is None else params
-    if not isinstance(params, VexatParams):
-        raise TypeError(f"params must be a VexatParams, got {type(params).__name__}")
-    lmt_t, lo, _ = _as_tensor("lmt", lmt, lmt if isinstance(lmt, torch.Tensor) else None)
-    act, a_lo, a_hi = _as_tensor("activation", activation, lmt_t)
-    if lo <= 0:
-        raise ValueError("lmt must be positive (musculotendon length in metres)")
-    if a_lo < 0 or a_hi > 1:
-        raise ValueError("activation must be in [0, 1]")
-    if act.shape != lmt_t.shape:
-        raise ValueError(f"lmt {tuple(lmt_t.shape)} and activation {tuple(act.shape)} must have one shape")
-    shape = lmt_t.shape
-    path, act = lmt_t.reshape(shape[0], -1), act.reshape(shape[0], -1)
-    y, _ = equilibrium(path[0], act[0], params, tendon)
-    m = _muscle(params, y)
-    states = [y]
-    size = y.shape[-1]
-    eye = torch.eye(size, dtype=y.dtype, device=y.device)
-    beta = 0.5 * _GAMMA * dt
-    velocity = torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])  # over the step to each sample
-    drive = _drive(act[0], m)
-    for n in range(shape[0] - 1):
-        start = (path[n], velocity[n + 1], drive)
-        a_mid = act[n] + _GAMMA * (act[n + 1] - act[n])
-        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity[n + 1], _drive(a_mid, m))
-        drive = _drive(act[n + 1], m)  # the end's, and the next step's start's
-        end = (path[n + 1], velocity[n + 1], drive)
-        rate, _, jac = _evaluate(y, *start, m, tendon, True, outputs=False)
-        lu = torch.linalg.lu_factor(eye - beta * jac.detach())
-        y_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
-        c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
-        y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, m, tendon)
-        states.append(y)
+    dt, params, path, act, shape = _trial(lmt, activation, dt, params, tendon)
+    states = _integrate(path, act, dt, params, tendon)
+    m = _muscle(params, states)
     # The outputs of every sample in one call: the derivative is elementwise over its leading dimensions.
-    _, (force, fiber_length, fiber_velocity, pennation, tendon_length), _ = _evaluate(
-        torch.stack(states), path, velocity, _drive(act, m), m, tendon, False
-    )
-    force, fiber_length, fiber_velocity, pennation, tendon_length = (
-        x.reshape(shape) for x in (force, fiber_length, fiber_velocity, pennation, tendon_length)
-    )
+    out = _evaluate(states, path, _path_velocity(path, dt), _drive(act, m), m, tendon, False)[1]
+    force, fiber_length, fiber_velocity, pennation, tendon_length = (x.reshape(shape) for x in out[:5])
     time = torch.arange(shape[0], dtype=path.dtype, device=path.device) * dt
     return Trajectory(time, force, fiber_length, fiber_velocity, act.reshape(shape), pennation, tendon_length)

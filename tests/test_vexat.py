@@ -184,27 +184,78 @@ def test_gradients_stay_finite_through_ten_thousand_steps():
     assert torch.isfinite(act.grad).all() and (act.grad[-1000:] != 0).any()  # the last second still reaches the loss
 
 
-def test_derivative_is_finite_over_the_input_box():
-    # Zero to full activation, slack to taut tendon, short to long fibres, fast shortening and lengthening.
-    for tendon in TENDONS:
-        p = params(tendon)
-        gen = torch.Generator().manual_seed(1)
-        n = 4096
-        fibers = 0.3 + 1.7 * torch.rand(n, generator=gen, dtype=torch.float64)
-        lmt = path_lengths(p, fibers, 0.0) + p.tendon_slack_length * 0.08 * (torch.rand(n, generator=gen) - 0.3)
-        speed = 2 * p.max_contraction_velocity * p.optimal_fiber_length
-        velocity = speed * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
-        act = torch.rand(n, generator=gen, dtype=torch.float64)
-        act[::7] = 0.0
-        v_slide = 0.5 * p.max_contraction_velocity * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
-        strain = 0.05 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)
-        titin1 = 0.3 * torch.rand(n, generator=gen, dtype=torch.float64)
-        parts = [fibers, v_slide, strain, titin1] if tendon == "elastic" else [v_slide, strain, titin1]
-        state = torch.stack(parts, 1)
-        for dtype in (torch.float64, torch.float32):
-            rate, out = vexat.derivative(state.to(dtype), lmt.to(dtype), velocity.to(dtype), act.to(dtype), p, tendon)
-            J = vexat.jacobian(state.to(dtype), lmt.to(dtype), velocity.to(dtype), act.to(dtype), p, tendon)
-            assert torch.isfinite(rate).all() and torch.isfinite(out.tendon_force).all() and torch.isfinite(J).all()
+def _input_box(tendon, n=4096):
+    """States and inputs over the box: zero to full activation, slack to taut tendon, short to
+    long fibres, fast shortening and lengthening (float64)."""
+    p = params(tendon)
+    gen = torch.Generator().manual_seed(1)
+    fibers = 0.3 + 1.7 * torch.rand(n, generator=gen, dtype=torch.float64)
+    lmt = path_lengths(p, fibers, 0.0) + p.tendon_slack_length * 0.08 * (torch.rand(n, generator=gen) - 0.3)
+    speed = 2 * p.max_contraction_velocity * p.optimal_fiber_length
+    velocity = speed * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
+    act = torch.rand(n, generator=gen, dtype=torch.float64)
+    act[::7] = 0.0
+    v_slide = 0.5 * p.max_contraction_velocity * (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1)
+    strain = 0.05 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)
+    titin1 = 0.3 * torch.rand(n, generator=gen, dtype=torch.float64)
+    parts = [fibers, v_slide, strain, titin1] if tendon == "elastic" else [v_slide, strain, titin1]
+    return torch.stack(parts, 1), lmt, velocity, act
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_derivative_is_finite_over_the_input_box(tendon):
+    p = params(tendon)
+    inputs = _input_box(tendon)
+    for dtype in (torch.float64, torch.float32):
+        state, lmt, velocity, act = (x.to(dtype) for x in inputs)
+        rate, out = vexat.derivative(state, lmt, velocity, act, p, tendon)
+        J = vexat.jacobian(state, lmt, velocity, act, p, tendon)
+        assert torch.isfinite(rate).all() and torch.isfinite(J).all()
+        assert all(torch.isfinite(x).all() for x in [*out[:5], *out.power])
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_power_balances_and_the_stored_energy_is_the_springs_work(tendon):
+    # Path power = stored + XE spring + dissipated + crossbridge work at every state of the box, and
+    # the stored energy's rate along the derivative is its power term (central difference).
+    p = params(tendon)
+    state, lmt, velocity, act = _input_box(tendon)
+    rate, out = vexat.derivative(state, lmt, velocity, act, p, tendon)
+    path, *parts = out.power
+    size = path.abs() + sum(x.abs() for x in parts)  # round-off is relative to the terms summed
+    assert ((path - sum(parts)).abs() <= 1e-10 * size).all()
+    scale = p.max_isometric_force * p.optimal_fiber_length * p.max_contraction_velocity  # W
+    assert (out.power.dissipated >= 0).all()
+    h = 1e-6 / (1.0 + rate.abs().max(-1).values / 100.0)  # s: the box's fastest states move far in 1 µs
+    up = vexat.stored_energy(state + h[:, None] * rate, lmt + h * velocity, p, tendon)
+    down = vexat.stored_energy(state - h[:, None] * rate, lmt - h * velocity, p, tendon)
+    err = ((up - down) / (2 * h) - out.power.passive_elastic).abs()
+    assert (err <= 1e-3 * out.power.passive_elastic.abs() + 1e-5 * scale).all(), float(err.max())
+    assert (vexat.stored_energy(state, lmt, p, tendon) >= 0).all()
+
+
+@pytest.mark.slow  # 10 s at 1 ms, ~35 s per tendon
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_energy_balances_over_a_ten_second_random_trial(tendon):
+    # The work the path does equals the change of the springs' stored energy plus the XE spring's,
+    # the dampers' and the crossbridges' work, each integrated (trapezoid) over the float32 steps:
+    # within 1e-3 f_o l_opt of a path work of ~0.4 f_o l_opt.
+    p, dt = params(tendon), 1e-3
+    rng = np.random.default_rng(0)
+    trials = [random_trial(rng, 10_001, dt, p.reference_mt_length(), 0.004) for _ in range(2)]
+    lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float32) for x in zip(*trials))
+    with torch.no_grad():
+        states = vexat.integrate(lmt, act, dt=dt, params=p, tendon=tendon)
+        velocity = (lmt[1:] - lmt[:-1]) / dt  # the path's, over each step
+        ends = [
+            vexat.derivative(states[k], lmt[k], velocity, act[k], p, tendon)[1].power for k in (np.s_[:-1], np.s_[1:])
+        ]
+    path, *parts = (0.5 * dt * (a.double() + b.double()).sum(0) for a, b in zip(*ends))
+    energy = vexat.stored_energy(states[[0, -1]].double(), lmt[[0, -1]].double(), p, tendon)
+    unit = p.max_isometric_force * p.optimal_fiber_length
+    balance = (path - (energy[1] - energy[0]) - sum(parts[1:])) / unit
+    assert (path / unit > 0.1).all()  # the trial does work on the muscle
+    assert (balance.abs() < 1e-3).all(), balance
 
 
 @pytest.mark.parametrize(
