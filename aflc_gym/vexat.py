@@ -55,7 +55,7 @@ from .curves import (
     read_curvature,
     read_curves,
 )
-from .params import _reference_mt_length
+from .params import MuscleParams, _reference_mt_length
 from .simulation import Trajectory, _as_tensor, as_seconds
 
 #: The fields that set a muscle's reference length.
@@ -215,6 +215,31 @@ class VexatParams:
         if any(isinstance(getattr(self, f), torch.Tensor) and getattr(self, f).numel() > 1 for f in _LENGTH_FIELDS):
             raise ValueError("reference_mt_length needs a single muscle (float fields)")
         return _reference_mt_length(self, tendon_stretch)
+
+    def at_rest_hill(self) -> MuscleParams:
+        """The Hill muscle whose rest is this one's: f_o, geometry, v_max and
+        curves as here, no minimum activation. At rest VEXAT's tendon carries
+        cos α (a f_L + f_PE) of its fibre length, the Hill balance on these
+        curves, once the low-activation gate g·exp(−(a/a_T)²) has closed:
+        the ``millard`` model's (for the rigid tendon ``millard-rigid``'s)
+        static equilibrium on these parameters is VEXAT's within 1e-6 f_o
+        from a = 0.2 (tested), 2e-5 of the force at 0.15. Below, VEXAT's XE
+        carries less (0.4 % at a = 0.1, 13 % at 0.05). What fits to static
+        data run through (``aflc-gym validate``'s Rack & Westbury); not its
+        dynamics."""
+        active, velocity, passive, tendon = self.curves()
+        return MuscleParams(
+            max_isometric_force=self.max_isometric_force,
+            optimal_fiber_length=self.optimal_fiber_length,
+            tendon_slack_length=self.tendon_slack_length,
+            pennation_angle=self.pennation_angle,
+            max_contraction_velocity=self.max_contraction_velocity,
+            minimum_activation=0.0,
+            active_force_length=active,
+            force_velocity=velocity,
+            passive_force_length=passive,
+            tendon_force_length=tendon,
+        )
 
     def curves(self) -> tuple:
         """The model's curves: active force-length, force-velocity, passive

@@ -28,6 +28,26 @@ def test_rack_westbury_on_two_models(tmp_path):
     assert len(points) == 2 * 42 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
 
 
+def test_rack_westbury_fits_vexat_through_its_own_rest(tmp_path):
+    # The vexat row is fitted through the Hill balance on VEXAT's curves: its predictions must be
+    # what vexat.equilibrium gives at the fitted activations, offset and f_o.
+    from aflc_gym import vexat
+    from aflc_gym.realdata import load_digitized
+
+    (row,) = [r for r in validate.RW_MODELS if r[0] == "vexat"]
+    exp = validate.rack_westbury(tmp_path, models=[row])
+    fitted = {q.split(" (se")[0]: v for _, m, q, _, v, _ in exp.rows if q.startswith("fitted ")}
+    p = vexat.VexatParams.cat_soleus(max_isometric_force=fitted["fitted max_isometric_force"])
+    data = load_digitized("RackWestbury1969_Figure8")
+    for name, rate in validate.RW_RATES.items():
+        x = np.sort(data[name][:, 0])
+        lmt = torch.tensor(p.reference_mt_length() + 0.01 * (x - validate.RW_X_REF) + fitted["fitted length_offset"])
+        act = torch.full_like(lmt, fitted[f"fitted activation, {rate}/s"])
+        active = vexat.equilibrium(lmt, act, p)[1].tendon_force - vexat.equilibrium(lmt, 0 * act, p)[1].tendon_force
+        predicted = [v for _, m, q, _, v, _ in exp.rows if q.startswith(f"active tension N, {rate}/s,")]
+        assert np.allclose(predicted, active.numpy(), atol=1e-6), rate
+
+
 def test_tetanic_refit_does_not_do_worse_than_the_preset_on_its_data_and_reports_held_out_data(tmp_path):
     exp = validate.tetanic(tmp_path)
     rmse = {(m, q.split()[0], q.split()[2]): r for e, m, q, _, r, _ in exp.rows if q.split()[1:2] == ["rmse"]}
@@ -41,12 +61,13 @@ def test_tetanic_refit_does_not_do_worse_than_the_preset_on_its_data_and_reports
         (m, c, stem)
         for c, sources in validate.TETANIC_HELD_OUT.items()
         for stem, _ in sources
-        for m in ("preset", "fitted")
+        for m in ("preset", "fitted", "vexat")
     }
-    assert held_out == expected | {("preset", "tendon", "fig_BrownScottLoeb1996_fig3")}
+    tendon = {(m, "tendon", "fig_BrownScottLoeb1996_fig3") for m in ("preset", "vexat")}
+    assert held_out == expected | tendon
     # Each held-out point is a row, with its error.
     points = [r for r in exp.rows if r[2].startswith("active fig_BrownScottLoeb1996_fig7 x=")]
-    assert len(points) == 2 * 15 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
+    assert len(points) == 3 * 15 and all(np.isclose(r[5], r[4] - r[3]) for r in points)
     # The series-elastic data end at F0 at SE length L_T0: the preset's tendon curve must too.
     assert 0.0 < rmse[("preset", "tendon", "fig_BrownScottLoeb1996_fig3")] < 0.15
     assert (tmp_path / "tetanic.png").is_file()

@@ -47,6 +47,19 @@ def test_rest_is_the_hill_balance(tendon, dtype):
 
 
 @pytest.mark.parametrize("tendon", TENDONS)
+def test_the_hill_muscle_at_rest_is_vexat_at_rest(tendon):
+    from aflc_gym import equilibrium
+
+    p = params(tendon)
+    lmt = path_lengths(p, torch.linspace(0.6, 1.6, 21)).repeat(3)
+    act = torch.tensor([0.0, 0.2, 1.0], dtype=torch.float64).repeat_interleave(21)  # a = 0, and the gate closed
+    hill = equilibrium("millard" if tendon == "elastic" else "millard-rigid", lmt, act, params=p.at_rest_hill())
+    _, out = vexat.equilibrium(lmt, act, p, tendon)
+    assert float((hill.force - out.tendon_force).abs().max()) < 1e-6 * p.max_isometric_force
+    assert float((hill.fiber_length - out.fiber_length).abs().max()) < 1e-6 * p.optimal_fiber_length
+
+
+@pytest.mark.parametrize("tendon", TENDONS)
 def test_rest_stays_at_rest_for_a_second(tendon):
     p = params(tendon)
     lmt = path_lengths(p, [0.8, 1.0, 1.2]).float()

@@ -66,13 +66,30 @@ RW_RATES = {"d03": 3, "d05": 5, "d10": 10, "d35": 35, "d60": 60}
 #: x of the 35/s peak (digitized units, read as cm): the reference length.
 RW_X_REF = 4.34
 
-#: (label, model, fixed coefficients, free coefficients with bounds).
+#: (label, model, fixed coefficients, free coefficients with bounds, muscle). A
+#: VEXAT muscle is fitted through the ``millard`` balance on its muscle and
+#: curves (:meth:`~aflc_gym.vexat.VexatParams.at_rest_hill`), and its rows
+#: are its own rest forces at the fitted values (:func:`_vexat_at_fit`); its
+#: two presets differ only out of rest, so one row fits both.
 RW_MODELS = [
-    ("millard", "millard", {}, {}),
-    ("aflc1 (γ = 0.15)", "aflc1", {"gamma": 0.15}, {}),
-    ("aflc1 (fitted)", "aflc1", {}, {"gamma": (0.0, 3.0)}),
-    ("aflc2 (fitted)", "aflc2", {}, {"gamma": (0.0, 0.8), "slack_shift_ratio": (0.0, 1.6)}),
-    ("hatze (fitted)", "hatze", {}, {"k": (2.0, 5.0), "c_eta": (0.1, 100.0), "nu": (1.0, 5.0)}),
+    ("millard", "millard", {}, {}, MuscleParams.cat_soleus()),
+    ("aflc1 (γ = 0.15)", "aflc1", {"gamma": 0.15}, {}, MuscleParams.cat_soleus()),
+    ("aflc1 (fitted)", "aflc1", {}, {"gamma": (0.0, 3.0)}, MuscleParams.cat_soleus()),
+    (
+        "aflc2 (fitted)",
+        "aflc2",
+        {},
+        {"gamma": (0.0, 0.8), "slack_shift_ratio": (0.0, 1.6)},
+        MuscleParams.cat_soleus(),
+    ),
+    (
+        "hatze (fitted)",
+        "hatze",
+        {},
+        {"k": (2.0, 5.0), "c_eta": (0.1, 100.0), "nu": (1.0, 5.0)},
+        MuscleParams.cat_soleus(),
+    ),
+    ("vexat", "millard", {}, {}, vexat.VexatParams.cat_soleus()),
 ]
 
 
@@ -123,40 +140,70 @@ def _save(fig, exp: Experiment, path: Path, title: str) -> None:
     exp.figures.append(path.name)
 
 
+def _rest_tension(model: str, params, res: fitting.FitResult, lmt, activation: float) -> np.ndarray:
+    """Active tension (N) at rest at MT lengths ``lmt`` (m) and one
+    activation, for a Rack & Westbury row fitted as ``res``: VEXAT's own
+    rest for a :class:`~aflc_gym.vexat.VexatParams` row, the model's
+    equilibrium otherwise."""
+    if isinstance(params, vexat.VexatParams):
+        p = dataclasses.replace(params, max_isometric_force=res.values["max_isometric_force"])
+        path = torch.as_tensor(np.asarray(lmt, dtype=float))
+        act = torch.full_like(path, activation)
+        total, passive = (vexat.equilibrium(path, a, p)[1].tendon_force for a in (act, torch.zeros_like(act)))
+        return (total - passive).numpy()
+    passive = fitting.passive_force(model, lmt, res.params, **res.coefficients)
+    return (equilibrium(model, lmt, activation, params=res.params, **res.coefficients).force - passive).numpy()
+
+
+def _vexat_at_fit(res: fitting.FitResult, model: str, params, trials, offset: float) -> fitting.FitResult:
+    """``res``, fitted through VEXAT's Hill balance at rest, with VEXAT's own
+    forces at its values: that balance is VEXAT's rest once the
+    low-activation gate has closed, and carries less below a ≈ 0.2 (0.4 %
+    at a = 0.1, 13 % at 0.05: the gate pulls the XE towards zero strain)."""
+    predicted = [
+        _rest_tension(model, params, res, t.mt_length + offset, res.values["activation"][t.group]) for t in trials
+    ]
+    errors = [p - t.force for p, t in zip(predicted, trials)]
+    return dataclasses.replace(
+        res,
+        predicted=predicted,
+        rmse=float(np.sqrt(np.mean(np.concatenate(errors) ** 2))),
+        rmse_per_trial=[float(np.sqrt(np.mean(e**2))) for e in errors],
+    )
+
+
 def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
     """Fit ``models`` (rows of :data:`RW_MODELS`, default all) to Rack & Westbury's rate-dependent force-length curves."""
     tick = progress or (lambda label: None)
     models = RW_MODELS if models is None else models
     data = load_digitized("RackWestbury1969_Figure8")
     series = {rate: data[name][np.argsort(data[name][:, 0])] for name, rate in RW_RATES.items()}
-    params = MuscleParams.cat_soleus()
-    l_ref = params.reference_mt_length()
-    to_lmt = lambda x: l_ref + 0.01 * (np.asarray(x) - RW_X_REF)  # noqa: E731
-    trials = [
-        fitting.Trial(to_lmt(xy[:, 0]), KG * xy[:, 1], group=rate, active_only=True, name=f"{rate}/s")
-        for rate, xy in series.items()
-    ]
-    peak_measured = max(float(t.force.max()) for t in trials)
+    peak_measured = KG * max(float(xy[:, 1].max()) for xy in series.values())
     exp = Experiment("rack-westbury", SOURCES["RackWestbury1969_Figure8"])
     grid = np.linspace(1.5, 6.0, 451)
     fits = {}
-    for label, model, fixed, free in models:
+    for label, model, fixed, free, params in models:
+        l_ref = params.reference_mt_length()
+        to_lmt = lambda x: l_ref + 0.01 * (np.asarray(x) - RW_X_REF)  # noqa: E731
+        trials = [
+            fitting.Trial(to_lmt(xy[:, 0]), KG * xy[:, 1], group=rate, active_only=True, name=f"{rate}/s")
+            for rate, xy in series.items()
+        ]
         quantities = {
             "activation": (0.0, 1.0),
             "length_offset": (-0.03, 0.03, 0.0),
             "max_isometric_force": (5.0, 100.0, 22.0),
             **free,
         }
-        res = fitting.fit(model, trials, quantities, params=params, coefficients=fixed)
+        own = isinstance(params, vexat.VexatParams)
+        hill = params.at_rest_hill() if own else params
+        res = fitting.fit(model, trials, quantities, params=hill, coefficients=fixed)
         tick(f"rack-westbury: {label}")
         act = res.values["activation"]
         offset = res.values["length_offset"]
-        lmt = to_lmt(grid) + offset
-        passive = fitting.passive_force(model, lmt, res.params, **res.coefficients)
-        curves = {
-            rate: (equilibrium(model, lmt, act[rate], params=res.params, **res.coefficients).force - passive).numpy()
-            for rate in series
-        }
+        if own:
+            res = _vexat_at_fit(res, model, params, trials, offset)
+        curves = {rate: _rest_tension(model, params, res, to_lmt(grid) + offset, act[rate]) for rate in series}
         fits[label] = (res, curves)
         for trial, pred, (rate, xy) in zip(trials, res.predicted, series.items()):
             for x, m, p in zip(xy[:, 0], trial.force, pred):
@@ -188,7 +235,9 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
     lines = [
         f"Rack & Westbury 1969 Fig. 8 (REAL data, cat soleus): active tension vs MT length. RMSE of the FIT, N and "
         f"% of the largest measured tension ({peak_measured:.1f} N); each model fits one activation per rate, a "
-        f"length offset and f_o\n",
+        f"length offset (from its muscle's reference length) and f_o. vexat is its own muscle (Herzog & Leonard "
+        f"2002's cat soleus, its curves), fitted through the Hill balance on those (VexatParams.at_rest_hill), which "
+        f"is its rest above a ≈ 0.2; its errors are of its own rest forces at the fitted values\n",
         head,
         "|---|---|---|" + "---|" * len(rates) + "---|---|",
     ]
@@ -357,6 +406,9 @@ def tetanic(out: Path, progress=None) -> Experiment:
     preset = MuscleParams.cat_soleus()
     vmax = preset.max_contraction_velocity
     in_use = get_model("millard").curves_in_use(preset)
+    # VEXAT's steady forces are these curves' (at rest, and f_V under steady shortening: tested); its v_max is
+    # the preset's, so the force-velocity data read alike.
+    vexat_curves = vexat.VexatParams.cat_soleus().at_rest_hill()
     unit = MuscleParams(
         max_isometric_force=1.0,
         optimal_fiber_length=1.0,
@@ -418,9 +470,10 @@ def tetanic(out: Path, progress=None) -> Experiment:
 
     lines = [
         "Tetanic curves (REAL data, cat soleus): RMSE in F0 of the cat-soleus preset's curves (as the millard model "
-        "uses them) and of the same curves REFITTED to Scott, Brown & Loeb 1996; the other rows are held out of the fit\n",
-        "| curve | data | points | RMSE preset | RMSE fitted | fitted parameters (± SE) | on a bound |",
-        "|---|---|---|---|---|---|---|",
+        "uses them), of the same curves REFITTED to Scott, Brown & Loeb 1996, and of VEXAT's curves (the reference's, "
+        "not fitted here: its steady forces); the other rows are held out of the fit\n",
+        "| curve | data | points | RMSE preset | RMSE fitted | RMSE vexat | fitted parameters (± SE) | on a bound |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     results = {}
     for key, (label, curve_name, evaluate, trials) in cases.items():
@@ -431,7 +484,10 @@ def tetanic(out: Path, progress=None) -> Experiment:
         sources = [("fig_ScottBrownLoeb1996", "Scott, Brown & Loeb 1996 (fitted)", fitted_on[key])]
         sources += [(stem, f"{short(stem)} (held out)", data) for stem, data in held_out[key]]
         for stem, source, data in sources:
-            err = compare(key, stem, data, preset=curve(in_use, data[:, 0]), fitted=curve(res.params, data[:, 0]))
+            x = data[:, 0]
+            err = compare(
+                key, stem, data, preset=curve(in_use, x), fitted=curve(res.params, x), vexat=curve(vexat_curves, x)
+            )
             fit_cells = "|"
             if source.endswith("(fitted)"):
                 for q, v in res.values.items():
@@ -445,16 +501,23 @@ def tetanic(out: Path, progress=None) -> Experiment:
                     + f" | {', '.join(q.split('.')[1] for q in res.on_bound) or '-'}"
                 )
             lines.append(
-                f"| {label} | {source} | {len(data)} | {err['preset']:.3f} | {err['fitted']:.3f} | {fit_cells} |"
+                f"| {label} | {source} | {len(data)} | {err['preset']:.3f} | {err['fitted']:.3f} | {err['vexat']:.3f} "
+                f"| {fit_cells} |"
             )
 
-    tendon_curve = in_use.tendon_force_length
     tendon_data = load_digitized("fig_BrownScottLoeb1996_fig3")["fpe"]
-    tendon = lambda x: tendon_curve.exact(x * (1.0 + tendon_curve.strain_at_one_norm_force))[0].numpy()  # noqa: E731
-    err = compare("tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, preset=tendon(tendon_data[:, 0]))
+
+    def tendon(p, x):
+        curve = p.tendon_force_length
+        return curve.exact(x * (1.0 + curve.strain_at_one_norm_force))[0].numpy()
+
+    x = tendon_data[:, 0]
+    err = compare(
+        "tendon", "fig_BrownScottLoeb1996_fig3", tendon_data, preset=tendon(in_use, x), vexat=tendon(vexat_curves, x)
+    )
     lines.append(
         f"| tendon force-length (F0 vs L_T/L_T0) | {short('fig_BrownScottLoeb1996_fig3')} (held out) | "
-        f"{len(tendon_data)} | {err['preset']:.3f} | not refitted | | |"
+        f"{len(tendon_data)} | {err['preset']:.3f} | not refitted | {err['vexat']:.3f} | | |"
     )
     exp.tables.append("\n".join(lines))
 
@@ -477,6 +540,7 @@ def tetanic(out: Path, progress=None) -> Experiment:
             ax.plot(data[:, 0], data[:, 1], m, mfc="none", ms=4, color="0.45", label=short(stem))
         ax.plot(x, curve(in_use, x), "C0", label="cat-soleus preset")
         ax.plot(x, curve(res.params, x), "C3--", label="refitted")
+        ax.plot(x, curve(vexat_curves, x), "C2:", label="vexat")
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("L0/s" if key == "velocity" else "fascicle length (L0)", fontsize=8)
         ax.legend(fontsize=6)
@@ -490,7 +554,8 @@ def tetanic(out: Path, progress=None) -> Experiment:
         color="0.45",
         label=short("fig_BrownScottLoeb1996_fig3"),
     )
-    axes[3].plot(x, tendon(x), "C0", label="cat-soleus preset")
+    axes[3].plot(x, tendon(in_use, x), "C0", label="cat-soleus preset")
+    axes[3].plot(x, tendon(vexat_curves, x), "C2:", label="vexat")
     axes[3].set_title("series elastic (tendon), held out", fontsize=9)
     axes[3].set_xlabel("SE length / SE length at F0", fontsize=8)
     axes[3].legend(fontsize=6)
@@ -500,7 +565,7 @@ def tetanic(out: Path, progress=None) -> Experiment:
         exp,
         out / "tetanic.png",
         "REAL data (cat soleus): Scott, Brown & Loeb 1996 (fitted) and Brown et al. 1996, 1998 "
-        "(held out) against the preset's curves",
+        "(held out) against the preset's curves and VEXAT's",
     )
     return exp
 
