@@ -774,7 +774,9 @@ _GAMMA = 2.0 - math.sqrt(2.0)
 def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
     """Solve y = c + beta · derivative(y) by simplified Newton (the
     factorised matrix ``lu`` of I − beta J), from ``guess``, at ``inputs``
-    (path length, its rate and the activation's :func:`_drive`)."""
+    (path length, its rate and the activation's :func:`_drive`). Returns y
+    and None, or, where some muscles' iterations have not converged within
+    ``STAGE_ITERATIONS``, y and an (N,) mask of those muscles."""
     path, velocity, drive = inputs
     y = guess
     tol = STAGE_TOLERANCE * (guess.detach().abs() + _scale(guess))
@@ -783,13 +785,69 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
         rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
         step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
         y = y - step
-        size = float((step.detach().abs() / tol).max())
+        ratio = step.detach().abs() / tol
+        size = float(ratio.max())
         # The iteration contracts by θ per step, so what it leaves is θ/(1 − θ) of this step.
         theta = size / last if last else 1.0
         if size <= 1.0 or (theta < 1.0 and size * theta / (1.0 - theta) <= 1.0):
+            return y, None
+        if not math.isfinite(size):
             break
         last = size
-    return y
+    return y, ~(ratio.amax(-1) <= 1.0)  # NaN is not converged
+
+
+#: Halvings of a step whose stages do not converge, at most (to dt/64).
+MAX_HALVINGS = 6
+
+
+def _pick(x, index: torch.Tensor, n: int):
+    """``x`` (a tensor, a number, or a tuple of them, as :class:`_Muscle`'s
+    fields and a drive are) for the muscles ``index`` of a batch of ``n``."""
+    if isinstance(x, tuple) and not isinstance(x, CurveBank):
+        return (
+            type(x)(*(_pick(v, index, n) for v in x)) if hasattr(x, "_fields") else tuple(_pick(v, index, n) for v in x)
+        )
+    if isinstance(x, torch.Tensor) and x.dim() > 0 and x.shape[0] == n:
+        return x.index_select(0, index)
+    return x
+
+
+def _step(y, start, end, velocity, dt: float, m: _Muscle, tendon: str, halvings: int = 0):
+    """One TR-BDF2 step of ``dt`` from ``y``, between the path lengths,
+    activations and drives ``start`` and ``end`` (the path's ``velocity``
+    constant over the step). A muscle whose stages do not converge (a
+    transient too fast for the step) takes two steps of dt/2 instead, down
+    to dt/2**MAX_HALVINGS; the others keep their step (so what a muscle's
+    step does depends on its batch only within the stages' tolerance: a
+    batch's stages iterate until all of its muscles converge)."""
+    (path_a, act_a, drive_a), (path_b, act_b, drive_b) = start, end
+    beta = 0.5 * _GAMMA * dt
+    a_mid = act_a + _GAMMA * (act_b - act_a)
+    middle = (path_a + _GAMMA * (path_b - path_a), velocity, _drive(a_mid, m))
+    rate, _, jac = _evaluate(y, path_a, velocity, drive_a, m, tendon, True, outputs=False)
+    lu = torch.linalg.lu_factor(torch.eye(y.shape[-1], dtype=y.dtype, device=y.device) - beta * jac.detach())
+    y_mid, failed_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
+    c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
+    y_end, failed = _stage(c, beta, y + (y_mid - y) / _GAMMA, (path_b, velocity, drive_b), lu, m, tendon)
+    if failed_mid is not None:
+        failed = failed_mid if failed is None else failed | failed_mid
+    if failed is None:
+        return y_end
+    index = failed.nonzero()[:, 0]
+    if halvings == MAX_HALVINGS:
+        raise RuntimeError(
+            f"vexat: muscle {int(index[0])}'s TR-BDF2 stages did not converge in {STAGE_ITERATIONS} iterations "
+            f"even at dt = {dt:g} s; its transient is too fast for this step"
+        )
+    n = y.shape[0]
+    sub = [_pick(x, index, n) for x in (y, start, end, velocity, m)]
+    y_sub, (path_a, act_a, _), (path_b, act_b, _), velocity, m_sub = sub
+    act_h = act_a + 0.5 * (act_b - act_a)
+    half = (path_a + 0.5 * (path_b - path_a), act_h, _drive(act_h, m_sub))
+    y_sub = _step(y_sub, sub[1], half, velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
+    y_sub = _step(y_sub, half, sub[2], velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
+    return y_end.index_copy(0, index, y_sub)
 
 
 def _trial(lmt, activation, dt, params, tendon):
@@ -818,25 +876,16 @@ def _path_velocity(path: torch.Tensor, dt: float) -> torch.Tensor:
 
 
 def _integrate(path, act, dt: float, params: VexatParams, tendon: str) -> torch.Tensor:
-    """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval."""
+    """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval (:func:`_step`)."""
     y, _ = equilibrium(path[0], act[0], params, tendon)
     m = _muscle(params, y)
     states = [y]
-    eye = torch.eye(y.shape[-1], dtype=y.dtype, device=y.device)
-    beta = 0.5 * _GAMMA * dt
     velocity = _path_velocity(path, dt)
-    drive = _drive(act[0], m)
+    end = (path[0], act[0], _drive(act[0], m))
     for n in range(path.shape[0] - 1):
-        start = (path[n], velocity[n + 1], drive)
-        a_mid = act[n] + _GAMMA * (act[n + 1] - act[n])
-        middle = (path[n] + _GAMMA * (path[n + 1] - path[n]), velocity[n + 1], _drive(a_mid, m))
-        drive = _drive(act[n + 1], m)  # the end's, and the next step's start's
-        end = (path[n + 1], velocity[n + 1], drive)
-        rate, _, jac = _evaluate(y, *start, m, tendon, True, outputs=False)
-        lu = torch.linalg.lu_factor(eye - beta * jac.detach())
-        y_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
-        c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
-        y = _stage(c, beta, y + (y_mid - y) / _GAMMA, end, lu, m, tendon)
+        # The end's drive is the next step's start's.
+        start, end = end, (path[n + 1], act[n + 1], _drive(act[n + 1], m))
+        y = _step(y, start, end, velocity[n + 1], dt, m, tendon)
         states.append(y)
     return torch.stack(states)
 
