@@ -397,25 +397,26 @@ class _Muscle(NamedTuple):
     bank: CurveBank  # :meth:`VexatParams.bank`
 
 
-_MUSCLE_FIELDS = (
-    "optimal_fiber_length",
-    "tendon_slack_length",
-    "max_contraction_velocity",
-    "crossbridge_stiffness",
-    "crossbridge_damping",
-    "ecm_fraction",
-    "numerical_damping",
-    "sliding_time_constant",
-    "cycling_damping",
-    "low_activation_gain",
-    "smooth_step_radius",
-    "active_bond_damping",
-    "passive_bond_damping",
-    "tendon_damping",
-    "max_isometric_force",
-    "low_activation_threshold",
-    "bond_activation_threshold",
-)
+#: :class:`_Muscle`'s fields that are parameters, by the parameter's name.
+_MUSCLE_PARAMS = {
+    "lopt": "optimal_fiber_length",
+    "ls": "tendon_slack_length",
+    "vmax": "max_contraction_velocity",
+    "kx_max": "crossbridge_stiffness",
+    "bx_max": "crossbridge_damping",
+    "lam": "ecm_fraction",
+    "b_num": "numerical_damping",
+    "tau": "sliding_time_constant",
+    "cycling": "cycling_damping",
+    "gain": "low_activation_gain",
+    "radius": "smooth_step_radius",
+    "active_bond": "active_bond_damping",
+    "passive_bond": "passive_bond_damping",
+    "tendon_damping": "tendon_damping",
+    "fo": "max_isometric_force",
+    "a_t": "low_activation_threshold",
+    "a_ti": "bond_activation_threshold",
+}
 
 
 def _muscle(params: VexatParams, like: torch.Tensor) -> _Muscle:
@@ -423,8 +424,12 @@ def _muscle(params: VexatParams, like: torch.Tensor) -> _Muscle:
     stage evaluates the derivative many times, and each conversion here is
     a tensor operation."""
     pennation = torch.as_tensor(_p(params, "pennation_angle", like), dtype=like.dtype, device=like.device)
-    values = [_p(params, name, like) for name in _MUSCLE_FIELDS]
-    return _Muscle._make([*values, torch.sin(pennation), _titin(params, like), params.bank(like.device, like.dtype)])
+    return _Muscle(
+        **{field: _p(params, name, like) for field, name in _MUSCLE_PARAMS.items()},
+        height=torch.sin(pennation),
+        titin=_titin(params, like),
+        bank=params.bank(like.device, like.dtype),
+    )
 
 
 def _drive(activation: torch.Tensor, m: _Muscle) -> tuple:
@@ -478,7 +483,8 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     partial derivatives of a quantity, as (N, S) rows over the state."""
     _state_size(tendon)  # refuses an unknown tendon
     like = state
-    lopt, ls, vmax, kx_max, bx_max, lam, b_num, tau, cycling = m[:9]
+    lopt, ls, vmax, kx_max, bx_max = m.lopt, m.ls, m.vmax, m.kx_max, m.bx_max
+    lam, b_num, tau, cycling = m.lam, m.b_num, m.tau, m.cycling
     radius, height, bank = m.radius, m.height, m.bank
     a, gate, active_bond = drive
     elastic = tendon == "elastic"
