@@ -21,6 +21,12 @@ Free quantities, each with bounds ``(lower, upper)`` or ``(lower, upper, start)`
   ``group``; trials without a group are a group each);
 - ``length_offset`` (m), added to every trial's MT length.
 
+The VEXAT models (``"vexat"``, ``"vexat-rigid"``: :mod:`aflc_gym.vexat`) fit
+the same way with a :class:`~aflc_gym.vexat.VexatParams` muscle (default its
+cat soleus): any of its numeric fields, activation levels (it takes no
+excitation) and the length offset; it has no curve parameters or coupling
+coefficients to free.
+
 The fit is a projected Levenberg-Marquardt on the weighted force residuals:
 the gradient of the cost Jᵀr, the Gauss-Newton curvature JᵀJ and the
 standard errors come from a Jacobian J of central differences in which every
@@ -43,11 +49,13 @@ import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from .models import get_model
+from . import vexat
+from .models import MODELS, get_model
 from .params import MuscleParams
 from .simulation import as_seconds, coupling_coefficients, equilibrium, simulate
 
@@ -127,7 +135,7 @@ class FitResult:
     rmse_per_trial: list  # N
     on_bound: list  # quantities (or "activation[group]") that ended on a bound
     predicted: list  # (T,) predicted force per trial, N
-    params: MuscleParams  # the fitted muscle
+    params: Any  # the fitted muscle: a MuscleParams, or for a VEXAT model a VexatParams
     coefficients: dict  # the fitted coupling coefficients (floats)
     cost_per_restart: np.ndarray  # 0.5 Σ w r² per restart at its end
     iterations: int
@@ -162,8 +170,8 @@ class _Slot:
     start: float | None
 
 
-def _slots(model: str, free: dict, groups: list, params: MuscleParams) -> list[_Slot]:
-    spec = get_model(model).coupling.coefficients
+def _slots(model: str, free: dict, groups: list, params) -> list[_Slot]:
+    spec = {} if model in vexat.NAMES else get_model(model).coupling.coefficients
     numeric = set(params.numeric_fields())
     out = []
     for quantity, bound in free.items():
@@ -221,6 +229,7 @@ class _Problem:
 
     def __init__(self, model, trials, slots, params, coefficients):
         self.model, self.trials, self.slots, self.params = model, trials, slots, params
+        self.tendon = vexat.NAMES.get(model)  # a VEXAT model's tendon, None for the models table's
         self.coefficients = dict(coefficients)
         self.static = [k for k, t in enumerate(trials) if t.dt is None]
         self.dynamic = [k for k, t in enumerate(trials) if t.dt is not None]
@@ -329,6 +338,12 @@ class _Problem:
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
+        if self.tendon is not None:
+            f = vexat.equilibrium(L, A, p, self.tendon)[1].tendon_force
+            if bool(active_only.any()):
+                passive = vexat.equilibrium(L, torch.zeros_like(A), p, self.tendon)[1].tendon_force
+                f = torch.where(active_only, f - passive, f)
+            return self._split(f, which, R)
         if not bool(active_only.any()):
             return self._split(equilibrium(self.model, L, A, params=p, **c).force, which, R)
         # The passive forces to subtract (activation 0, the minimum-activation
@@ -361,6 +376,12 @@ class _Problem:
         if len(names) > 1:
             raise ValueError("time-series trials must all give activation, or all excitation")
         A = self._restart_major_cols(torch.cat([d for d, _ in drives], 1), R, len(which))
+        if self.tendon is not None:
+            if names != {"activation"}:
+                raise ValueError(
+                    f"{self.model} is driven by activation: its time-series trials must not give excitation"
+                )
+            return self._split(vexat.simulate(L, A, dt=self.dt, params=p, tendon=self.tendon).force, which, R)
         f = simulate(self.model, L, dt=self.dt, params=p, **{names.pop(): A}, **c).force
         return self._split(f, which, R)
 
@@ -398,10 +419,13 @@ class _Problem:
         return ((r[:, 0] - r[:, 1]) / width[:, :, None]).transpose(1, 2)
 
 
-def passive_force(model: str, lmt, params: MuscleParams, **coupling) -> torch.Tensor:
+def passive_force(model: str, lmt, params, **coupling) -> torch.Tensor:
     """Tendon force (N) of the unstimulated muscle at rest: activation 0, the
     minimum-activation clamp lifted. Subtracted from the total to form the
     active tension that force-length experiments report."""
+    if model in vexat.NAMES:
+        path = torch.as_tensor(lmt, dtype=torch.float64)
+        return vexat.equilibrium(path, torch.zeros_like(path), params, vexat.NAMES[model])[1].tendon_force
     return equilibrium(model, lmt, 0.0, params=params.replace(minimum_activation=0.0), **coupling).force
 
 
@@ -420,15 +444,19 @@ def check(model: str, free: dict, *, params: MuscleParams | None = None, restart
     _arguments(model, free, params, restarts, [])
 
 
-def _arguments(model, free, params, restarts, trials) -> tuple[MuscleParams, list]:
-    get_model(model)
+def _arguments(model, free, params, restarts, trials) -> tuple:
+    if not isinstance(model, str) or model not in MODELS and model not in vexat.NAMES:
+        raise ValueError(f"unknown model {model!r}; valid models are {', '.join([*MODELS, *vexat.NAMES])}")
     if not free:
         raise ValueError("nothing to fit: free is empty")
     if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 1:
         raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
-    params = MuscleParams.cat_soleus() if params is None else params
-    if not isinstance(params, MuscleParams):
-        raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
+    tendon = vexat.NAMES.get(model)
+    kind = MuscleParams if tendon is None else vexat.VexatParams
+    if params is None:
+        params = MuscleParams.cat_soleus() if tendon is None else vexat.VexatParams.cat_soleus(tendon)
+    if not isinstance(params, kind):
+        raise TypeError(f"params of {model} must be a {kind.__name__}, got {type(params).__name__}")
     if params.batch_size() is not None:
         raise ValueError("fit takes a single muscle (float fields); restarts make the batch")
     return params, _slots(model, free, _groups(trials), params)
@@ -439,7 +467,7 @@ def fit(
     trials: list[Trial],
     free: dict,
     *,
-    params: MuscleParams | None = None,
+    params: MuscleParams | vexat.VexatParams | None = None,
     coefficients: dict | None = None,
     restarts: int = 16,
     seed: int = 0,
@@ -449,7 +477,8 @@ def fit(
 ) -> FitResult:
     """Fit ``free`` quantities of ``model`` to ``trials``; see the module docstring.
 
-    params: the muscle (default cat soleus); fixed fields keep their values.
+    params: the muscle (default cat soleus: a MuscleParams, or for a VEXAT
+        model a VexatParams); fixed fields keep their values.
     coefficients: fixed coupling coefficients (free ones start from here, or mid-range).
     restarts: starting points in one batch: the given start, then scrambled
         Sobol points inside the bounds (``seed``).

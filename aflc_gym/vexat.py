@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import functools
 import math
+import dataclasses
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -73,10 +74,13 @@ __all__ = [
     "inverse_activation",
     "simulate",
     "TENDONS",
+    "NAMES",
     "PRESETS",
 ]
 
 TENDONS = ("elastic", "rigid")
+#: The family's model names, by tendon (as :func:`aflc_gym.fit.fit` takes them).
+NAMES = {"vexat": "elastic", "vexat-rigid": "rigid"}
 
 #: Fitted parameter sets, as keywords of :meth:`VexatParams.cat_soleus`:
 #:
@@ -122,6 +126,8 @@ def _fields(obj) -> dict:
     return {f.name: getattr(obj, f.name) for f in fields(obj)}
 
 
+#: The curve constants: floats, shared by a batch.
+_SHARED = ("passive_strain_at_one", "tendon_strain_at_one", "hill_a", "max_eccentric_force")
 #: Closed ranges of the parameters that may be zero; the others must be positive.
 _RANGES = {"titin_bond_point": (0.0, 1.0), "pennation_angle": (0.0, 1.5)}
 
@@ -207,6 +213,24 @@ class VexatParams:
         kw: dict = {"passive_strain_at_one": 0.3677 if tendon == "elastic" else 0.4214}
         kw.update(overrides)
         return cls(**kw)
+
+    def numeric_fields(self) -> list[str]:
+        """The fields that may be (N,) tensors (the rest are shared by a batch)."""
+        return [f.name for f in fields(self) if f.name not in _SHARED]
+
+    def replace(self, **changes) -> "VexatParams":
+        return dataclasses.replace(self, **changes)
+
+    def batch_size(self) -> int | None:
+        """N when any field is a tensor of shape (N,), else None."""
+        sizes = {
+            v.shape[0]
+            for v in (getattr(self, n) for n in self.numeric_fields())
+            if isinstance(v, torch.Tensor) and v.dim() == 1
+        }
+        if len(sizes) > 1:
+            raise ValueError(f"VexatParams fields have different batch sizes {sorted(sizes)}")
+        return sizes.pop() if sizes else None
 
     def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
         """MT length (m) with the fibre at l_opt and the tendon at

@@ -230,6 +230,52 @@ def test_fit_time_series_with_an_offset_and_a_curve_parameter():
     assert res.params.tendon_force_length.strain_at_one_norm_force == pytest.approx(0.06, rel=1e-4)
 
 
+@pytest.mark.parametrize("tendon", ["elastic", "rigid"])
+def test_fit_recovers_vexat_quantities_from_static_and_simulated_data(tendon):
+    """VEXAT through the same fit: f_o, a length offset and the activations from its own
+    active tension at rest, and its crossbridges from a simulated trial."""
+    from aflc_gym import vexat
+
+    model = {"elastic": "vexat", "rigid": "vexat-rigid"}[tendon]
+    true = vexat.VexatParams.cat_soleus(tendon, max_isometric_force=30.0)
+    lmt = true.reference_mt_length() + np.linspace(-0.006, 0.006, 7)
+    trials = []
+    for a in (0.3, 1.0):
+        path = torch.tensor(lmt + 0.002)
+        total, passive = (vexat.equilibrium(path, torch.full_like(path, v), true, tendon)[1] for v in (a, 0.0))
+        trials.append(F.Trial(lmt, (total.tendon_force - passive.tendon_force).numpy(), group=a, active_only=True))
+    free = {"activation": (0, 1), "length_offset": (-0.01, 0.01, 0.0), "max_isometric_force": (5, 100, 22)}
+    res = F.fit(model, trials, free, restarts=1)
+    assert isinstance(res.params, vexat.VexatParams) and res.rmse < 1e-9
+    assert res.values["max_isometric_force"] == pytest.approx(30.0, rel=1e-6)
+    assert res.values["length_offset"] == pytest.approx(0.002, abs=1e-8)
+
+    t = np.arange(201) * 1e-3
+    path = true.reference_mt_length() + 0.0008 * np.sin(2 * np.pi * 35 * t) * np.clip(t / 0.05, 0, 1)
+    stiff = vexat.VexatParams.cat_soleus(tendon, crossbridge_stiffness=60.0, crossbridge_damping=0.5)
+    act = torch.full((201,), 0.5, dtype=torch.float64)
+    force = vexat.simulate(torch.tensor(path), act, dt=1e-3, params=stiff, tendon=tendon)
+    free = {"crossbridge_stiffness": (20, 100), "crossbridge_damping": (0.1, 1.0)}
+    res = F.fit(model, [F.Trial(path, force.force.numpy(), activation=0.5, dt=1e-3)], free, restarts=1)
+    assert res.values["crossbridge_stiffness"] == pytest.approx(60.0, rel=1e-5)
+    assert res.values["crossbridge_damping"] == pytest.approx(0.5, rel=1e-5)
+
+
+def test_fit_refuses_what_vexat_does_not_have():
+    trial = [F.Trial(np.full(3, 0.074), np.ones(3), activation=0.5)]
+    with pytest.raises(ValueError, match="no curve parameter"):
+        F.fit("vexat", trial, {"active_force_length.min_norm_active_fiber_length": (0.3, 0.6)})
+    with pytest.raises(ValueError, match="unknown free quantity 'gamma'"):
+        F.fit("vexat", trial, {"gamma": (0, 1)})
+    with pytest.raises(TypeError, match="params of vexat must be a VexatParams"):
+        F.fit("vexat", trial, {"max_isometric_force": (5, 50)}, params=P)
+    with pytest.raises(ValueError, match="driven by activation"):
+        dynamic = F.Trial(np.full(3, 0.074), np.ones(3), excitation=0.5, dt=1e-3)
+        F.fit("vexat", [dynamic], {"max_isometric_force": (5, 50)})
+    with pytest.raises(ValueError, match="valid models are .*vexat, vexat-rigid"):
+        F.fit("vexatt", trial, {"max_isometric_force": (5, 50)})
+
+
 @pytest.mark.parametrize(
     "free,match",
     [
