@@ -338,11 +338,10 @@ class _Problem:
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
-        if self.tendon is not None:
-            f = vexat.equilibrium(L, A, p, self.tendon)[1].tendon_force
+        if self.tendon is not None:  # VEXAT: no minimum activation to lift, so a plain passive solve
+            f = equilibrium(self.model, L, A, params=p).force
             if bool(active_only.any()):
-                passive = vexat.equilibrium(L, torch.zeros_like(A), p, self.tendon)[1].tendon_force
-                f = torch.where(active_only, f - passive, f)
+                f = torch.where(active_only, f - equilibrium(self.model, L, 0.0, params=p).force, f)
             return self._split(f, which, R)
         if not bool(active_only.any()):
             return self._split(equilibrium(self.model, L, A, params=p, **c).force, which, R)
@@ -376,12 +375,6 @@ class _Problem:
         if len(names) > 1:
             raise ValueError("time-series trials must all give activation, or all excitation")
         A = self._restart_major_cols(torch.cat([d for d, _ in drives], 1), R, len(which))
-        if self.tendon is not None:
-            if names != {"activation"}:
-                raise ValueError(
-                    f"{self.model} is driven by activation: its time-series trials must not give excitation"
-                )
-            return self._split(vexat.simulate(L, A, dt=self.dt, params=p, tendon=self.tendon).force, which, R)
         f = simulate(self.model, L, dt=self.dt, params=p, **{names.pop(): A}, **c).force
         return self._split(f, which, R)
 
@@ -423,9 +416,8 @@ def passive_force(model: str, lmt, params, **coupling) -> torch.Tensor:
     """Tendon force (N) of the unstimulated muscle at rest: activation 0, the
     minimum-activation clamp lifted. Subtracted from the total to form the
     active tension that force-length experiments report."""
-    if model in vexat.NAMES:
-        path = torch.as_tensor(lmt, dtype=torch.float64)
-        return vexat.equilibrium(path, torch.zeros_like(path), params, vexat.NAMES[model])[1].tendon_force
+    if model in vexat.NAMES:  # no minimum activation to lift
+        return equilibrium(model, lmt, 0.0, params=params).force
     return equilibrium(model, lmt, 0.0, params=params.replace(minimum_activation=0.0), **coupling).force
 
 

@@ -7,7 +7,7 @@ import functools
 import math
 import numbers
 import warnings
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -28,6 +28,9 @@ from .models import (
 from .drives import DRIVES, Stimulator
 from .solver import windowed, windowed_trial
 from .params import MuscleParams
+
+if TYPE_CHECKING:
+    from .vexat import VexatParams
 
 __all__ = [
     "simulate",
@@ -310,6 +313,26 @@ def coupling_coefficients(model_name: str, batch: int | None, dtype, device, **c
     return out
 
 
+def _vexat_tendon(model) -> str | None:
+    """The tendon of a VEXAT model (:data:`aflc_gym.vexat.NAMES`), None for
+    the models table's."""
+    from . import vexat  # here, not at the top: vexat imports this module
+
+    return vexat.NAMES.get(model) if isinstance(model, str) else None
+
+
+def _simulate_vexat(model, lmt, activation, dt, params, tendon, given: list) -> Trajectory:
+    """:func:`simulate` of a VEXAT model, which takes an activation and a
+    :class:`~aflc_gym.vexat.VexatParams` muscle, eager; ``given``: the
+    arguments it does not take that the call gave."""
+    from . import vexat
+
+    if given or activation is None:
+        what = f"; not {', '.join(given)}" if given else ""
+        raise ValueError(f"{model} takes activation= and params= (a VexatParams), on the eager backend{what}")
+    return vexat.simulate(lmt, activation, dt=dt, params=params, tendon=tendon)
+
+
 def simulate(
     model: str,
     lmt: torch.Tensor | np.ndarray,
@@ -319,7 +342,7 @@ def simulate(
     dt: float,
     stimulation: tuple | None = None,
     stimulator: Stimulator | None = None,
-    params: MuscleParams | None = None,
+    params: MuscleParams | VexatParams | None = None,
     backend: str = "eager",
     out: Trajectory | None = None,
     **coupling: float | torch.Tensor,
@@ -327,7 +350,10 @@ def simulate(
     """Simulate a batch of musculotendon units driven by a prescribed MT length.
 
     Args:
-        model: a key of :data:`aflc_gym.MODELS`.
+        model: a key of :data:`aflc_gym.MODELS`, or a VEXAT model
+            (:data:`aflc_gym.vexat.NAMES`: activation only, a
+            :class:`~aflc_gym.vexat.VexatParams` muscle, eager;
+            :func:`aflc_gym.vexat.simulate`).
         lmt: musculotendon length, m, shape (T,) or (T, N), sampled every ``dt``.
         activation: activation in [0, 1], (T,) or (T, N); or
         excitation: excitation in [0, 1], (T,) or (T, N), turned into activation
@@ -377,6 +403,11 @@ def simulate(
     activation at its end. The rigid tendon takes the MT velocity from
     central differences of ``lmt``.
     """
+    tendon = _vexat_tendon(model)
+    if tendon is not None:
+        extras = {"excitation": excitation, "stimulation": stimulation, "stimulator": stimulator, "out": out}
+        unused = [name for name, value in extras.items() if value is not None] + list(coupling)
+        return _simulate_vexat(model, lmt, activation, dt, params, tendon, unused + [backend] * (backend != "eager"))
     mdl = get_model(model)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends are {', '.join(BACKENDS)}")
@@ -584,7 +615,9 @@ def _check_out(out, shape: tuple, like: torch.Tensor, inputs) -> None:
         storages.add(storage)
 
 
-def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = None, **coupling) -> Equilibrium:
+def equilibrium(
+    model: str, lmt, activation, *, params: MuscleParams | VexatParams | None = None, **coupling
+) -> Equilibrium:
     """Static equilibrium (fiber velocity zero) of ``model`` at MT length
     ``lmt`` (m) and ``activation`` (in [0, 1], clamped below at
     ``minimum_activation``), elementwise.
@@ -593,7 +626,26 @@ def equilibrium(model: str, lmt, activation, *, params: MuscleParams | None = No
     broadcast; (N,) parameter fields and coefficients broadcast along the last
     dimension. This is the isometric force-length relation of the model, the
     first sample of every :func:`simulate` trial, and differentiable like it.
+    A VEXAT model (:data:`aflc_gym.vexat.NAMES`) takes a
+    :class:`~aflc_gym.vexat.VexatParams` muscle and no coefficients.
     """
+    tendon = _vexat_tendon(model)
+    if tendon is not None:
+        from . import vexat
+
+        if coupling:
+            raise ValueError(f"{model} has no coupling coefficients; got {', '.join(coupling)}")
+        like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
+        L, _, _ = _to_tensor("lmt", lmt, like)
+        A, act_min, act_max = _to_tensor("activation", activation, L)
+        if act_min < 0 or act_max > 1:
+            raise ValueError("activation must be in [0, 1]")
+        shape = torch.broadcast_shapes(L.shape, A.shape)
+        muscle = vexat.VexatParams.cat_soleus(tendon) if params is None else params
+        if not isinstance(muscle, vexat.VexatParams):
+            raise TypeError(f"params of {model} must be a VexatParams, got {type(muscle).__name__}")
+        _, rest = vexat.equilibrium(L.expand(shape), A.expand(shape), muscle, tendon)
+        return Equilibrium(rest.tendon_force, rest.fiber_length, rest.pennation_angle, rest.tendon_length)
     mdl = get_model(model)
     params = MuscleParams.cat_soleus() if params is None else params
     if not isinstance(params, MuscleParams):
@@ -647,15 +699,29 @@ def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.
     return torch.where(low, lo, torch.where(high, hi, x))
 
 
-def inverse_activation(model: str, force, mt_length, params: MuscleParams, **coefficients) -> torch.Tensor:
+def inverse_activation(
+    model: str, force, mt_length, params: MuscleParams | VexatParams, **coefficients
+) -> torch.Tensor:
     """Activation in [0, 1] that makes ``model`` hold ``force`` (N) at
     ``mt_length`` (m) in static equilibrium (fiber velocity zero), elementwise.
 
     Tendon length from the inverse tendon curve, fiber length from the
     geometry, then the activation from a·f_L (as the model couples them) =
     f_T / cos α − f_PE (its slope in a by a forward difference); clipped to
-    [0, 1] where noise asks for more or less.
+    [0, 1] where noise asks for more or less. A VEXAT model's by
+    :func:`aflc_gym.vexat.inverse_activation`.
     """
+    family_tendon = _vexat_tendon(model)
+    if family_tendon is not None:
+        from . import vexat
+
+        if coefficients:
+            raise ValueError(f"{model} has no coupling coefficients; got {', '.join(coefficients)}")
+        if not isinstance(params, vexat.VexatParams):
+            raise TypeError(f"params of {model} must be a VexatParams, got {type(params).__name__}")
+        return vexat.inverse_activation(force, mt_length, params, family_tendon)
+    if not isinstance(params, MuscleParams):
+        raise TypeError(f"params must be a MuscleParams, got {type(params).__name__}")
     mdl = get_model(model)
     force = torch.as_tensor(force, dtype=torch.float64)
     lmt = torch.as_tensor(mt_length, dtype=torch.float64)

@@ -269,7 +269,7 @@ def test_fit_refuses_what_vexat_does_not_have():
         F.fit("vexat", trial, {"gamma": (0, 1)})
     with pytest.raises(TypeError, match="params of vexat must be a VexatParams"):
         F.fit("vexat", trial, {"max_isometric_force": (5, 50)}, params=P)
-    with pytest.raises(ValueError, match="driven by activation"):
+    with pytest.raises(ValueError, match="vexat takes activation= .*; not excitation"):
         dynamic = F.Trial(np.full(3, 0.074), np.ones(3), excitation=0.5, dt=1e-3)
         F.fit("vexat", [dynamic], {"max_isometric_force": (5, 50)})
     with pytest.raises(ValueError, match="valid models are .*vexat, vexat-rigid"):

@@ -323,3 +323,37 @@ def test_the_fitted_preset_is_a_set_of_valid_parameters():
     fitted = vexat.VexatParams.cat_soleus(**preset)
     assert all(getattr(fitted, k) == x for k, x in preset.items())
     assert fitted.sliding_time_constant == vexat.VexatParams.cat_soleus().sliding_time_constant
+
+
+@pytest.mark.parametrize("model", list(vexat.NAMES))
+def test_the_core_entry_points_run_vexat(model):
+    import aflc_gym
+
+    tendon = vexat.NAMES[model]
+    p = params(tendon)
+    lmt, act = _trials(p, 41, 1e-3)
+    trial = aflc_gym.simulate(model, lmt, act, dt=1e-3, params=p)
+    direct = vexat.simulate(lmt, act, dt=1e-3, params=p, tendon=tendon)
+    assert all(torch.equal(a, b) for a, b in zip(trial, direct))
+    rest = aflc_gym.equilibrium(model, lmt[0], 0.5, params=p)  # the activation broadcasts
+    _, out = vexat.equilibrium(lmt[0], torch.full_like(lmt[0], 0.5), p, tendon)
+    assert torch.equal(rest.force, out.tendon_force) and torch.equal(rest.fiber_length, out.fiber_length)
+    a = aflc_gym.inverse_activation(model, rest.force, lmt[0], p)
+    assert torch.allclose(a, torch.full_like(a, 0.5), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "kwargs,error,match",
+    [
+        (dict(excitation=np.full(5, 0.5), activation=None), ValueError, "takes activation=.*; not excitation"),
+        (dict(backend="compile"), ValueError, "on the eager backend; not compile"),
+        (dict(gamma=0.1), ValueError, "not gamma"),
+        (dict(params=vexat.VexatParams.cat_soleus().at_rest_hill()), TypeError, "params must be a VexatParams"),
+    ],
+)
+def test_simulate_refuses_what_vexat_does_not_take(kwargs, error, match):
+    import aflc_gym
+
+    call = {"activation": np.full(5, 0.5), "dt": 1e-3, **kwargs}
+    with pytest.raises(error, match=match):
+        aflc_gym.simulate("vexat", np.full(5, params("elastic").reference_mt_length()), **call)
