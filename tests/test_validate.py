@@ -105,17 +105,6 @@ def test_herzog_leonard_on_one_model(tmp_path, monkeypatch):
     assert (tmp_path / "herzog_leonard.png").is_file()
 
 
-def test_vexats_static_fit_recovers_the_force_and_offset_it_was_made_with():
-    vp = validate.vexat.VexatParams.cat_soleus()
-    made = validate.dataclasses.replace(vp, max_isometric_force=31.0)
-    d = np.array([4e-3, -4e-3, 0.0])
-    lmt = torch.as_tensor(made.reference_mt_length() + 2.5e-3 + d)
-    f = validate.vexat.equilibrium(lmt, torch.ones(3, dtype=torch.float64), made)[1].tendon_force.numpy()
-    fitted, offset, rmse = validate._vexat_static_fit(list(zip(d, f)), vp)
-    assert fitted.max_isometric_force == pytest.approx(31.0, rel=1e-6)
-    assert offset == pytest.approx(2.5e-3, abs=1e-9) and rmse < 1e-6
-
-
 @pytest.mark.slow  # VEXAT over ten 3 s traces
 def test_vexat_runs_herzog_leonard_1997_as_the_hill_models_do(tmp_path, monkeypatch):
     monkeypatch.setattr(validate, "HL_MODELS", ("vexat",))

@@ -577,8 +577,6 @@ VEXAT_VARIANTS = {"vexat": {}, "vexat-fitted": vexat.PRESETS["fitted"]}
 #: Models driven with Herzog & Leonard's measured lengths, at their default coefficients:
 #: the Hill models and the VEXAT variants.
 HL_MODELS = ("millard", "aflc1", "aflc2", *VEXAT_VARIANTS)
-#: Offsets of 0 mm from VEXAT's reference MT length searched by its static fit, m.
-HL_VEXAT_OFFSETS = np.arange(-0.02, 0.02 + 1e-9, 1e-4)
 HL_DT = 1e-3  # s, the uniform grid the digitized traces are put on
 HL_START = 1.0  # s: simulations start in the isometric hold before the ramps
 HL_END = 4.15  # s: the last time every digitized force trace reaches
@@ -596,26 +594,13 @@ def _on_grid(xy: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.interp(t, ux, uy)
 
 
-def _vexat_static_fit(iso, vp: vexat.VexatParams) -> tuple[vexat.VexatParams, float, float]:
-    """VEXAT's f_o and the offset of 0 mm from its reference MT length that fit the isometric
-    forces ``iso`` ((displacement m, force N) pairs) at activation 1, and the fit's RMSE (N).
-    Every force of the model is f_o times a function of the lengths, so for each offset of
-    :data:`HL_VEXAT_OFFSETS` f_o is the least-squares scale, and the offset of least RMSE is
-    taken (the Hill models' :func:`aflc_gym.fit` does not take VEXAT)."""
-    d = np.array([x for x, _ in iso])
-    f = np.array([y for _, y in iso])
-    lmt = vp.reference_mt_length() + HL_VEXAT_OFFSETS[:, None] + d[None]  # (offsets, points)
-    unit = dataclasses.replace(vp, max_isometric_force=1.0)
-    shape = vexat.equilibrium(torch.as_tensor(lmt.ravel()), torch.ones(lmt.size, dtype=torch.float64), unit)[1]
-    g = shape.tendon_force.numpy().reshape(lmt.shape)
-    scale = (g @ f) / (g * g).sum(1)
-    rmse = np.sqrt(((scale[:, None] * g - f) ** 2).mean(1))
-    best = int(np.argmin(rmse))
-    return (
-        dataclasses.replace(vp, max_isometric_force=float(scale[best])),
-        float(HL_VEXAT_OFFSETS[best]),
-        float(rmse[best]),
-    )
+def _model_and_muscle(label: str) -> tuple[str, MuscleParams | vexat.VexatParams]:
+    """The core's model and muscle for an experiment's row: a VEXAT variant
+    (:data:`VEXAT_VARIANTS`) is the ``vexat`` model on its preset, a Hill
+    model itself on the cat-soleus preset."""
+    if label in VEXAT_VARIANTS:
+        return "vexat", vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[label])
+    return label, MuscleParams.cat_soleus()
 
 
 def herzog_leonard(out: Path, progress=None) -> Experiment:
@@ -624,16 +609,16 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     The ten traces (c01-c05: shortening from +4 mm, c06-c10: stretching from
     −4 mm, to 0 mm at several speeds, then held) are put on a 1 ms grid
     (:func:`_on_grid`); the length traces are the digitized corner points,
-    joined by straight lines as in the figure. 0 mm is taken as the preset's
+    joined by straight lines as in the figure. 0 mm is taken as each muscle's
     reference MT length plus an offset, and activation 1 (tetanic nerve
     stimulation) at the holds; f_o and the offset are fitted to the three
     isometric forces at −4, 0 (the dashed line, c11) and +4 mm. Then, as the
     AFLC paper's protocol does, each trace's activation is inverted from its
     own isometric hold just before the ramp (mean force over 1.3-1.5 s), and
-    each model is driven from 1.0 s with the measured length (VEXAT's f_o
-    and offset by :func:`_vexat_static_fit`, its activations by its own
-    inverse; its crossbridge and titin parameters are its defaults, not
-    fitted to any of these data). Reported: RMSE
+    each model is driven from 1.0 s with the measured length, VEXAT on its
+    own muscle (:func:`_model_and_muscle`; its crossbridge and titin
+    parameters are its presets', not fitted to any of these data), through
+    the same calls. Reported: RMSE
     during the ramp and during the hold after it, and the force left at the
     end relative to the isometric force at 0 mm (force depression after
     shortening, enhancement after stretching), measured beside predicted.
@@ -650,35 +635,25 @@ def herzog_leonard(out: Path, progress=None) -> Experiment:
     ramp_start = np.array([lengths[n][np.argsort(lengths[n][:, 0])][1, 0] for n in names])
     iso_force = float(forces[HL_ISOMETRIC_FORCE][:, 1].mean())
     hold = (t >= 1.3) & (t <= 1.5)
-    params = MuscleParams.cat_soleus()
-    l_ref = params.reference_mt_length()
     # The three isometric forces: each hold's mean at +-4 mm, the dashed line at 0 mm.
     iso = [(4e-3, force[hold][:, :5].mean()), (-4e-3, force[hold][:, 5:].mean()), (0.0, iso_force)]
     exp = Experiment("herzog-leonard", SOURCES["fig_HerzogLeonard1997Fig1A_forces"])
     predicted = {}
     for model in HL_MODELS:
-        if model in VEXAT_VARIANTS:
-            vp, offset, rmse = _vexat_static_fit(iso, vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model]))
-            lmt = vp.reference_mt_length() + offset + disp
-            act = vexat.inverse_activation(force[hold].mean(0), lmt[hold].mean(0), vp).numpy()
-            drive = torch.as_tensor(np.tile(act, (len(t), 1)))
-            sim = vexat.simulate(torch.as_tensor(lmt), drive, dt=HL_DT, params=vp).force.detach().numpy()
-            zero = torch.full((len(names),), vp.reference_mt_length() + offset, dtype=torch.float64)
-            iso_model = vexat.equilibrium(zero, torch.as_tensor(act), vp)[1].tendon_force.numpy()
-            fitted = (vp.max_isometric_force, offset, rmse)
-        else:
-            static = fitting.fit(
-                model,
-                [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]), activation=1.0)],
-                {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)},
-                params=params,
-            )
-            p, offset = static.params, static.values["length_offset"]
-            lmt = l_ref + offset + disp
-            act = inverse_activation(model, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
-            sim = simulate(model, lmt, np.tile(act, (len(t), 1)), dt=HL_DT, params=p).force.detach().numpy()
-            iso_model = equilibrium(model, l_ref + offset, act, params=p).force.numpy()
-            fitted = (static.values["max_isometric_force"], offset, static.rmse)
+        name, muscle = _model_and_muscle(model)
+        l_ref = muscle.reference_mt_length()
+        static = fitting.fit(
+            name,
+            [fitting.Trial(l_ref + np.array([d for d, _ in iso]), np.array([f for _, f in iso]), activation=1.0)],
+            {"max_isometric_force": (5.0, 200.0, 40.0), "length_offset": (-0.02, 0.02, 0.0)},
+            params=muscle,
+        )
+        p, offset = static.params, static.values["length_offset"]
+        lmt = l_ref + offset + disp
+        act = inverse_activation(name, force[hold].mean(0), lmt[hold].mean(0), p).numpy().clip(0, 1)
+        sim = simulate(name, lmt, np.tile(act, (len(t), 1)), dt=HL_DT, params=p).force.detach().numpy()
+        iso_model = equilibrium(name, l_ref + offset, act, params=p).force.numpy()
+        fitted = (static.values["max_isometric_force"], offset, static.rmse)
         predicted[model] = (sim, iso_model, fitted, act)
         tick(f"herzog-leonard: {model}")
 
