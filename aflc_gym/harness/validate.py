@@ -829,12 +829,8 @@ def herzog_leonard_2002(out: Path, progress=None) -> Experiment:
     exp = Experiment("herzog-leonard-2002", SOURCES[HL2_FILE])
     predicted = {}
     for model in HL2_MODELS:
-        if model in VEXAT_VARIANTS:
-            vp = vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model])
-            sim = vexat.simulate(_hl2_path(vp, disp), torch.as_tensor(drive), dt=HL2_DT, params=vp)
-        else:
-            mp = MuscleParams.cat_soleus()
-            sim = simulate(model, _hl2_path(mp, disp), torch.as_tensor(drive), dt=HL2_DT, params=mp)
+        name, muscle = _model_and_muscle(model)
+        sim = simulate(name, _hl2_path(muscle, disp), torch.as_tensor(drive), dt=HL2_DT, params=muscle)
         traces = dict(zip(names, sim.force.detach().numpy().T))
         predicted[model] = (traces, measures(traces))
         tick(f"herzog-leonard-2002: {model}")
@@ -949,7 +945,7 @@ def kirsch(out: Path, progress=None) -> Experiment:
     against tonic force with Fig. 12's soleus points (the 90 Hz trials).
     VEXAT (:data:`KBR_MODELS`) runs the same perturbations around its own
     muscle's reference length (the fibre at l_opt, the tendon at 1.03 l_s),
-    its activations inverted the same way (:func:`aflc_gym.vexat.inverse_activation`).
+    its activations inverted the same way, through the same calls (:func:`_model_and_muscle`).
     """
 
     tick = progress or (lambda label: None)
@@ -964,8 +960,6 @@ def kirsch(out: Path, progress=None) -> Experiment:
     }
     k12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_K")["Curve1"]
     b12 = load_digitized("fig_KirschBoskovRymer1994_Fig12_D")["Curve1"]
-    params = MuscleParams.cat_soleus()
-    l_ref = params.reference_mt_length()
     n = round(KBR_SECONDS / KBR_DT) + 1
     shapes = _kirsch_shapes(n)
     levels = np.array(KBR_TONIC_N)
@@ -976,17 +970,10 @@ def kirsch(out: Path, progress=None) -> Experiment:
     results = {}
     tonic = np.array([f for _, f in columns])
     for model in KBR_MODELS:
-        if model in VEXAT_VARIANTS:
-            vp = vexat.VexatParams.cat_soleus(**VEXAT_VARIANTS[model])
-            v_ref = vp.reference_mt_length()
-            act = vexat.inverse_activation(tonic, np.full(len(columns), v_ref), vp).numpy()
-            sim = vexat.simulate(
-                torch.as_tensor(v_ref + disp), torch.as_tensor(np.tile(act, (n, 1))), dt=KBR_DT, params=vp
-            )
-        else:
-            act = inverse_activation(model, tonic, np.full(len(columns), l_ref), params).numpy()
-            sim = simulate(model, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=params)
-        force = sim.force.detach().numpy()
+        name, muscle = _model_and_muscle(model)
+        l_ref = muscle.reference_mt_length()
+        act = inverse_activation(name, tonic, np.full(len(columns), l_ref), muscle).numpy()
+        force = simulate(name, l_ref + disp, np.tile(act, (n, 1)), dt=KBR_DT, params=muscle).force.detach().numpy()
         freq, H, coh = _welch(1e3 * disp[keep], force[keep], KBR_DT, KBR_SEGMENT)  # H in N/mm
         fits = [_spring_damper(freq, H[:, c], bw) for c, (bw, _) in enumerate(columns)]
         results[model] = (freq, H, coh, fits, force[keep].mean(0))
@@ -1061,7 +1048,8 @@ def kirsch(out: Path, progress=None) -> Experiment:
             + " |"
         )
     peak = {bw: float(np.abs(np.diff(KBR_AMPLITUDE * x)).max() / KBR_DT) for bw, x in shapes.items()}
-    vmax = params.max_contraction_velocity * params.optimal_fiber_length
+    preset = MuscleParams.cat_soleus()
+    vmax = preset.max_contraction_velocity * preset.optimal_fiber_length
     lines.append(
         "\nThe tonic force is each trial's mean force under the perturbation (the activations were set for static "
         f"forces of {KBR_TONIC_N[0]:g}-{KBR_TONIC_N[-1]:g} N). Peak MT velocity of the perturbations: "
