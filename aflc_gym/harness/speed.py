@@ -115,8 +115,6 @@ def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
     }
 
     def call(m, d, b, n):
-        if m == "vexat":  # its own simulate, eager (TR-BDF2 steps; no compiled path)
-            return torch.no_grad()(partial(vexat.simulate, *inputs[(d, n)], dt=DT))
         return torch.no_grad()(partial(simulate, m, *inputs[(d, n)], dt=DT, backend=b))
 
     return {
@@ -125,7 +123,7 @@ def core_runs(models, sizes, steps, backends, devices, dtype=torch.float32):
         for b in backends
         for m in models
         for n in sizes
-        if m != "vexat" or b == "eager"
+        if m not in vexat.NAMES or b == "eager"  # VEXAT is eager only
     }
 
 
