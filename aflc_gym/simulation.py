@@ -636,8 +636,10 @@ def equilibrium(
         if coupling:
             raise ValueError(f"{model} has no coupling coefficients; got {', '.join(coupling)}")
         like = lmt if isinstance(lmt, torch.Tensor) else activation if isinstance(activation, torch.Tensor) else None
-        L, _, _ = _to_tensor("lmt", lmt, like)
+        L, lmt_min, _ = _to_tensor("lmt", lmt, like)
         A, act_min, act_max = _to_tensor("activation", activation, L)
+        if lmt_min <= 0:
+            raise ValueError("lmt must be positive (musculotendon length in metres)")
         if act_min < 0 or act_max > 1:
             raise ValueError("activation must be in [0, 1]")
         shape = torch.broadcast_shapes(L.shape, A.shape)

@@ -340,6 +340,10 @@ def test_the_core_entry_points_run_vexat(model):
     assert torch.equal(rest.force, out.tendon_force) and torch.equal(rest.fiber_length, out.fiber_length)
     a = aflc_gym.inverse_activation(model, rest.force, lmt[0], p)
     assert torch.allclose(a, torch.full_like(a, 0.5), atol=1e-9)
+    with pytest.raises(ValueError, match="lmt must be positive"):
+        aflc_gym.equilibrium(model, -lmt[0], 0.5, params=p)
+    with pytest.raises(ValueError, match="has no coupling coefficients; got gamma"):
+        aflc_gym.equilibrium(model, lmt[0], 0.5, params=p, gamma=0.1)
 
 
 @pytest.mark.parametrize(
