@@ -363,9 +363,7 @@ class VexatPower(NamedTuple):
     passive_elastic: torch.Tensor  # into titin's two segments, the ECM and the tendon: d/dt of stored_energy
     crossbridge_elastic: torch.Tensor  # into the XE spring, 2 k_x l_x l̇_x (k_x follows a·f_L: no potential)
     dissipated: torch.Tensor  # by the XE damper, the titin-actin bond, the tendon's and the numerical dampers
-    crossbridge_work: (
-        torch.Tensor
-    )  # absorbed by cycling crossbridges, 2 f_x v_aH (negative while they shorten the fibre)
+    crossbridge_work: torch.Tensor  # absorbed by cycling crossbridges, 2 f_x v_aH (< 0 while they shorten)
 
 
 class VexatOutput(NamedTuple):
