@@ -469,8 +469,7 @@ def fit(
 ) -> FitResult:
     """Fit ``free`` quantities of ``model`` to ``trials``; see the module docstring.
 
-    params: the muscle (default cat soleus: a MuscleParams, or for a VEXAT
-        model a VexatParams); fixed fields keep their values.
+    params: the muscle (default cat soleus; a VexatParams for a VEXAT model); fixed fields keep their values.
     coefficients: fixed coupling coefficients (free ones start from here, or mid-range).
     restarts: starting points in one batch: the given start, then scrambled
         Sobol points inside the bounds (``seed``).
