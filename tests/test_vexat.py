@@ -247,15 +247,15 @@ def test_power_balances_and_the_stored_energy_is_the_springs_work(tendon):
     assert (vexat.stored_energy(state, lmt, p, tendon) >= 0).all()
 
 
-@pytest.mark.slow  # 10 s at 1 ms, ~35 s per tendon
+@pytest.mark.slow  # 10 s at 2 ms, ~25 s per tendon
 @pytest.mark.parametrize("tendon", TENDONS)
 def test_energy_balances_over_a_ten_second_random_trial(tendon):
     # The work the path does equals the change of the springs' stored energy plus the XE spring's,
     # the dampers' and the crossbridges' work, each integrated (trapezoid) over the float32 steps:
-    # within 1e-3 f_o l_opt of a path work of ~0.4 f_o l_opt.
-    p, dt = params(tendon), 1e-3
+    # within 1e-3 f_o l_opt of a path work of ~0.4 f_o l_opt (measured: 5e-5 elastic, 1e-6 rigid).
+    p, dt = params(tendon), 2e-3
     rng = np.random.default_rng(0)
-    trials = [random_trial(rng, 10_001, dt, p.reference_mt_length(), 0.004) for _ in range(2)]
+    trials = [random_trial(rng, 5_001, dt, p.reference_mt_length(), 0.004) for _ in range(2)]
     lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float32) for x in zip(*trials))
     with torch.no_grad():
         states = vexat.integrate(lmt, act, dt=dt, params=p, tendon=tendon)
