@@ -229,7 +229,6 @@ class _Problem:
 
     def __init__(self, model, trials, slots, params, coefficients):
         self.model, self.trials, self.slots, self.params = model, trials, slots, params
-        self.tendon = vexat.NAMES.get(model)  # a VEXAT model's tendon, None for the models table's
         self.coefficients = dict(coefficients)
         self.static = [k for k, t in enumerate(trials) if t.dt is None]
         self.dynamic = [k for k, t in enumerate(trials) if t.dt is not None]
@@ -338,10 +337,10 @@ class _Problem:
         A = torch.cat([self._drive(k, acts, R, T)[0] for k in which], 1)
         A = self._restart_major_cols(A, R, len(which))
         active_only = torch.tensor([self.trials[k].active_only for k in which]).repeat(R)
-        if self.tendon is not None:  # VEXAT: no minimum activation to lift, so a plain passive solve
+        if self.model in vexat.NAMES:  # no minimum activation to lift: one passive solve of its own
             f = equilibrium(self.model, L, A, params=p).force
             if bool(active_only.any()):
-                f = torch.where(active_only, f - equilibrium(self.model, L, 0.0, params=p).force, f)
+                f = torch.where(active_only, f - passive_force(self.model, L, p), f)
             return self._split(f, which, R)
         if not bool(active_only.any()):
             return self._split(equilibrium(self.model, L, A, params=p, **c).force, which, R)

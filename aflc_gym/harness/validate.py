@@ -140,32 +140,28 @@ def _save(fig, exp: Experiment, path: Path, title: str) -> None:
     exp.figures.append(path.name)
 
 
-def _rest_tension(model: str, params, res: fitting.FitResult, lmt, activation: float) -> np.ndarray:
-    """Active tension (N) at rest at MT lengths ``lmt`` (m) and one
-    activation, for a Rack & Westbury row fitted as ``res``: VEXAT's own
-    rest for a :class:`~aflc_gym.vexat.VexatParams` row, the model's
-    equilibrium otherwise."""
-    if isinstance(params, vexat.VexatParams):
-        p = dataclasses.replace(params, max_isometric_force=res.values["max_isometric_force"])
-        path = torch.as_tensor(np.asarray(lmt, dtype=float))
-        act = torch.full_like(path, activation)
-        total, passive = (vexat.equilibrium(path, a, p)[1].tendon_force for a in (act, torch.zeros_like(act)))
-        return (total - passive).numpy()
-    passive = fitting.passive_force(model, lmt, res.params, **res.coefficients)
-    return (equilibrium(model, lmt, activation, params=res.params, **res.coefficients).force - passive).numpy()
+def _rest_tension(model: str, params, coefficients: dict, lmt, activation: float) -> np.ndarray:
+    """Active tension (N) of ``model`` at rest at MT lengths ``lmt`` (m) and
+    one activation: its total minus its passive force."""
+    total = equilibrium(model, lmt, activation, params=params, **coefficients).force
+    return (total - fitting.passive_force(model, lmt, params, **coefficients)).numpy()
 
 
-def _vexat_at_fit(res: fitting.FitResult, model: str, params, trials, offset: float) -> fitting.FitResult:
-    """``res``, fitted through VEXAT's Hill balance at rest, with VEXAT's own
-    forces at its values: that balance is VEXAT's rest once the
-    low-activation gate has closed, and carries less below a ≈ 0.2 (0.4 %
-    at a = 0.1, 13 % at 0.05: the gate pulls the XE towards zero strain)."""
-    predicted = [
-        _rest_tension(model, params, res, t.mt_length + offset, res.values["activation"][t.group]) for t in trials
-    ]
+def _vexat_at_fit(res: fitting.FitResult, params, trials, offset: float) -> fitting.FitResult:
+    """``res``, fitted through VEXAT's Hill balance at rest, as VEXAT's: its
+    muscle ``params`` with the fitted f_o, and its own rest forces at the
+    fitted values. That balance is VEXAT's rest once the low-activation gate
+    has closed, and carries less below a ≈ 0.2 (0.4 % at a = 0.1, 13 % at
+    0.05: the gate pulls the XE towards zero strain). The row does not fit
+    ``vexat`` itself: restarts whose offset leaves the fibre near zero
+    length stop its equilibrium (RuntimeError), and with it the batch."""
+    muscle = params.replace(max_isometric_force=res.values["max_isometric_force"])
+    activation = res.values["activation"]
+    predicted = [_rest_tension("vexat", muscle, {}, t.mt_length + offset, activation[t.group]) for t in trials]
     errors = [p - t.force for p, t in zip(predicted, trials)]
     return dataclasses.replace(
         res,
+        params=muscle,
         predicted=predicted,
         rmse=float(np.sqrt(np.mean(np.concatenate(errors) ** 2))),
         rmse_per_trial=[float(np.sqrt(np.mean(e**2))) for e in errors],
@@ -196,14 +192,18 @@ def rack_westbury(out: Path, progress=None, models=None) -> Experiment:
             **free,
         }
         own = isinstance(params, vexat.VexatParams)
-        hill = params.at_rest_hill() if own else params
-        res = fitting.fit(model, trials, quantities, params=hill, coefficients=fixed)
+        res = fitting.fit(
+            model, trials, quantities, params=params.at_rest_hill() if own else params, coefficients=fixed
+        )
         tick(f"rack-westbury: {label}")
         act = res.values["activation"]
         offset = res.values["length_offset"]
         if own:
-            res = _vexat_at_fit(res, model, params, trials, offset)
-        curves = {rate: _rest_tension(model, params, res, to_lmt(grid) + offset, act[rate]) for rate in series}
+            res = _vexat_at_fit(res, params, trials, offset)
+        name = "vexat" if own else model
+        curves = {
+            rate: _rest_tension(name, res.params, res.coefficients, to_lmt(grid) + offset, act[rate]) for rate in series
+        }
         fits[label] = (res, curves)
         for trial, pred, (rate, xy) in zip(trials, res.predicted, series.items()):
             for x, m, p in zip(xy[:, 0], trial.force, pred):
