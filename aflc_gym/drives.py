@@ -263,7 +263,7 @@ STIMULATION_NEWTON_ITERATIONS = 6
 DRIVES = {
     "excitation": Drive(
         ("excitation",),
-        ("millard", "aflc1", "aflc2"),
+        ("millard", "aflc1", "aflc2", "vexat", "vexat-rigid"),
         (),
         _excitation_initial,
         _excitation_control,

@@ -184,6 +184,13 @@ class VexatParams:
     #: β̃_num: a small damping of the fibre and the tendon, so that the fibre
     #: velocity's closed form never divides by zero.
     numerical_damping: float | torch.Tensor = 1e-4
+    #: τ_act and τ_deact, s: the first-order activation dynamics that turn an
+    #: excitation into activation (OpenSim's, as the reference's wrapper
+    #: uses them): the reference's cat soleus (``createFelineSoleusParameters.m``).
+    #: Read only where an excitation drives the muscle (the environments);
+    #: :func:`simulate` takes the activation itself.
+    activation_time_constant: float | torch.Tensor = 0.113
+    deactivation_time_constant: float | torch.Tensor = 0.142
     #: Passive force-length: strain at f_PE = 1 (hand-tuned to Herzog &
     #: Leonard 2002's passive data in the reference: 0.3677 for the elastic
     #: tendon, 0.4214 for the rigid one).
@@ -258,6 +265,8 @@ class VexatParams:
             tendon_slack_length=self.tendon_slack_length,
             pennation_angle=self.pennation_angle,
             max_contraction_velocity=self.max_contraction_velocity,
+            activation_time_constant=self.activation_time_constant,
+            deactivation_time_constant=self.deactivation_time_constant,
             minimum_activation=0.0,
             active_force_length=active,
             force_velocity=velocity,
@@ -593,7 +602,8 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     zero = torch.zeros_like(state)
     e_v, e_x, e_t = (basis[i].expand_as(state) for i in (size - 3, size - 2, size - 1))
     e_l = basis[0].expand_as(state) if elastic else zero
-    col = lambda t: t[..., None]  # noqa: E731
+    # Per muscle, against the rows' last dimension: a batch's (N,) parameters included.
+    col = lambda t: t[..., None] if isinstance(t, torch.Tensor) else t  # noqa: E731
     d_titin2 = 0.5 * e_l - e_t
     d_fl = col(dfl) * (e_l - 2.0 * e_x)
     d_att = col(a) * d_fl
@@ -604,21 +614,21 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     if elastic:
         d_along = col(fiber / along) * e_l
         d_cos = col(height * height / (along * fiber * fiber)) * e_l
-        d_tendon_length = -lopt / ls * d_along
+        d_tendon_length = -col(lopt / ls) * d_along
         curvature = read_curvature(bank, 5, tendon_length)
         d_damping = col(m.tendon_damping * curvature) * d_tendon_length
         d_load = d_att * col(kx_max * strain - bx_max * v_slide) - col(bx) * e_v + col(kx) * e_x + d_f2 + d_ecm
         d_rhs = col(kt) * d_tendon_length + d_damping * col(path_velocity / ls) - d_cos * col(fiber_load)
         d_rhs = d_rhs - col(cos) * d_load
         d_slope = d_cos * col((bx + b_num) * 0.5) + col(cos * bx_max * 0.5) * d_att
-        d_slope = d_slope + (lopt / ls) * (d_damping / col(cos) - col(tendon_damping / (cos * cos)) * d_cos)
+        d_slope = d_slope + col(lopt / ls) * (d_damping / col(cos) - col(tendon_damping / (cos * cos)) * d_cos)
         d_fiber_rate = (d_rhs - col(fiber_rate) * d_slope) / col(slope)
     else:
         d_fiber_rate = zero
     d_xe_rate = 0.5 * d_fiber_rate - e_v
     d_xe_force = d_att * col(kx_max * strain + bx_max * xe_rate) + col(kx) * e_x + col(bx) * d_xe_rate
-    d_slide = (d_xe_force - d_att * col(fv) - col(attached) * d_fv) / tau
-    d_slide = d_slide - (2.0 * cycling / vmax) * e_v + col(gate) * (e_x + d_xe_rate)
+    d_slide = (d_xe_force - d_att * col(fv) - col(attached) * d_fv) / col(tau)
+    d_slide = d_slide - col(2.0 * cycling / vmax) * e_v + col(gate) * (e_x + d_xe_rate)
     d_on_actin = col(-0.5 * (1.0 - tanh_actin * tanh_actin) / radius) * e_t
     d_long = col(0.25 * (1.0 - tanh_long * tanh_long) / radius) * e_l
     d_bond = col(active_bond) * (d_on_actin * col(long_enough) + col(on_actin) * d_long)
@@ -903,19 +913,27 @@ def _path_velocity(path: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])
 
 
+def _steps(y, end, path, act, velocity, dt: float, m: _Muscle, tendon: str) -> tuple[list, tuple]:
+    """TR-BDF2 steps (:func:`_step`) from the state ``y`` at the sample
+    ``end`` (path length, activation and its drive) through the samples
+    ``path`` and ``act`` (T, N), the path's velocity over each step
+    ``velocity`` (T, N): the T states, and the last sample."""
+    states = []
+    for n in range(path.shape[0]):
+        # The end's drive is the next step's start's.
+        start, end = end, (path[n], act[n], _drive(act[n], m))
+        y = _step(y, start, end, velocity[n], dt, m, tendon)
+        states.append(y)
+    return states, end
+
+
 def _integrate(path, act, dt: float, params: VexatParams, tendon: str) -> torch.Tensor:
     """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval (:func:`_step`)."""
     y, _ = equilibrium(path[0], act[0], params, tendon)
     m = _muscle(params, y)
-    states = [y]
-    velocity = _path_velocity(path, dt)
-    end = (path[0], act[0], _drive(act[0], m))
-    for n in range(path.shape[0] - 1):
-        # The end's drive is the next step's start's.
-        start, end = end, (path[n + 1], act[n + 1], _drive(act[n + 1], m))
-        y = _step(y, start, end, velocity[n + 1], dt, m, tendon)
-        states.append(y)
-    return torch.stack(states)
+    first = (path[0], act[0], _drive(act[0], m))
+    states, _ = _steps(y, first, path[1:], act[1:], _path_velocity(path, dt)[1:], dt, m, tendon)
+    return torch.stack([y, *states])
 
 
 def integrate(

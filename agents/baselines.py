@@ -298,7 +298,7 @@ class MPC:
         self._cfg, self._at, self._t = config, config.observation_layout, 0
         self._model, self._known, self._plant = self._planned_muscle(n, config, episodes)
         # Excitation below the minimum activation acts as the minimum, and has no gradient.
-        self._low = config.params.minimum_activation
+        self._low = float(self._plant[0].minimum_activation)
 
     def _planned_muscle(self, n, config, episodes):
         """The muscle planned on: its model's name, its (params, coefficients) and its plant

@@ -9,7 +9,7 @@ import torch
 
 import aflc_gym
 from aflc_gym import models
-from aflc_gym.envs import Plant, StimulationConfig, TaskConfig, task
+from aflc_gym.envs import Plant, StimulationConfig, TaskConfig, plants, task
 from aflc_gym.simulation import _tensors
 
 SHORT = dict(episode_steps=6)
@@ -258,7 +258,7 @@ def test_a_reset_starts_where_a_fresh_solve_does(config, randomize, monkeypatch)
     cfg = config(randomize=randomize, displacement_mm=4.0)
     task.reset(cfg, torch.Generator().manual_seed(0), 4, "cpu")
     solves = []
-    monkeypatch.setattr(task, "at_rest", lambda *a: solves.append(1) or models.at_rest(*a))
+    monkeypatch.setattr(plants, "at_rest", lambda *a: solves.append(1) or models.at_rest(*a))
     for seed in (1, 2, 3):
         solves.clear()
         kept = task.reset(cfg, torch.Generator().manual_seed(seed), 4, "cpu")

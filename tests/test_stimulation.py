@@ -235,7 +235,7 @@ def test_the_compiled_steps_newton_iterations_converge_under_pulses_and_length_c
     controller = baselines.StimPID(kp=4.0, ki=0.5, kd=0.02, recruitment=0.6)
     controller.reset(n, env.config)
     stepped = task._stepped_muscle(task._loop)
-    model = task.get_model(env.config.plant_spec.model)
+    model = models.get_model(env.config.plant_spec.model)
     own = drives.DRIVES["stimulation"]
     fewer = dataclasses.replace(own, newton_iterations=models.COMPILED_NEWTON_ITERATIONS)
     unconverged = {own.newton_iterations: 0, fewer.newton_iterations: 0}

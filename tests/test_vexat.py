@@ -71,11 +71,18 @@ def test_rest_stays_at_rest_for_a_second(tendon):
 
 
 @pytest.mark.parametrize("tendon", TENDONS)
-def test_jacobian_is_the_derivatives_by_finite_differences(tendon):
+@pytest.mark.parametrize("batched", [False, True])
+def test_jacobian_is_the_derivatives_by_finite_differences(tendon, batched):
+    """Batched: every numeric parameter its own per muscle (±10 %), for as
+    many muscles as the state has components, where a per-muscle constant
+    against a row's last dimension would broadcast silently."""
     p = params(tendon)
     gen = torch.Generator().manual_seed(0)
-    n = 32
+    n = 4 if batched else 32
     lmt = path_lengths(p, 0.7 + 0.8 * torch.rand(n, generator=gen, dtype=torch.float64), 0.03)
+    if batched:
+        spread = lambda: 1.0 + 0.2 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)  # noqa: E731
+        p = p.replace(**{f: float(getattr(p, f)) * spread() for f in p.numeric_fields()})
     act = torch.rand(n, generator=gen, dtype=torch.float64)
     act[:3] = torch.tensor([0.0, 0.04, 1.0], dtype=torch.float64)
     velocity = 0.2 * (torch.rand(n, generator=gen, dtype=torch.float64) - 0.5)

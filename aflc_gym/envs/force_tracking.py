@@ -3,9 +3,16 @@ for each of the two tasks (``ForceTracking-v0`` and ``StimulationTracking-v0``).
 
 Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
 
-- ``model``: "aflc1" (default), "millard" or "aflc2": the nominal muscle model.
-- ``params``: a single-muscle :class:`~aflc_gym.MuscleParams` (default cat soleus).
-- ``coefficients``: coupling coefficients of ``model``, e.g. ``{"gamma": 0.2}``.
+- ``model``: "aflc1" (default), "millard" or "aflc2": the nominal muscle
+  model; or "vexat" / "vexat-rigid", the three-filament model
+  (:mod:`aflc_gym.vexat`: crossbridge and titin elasticity, force after a
+  stretch), eager only and an order of magnitude slower per step; its
+  excitation reaching activation through its own τ_act 0.113 s and
+  τ_deact 0.142 s (the reference's cat soleus), so it is slower to drive.
+- ``params``: a single-muscle :class:`~aflc_gym.MuscleParams` (default cat
+  soleus), or for a VEXAT model a :class:`~aflc_gym.vexat.VexatParams`.
+- ``coefficients``: coupling coefficients of ``model``, e.g. ``{"gamma": 0.2}``
+  (VEXAT takes none).
 - ``control_dt`` [s]: 0.01. The agent acts at 100 Hz.
 - ``physics_dt`` [s]: 0.001. Muscle and activation steps per control step:
   control_dt / physics_dt (10), the benchmark's 1 kHz sampling.

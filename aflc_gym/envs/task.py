@@ -52,17 +52,12 @@ from typing import Callable, ClassVar, NamedTuple
 import torch
 
 from ..drives import DRIVES, FATIGUE_RATE, RECOVERY_RATE, Drive, PulseParams, PulseState, Stimulator
-from ..models import (
-    _SHARED_FIELDS,
-    MuscleState,
-    MuscleTensors,
-    at_rest,
-    get_model,
-    muscle_tensors,
-    newton_step,
-)
+from ..curves import CurveBank
+from ..models import _SHARED_FIELDS, MuscleState, MuscleTensors, newton_step
 from ..params import MuscleParams
-from ..simulation import as_seconds, compile_supported, coupling_coefficients, solve_trial
+from ..simulation import as_seconds, compile_supported
+from ..vexat import VexatParams
+from .plants import family
 
 TARGET_KINDS = ("step", "ramp", "sine", "smooth")
 #: Range of the target profile, as a fraction of the reachable force.
@@ -77,19 +72,24 @@ class Plant:
 
     Set it to another model, other parameters or coefficients to test a
     controller on a plant it was not trained on; targets and observation
-    scales keep coming from the task's nominal model.
+    scales keep coming from the task's nominal model. A VEXAT plant
+    (``"vexat"``, ``"vexat-rigid"``) takes a :class:`~aflc_gym.vexat.VexatParams`
+    and no coefficients.
     """
 
     model: str
-    params: MuscleParams
+    params: MuscleParams | VexatParams
     coefficients: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        get_model(self.model)
-        if not isinstance(self.params, MuscleParams):
-            raise TypeError(f"Plant params must be a MuscleParams, got {type(self.params).__name__}")
+        kind = family(self.model)
+        if not isinstance(self.params, kind.params_type):
+            raise TypeError(
+                f"Plant params for {self.model!r} must be a {kind.params_type.__name__}, "
+                f"got {type(self.params).__name__}"
+            )
         object.__setattr__(self, "coefficients", dict(self.coefficients))  # the caller's dict may change
-        coupling_coefficients(self.model, self.params.batch_size(), torch.float64, "cpu", **self.coefficients)
+        kind.coefficients(self.model, self.params.batch_size(), torch.float64, "cpu", **self.coefficients)
 
 
 def _check_number(name, v, lo, hi):
@@ -108,7 +108,10 @@ class TaskConfig:
 
     drive_name: ClassVar[str] = "excitation"
     model: str = "aflc1"
-    params: MuscleParams = field(default_factory=MuscleParams.cat_soleus)
+    #: Default: the model's cat soleus (:meth:`MuscleParams.cat_soleus`, or
+    #: :meth:`VexatParams.cat_soleus <aflc_gym.vexat.VexatParams.cat_soleus>`
+    #: for a VEXAT model).
+    params: MuscleParams | VexatParams = None  # type: ignore[assignment]  # None: set when the config is made
     coefficients: dict = field(default_factory=dict)
     control_dt: float = 0.01
     physics_dt: float = 0.001
@@ -130,13 +133,17 @@ class TaskConfig:
         object.__setattr__(self, "coefficients", dict(self.coefficients))
         if self.plant is not None and not isinstance(self.plant, Plant):
             raise ValueError("plant must be an aflc_gym.envs.Plant")
+        kind = family(self.model)
+        if self.params is None:
+            object.__setattr__(self, "params", kind.default_params(self.model))
+        if not isinstance(self.params, kind.params_type) or self.params.batch_size() is not None:
+            raise ValueError(
+                f"params of {self.model!r} must be a single-muscle {kind.params_type.__name__} (floats, not tensors)"
+            )
         object.__setattr__(self, "plant_spec", self.plant or Plant(self.model, self.params, self.coefficients))
         for role, name in (("model", self.model), ("plant model", self.plant_spec.model)):
-            get_model(name)
             if name not in self.drive.models:
                 raise ValueError(f"{role} must be one of {', '.join(self.drive.models)} for this task, got {name!r}")
-        if not isinstance(self.params, MuscleParams) or self.params.batch_size() is not None:
-            raise ValueError("params must be a single-muscle MuscleParams (floats, not tensors)")
         for name in ("control_dt", "physics_dt"):
             object.__setattr__(self, name, as_seconds(name, getattr(self, name)))
         ratio = self.control_dt / self.physics_dt
@@ -178,6 +185,11 @@ class TaskConfig:
             _check_number(name, getattr(self, name), 0, hi)
         if self.backend not in STEPS:
             raise ValueError(f"backend must be one of {', '.join(STEPS)}, got {self.backend!r}")
+        runs_on = family(self.plant_spec.model).backends
+        if self.backend not in runs_on:
+            raise ValueError(
+                f"backend {self.backend!r} does not run {self.plant_spec.model!r}; it runs on {', '.join(runs_on)}"
+            )
         for model, coefficients in {
             self.model: self.coefficients,
             self.plant_spec.model: self.plant_spec.coefficients,
@@ -185,7 +197,7 @@ class TaskConfig:
             taken = sorted(set(coefficients) & set(self.drive.sets))
             if taken:
                 raise ValueError(f"coefficients {taken} are set by the task's drive every step")
-            coupling_coefficients(model, None, torch.float64, "cpu", **coefficients)
+            family(model).coefficients(model, None, torch.float64, "cpu", **coefficients)
 
     @property
     def drive(self) -> "Drive":
@@ -321,7 +333,7 @@ class StimulationConfig(TaskConfig):
 class TaskState(NamedTuple):
     """Batched state of N environments."""
 
-    muscle: MuscleState
+    muscle: tuple  # a MuscleState, or a VEXAT plant's VexatMuscle (:mod:`~aflc_gym.envs.plants`)
     drive: torch.Tensor | PulseState  # the activation (N,), or the stimulated muscle's PulseState
     force: torch.Tensor  # (N,) N, measured at the last control step
     previous_action: torch.Tensor  # (N, action size)
@@ -352,9 +364,9 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor, kept: dict) -> torch.Te
     error is far below the target profiles' resolution.
     """
     if "reachable" not in kept:
-        model = get_model(cfg.model)
-        m = muscle_tensors(cfg.params, model, torch.float64, "cpu")
-        coeffs = coupling_coefficients(cfg.model, None, torch.float64, "cpu", **cfg.coefficients)
+        kind = family(cfg.model)
+        m = kind.tensors(cfg.params, cfg.model, torch.float64, "cpu")
+        coeffs = kind.coefficients(cfg.model, None, torch.float64, "cpu", **cfg.coefficients)
         d = max(cfg.displacement_mm) if isinstance(cfg.displacement_mm, tuple) else cfg.displacement_mm
         span = 1e-3 * d + 1e-3
         grid = torch.linspace(
@@ -364,8 +376,8 @@ def _reachable_force(cfg: TaskConfig, lmt: torch.Tensor, kept: dict) -> torch.Te
             dtype=torch.float64,
         )
         full = cfg.full_drive * torch.ones_like(grid)
-        _, out = at_rest(grid, full, m, model, coeffs)
-        kept["reachable"] = (float(grid[0]), float(grid[1] - grid[0]), out.force)
+        _, force = kind.at_rest(grid, full, m, cfg.model, coeffs)
+        kept["reachable"] = (float(grid[0]), float(grid[1] - grid[0]), force)
     start, step, force = kept["reachable"]
     force = force.to(device=lmt.device, dtype=lmt.dtype)
     u = ((lmt - start) / step).clamp(0, len(force) - 1)
@@ -433,21 +445,20 @@ def _plant(cfg: TaskConfig, gen, n, device, dtype):
                 )
             }
         )
-    model = get_model(plant.model)
-    if cfg.randomize_coefficients > 0 and model.coupling.coefficients:
-        for name, (default, (lo, hi), _) in model.coupling.coefficients.items():
+    kind = family(plant.model)
+    if cfg.randomize_coefficients > 0:
+        for name, (default, (lo, hi), _) in kind.coefficient_ranges(plant.model).items():
             if name in cfg.drive.sets:
                 continue
             coeffs[name] = (float(coeffs.get(name, default)) * spread(cfg.randomize_coefficients)).clamp(lo, hi)
-    m = muscle_tensors(params, model, dtype, device)
-    return m, coupling_coefficients(plant.model, n, dtype, device, **coeffs), cfg.drive_params(spread, n, device, dtype)
+    m = kind.tensors(params, plant.model, dtype, device)
+    coeffs = kind.coefficients(plant.model, n, dtype, device, **coeffs)
+    return m, coeffs, cfg.drive_params(spread, n, device, dtype)
 
 
-def _start(
-    cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs, kept: dict
-) -> tuple[MuscleState, torch.Tensor]:
+def _start(cfg: TaskConfig, mt_length: torch.Tensor, activation: torch.Tensor, m, coeffs, kept: dict) -> tuple:
     """The muscle state and tendon force (N) at rest at an episode's first
-    MT length (m) and undriven activation input (:func:`~aflc_gym.models.at_rest`).
+    MT length (m) and undriven activation input (the plant family's ``at_rest``).
 
     Without randomisation every episode starts from the same plant at the
     reference length, so the solve is kept per batch size, device and
@@ -461,12 +472,13 @@ def _start(
     starts = kept.setdefault("starts", {})
     start = starts.get(key)
     if not (fixed and start is not None and torch.equal(start[0], mt_length) and torch.equal(start[1], activation)):
-        muscle, out = at_rest(mt_length, activation, m, get_model(cfg.plant_spec.model), coeffs)
-        start = (mt_length.clone(), activation.clone(), muscle, out.force)
+        name = cfg.plant_spec.model
+        muscle, force = family(name).at_rest(mt_length, activation, m, name, coeffs)
+        start = (mt_length.clone(), activation.clone(), muscle, force)
         if fixed:
             starts[key] = start
     # Copies: a caller may change its state in place, and the next episode must not see it.
-    return MuscleState(*(x.clone() for x in start[2])), start[3].clone()
+    return type(start[2])(*(x.clone() for x in start[2])), start[3].clone()
 
 
 @torch.no_grad()
@@ -543,17 +555,6 @@ def _bins_major(t):
     return t.T.contiguous().T if isinstance(t, torch.Tensor) and t.dim() == 2 else t
 
 
-def _eager_muscle(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations):
-    """The muscle over a control step's physics steps, ``inputs`` as
-    :func:`~aflc_gym.simulation.solve_trial`'s, solved as ``simulate`` solves a
-    trial (as many iterations as each step needs, so ``iterations`` is not
-    used), differentiable where grad mode is on (:func:`step` turns it off,
-    :func:`predict` leaves it to its caller): the muscle state, the force (N)
-    of the last step, and no unconverged step (every step is solved)."""
-    muscle, force, *_ = solve_trial(muscle, inputs, dt, m, model, coeffs, torch.is_grad_enabled())
-    return muscle, force[-1], torch.zeros_like(force[-1], dtype=torch.bool)
-
-
 def _stepped_muscle(loop: Callable, layout: Callable = _same):
     """The muscle over a control step's physics steps, each a
     :func:`~aflc_gym.models.newton_step` (no branch on the data), looped by
@@ -561,8 +562,8 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
     returns which environments were unconverged in a step."""
 
     def muscle_over(muscle: MuscleState, inputs, dt, m, model, coeffs, iterations):
-        lengths, activations, *velocity = inputs
-        velocity = velocity[0][0] if velocity else None  # one MT velocity over the control step
+        lengths, activations, velocity = inputs
+        velocity = velocity if model.tendon == "rigid" else None
         coeffs = {key: layout(value) for key, value in coeffs.items()}
 
         def body(carry, x):
@@ -577,7 +578,7 @@ def _stepped_muscle(loop: Callable, layout: Callable = _same):
 
 
 def _control_step(
-    muscle: MuscleState,
+    muscle: tuple,
     drive_state,
     action,
     l0,
@@ -594,16 +595,14 @@ def _control_step(
     """One control step of physics: ``substeps`` physics steps of ``dt`` s
     with the action (N, action size) held and the MT length (m) moving
     linearly from ``l0`` to ``l1``. The drive does not depend on the muscle,
-    so its steps run first and the muscle's by ``muscle_over``
-    (:func:`_eager_muscle` or :func:`_stepped_muscle`). Returns the muscle
+    so its steps run first and the muscle's by ``muscle_over`` (a plant
+    family's, or :func:`_stepped_muscle`). Returns the muscle
     state, the drive state, the tendon force (N) and which environments
     were unconverged in a step."""
     drive_state, coeffs = drive.control(drive_state, action, coeffs, drive_params, substeps * dt)
     lengths = l0 + (l1 - l0) * (torch.arange(1, substeps + 1, device=l0.device, dtype=l0.dtype)[:, None] / substeps)
     drive_state, activations = drive.steps(drive_state, action, dt, m, drive_params, substeps)
-    inputs: tuple = (lengths, activations)
-    if model.tendon == "rigid":  # simulate's inputs: the MT velocity only where it is read
-        inputs += (((l1 - l0) / (substeps * dt)).expand(substeps, -1),)
+    inputs = (lengths, activations, (l1 - l0) / (substeps * dt))
     muscle, force, unconverged = muscle_over(muscle, inputs, dt, m, model, coeffs, drive.newton_iterations)
     return muscle, drive_state, force, unconverged
 
@@ -653,9 +652,8 @@ def _step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor, muscle_ove
 
 
 def _eager_step(cfg: TaskConfig, model, s: TaskState, action: torch.Tensor):
-    """:func:`_step` as eager operations, the muscle solved as ``simulate``
-    solves a trial (:func:`_eager_muscle`)."""
-    return _step(cfg, model, s, action, _eager_muscle)[:4]
+    """:func:`_step` as eager operations, the muscle by its family's ``muscle_over``."""
+    return _step(cfg, model, s, action, family(cfg.plant_spec.model).muscle_over)[:4]
 
 
 #: The compiled control step. One environment's physics steps are unrolled
@@ -717,8 +715,9 @@ def step(
     episode (``step == cfg.episode_steps``; the envs reset it first) repeats
     its last control step. The task is not differentiable: it runs without autograd.
     """
+    name = cfg.plant_spec.model
     with torch.no_grad():
-        return STEPS[cfg.backend](cfg, get_model(cfg.plant_spec.model), s, action)
+        return STEPS[cfg.backend](cfg, family(name).model(name), s, action)
 
 
 def nominal_plant(cfg: TaskConfig, n: int, device, dtype=torch.float32) -> tuple:
@@ -735,8 +734,8 @@ def at_rest_state(cfg: TaskConfig, model: str, plant: tuple, mt_length: torch.Te
     m, coeffs, drive_params = plant
     n = mt_length.shape[0]
     drive, rest_coeffs, rest = cfg.drive.at_rest(m, n, coeffs, drive_params, mt_length.device, mt_length.dtype)
-    muscle, out = at_rest(mt_length, rest, m, get_model(model), rest_coeffs)
-    return muscle, drive, out.force
+    muscle, force = family(model).at_rest(mt_length, rest, m, model, rest_coeffs)
+    return muscle, drive, force
 
 
 def predict(
@@ -755,7 +754,8 @@ def predict(
     and plant where grad mode is on, as ``simulate`` is (each physics step's
     solution carries the implicit function theorem's gradient)."""
     m, coeffs, drive_params = plant
-    muscle_model = get_model(model)
+    kind = family(model)
+    muscle_model = kind.model(model)
     forces = []
     for k in range(actions.shape[0]):
         muscle, drive_state, force, _ = _control_step(
@@ -771,7 +771,7 @@ def predict(
             cfg.drive,
             cfg.substeps,
             cfg.physics_dt,
-            _eager_muscle,
+            kind.muscle_over,
         )
         forces.append(force)
     return muscle, drive_state, torch.stack(forces)
@@ -783,10 +783,14 @@ def _map(fn, n: int, *states):
     a = states[0]
     if isinstance(a, torch.Tensor):
         return fn(*states) if a.dim() and a.shape[0] == n else a
-    if isinstance(a, MuscleTensors):  # its curve tables are the batch's, whatever their shape
+    if isinstance(a, CurveBank):  # a batch's curve tables, whatever their shape
+        return a
+    if isinstance(a, MuscleTensors):  # its curve tables are the batch's
         return a._replace(
             **{f: _map(fn, n, *(getattr(s, f) for s in states)) for f in a._fields if f not in _SHARED_FIELDS}
         )
+    if isinstance(a, VexatParams):
+        return a.replace(**{f: _map(fn, n, *(getattr(s, f) for s in states)) for f in a.numeric_fields()})
     if isinstance(a, dict):
         return {key: _map(fn, n, *(s[key] for s in states)) for key in a}
     if isinstance(a, tuple):
