@@ -260,7 +260,7 @@ class _Problem:
         are baked into tables shared by a batch)."""
         curve_cols = [j for j, s in enumerate(self.slots) if s.kind == "curve"]
         if not curve_cols:
-            return self._forces(x, self.params)
+            return self._solved(x, self.params)
         keys = [tuple(float(v) for v in row) for row in x.detach()[:, curve_cols]]
         out: list[torch.Tensor | None] = [None] * x.shape[0]
         for key in dict.fromkeys(keys):
@@ -277,9 +277,22 @@ class _Problem:
                 for i in rows:
                     out[i] = torch.full_like(self.measured, math.nan)
                 continue
-            for i, f in zip(rows, self._forces(x[rows], p)):
+            for i, f in zip(rows, self._solved(x[rows], p)):
                 out[i] = f
         return torch.stack(out)  # type: ignore[arg-type]  # every row is set
+
+    def _solved(self, x, base):
+        """:meth:`_forces`, with NaN (no prediction) in the rows whose muscle a
+        solver cannot solve (:class:`~aflc_gym.vexat.NotConverged`: e.g. a
+        length offset that leaves VEXAT's fibre near zero length), found by
+        halving the rows: a bad restart drops out, not the fit."""
+        try:
+            return self._forces(x, base)
+        except vexat.NotConverged:
+            if x.shape[0] == 1:
+                return torch.full_like(self.measured, math.nan)[None]
+            half = x.shape[0] // 2
+            return torch.cat([self._solved(x[:half], base), self._solved(x[half:], base)])
 
     def _forces(self, x, base: MuscleParams):
         K = len(self.trials)
@@ -450,7 +463,15 @@ def _arguments(model, free, params, restarts, trials) -> tuple:
         raise TypeError(f"params of {model} must be a {kind.__name__}, got {type(params).__name__}")
     if params.batch_size() is not None:
         raise ValueError("fit takes a single muscle (float fields); restarts make the batch")
-    return params, _slots(model, free, _groups(trials), params)
+    slots = _slots(model, free, _groups(trials), params)
+    shortest = min((float(np.min(t.mt_length)) for t in trials), default=math.inf)
+    for s in slots:
+        if s.kind == "offset" and shortest + s.lower <= 0:
+            raise ValueError(
+                f"free['length_offset']: lower bound {s.lower:g} m makes the shortest MT length "
+                f"({shortest:g} m) non-positive; keep it above {-shortest:g}"
+            )
+    return params, slots
 
 
 def fit(

@@ -698,6 +698,16 @@ def stored_energy(state, path_length, params: VexatParams, tendon: str = "elasti
     return energy * m.fo * m.lopt
 
 
+class NotConverged(RuntimeError):
+    """A muscle of the batch (index ``muscle``) that a solve could not solve:
+    its equilibrium's Newton iterations, or a step's TR-BDF2 stages at the
+    shortest step."""
+
+    def __init__(self, muscle: int, what: str):
+        super().__init__(f"vexat: muscle {muscle}'s {what}")
+        self.muscle, self.what = muscle, what
+
+
 def _state_size(tendon: str) -> int:
     """The state's size for ``tendon``; an unknown tendon is refused."""
     if tendon not in TENDONS:
@@ -720,8 +730,9 @@ def equilibrium(
 ) -> tuple[torch.Tensor, VexatOutput]:
     """The state at rest (zero derivative) at a fixed path length (m) and
     activation, each (N,), by Newton's method on the derivative with its
-    Jacobian; and its outputs. Raises RuntimeError if a muscle's Newton
-    step has not shrunk to round-off within ``EQUILIBRIUM_ITERATIONS``.
+    Jacobian; and its outputs. Raises :class:`NotConverged` if a muscle's
+    Newton step has not shrunk to round-off within ``EQUILIBRIUM_ITERATIONS``
+    (e.g. a path so short that the fibre is near zero length).
     Differentiable with respect to the inputs and tensor parameters."""
     size = _state_size(tendon)
     # In float64 whatever the inputs: the Jacobian's fibre rows are ~1e4 times
@@ -749,9 +760,7 @@ def equilibrium(
             break
     else:
         bad = int((step.detach().abs() > tol).any(-1).nonzero()[0, 0])
-        raise RuntimeError(
-            f"vexat.equilibrium did not converge for muscle {bad} in {EQUILIBRIUM_ITERATIONS} Newton iterations"
-        )
+        raise NotConverged(bad, f"equilibrium did not converge in {EQUILIBRIUM_ITERATIONS} Newton iterations")
     y = y.to(dtype)
     return y, derivative(y, path_length.to(dtype), velocity.to(dtype), activation.to(dtype), params, tendon)[1]
 
@@ -874,17 +883,21 @@ def _step(y, start, end, velocity, dt: float, m: _Muscle, tendon: str, halvings:
         return y_end
     index = failed.nonzero()[:, 0]
     if halvings == MAX_HALVINGS:
-        raise RuntimeError(
-            f"vexat: muscle {int(index[0])}'s TR-BDF2 stages did not converge in {STAGE_ITERATIONS} iterations "
-            f"even at dt = {dt:g} s; its transient is too fast for this step"
+        raise NotConverged(
+            int(index[0]),
+            f"TR-BDF2 stages did not converge in {STAGE_ITERATIONS} iterations even at dt = {dt:g} s; "
+            "its transient is too fast for this step",
         )
     n = y.shape[0]
     sub = [_pick(x, index, n) for x in (y, start, end, velocity, m)]
     y_sub, (path_a, act_a, _), (path_b, act_b, _), velocity, m_sub = sub
     act_h = act_a + 0.5 * (act_b - act_a)
     half = (path_a + 0.5 * (path_b - path_a), act_h, _drive(act_h, m_sub))
-    y_sub = _step(y_sub, sub[1], half, velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
-    y_sub = _step(y_sub, half, sub[2], velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
+    try:
+        y_sub = _step(y_sub, sub[1], half, velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
+        y_sub = _step(y_sub, half, sub[2], velocity, 0.5 * dt, m_sub, tendon, halvings + 1)
+    except NotConverged as e:  # named by its index in this batch, not the halved one
+        raise NotConverged(int(index[e.muscle]), e.what) from None
     return y_end.index_copy(0, index, y_sub)
 
 

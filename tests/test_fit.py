@@ -261,6 +261,30 @@ def test_fit_recovers_vexat_quantities_from_static_and_simulated_data(tendon):
     assert res.values["crossbridge_damping"] == pytest.approx(0.5, rel=1e-5)
 
 
+def test_a_vexat_restart_its_solver_cannot_solve_drops_out_and_the_fit_goes_on():
+    """A length offset of −5.5 cm: a restart there puts VEXAT's fibre near
+    zero length, where its equilibrium does not converge. That restart has
+    no prediction (its cost stays inf); the others fit. An offset that would
+    make an MT length negative is refused before any work."""
+    from aflc_gym import vexat
+
+    true = vexat.VexatParams.cat_soleus(max_isometric_force=30.0)
+    lmt = true.reference_mt_length() + np.linspace(-0.006, 0.006, 7)
+    path = torch.tensor(lmt + 0.002)
+    total, passive = (vexat.equilibrium(path, torch.full_like(path, v), true)[1] for v in (1.0, 0.0))
+    trial = F.Trial(lmt, (total.tendon_force - passive.tendon_force).numpy(), activation=1.0, active_only=True)
+    with pytest.raises(vexat.NotConverged, match="equilibrium did not converge"):
+        vexat.equilibrium(path - 0.06, torch.ones_like(path), true)
+    free = {"length_offset": (-0.07, 0.01, 0.0), "max_isometric_force": (5, 100, 22)}
+    with pytest.raises(ValueError, match="lower bound -0.07 m makes the shortest MT length"):
+        F.fit("vexat", [trial], free)
+    free["length_offset"] = (-0.06, 0.01, -0.055)  # the first restart starts there
+    res = F.fit("vexat", [trial], free, restarts=4)
+    assert np.isinf(res.cost_per_restart[0]) and np.isfinite(res.cost_per_restart[1:]).all()
+    assert res.values["max_isometric_force"] == pytest.approx(30.0, rel=1e-6)
+    assert res.values["length_offset"] == pytest.approx(0.002, abs=1e-8)
+
+
 def test_fit_refuses_what_vexat_does_not_have():
     trial = [F.Trial(np.full(3, 0.074), np.ones(3), activation=0.5)]
     with pytest.raises(ValueError, match="no curve parameter"):

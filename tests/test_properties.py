@@ -109,9 +109,17 @@ def test_vexat_halves_a_diverging_step(monkeypatch):
     p, lmt, act = _vexat_fuzz("elastic", torch.float64)
     with monkeypatch.context() as patch:
         patch.setattr(vexat, "MAX_HALVINGS", 0)
-        with pytest.raises(RuntimeError, match=r"muscle \d+'s TR-BDF2 stages did not converge") as error:
+        with pytest.raises(vexat.NotConverged, match=r"muscle \d+'s TR-BDF2 stages did not converge") as error:
             vexat.simulate(lmt, act, dt=1e-3, params=p)
-    j = int(error.value.args[0].split()[2].split("'")[0])
+        # After a halving, the muscle named is the batch's: alone, it fails there too.
+        patch.setattr(vexat, "MAX_HALVINGS", 1)
+        with pytest.raises(vexat.NotConverged) as halved:
+            vexat.simulate(lmt, act, dt=1e-3, params=p)
+        k = halved.value.muscle
+        one = p.replace(**{f: v[k : k + 1] for f in p.numeric_fields() if isinstance(v := getattr(p, f), torch.Tensor)})
+        with pytest.raises(vexat.NotConverged, match="muscle 0's"):
+            vexat.simulate(lmt[:, k : k + 1], act[:, k : k + 1], dt=1e-3, params=one)
+    j = error.value.muscle
     force = vexat.simulate(lmt, act, dt=1e-3, params=p).force[:, j]
     alone = vexat.VexatParams.cat_soleus(
         crossbridge_stiffness=float(p.crossbridge_stiffness[j]),

@@ -152,9 +152,10 @@ def _vexat_at_fit(res: fitting.FitResult, params, trials, offset: float) -> fitt
     muscle ``params`` with the fitted f_o, and its own rest forces at the
     fitted values. That balance is VEXAT's rest once the low-activation gate
     has closed, and carries less below a ≈ 0.2 (0.4 % at a = 0.1, 13 % at
-    0.05: the gate pulls the XE towards zero strain). The row does not fit
-    ``vexat`` itself: restarts whose offset leaves the fibre near zero
-    length stop its equilibrium (RuntimeError), and with it the batch."""
+    0.05: the gate pulls the XE towards zero strain). ``fit("vexat", ...)``
+    on the same trials found the same RMSE to the table's digits, at many
+    times the cost: its equilibrium is a Newton solve per call, where the
+    Hill balance is a few bisections."""
     muscle = params.replace(max_isometric_force=res.values["max_isometric_force"])
     activation = res.values["activation"]
     predicted = [_rest_tension("vexat", muscle, {}, t.mt_length + offset, activation[t.group]) for t in trials]
