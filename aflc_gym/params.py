@@ -280,9 +280,13 @@ class MuscleParams:
     @classmethod
     def load(cls, path) -> "MuscleParams":
         """Read parameters written by :meth:`save` (or by hand, SI units)."""
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: {e.msg}") from None
-        return cls.from_dict(d, source=str(path))
+        return cls.from_dict(read_json(path), source=str(path))
+
+
+def read_json(path):
+    """The JSON document in ``path``; a syntax error names the file, line and column."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: {e.msg}") from None

@@ -48,9 +48,10 @@ import torch
 from tqdm import tqdm
 
 from . import fit as fitting
+from . import vexat
 from .cache import part_path, written_beside
-from .results import writable_dir
 from .params import MuscleParams
+from .results import writable_dir
 
 __all__ = ["load_trials", "save_trials", "fit_many", "ray_session", "error_text", "RAY_MISSING", "COLUMNS"]
 
@@ -313,7 +314,8 @@ def main(argv=None):
         "--params",
         type=Path,
         default=None,
-        help="a MuscleParams JSON file (MuscleParams.save) for the fixed fields (default: the cat soleus)",
+        help="a JSON file of the muscle's fixed fields: MuscleParams.save's, or for a VEXAT model "
+        "VexatParams.save's (default: the model's cat soleus)",
     )
     ap.add_argument("--restarts", type=int, default=16, help="starting points per fit, batched (default: 16)")
     ap.add_argument("--cpus-per-task", type=int, default=1, help="CPUs each data set's task asks Ray for (default: 1)")
@@ -338,7 +340,11 @@ def main(argv=None):
         raise SystemExit(RAY_MISSING) from None
     out = writable_dir(args.out)
     try:
-        params = MuscleParams.load(args.params) if args.params else None
+        params = (
+            (vexat.VexatParams if args.model in vexat.NAMES else MuscleParams).load(args.params)
+            if args.params
+            else None
+        )
         rows = fit_many(
             args.data,
             args.model,

@@ -1,10 +1,12 @@
 """Population fits through Ray (issue 12): fit-many on a local two-node cluster."""
 
+import csv
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import aflc_gym
 from aflc_gym import fit as F
@@ -145,3 +147,24 @@ def test_without_ray_fit_many_says_what_to_install(monkeypatch, tmp_path):
         population.main(["--data", str(tmp_path), "--free", "gamma=0:3"])
     with pytest.raises(ModuleNotFoundError, match="aflc-gym\\[ray\\]"):
         population.fit_many([tmp_path], "aflc1", {"gamma": (0, 3)})
+
+
+def test_fit_many_fits_a_vexat_muscle_given_as_json(tmp_path, cluster, capsys):
+    """``--model vexat --params FILE`` reads the fixed fields with
+    VexatParams.load: f_o and the activation of VEXAT's own rest forces on
+    a muscle with a stiffer crossbridge (read from the file) come back."""
+    from aflc_gym import vexat
+
+    muscle = vexat.VexatParams.cat_soleus(crossbridge_stiffness=60.0)
+    muscle.save(tmp_path / "muscle.json")
+    lmt = muscle.reference_mt_length() + np.linspace(-0.005, 0.005, 6)
+    truth = muscle.replace(max_isometric_force=30.0)
+    force = vexat.equilibrium(torch.tensor(lmt), torch.full((6,), 0.6, dtype=torch.float64), truth)[1].tendon_force
+    folder = population.save_trials(tmp_path / "s", [F.Trial(lmt, force.numpy(), group="g", name="a")]).parent
+    argv = ["--data", str(folder), "--model", "vexat", "--params", str(tmp_path / "muscle.json")]
+    argv += ["--free", "activation=0:1", "max_isometric_force=5:80", "--restarts", "2", "--out", str(tmp_path / "out")]
+    assert population.main(argv) == 0
+    rows = {r["quantity"]: r for r in csv.DictReader((tmp_path / "out" / "fit_many.csv").open())}
+    assert float(rows["max_isometric_force"]["value"]) == pytest.approx(30.0, rel=1e-6)
+    assert float(rows["activation[g]"]["value"]) == pytest.approx(0.6, rel=1e-6)
+    assert rows["max_isometric_force"]["model"] == "vexat"

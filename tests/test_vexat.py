@@ -368,3 +368,20 @@ def test_simulate_refuses_what_vexat_does_not_take(kwargs, error, match):
     call = {"activation": np.full(5, 0.5), "dt": 1e-3, **kwargs}
     with pytest.raises(error, match=match):
         aflc_gym.simulate("vexat", np.full(5, params("elastic").reference_mt_length()), **call)
+
+
+def test_params_round_trip_through_json_and_bad_files_name_the_field(tmp_path):
+    p = vexat.VexatParams.cat_soleus("rigid", crossbridge_stiffness=torch.tensor([40.0, 55.0]), titin_bond_point=0.7)
+    p.save(tmp_path / "p.json")
+    back = vexat.VexatParams.load(tmp_path / "p.json")
+    assert torch.equal(back.crossbridge_stiffness, p.crossbridge_stiffness)
+    assert back.replace(crossbridge_stiffness=1.0) == p.replace(crossbridge_stiffness=1.0)  # every other field
+    (tmp_path / "bad.json").write_text('{"crossbridge_stifness": 40}')
+    with pytest.raises(ValueError, match="bad.json: unknown field.*crossbridge_stifness; the fields are"):
+        vexat.VexatParams.load(tmp_path / "bad.json")
+    (tmp_path / "neg.json").write_text('{"crossbridge_stiffness": -1}')
+    with pytest.raises(ValueError, match="neg.json: VexatParams.crossbridge_stiffness must be"):
+        vexat.VexatParams.load(tmp_path / "neg.json")
+    (tmp_path / "broken.json").write_text('{"crossbridge_stiffness": }')
+    with pytest.raises(ValueError, match="broken.json, line 1, column"):
+        vexat.VexatParams.load(tmp_path / "broken.json")
