@@ -8,7 +8,9 @@ batched vector env (numpy and torch outputs, eager and compiled),
 ``gymnasium.vector.SyncVectorEnv`` of the single env, and the SB3 adapter;
 for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms, with pulses,
 calcium per motor-unit bin and fatigue, per 20 ms control step) the single
-env and the native vector env, eager and compiled. A compiled
+env and the native vector env, eager and compiled; and the force task with
+VEXAT as its plant (``model="vexat"``: one TR-BDF2 step per muscle step),
+the single env and the native vector env, eager. A compiled
 step pays its compilation in the first timing, reported apart.
 
 A timing of one env (``num_envs=1``, and the MyoSuite peer) is
@@ -230,6 +232,9 @@ def main(argv=None):
             lambda n: StimulationTrackingVectorEnv(n, backend="compile"),
             False,
         ),
+        # The force task with VEXAT as its plant (eager only): one TR-BDF2 step per physics step.
+        "vexat: single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0", model="vexat"), False),
+        "vexat: native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n, model="vexat"), False),
     }
     jobs = {
         (name, n): variants[name]
@@ -291,6 +296,15 @@ def main(argv=None):
             "notes",
             f"{eager} at num_envs={n}: compiled step {rates[(eager + ', compiled step', n)] / rates[(eager, n)]:.2g}x eager",
         )
+    for vexat, hill in (
+        ("vexat: single env, gym.make", "single env, gym.make"),
+        ("vexat: native vector env, numpy", "native vector env, numpy"),
+    ):
+        cells = [
+            f"{rates[(hill, k)] / rates[(vexat, k)]:.2g}x at num_envs={k}" for k in args.sizes if (vexat, k) in rates
+        ]
+        if cells:
+            say("notes", f"{vexat}: the default model's (aflc1) eager step is " + ", ".join(cells))
     sync = max((v for (name, _), v in rates.items() if name.startswith("Sync")), default=None)
     for name in ("native vector env, numpy", "native vector env, numpy, compiled step"):
         if sync is not None:
