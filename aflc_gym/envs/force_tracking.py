@@ -6,7 +6,8 @@ Constructor keywords of ``ForceTracking`` (both envs; units in brackets):
 - ``model``: "aflc1" (default), "millard" or "aflc2": the nominal muscle
   model; or "vexat" / "vexat-rigid", the three-filament model
   (:mod:`aflc_gym.vexat`: crossbridge and titin elasticity, force after a
-  stretch), eager only and an order of magnitude slower per step; its
+  stretch), eager only and slower per step (``aflc-gym env-speed``'s
+  ``vexat:`` rows); its
   excitation reaching activation through its own τ_act 0.113 s and
   τ_deact 0.142 s (the reference's cat soleus), so it is slower to drive.
 - ``params``: a single-muscle :class:`~aflc_gym.MuscleParams` (default cat
