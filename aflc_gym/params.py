@@ -47,8 +47,39 @@ def _reference_mt_length(p, tendon_stretch: float) -> float:
     return along + tendon_stretch * float(p.tendon_slack_length)
 
 
+class JsonFile:
+    """``save`` and ``load`` as JSON, through the class's ``to_dict`` and ``from_dict``."""
+
+    def save(self, path) -> None:
+        """Write :meth:`to_dict` as JSON to ``path``."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")  # type: ignore[attr-defined]
+
+    @classmethod
+    def load(cls, path):
+        """Read parameters written by :meth:`save` (or by hand; see :meth:`to_dict` for the units)."""
+        return cls.from_dict(read_json(path), source=str(path))  # type: ignore[attr-defined]
+
+
+def read_json(path):
+    """The JSON document in ``path``; a syntax error names the file, line and column."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: {e.msg}") from None
+
+
+def check_fields(d, fields, source: str, also=()) -> None:
+    """Refuse ``d`` unless it is a dict whose keys are among ``fields`` (or ``also``, unlisted), naming the others."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
+    unknown = sorted(set(d) - set(fields) - set(also))
+    if unknown:
+        raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(fields)}")
+
+
 @dataclass(eq=False, frozen=True)
-class MuscleParams:
+class MuscleParams(JsonFile):
     """Parameters of one muscle or of a batch of N different muscles.
 
     Every numeric field is a float or a tensor of shape (N,): a batch may mix
@@ -250,14 +281,7 @@ class MuscleParams:
     @classmethod
     def from_dict(cls, d: dict, source: str = "MuscleParams") -> "MuscleParams":
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
-        known = set(_RANGES) | set(cls._CURVES) | {"units"}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(
-                f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(sorted(known - {'units'}))}"
-            )
+        check_fields(d, sorted([*_RANGES, *cls._CURVES]), source, also=("units",))
         kw: dict = {}
         for n in _RANGES:
             if n in d:
@@ -272,21 +296,3 @@ class MuscleParams:
             return cls(**kw)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{source}: {e}") from None
-
-    def save(self, path) -> None:
-        """Write :meth:`to_dict` as JSON to ``path``."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path) -> "MuscleParams":
-        """Read parameters written by :meth:`save` (or by hand, SI units)."""
-        return cls.from_dict(read_json(path), source=str(path))
-
-
-def read_json(path):
-    """The JSON document in ``path``; a syntax error names the file, line and column."""
-    path = Path(path)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: {e.msg}") from None

@@ -39,10 +39,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -58,7 +56,7 @@ from .curves import (
     read_curvature,
     read_curves,
 )
-from .params import MuscleParams, _reference_mt_length, read_json
+from .params import JsonFile, MuscleParams, _reference_mt_length, check_fields
 from .simulation import Trajectory, _as_tensor, as_seconds
 
 #: The fields that set a muscle's reference length.
@@ -135,7 +133,7 @@ _RANGES = {"titin_bond_point": (0.0, 1.0), "pennation_angle": (0.0, 1.5)}
 
 
 @dataclass(frozen=True)
-class VexatParams:
+class VexatParams(JsonFile):
     """Parameters of a VEXAT muscle, cat soleus by default (VEXAT-NOTES §3.1).
 
     Numeric fields are floats or (N,) tensors (a batch may mix muscles);
@@ -252,26 +250,12 @@ class VexatParams:
     @classmethod
     def from_dict(cls, d: dict, source: str = "VexatParams") -> "VexatParams":
         """Inverse of :meth:`to_dict`; a missing field takes its default, an unknown one raises ``ValueError``."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; the fields are {', '.join(known)}")
+        check_fields(d, [f.name for f in fields(cls)], source)
         kw: dict = {n: torch.tensor(v, dtype=torch.float64) if isinstance(v, list) else v for n, v in d.items()}
         try:
             return cls(**kw)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{source}: {e}") from None
-
-    def save(self, path) -> None:
-        """Write :meth:`to_dict` as JSON to ``path``."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-    @classmethod
-    def load(cls, path) -> "VexatParams":
-        """Read parameters written by :meth:`save` (or by hand)."""
-        return cls.from_dict(read_json(path), source=str(path))
 
     def reference_mt_length(self, tendon_stretch: float = 1.03) -> float:
         """MT length (m) with the fibre at l_opt and the tendon at
