@@ -61,7 +61,8 @@ class Args:
     physics_backend: str = arg("compile", "eager or compile (compiles once per run: ~1 min on 2 cores)")
     model: str = arg(
         "",
-        "the task's muscle model: millard, aflc1 or aflc2 for force; hatze for stimulation; empty: the task's own, aflc1 or hatze",
+        "the task's muscle model: millard, aflc1 or aflc2 for force, or vexat / vexat-rigid (with --physics_backend "
+        "eager); hatze for stimulation; empty: the task's own, aflc1 or hatze",
     )
     displacements_mm: tuple = arg((0.0, 1.0, 8.0), "MT length displacements, mm; each episode draws one")
     learning_rate: float = arg(3e-4, "Adam learning rate")
