@@ -313,7 +313,12 @@ MODELS: dict[str, Model] = {
 
 def get_model(name: str) -> Model:
     if not isinstance(name, str) or name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; valid models are {', '.join(MODELS)}")
+        from .vexat import NAMES  # here: vexat imports this module
+
+        raise ValueError(
+            f"unknown model {name!r}; valid models are {', '.join(MODELS)} (and {', '.join(NAMES)} for "
+            "simulate, equilibrium, inverse_activation, fit and the force-tracking environments)"
+        )
     return MODELS[name]
 
 

@@ -60,6 +60,12 @@ CASES = [
         ValueError,
         "unknown model 'milard'",
     ),
+    (
+        "simulate: an unknown model, named beside every model it takes",
+        lambda: aflc_gym.simulate("vexatt", np.full(3, 0.07), np.full(3, 0.5), dt=1e-3),
+        ValueError,
+        "unknown model 'vexatt'; valid models are millard, .* \\(and vexat, vexat-rigid for simulate",
+    ),
     ("fit: reversed bounds", lambda: fit.check("aflc1", {"gamma": (3, 0)}), ValueError, "lower < upper"),
     (
         "MuscleParams: fields of batch sizes 2 and 3",
