@@ -492,7 +492,11 @@ def fit(
     params: the muscle (default cat soleus; a VexatParams for a VEXAT model); fixed fields keep their values.
     coefficients: fixed coupling coefficients (free ones start from here, or mid-range).
     restarts: starting points in one batch: the given start, then scrambled
-        Sobol points inside the bounds (``seed``).
+        Sobol points inside the bounds (``seed``). A restart where the model
+        gives no prediction (invalid curve parameters, or a VEXAT muscle its
+        solver cannot solve: :class:`~aflc_gym.vexat.NotConverged`) does not
+        start, and its ``cost_per_restart`` stays inf; a step into such a
+        region is rejected.
     progress: called with (iteration, best cost) after each iteration.
     """
     if not trials:
