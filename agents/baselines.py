@@ -414,6 +414,54 @@ class OracleMPC(MPC):
         return lengths, targets
 
 
+@dataclass
+class StimMPC(MPC):
+    """:class:`MPC` on the stimulation task: each planned step is a (rate /
+    max rate, recruitment) pair, and the nominal model's drive (pulse train,
+    calcium, fatigue) is planned through with the muscle. The model's fatigue
+    is its own prediction under the stimulation the env applied: the hidden
+    state a model-based controller estimates, where a PID only reacts to the
+    force it costs. A new step's first guess: the nominal model's static
+    inverse activation (AFLC 1, as ``stim-feedforward-pi``'s) at the MT length, as a recruitment at ``rate``
+    (fused twitches: force nearly proportional to the recruited fraction,
+    scaled by the fresh muscle's activation at ``rate`` and full recruitment,
+    :func:`rate_activation_map`).
+
+    One step ahead and two gradient steps, for cost: a planned control step
+    (8 physics steps of drive and muscle, forward and backward) costs about
+    30 ms of eager operations on 2 cores, nearly the same for 16 envs as for
+    384, so :class:`MPC`'s horizon 2 and 3 iterations cost 2.5x more per
+    control step; on 16 envs of training seed 1 at 1 mm, over 6 s, they
+    tracked 10-15 % closer. Not tuned further."""
+
+    horizon: int = 1
+    iterations: int = 2
+    rate: float = StimRecruitmentPID.rate
+    name = "stim-mpc"
+
+    def reset(self, n, config, episodes=None):
+        super().reset(n, config, episodes)
+        self._low = 0.0  # no floor: a rate or recruitment of 0 is no stimulation
+        if not hasattr(self, "_full"):
+            rates, acts = rate_activation_map(1.0)
+            self._full = float(np.interp(self.rate, rates, acts))
+
+    def _feedforward(self, targets, lengths):
+        a = inverse_activation("aflc1", targets.flatten(), lengths.flatten(), self._cfg.params)
+        recruitment = (a.reshape(targets.shape).float() / self._full).clamp(0.0, 1.0)
+        return torch.stack([torch.full_like(recruitment, self.rate), recruitment], -1)
+
+
+@dataclass
+class StimOracleMPC(StimMPC, OracleMPC):
+    """:class:`OracleMPC` on the stimulation task: :class:`StimMPC` on the
+    true plant, knowing its state (its fatigue among it), MT lengths and
+    targets ahead. A bound on how far a controller is from the best
+    possible, not the least possible error."""
+
+    name = "stim-oracle-mpc"
+
+
 def episodes(env: str, seed: int, n: int, **env_kwargs) -> task.TaskState:
     """The state of ``n`` batched envs of task ``env`` just reset with ``seed``:
     the episodes :func:`rollout` runs with that seed."""

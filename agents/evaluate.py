@@ -100,9 +100,16 @@ BASELINES = {
             baselines.StimRecruitmentPID,
             baselines.StimFeedforwardPI,
             baselines.StimConstant,
+            baselines.StimMPC,
+            baselines.StimOracleMPC,
         )
     },
 }
+#: Baselines run only when ``--baselines`` names them: on the default
+#: stimulation suite each MPC adds about 5 minutes on 2 cores (3000 control
+#: steps, each a planned step's forward and backward passes twice and the
+#: model's own step), where the whole default evaluation takes about 5.
+OPT_IN = ("stim-mpc", "stim-oracle-mpc")
 
 
 class Learned:
@@ -530,9 +537,10 @@ def main(argv=None):
         nargs="+",
         metavar="NAME",
         default=None,
-        help="the baselines to run (default: every one of each task: "
-        + "; ".join(f"{env}: {' '.join(names)}" for env, names in BASELINES.items())
-        + "); the MPC rows cost most of the force suite's time",
+        help="the baselines to run (default: every one of each task but the stimulation MPCs: "
+        + "; ".join(f"{env}: {' '.join(n for n in names if n not in OPT_IN)}" for env, names in BASELINES.items())
+        + f"); the MPC rows cost most of the force suite's time; {' and '.join(OPT_IN)} run only when named "
+        "(each adds minutes to the stimulation suite)",
     )
     ap.add_argument(
         "--resume",
@@ -556,7 +564,11 @@ def main(argv=None):
     chosen = {
         env: []
         if args.no_baselines
-        else [make() for name, make in BASELINES[env].items() if args.baselines is None or name in args.baselines]
+        else [
+            make()
+            for name, make in BASELINES[env].items()
+            if (name not in OPT_IN if args.baselines is None else name in args.baselines)
+        ]
         for env in BASELINES
     }
     baselines.use_threads(ap, args.threads)

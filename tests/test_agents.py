@@ -70,6 +70,57 @@ def test_recruitment_pid_at_a_fused_rate_holds_a_constant_target_closer_than_the
     assert (controller(np.zeros((3, cfg.observation_size), np.float32))[:, 0] == controller.rate).all()
 
 
+@pytest.mark.parametrize("controller", [baselines.StimMPC(), baselines.StimOracleMPC()])
+def test_stimulation_mpcs_hold_a_constant_target(controller):
+    error = hold(controller, steps=100, env=aflc_gym.StimulationTrackingVectorEnv)
+    assert error < 0.03  # as close as the recruitment PID's bound
+
+
+def test_the_stimulation_mpcs_gradient_through_the_pulse_train_matches_finite_differences():
+    """d loss / d (rate, recruitment) through task.predict's drive (pulses,
+    calcium, fatigue) and muscle, float64, against central differences."""
+    cfg = aflc_gym.envs.StimulationConfig(displacement_mm=8.0)
+    s = aflc_gym.envs.task.reset(cfg, torch.Generator().manual_seed(3), 3, "cpu", torch.float64)
+    lengths, targets = s.mt_length[:, :4].T, s.target[:, 1:4].T
+    plan = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 0.6 + 0.3
+
+    def loss(actions):
+        *_, force = aflc_gym.envs.task.predict(cfg, cfg.model, s.muscle, s.drive, actions, lengths, s.plant)
+        return (((force - targets) / cfg.params.max_isometric_force) ** 2).sum()
+
+    x = plan.clone().requires_grad_()
+    (grad,) = torch.autograd.grad(loss(x), x)
+    numeric = torch.zeros_like(plan)
+    h = 1e-7
+    with torch.no_grad():
+        for index in np.ndindex(*plan.shape):
+            up, down = plan.clone(), plan.clone()
+            up[index] += h
+            down[index] -= h
+            numeric[index] = (loss(up) - loss(down)) / (2 * h)
+    assert grad[..., 0].abs().max() > 1e-3 and grad[..., 1].abs().max() > 1e-2  # both move the force
+    assert torch.allclose(grad, numeric, rtol=1e-4, atol=1e-7)
+
+
+def test_the_stimulation_oracle_knows_the_plants_fatigue_and_the_mpc_predicts_its_own():
+    """Each stimulation MPC's drive state follows the stimulation the env
+    applied: the oracle's is the plant's own (its randomised fatigue rates);
+    the nominal MPC's fatigues at the nominal rates."""
+    env = aflc_gym.StimulationTrackingVectorEnv(3, randomize=0.3)
+    obs, _ = env.reset(seed=5)
+    oracle, mpc = baselines.StimOracleMPC(), baselines.StimMPC()
+    oracle.reset(3, env.config, env.state)
+    mpc.reset(3, env.config)
+    for _ in range(30):
+        mpc(obs)
+        obs = env.step(oracle(obs))[0]
+    oracle(obs), mpc(obs)  # each takes the last applied step into its state
+    fitness = env.state.drive.fitness
+    assert float((oracle._drive.fitness - fitness).abs().max()) < 1e-6
+    assert 1e-4 < float((mpc._drive.fitness - fitness).abs().max()) < 0.1
+    assert float(fitness.min()) < 0.99  # it has fatigued
+
+
 def test_rate_activation_map_is_monotone_from_rest_to_tetanus():
     rates, activation = baselines.rate_activation_map(1.0, rates=np.linspace(0, 1, 6), seconds=1.0)
     assert activation[0] < 0.05 and activation[-1] > 0.9
@@ -417,6 +468,24 @@ def test_baselines_help_does_not_start_the_grid_search(capsys):
     with pytest.raises(SystemExit) as info:
         baselines.main(["--help"])
     assert info.value.code == 0 and "--episodes" in capsys.readouterr().out
+
+
+def test_the_stimulation_mpcs_run_only_when_named(tmp_path, monkeypatch):
+    class Chosen(Exception):
+        pass
+
+    def capture(controllers, *a, **k):
+        raise Chosen([c.name for c in controllers])
+
+    monkeypatch.setattr(evaluate, "evaluate_stimulation", capture)
+    suites = {}
+    for given in ([], ["--baselines", "stim-pid", "stim-oracle-mpc"]):
+        with pytest.raises(Chosen) as info:
+            evaluate.main(["--checkpoint", "--env", "stimulation", "--out", str(tmp_path)] + given)
+        suites[len(given)] = info.value.args[0]
+    assert suites[0] == [name for name in evaluate.BASELINES["stimulation"] if name not in evaluate.OPT_IN]
+    assert "stim-recruitment-pid" in suites[0] and not set(evaluate.OPT_IN) & set(suites[0])
+    assert suites[3] == ["stim-pid", "stim-oracle-mpc"]
 
 
 @pytest.mark.slow  # trains or evaluates
