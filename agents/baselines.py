@@ -36,6 +36,11 @@ shape (N, 2):
   error adds to it; recruitment fixed (tuned). The map is fitted once, on the
   fresh muscle, as a clinician would calibrate a stimulator, so fatigue is
   left to the feedback.
+- ``stim-mpc``: ``mpc`` planning (rate, recruitment) through the nominal
+  model's drive (pulse train, calcium, fatigue) and muscle; its fatigue is
+  its model's prediction under the stimulation the env applied.
+- ``stim-oracle-mpc``: the same on the true plant, knowing its state (its
+  fatigue included), MT lengths and targets ahead.
 
 Gains are tuned by grid search on the training distribution (seeds disjoint
 from the evaluation seeds): every grid point runs in its own environment of

@@ -264,7 +264,7 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     learned = evaluate.Learned(run)
     assert learned.env == "stimulation" and learned.name == "stim-ppo"
     rows = evaluate.evaluate_stimulation(
-        [learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0)],
+        [learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0), baselines.StimOracleMPC()],
         seeds=(7,),
         episodes=2,
         out=tmp_path,
@@ -274,10 +274,13 @@ def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     )
     periods = [(c, period) for _, c, _, _, period, *_ in rows]
     assert periods == [
-        (c, p) for c in ("stim-ppo", "stim-pid", "stim-constant") for p in ("episode", "first half", "second half")
+        (c, p)
+        for c in ("stim-ppo", "stim-pid", "stim-constant", "stim-oracle-mpc")
+        for p in ("episode", "first half", "second half")
     ]
     rmse = {(c, p): r for _, c, _, _, p, r, _ in rows}
     assert rmse[("stim-pid", "second half")] < 0.5 * rmse[("stim-constant", "second half")]
+    assert rmse[("stim-oracle-mpc", "episode")] < rmse[("stim-pid", "episode")]  # it knows the plant and what is ahead
     charge = {(c, p): e for _, c, _, _, p, _, e in rows}
     assert charge[("stim-constant", "episode")] == 0.0 and charge[("stim-pid", "episode")] > 0
     assert (tmp_path / "episodes_stim-pid.png").exists() and (tmp_path / "episodes_learned_vs_best.png").exists()
