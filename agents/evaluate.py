@@ -60,6 +60,7 @@ from aflc_gym.envs.task import TARGET_KINDS, StimulationConfig, TaskConfig
 from aflc_gym.results import write_run
 
 import baselines
+import train
 
 CHECKPOINTS = [
     Path(__file__).resolve().parent / "checkpoints" / name for name in ("ppo", "sac", "stim-ppo", "stim-ppo-stack4")
@@ -115,17 +116,16 @@ OPT_IN = ("stim-mpc", "stim-oracle-mpc")
 class Learned:
     """A trained SB3 policy with its observation normaliser, fed the last
     ``frame_stack`` observations as SB3's ``VecFrameStack`` stacks them (zeros
-    before the episode's first; every episode of a suite starts together)."""
+    before the episode's first; every episode of a suite starts together). A
+    recurrent policy carries its LSTM state from zeros at the episodes' start."""
 
     def __init__(self, path: Path):
-        from stable_baselines3 import PPO, SAC
-
         args = json.loads((path / "args.json").read_text())
         self.env = args.get("env", "force")
         self.frame_stack = args.get("frame_stack", 1)
         stacked = f"-stack{self.frame_stack}" if self.frame_stack > 1 else ""
         self.name = (args["algo"] if self.env == "force" else f"stim-{args['algo']}") + stacked
-        self.model = (PPO if args["algo"] == "ppo" else SAC).load(path / "model.zip", device="cpu")
+        self.model = train.ALGOS[args["algo"]].cls.load(path / "model.zip", device="cpu")
         norm = (path / "vecnormalize.pkl").read_bytes()
         self.norm = pickle.loads(norm)
         self._digest = hashlib.sha256((path / "model.zip").read_bytes() + norm).hexdigest()[:16]
@@ -135,10 +135,16 @@ class Learned:
 
     def reset(self, n, config, episodes=None):
         self.frames = np.zeros((n, self.frame_stack * config.observation_size), np.float32)
+        # A recurrent policy's LSTM state, from zeros at the episodes' start (the others ignore it).
+        self.memory, self.starts = None, np.ones(n, bool)
 
     def __call__(self, obs):
         self.frames = np.concatenate([self.frames[:, obs.shape[1] :], obs], 1)
-        return self.model.predict(self.norm.normalize_obs(self.frames), deterministic=True)[0]
+        action, self.memory = self.model.predict(
+            self.norm.normalize_obs(self.frames), state=self.memory, episode_start=self.starts, deterministic=True
+        )
+        self.starts = np.zeros_like(self.starts)
+        return action
 
 
 def kept(folder: Path, resume: bool, key: dict, compute) -> dict:

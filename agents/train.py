@@ -3,6 +3,7 @@
     python agents/train.py                      # PPO on ForceTracking-v0, the shipped checkpoint's settings
     python agents/train.py --env stimulation --out runs/stim   # PPO on StimulationTracking-v0
     python agents/train.py --algo sac --out runs/sac
+    python agents/train.py --env stimulation --algo recurrent-ppo --out runs/stim-lstm   # an LSTM policy (sb3-contrib)
     python agents/train.py --out runs/ppo --resume   # continue an interrupted run
 
 Every hyperparameter is a field of ``Args`` and a flag of the same name
@@ -29,6 +30,7 @@ import shutil
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +39,7 @@ from tqdm import tqdm
 
 import aflc_gym
 from aflc_gym.envs.force_tracking import VECTOR_ENVS
+from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
@@ -52,7 +55,7 @@ class Args:
     env: str = arg(
         "force", "the task: force (ForceTracking-v0, excitation) or stimulation (StimulationTracking-v0, pulses)"
     )
-    algo: str = arg("ppo", "ppo or sac")
+    algo: str = arg("ppo", "ppo, sac, or recurrent-ppo (sb3-contrib's RecurrentPPO: PPO with an LSTM policy)")
     total_timesteps: int = arg(10_000_000, "environment steps to train for, in total (on --resume: the new total)")
     num_envs: int = arg(256, "batched environments")
     seed: int = arg(0, "seed of the policy and of the environments")
@@ -81,6 +84,7 @@ class Args:
     gae_lambda: float = arg(0.95, "PPO: GAE lambda")
     clip_range: float = arg(0.2, "PPO: clip range")
     ent_coef: float = arg(0.0, "PPO: entropy coefficient")
+    lstm_hidden_size: int = arg(64, "recurrent-ppo: LSTM units (its policy and value networks each have one)")
     # SAC
     buffer_size: int = arg(300_000, "SAC: replay buffer size, transitions")
     sac_batch_size: int = arg(1024, "SAC: minibatch size")
@@ -160,8 +164,8 @@ def parse(argv=None) -> Args:
     else:
         args = Args(**given)
     problems = [p for p in (_check_device("device", args.device), _check_device("env_device", args.env_device)) if p]
-    if args.algo not in ("ppo", "sac"):
-        problems.append(f"--algo must be ppo or sac, got {args.algo!r}")
+    if args.algo not in ALGOS:
+        problems.append(f"--algo must be one of {', '.join(ALGOS)}, got {args.algo!r}")
     for name in (
         "total_timesteps",
         "num_envs",
@@ -169,6 +173,7 @@ def parse(argv=None) -> Args:
         "n_steps",
         "batch_size",
         "n_epochs",
+        "lstm_hidden_size",
         "buffer_size",
         "sac_batch_size",
         "train_freq",
@@ -233,37 +238,57 @@ def make_env(args: Args, training: bool = True):
     return VecNormalize(venv, training=training, norm_obs=True, norm_reward=True, gamma=args.gamma)
 
 
+@dataclass(frozen=True)
+class Algo:
+    """An algorithm ``--algo`` names: its SB3 class and policy, whether it
+    learns in whole rollouts of ``n_steps`` x ``num_envs`` (PPO's flags) or
+    from a replay buffer (SAC's), and its policy's own keywords."""
+
+    cls: type
+    policy: str
+    on_policy: bool
+    policy_kwargs: Callable[[Args], dict] = lambda args: {}
+
+
+ALGOS = {
+    "ppo": Algo(PPO, "MlpPolicy", True),
+    "sac": Algo(SAC, "MlpPolicy", False),
+    "recurrent-ppo": Algo(
+        RecurrentPPO, "MlpLstmPolicy", True, lambda args: {"lstm_hidden_size": args.lstm_hidden_size}
+    ),
+}
+
+
 def new_model(args: Args, env):
-    policy_kwargs = {"net_arch": list(args.net_arch)}
-    if args.algo == "ppo":
-        return PPO(
-            "MlpPolicy",
+    algo = ALGOS[args.algo]
+    common = dict(
+        learning_rate=args.learning_rate,
+        gamma=args.gamma,
+        policy_kwargs={"net_arch": list(args.net_arch), **algo.policy_kwargs(args)},
+        seed=args.seed,
+        device=args.device,
+    )
+    if algo.on_policy:
+        return algo.cls(
+            algo.policy,
             env,
-            learning_rate=args.learning_rate,
             n_steps=args.n_steps,
             batch_size=args.batch_size,
             n_epochs=args.n_epochs,
-            gamma=args.gamma,
             gae_lambda=args.gae_lambda,
             clip_range=args.clip_range,
             ent_coef=args.ent_coef,
-            policy_kwargs=policy_kwargs,
-            seed=args.seed,
-            device=args.device,
+            **common,
         )
-    return SAC(
-        "MlpPolicy",
+    return algo.cls(
+        algo.policy,
         env,
-        learning_rate=args.learning_rate,
         buffer_size=args.buffer_size,
         batch_size=args.sac_batch_size,
         train_freq=args.train_freq,
         gradient_steps=args.gradient_steps,
         learning_starts=args.learning_starts,
-        gamma=args.gamma,
-        policy_kwargs=policy_kwargs,
-        seed=args.seed,
-        device=args.device,
+        **common,
     )
 
 
@@ -285,7 +310,7 @@ def save_checkpoint(model, env, out: Path) -> None:
 def load_checkpoint(args: Args, out: Path):
     """The model and normalised env of the checkpoint in ``out``; a broken or
     missing file is named, with the checkpoint to resume from instead."""
-    cls = PPO if args.algo == "ppo" else SAC
+    cls = ALGOS[args.algo].cls
 
     def broken(name, error):
         alt = out / "previous"
@@ -304,7 +329,7 @@ def load_checkpoint(args: Args, out: Path):
         model = cls.load(out / "model.zip", env=env, device=args.device)
     except Exception as e:  # noqa: BLE001
         raise broken("model.zip", e) from None
-    if args.algo == "sac":
+    if not ALGOS[args.algo].on_policy:
         try:
             model.load_replay_buffer(out / "replay_buffer.pkl")
         except Exception as e:  # noqa: BLE001
@@ -373,7 +398,7 @@ def main(argv=None) -> Path:
         _atomic(out / "args.json", lambda p: p.write_text(json.dumps(dataclasses.asdict(args), indent=2)))
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    rollout = args.n_steps * args.num_envs if args.algo == "ppo" else None
+    rollout = args.n_steps * args.num_envs if ALGOS[args.algo].on_policy else None
     model.set_logger(
         Logger(str(logs), [ResumableCSV(logs / "progress.csv", rollout), make_output_format("tensorboard", str(logs))])
     )

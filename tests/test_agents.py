@@ -307,6 +307,34 @@ def test_a_frame_stacked_policy_is_evaluated_on_the_frames_sb3_trained_it_on(tmp
         stacked = stacker.step(np.full((2, 2), 0.3 + 0.1 * step, np.float32))[0]
 
 
+@pytest.mark.slow  # trains
+def test_a_recurrent_policy_trains_resumes_and_is_evaluated_with_its_memory(tmp_path):
+    run = tmp_path / "run"
+    flags = TINY + ["--env", "stimulation", "--algo", "recurrent-ppo", "--lstm_hidden_size", "8", "--out", str(run)]
+    train.main(flags + ["--total_timesteps", "256"])
+    train.main(["--out", str(run), "--resume", "--total_timesteps", "512"])
+    learned = evaluate.Learned(run)
+    assert learned.name == "stim-recurrent-ppo" and learned.model.num_timesteps == 512
+    cfg = aflc_gym.envs.StimulationConfig()
+    obs = np.random.default_rng(0).uniform(0, 1, (6, 2, cfg.observation_size)).astype(np.float32)
+    learned.reset(2, cfg)
+    ours = [learned(o) for o in obs]
+    # SB3's own recurrent predict, its state carried by hand from an episode start.
+    state, start = None, np.ones(2, bool)
+    for o, a in zip(obs, ours):
+        theirs, state = learned.model.predict(
+            learned.norm.normalize_obs(o), state=state, episode_start=start, deterministic=True
+        )
+        start = np.zeros(2, bool)
+        np.testing.assert_array_equal(a, theirs)
+    alone = learned.model.predict(
+        learned.norm.normalize_obs(obs[-1]), episode_start=np.ones(2, bool), deterministic=True
+    )
+    assert not np.array_equal(ours[-1], alone[0])  # the memory changed the action
+    learned.reset(2, cfg)
+    np.testing.assert_array_equal(learned(obs[0]), ours[0])  # a reset starts from zeros again
+
+
 @pytest.mark.slow  # trains or evaluates
 def test_resume_continues_with_the_same_optimiser_and_normaliser(tmp_path):
     flags = [
