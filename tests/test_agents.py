@@ -76,32 +76,6 @@ def test_stimulation_mpcs_hold_a_constant_target(controller):
     assert error < 0.03  # as close as the recruitment PID's bound
 
 
-def test_the_stimulation_mpcs_gradient_through_the_pulse_train_matches_finite_differences():
-    """d loss / d (rate, recruitment) through task.predict's drive (pulses,
-    calcium, fatigue) and muscle, float64, against central differences."""
-    cfg = aflc_gym.envs.StimulationConfig(displacement_mm=8.0)
-    s = aflc_gym.envs.task.reset(cfg, torch.Generator().manual_seed(3), 3, "cpu", torch.float64)
-    lengths, targets = s.mt_length[:, :4].T, s.target[:, 1:4].T
-    plan = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 0.6 + 0.3
-
-    def loss(actions):
-        *_, force = aflc_gym.envs.task.predict(cfg, cfg.model, s.muscle, s.drive, actions, lengths, s.plant)
-        return (((force - targets) / cfg.params.max_isometric_force) ** 2).sum()
-
-    x = plan.clone().requires_grad_()
-    (grad,) = torch.autograd.grad(loss(x), x)
-    numeric = torch.zeros_like(plan)
-    h = 1e-7
-    with torch.no_grad():
-        for index in np.ndindex(*plan.shape):
-            up, down = plan.clone(), plan.clone()
-            up[index] += h
-            down[index] -= h
-            numeric[index] = (loss(up) - loss(down)) / (2 * h)
-    assert grad[..., 0].abs().max() > 1e-3 and grad[..., 1].abs().max() > 1e-2  # both move the force
-    assert torch.allclose(grad, numeric, rtol=1e-4, atol=1e-7)
-
-
 def test_the_stimulation_oracle_knows_the_plants_fatigue_and_the_mpc_predicts_its_own():
     """Each stimulation MPC's drive state follows the stimulation the env
     applied: the oracle's is the plant's own (its randomised fatigue rates);
@@ -127,14 +101,26 @@ def test_rate_activation_map_is_monotone_from_rest_to_tetanus():
     assert (np.diff(activation) >= 0).all() and activation[2] > 0.5  # 20 Hz is most of the way: fusion
 
 
-def test_the_mpcs_gradient_through_the_task_physics_matches_finite_differences():
+@pytest.mark.parametrize(
+    "config,steps,low,h,smallest",
+    [
+        # The excitations move the force.
+        (aflc_gym.envs.TaskConfig, 4, 0.1, 1e-6, (1e-2,)),
+        # The stimulation drive: pulses (their timing moves with the rate), calcium and fatigue;
+        # the rate moves the force less than the recruitment.
+        (aflc_gym.envs.StimulationConfig, 3, 0.3, 1e-7, (1e-3, 1e-2)),
+    ],
+)
+def test_the_mpcs_gradient_through_the_task_physics_matches_finite_differences(config, steps, low, h, smallest):
     """d loss / d plan through task.predict, float64, against central differences
     of the same loss: the gradient the MPC steps along."""
-    cfg = aflc_gym.envs.TaskConfig(displacement_mm=8.0)
+    cfg = config(displacement_mm=8.0)
     s = aflc_gym.envs.task.reset(cfg, torch.Generator().manual_seed(3), 3, "cpu", torch.float64)
-    lengths = s.mt_length[:, :5].T
-    targets = s.target[:, 1:5].T
-    plan = torch.rand(4, 3, 1, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 0.8 + 0.1
+    lengths = s.mt_length[:, : steps + 1].T
+    targets = s.target[:, 1 : steps + 1].T
+    size = len(cfg.drive.action_names)
+    plan = torch.rand(steps, 3, size, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    plan = plan * (0.9 - low) + low
 
     def loss(actions):
         *_, force = aflc_gym.envs.task.predict(cfg, cfg.model, s.muscle, s.drive, actions, lengths, s.plant)
@@ -143,14 +129,13 @@ def test_the_mpcs_gradient_through_the_task_physics_matches_finite_differences()
     x = plan.clone().requires_grad_()
     (grad,) = torch.autograd.grad(loss(x), x)
     numeric = torch.zeros_like(plan)
-    h = 1e-6
     with torch.no_grad():
         for index in np.ndindex(*plan.shape):
             up, down = plan.clone(), plan.clone()
             up[index] += h
             down[index] -= h
             numeric[index] = (loss(up) - loss(down)) / (2 * h)
-    assert grad.abs().max() > 1e-2  # the excitations move the force
+    assert (grad.abs().amax((0, 1)) > torch.tensor(smallest, dtype=grad.dtype)).all()
     assert torch.allclose(grad, numeric, rtol=1e-4, atol=1e-7)
 
 
