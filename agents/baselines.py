@@ -426,11 +426,11 @@ class StimMPC(MPC):
     calcium, fatigue) is planned through with the muscle. The model's fatigue
     is its own prediction under the stimulation the env applied: the hidden
     state a model-based controller estimates, where a PID only reacts to the
-    force it costs. A new step's first guess: the nominal model's static
-    inverse activation (AFLC 1, as ``stim-feedforward-pi``'s) at the MT length, as a recruitment at ``rate``
-    (fused twitches: force nearly proportional to the recruited fraction,
-    scaled by the fresh muscle's activation at ``rate`` and full recruitment,
-    :func:`rate_activation_map`).
+    force it costs. A new step's first guess: the static inverse activation
+    at the MT length (AFLC 1, as ``stim-feedforward-pi``'s), as a recruitment
+    at ``rate`` (fused twitches: force nearly proportional to the recruited
+    fraction), scaled by the fresh muscle's activation at ``rate`` and full
+    recruitment (:func:`rate_activation_map`).
 
     One step ahead and two gradient steps, for cost: a planned control step
     (8 physics steps of drive and muscle, forward and backward) costs about
@@ -462,7 +462,9 @@ class StimOracleMPC(StimMPC, OracleMPC):
     """:class:`OracleMPC` on the stimulation task: :class:`StimMPC` on the
     true plant, knowing its state (its fatigue among it), MT lengths and
     targets ahead. A bound on how far a controller is from the best
-    possible, not the least possible error."""
+    possible, not the least possible error. On a plant that is the task's
+    own model (no ``randomize``), :class:`StimMPC` predicts the same fatigue,
+    so the oracle knows only the lengths and targets ahead besides."""
 
     name = "stim-oracle-mpc"
 
