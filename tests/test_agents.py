@@ -577,6 +577,7 @@ def test_every_shipped_checkpoint_loads_and_acts_on_its_task():
         "sac",
         "stim-ppo",
         "stim-ppo-stack4",
+        "stim-recurrent-ppo",
     ]
 
 
