@@ -59,6 +59,7 @@ ki 0, lead 2, recruitment 1.0.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -233,6 +234,13 @@ def rate_activation_map(recruitment: float, rates=np.linspace(0.0, 1.0, 41), sec
     return rates, np.maximum.accumulate(activation)
 
 
+@functools.cache
+def calibrated_map(recruitment: float):
+    """:func:`rate_activation_map` at ``recruitment`` on its default rates,
+    measured once per process (the controllers that use it share it)."""
+    return rate_activation_map(recruitment)
+
+
 @dataclass
 class StimFeedforwardPI(StimPID):
     """AFLC 1 inverted for the target ``lead`` steps ahead, through the
@@ -247,7 +255,6 @@ class StimFeedforwardPI(StimPID):
 
     def __post_init__(self):
         self.params = StimulationConfig().params
-        self._maps = {}
 
     def __call__(self, obs):
         fo = self.params.max_isometric_force
@@ -257,9 +264,7 @@ class StimFeedforwardPI(StimPID):
         recruitment = np.broadcast_to(self.recruitment, activation.shape)
         ff = np.empty_like(activation)
         for r in np.unique(recruitment):
-            if float(r) not in self._maps:
-                self._maps[float(r)] = rate_activation_map(float(r))
-            rates, acts = self._maps[float(r)]
+            rates, acts = calibrated_map(float(r))
             here = recruitment == r
             ff[here] = np.interp(activation[here], acts, rates)
         rate = self._feedback(self._error(obs), ff)[:, 0]
@@ -430,7 +435,7 @@ class StimMPC(MPC):
     at the MT length (AFLC 1, as ``stim-feedforward-pi``'s), as a recruitment
     at ``rate`` (fused twitches: force nearly proportional to the recruited
     fraction), scaled by the fresh muscle's activation at ``rate`` and full
-    recruitment (:func:`rate_activation_map`).
+    recruitment (:func:`calibrated_map`).
 
     One step ahead and two gradient steps, for cost: a planned control step
     (8 physics steps of drive and muscle, forward and backward) costs about
@@ -447,9 +452,7 @@ class StimMPC(MPC):
     def reset(self, n, config, episodes=None):
         super().reset(n, config, episodes)
         self._low = 0.0  # no floor: a rate or recruitment of 0 is no stimulation
-        if not hasattr(self, "_full"):
-            rates, acts = rate_activation_map(1.0)
-            self._full = float(np.interp(self.rate, rates, acts))
+        self._full = float(np.interp(self.rate, *calibrated_map(1.0)))
 
     def _feedforward(self, targets, lengths):
         a = inverse_activation("aflc1", targets.flatten(), lengths.flatten(), self._cfg.params)
