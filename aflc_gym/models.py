@@ -136,12 +136,21 @@ def _curve_coupling(norm_fiber_length, activation, active_curve, gamma, slack_sh
     return 1.0 + (norm_fiber_length - optimum) * slope, slope, activation, None
 
 
-def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta, recruitment):
+def _calcium_binding(calcium, norm_fiber_length, q0, nu, k, c_eta, recruitment):
+    """γ^ν of the free calcium γ: the part of Hatze's (ρ γ)^ν that does not
+    depend on the fiber length (:func:`_calcium_coupling`); a muscle's ν
+    applies to each of its groups."""
+    grouped = calcium.dim() > norm_fiber_length.dim()
+    return calcium ** (nu[..., None] if grouped and isinstance(nu, Tensor) and nu.dim() else nu)
+
+
+def _calcium_coupling(norm_fiber_length, binding, active_curve, q0, nu, k, c_eta, recruitment):
     """Hatze (1977) as written by Rockenfeller et al. (2015): the active state
     q = (q₀ + (ρ γ)^ν) / (1 + (ρ γ)^ν), ρ = c η (k − 1) / (k − l̃) · l̃, of the
-    free calcium γ (the ``activation`` input, in [0, 1]). Calcium sensitivity
-    rises with fiber length, so at low γ the force-length optimum moves to
-    longer lengths while tetanic force (q → 1) is unchanged.
+    free calcium γ (the ``activation`` input, in [0, 1]; ``binding`` is its
+    γ^ν, :func:`_calcium_binding`). Calcium sensitivity rises with fiber
+    length, so at low γ the force-length optimum moves to longer lengths
+    while tetanic force (q → 1) is unchanged.
 
     ``recruitment`` is the fraction of fibers that the calcium drives (1: the
     whole muscle); the other fibers are taken as passive. Electrical
@@ -151,35 +160,49 @@ def _calcium_coupling(norm_fiber_length, calcium, active_curve, q0, nu, k, c_eta
     share of the muscle's fresh fibers, (N, G); the active state is their sum.
     """
     length = norm_fiber_length.clamp(max=k - 0.05)  # ρ is singular at l̃ = k
-    rho = c_eta * (k - 1.0) * length / (k - length)
+    beyond = k - length
+    rho = c_eta * (k - 1.0) * length / beyond
     # d ln ρ / d l̃
-    dlog_rho = k / (length * (k - length))
-    grouped = calcium.dim() > norm_fiber_length.dim()
+    dlog_rho = k / (length * beyond)
+    grouped = binding.dim() > norm_fiber_length.dim()
     lift = lambda t: t[..., None] if isinstance(t, Tensor) and t.dim() else t  # noqa: E731
-    q0_g = lift(q0)
-    x = (lift(rho) * (calcium if grouped else lift(calcium))) ** lift(nu)
-    qg = (q0_g + x) / (1.0 + x)
+    # With u = 1 / (1 + x), x = (ρ γ)^ν: each group's q = 1 − (1 − q₀) u and
+    # dq/d ln ρ = ν (1 − q₀) u (1 − u), so the sums over groups are of w u and w u².
+    u = torch.reciprocal(1.0 + lift(rho**nu) * (binding if grouped else lift(binding)))
     weight = recruitment if grouped else lift(recruitment)
-    # dq/dρ = ν (1 − q)(q − q₀) / ((1 − q₀) ρ): the factors of the muscle leave the sum.
-    q = (qg * weight).sum(-1)
-    dq = ((1.0 - qg) * (qg - q0_g) * weight).sum(-1) * (nu / (1.0 - q0) * dlog_rho)
-    dq = torch.where(norm_fiber_length < k - 0.05, dq, torch.zeros_like(dq))
-    return norm_fiber_length, None, q, dq
+    weighted = weight * u
+    first, second = weighted.sum(-1), (weighted * u).sum(-1)
+    fresh = 1.0 - q0
+    q = (weight.sum(-1) if isinstance(weight, Tensor) else weight) - fresh * first
+    dq = (first - second) * (nu * fresh * dlog_rho)
+    return norm_fiber_length, None, q, torch.where(norm_fiber_length < k - 0.05, dq, 0.0)
 
 
 @dataclass(frozen=True)
 class Coupling:
     """How activation couples to force-length.
 
-    ``fn(norm_fiber_length, activation, active_curve, **coefficients)`` gives
-    ``(x, dx, s, ds)``: the active force-length term is s · f_L(x), with x
-    and s functions of l̃ (their slopes dx/dl̃ and ds/dl̃, None for 1 and 0).
-    :func:`active_force` evaluates it. ``coefficients`` maps each keyword to
-    (default, valid range, meaning).
+    ``at_length(norm_fiber_length, prepared, active_curve, **coefficients)``
+    gives ``(x, dx, s, ds)``: the active force-length term is s · f_L(x),
+    with x and s functions of l̃ (their slopes dx/dl̃ and ds/dl̃, None for 1
+    and 0). ``prepared`` is ``prepare(activation, norm_fiber_length,
+    **coefficients)``: what depends on the activation alone (the length
+    gives only its shape), formed once per step, as a step's Newton
+    iterations read one activation at many lengths (None: the activation
+    itself). :meth:`fn` does both; :func:`active_force` evaluates it.
+    ``coefficients`` maps each keyword to (default, valid range, meaning).
     """
 
-    fn: Callable
+    at_length: Callable
     coefficients: dict
+    prepare: Callable | None = None
+
+    def prepared(self, activation: Tensor, norm_fiber_length: Tensor, coeffs: dict) -> Tensor:
+        return activation if self.prepare is None else self.prepare(activation, norm_fiber_length, **coeffs)
+
+    def fn(self, norm_fiber_length: Tensor, activation: Tensor, active_curve, **coeffs):
+        prepared = self.prepared(activation, norm_fiber_length, coeffs)
+        return self.at_length(norm_fiber_length, prepared, active_curve, **coeffs)
 
 
 NO_COUPLING = Coupling(_no_coupling, {})
@@ -218,6 +241,7 @@ CALCIUM_COUPLING = Coupling(
         "c_eta": (1.37e-4 * 5.27e4, (0.1, 100.0), "c * eta: maximal calcium sensitivity"),
         "recruitment": (1.0, (0.0, 1.0), "fraction of fibers the calcium drives (excited and not fatigued)"),
     },
+    _calcium_binding,
 )
 
 
@@ -450,7 +474,7 @@ class _Step(NamedTuple):
     low: Tensor  # the smallest d: the fiber at its minimum length
     tendon0: Tensor  # l_MT / l_s: l̃_T = tendon0 − (l_opt / l_s) l̃ cos α
     mt_length: Tensor  # m
-    activation: Tensor
+    activation: Tensor  # as the coupling prepares it (Coupling.prepared)
     m: MuscleTensors
     model: Model
     coeffs: dict
@@ -461,7 +485,9 @@ class _Step(NamedTuple):
         along = torch.addcmul(m.neg_sin_sq, norm, norm).sqrt()  # l̃ cos α
         velocity = torch.addcmul(self.v0, d, self.v1)
         tendon = torch.addcmul(self.tendon0, along, m.neg_fiber_over_tendon)
-        x, dx, scale, dscale = model.coupling.fn(norm, self.activation, m.curves.active_force_length, **self.coeffs)
+        x, dx, scale, dscale = model.coupling.at_length(
+            norm, self.activation, m.curves.active_force_length, **self.coeffs
+        )
         (fl, fv, fpe, ft), (dfl, dfv, dfpe, dft) = read_curves(m.bank, (x, velocity, norm, tendon))
         active = scale * fl
         dactive = scale * dfl if dx is None else scale * dfl * dx
@@ -526,7 +552,7 @@ def _elastic(state: MuscleState, mt_length, activation, dt, m: MuscleTensors, mo
         m.min_norm_fiber_length - ln,
         mt_length * m.inv_tendon_slack_length,
         mt_length,
-        activation,
+        model.coupling.prepared(activation, ln, coeffs),
         m,
         model,
         coeffs,
@@ -544,7 +570,7 @@ def _at_rest(mt_length, activation, m: MuscleTensors, model: Model, coeffs) -> _
         m.min_norm_fiber_length * torch.ones_like(mt_length),
         mt_length * m.inv_tendon_slack_length,
         mt_length,
-        activation,
+        model.coupling.prepared(activation, mt_length, coeffs),
         m,
         model,
         coeffs,

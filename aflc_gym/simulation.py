@@ -674,13 +674,14 @@ def equilibrium(
     return Equilibrium(out.force, out.fiber_length, pennation, tendon_length)
 
 
-def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor, start: torch.Tensor):
     """x in [lo, hi] with f(x) = target for f increasing (elementwise), by
-    ``value_and_slope(x) -> (f, f')``: Newton on the bracket, falling back to
-    Illinois false position (:func:`~aflc_gym.models._increasing_root`), to
-    ~1e-14 in f; the nearer end where the target is outside [f(lo), f(hi)].
-    A few rounds of f where bisection took 50-60: a feedforward controller
-    inverts its model every control step."""
+    ``value_and_slope(x) -> (f, f')``: Newton on the bracket from ``start``,
+    falling back to Illinois false position
+    (:func:`~aflc_gym.models._increasing_root`), to ~1e-14 in f; the nearer
+    end where the target is outside [f(lo), f(hi)]. A few rounds of f where
+    bisection took 50-60: a feedforward controller inverts its model every
+    control step."""
 
     def residual(x):
         f, slope = value_and_slope(x)
@@ -691,7 +692,7 @@ def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.
     eps = torch.finfo(target.dtype).eps
     x = _increasing_root(
         residual,
-        0.5 * (lo + hi),
+        torch.minimum(torch.maximum(start, lo), hi),
         lo,
         hi,
         r_lo,
@@ -731,7 +732,15 @@ def inverse_activation(
     coeffs = coupling_coefficients(model, None, torch.float64, "cpu", **coefficients)
     c = m.curves
     ft = (force / m.max_isometric_force).clamp_min(0.0)
-    tendon = _inverse(c.tendon_force_length.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft)
+    # Newton starts on the tendon curve's linear part (exact above its toe),
+    # or on a parabola through the toe's ends, and at the uncoupled model's
+    # activation: half the rounds of a start at the brackets' middle.
+    t = c.tendon_force_length
+    toe_end = 1.0 + t.strain_at_one_norm_force + (t.norm_force_at_toe_end - 1.0) / t.stiffness_at_one_norm_force
+    linear = toe_end + (ft - t.norm_force_at_toe_end) / t.stiffness_at_one_norm_force
+    toe = 1.0 + (toe_end - 1.0) * (ft / t.norm_force_at_toe_end).sqrt()
+    guess = torch.where(ft < t.norm_force_at_toe_end, toe, linear)
+    tendon = _inverse(t.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft, guess)
     along = (lmt - tendon * m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
     norm = torch.sqrt(along**2 + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
     cos = torch.sqrt(1.0 - (m.sin_pennation_at_optimal / norm) ** 2)
@@ -742,4 +751,5 @@ def inverse_activation(
         f = active(a)
         return f, (active(a + 1e-7) - f) / 1e-7
 
-    return _inverse(active_and_slope, torch.zeros_like(need), torch.ones_like(need), need)
+    uncoupled = need / c.active_force_length(norm).clamp_min(1e-3)
+    return _inverse(active_and_slope, torch.zeros_like(need), torch.ones_like(need), need, uncoupled)

@@ -105,7 +105,7 @@ def _window_step(
         m.min_norm_fiber_length - ln,
         mt_length * m.inv_tendon_slack_length,
         mt_length,
-        activation,
+        model.coupling.prepared(activation, ln, coeffs),
         m,
         model,
         coeffs,

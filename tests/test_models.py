@@ -500,3 +500,31 @@ def test_stiff_relaxed_stretch_is_stable_at_large_steps(soleus):
         excess = np.abs(np.diff(hold)).sum() - abs(hold[-1] - hold[0])
         assert excess < 1e-6 * soleus.max_isometric_force, f"dt={dt}: force rings after the stretch"
         assert np.abs(f - ref[::k]).max() < 0.01 * soleus.max_isometric_force
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+def test_calcium_coupling_is_hatzes_active_state_with_its_slope(grouped):
+    """The coupling's hoisted form (γ^ν once per step, sums of w u and w u²)
+    against Hatze's q = Σ w (q₀ + (ρ γ)^ν) / (1 + (ρ γ)^ν) written out, for
+    muscles with their own ν, and dq/dl̃ against central differences."""
+    gen = torch.Generator().manual_seed(3)
+    n, groups = 6, 4
+    f64 = dict(dtype=torch.float64)
+    length = 0.5 + 1.3 * torch.rand(n, generator=gen, **f64)
+    shape = (n, groups) if grouped else (n,)
+    calcium = torch.rand(shape, generator=gen, **f64)
+    recruitment = torch.rand(shape, generator=gen, **f64) / groups
+    coeffs = {"q0": 0.005, "nu": torch.tensor([1.5, 2.0, 3.0, 3.5, 4.0, 5.0], **f64), "k": 2.9, "c_eta": 7.22}
+
+    def direct(norm):
+        rho = coeffs["c_eta"] * (coeffs["k"] - 1.0) * norm / (coeffs["k"] - norm)
+        lift = (lambda t: t[:, None]) if grouped else (lambda t: t)
+        x = (lift(rho) * calcium) ** lift(coeffs["nu"])
+        q = recruitment * (coeffs["q0"] + x) / (1.0 + x)
+        return q.sum(-1) if grouped else q
+
+    coupling = get_model("hatze").coupling
+    _, _, q, dq = coupling.fn(length, calcium, None, recruitment=recruitment, **coeffs)
+    torch.testing.assert_close(q, direct(length), rtol=1e-12, atol=1e-15)
+    h = 1e-6
+    torch.testing.assert_close(dq, (direct(length + h) - direct(length - h)) / (2 * h), rtol=1e-6, atol=1e-9)
