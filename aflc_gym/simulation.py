@@ -674,7 +674,9 @@ def equilibrium(
     return Equilibrium(out.force, out.fiber_length, pennation, tendon_length)
 
 
-def _inverse(value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor, start: torch.Tensor):
+def _inverse(
+    value_and_slope, lo: torch.Tensor, hi: torch.Tensor, target: torch.Tensor, start: torch.Tensor
+) -> torch.Tensor:
     """x in [lo, hi] with f(x) = target for f increasing (elementwise), by
     ``value_and_slope(x) -> (f, f')``: Newton on the bracket from ``start``,
     falling back to Illinois false position
@@ -734,7 +736,9 @@ def inverse_activation(
     ft = (force / m.max_isometric_force).clamp_min(0.0)
     # Newton starts on the tendon curve's linear part (exact above its toe),
     # or on a parabola through the toe's ends, and at the uncoupled model's
-    # activation: half the rounds of a start at the brackets' middle.
+    # activation: 15 rounds for 192 targets where a start at the brackets'
+    # middle took 19 (a one-sided approach, not halving the bracket, takes
+    # _increasing_root's false-position rounds).
     t = c.tendon_force_length
     toe_end = 1.0 + t.strain_at_one_norm_force + (t.norm_force_at_toe_end - 1.0) / t.stiffness_at_one_norm_force
     linear = toe_end + (ft - t.norm_force_at_toe_end) / t.stiffness_at_one_norm_force
