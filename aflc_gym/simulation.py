@@ -740,9 +740,9 @@ def inverse_activation(
     # middle took 19 (a one-sided approach, not halving the bracket, takes
     # _increasing_root's false-position rounds).
     t = c.tendon_force_length
-    toe_end = 1.0 + t.strain_at_one_norm_force + (t.norm_force_at_toe_end - 1.0) / t.stiffness_at_one_norm_force
+    slack, toe_end = t.x_range  # the curve's knots: linear beyond the last one
     linear = toe_end + (ft - t.norm_force_at_toe_end) / t.stiffness_at_one_norm_force
-    toe = 1.0 + (toe_end - 1.0) * (ft / t.norm_force_at_toe_end).sqrt()
+    toe = slack + (toe_end - slack) * (ft / t.norm_force_at_toe_end).sqrt()
     guess = torch.where(ft < t.norm_force_at_toe_end, toe, linear)
     tendon = _inverse(t.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft, guess)
     along = (lmt - tendon * m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
