@@ -271,13 +271,26 @@ class StimFeedforwardPI(StimPID):
         return np.stack([rate, recruitment], 1).astype(np.float32)
 
 
+def per_env_jacobian(output: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """d output[k, n] / d inputs[:, n, :] of every environment n, (N, K,
+    steps × size), for ``output`` (K, N) computed from ``inputs`` (steps, N,
+    size) with each environment's outputs depending on its own inputs
+    alone: one backward pass per output row, not one per environment."""
+    rows = [
+        torch.autograd.grad(output[k].sum(), inputs, retain_graph=k + 1 < len(output))[0] for k in range(len(output))
+    ]
+    steps, n, size = inputs.shape
+    return torch.stack(rows).permute(2, 0, 1, 3).reshape(n, len(output), steps * size)
+
+
 @dataclass
 class MPC:
     """Model-predictive control through the differentiable core.
 
     Every control step, the excitations of the next ``horizon`` steps are
     planned to minimise the squared error of the predicted force to the
-    previewed targets: ``iterations`` projected gradient steps through
+    previewed targets: ``iterations`` projected Gauss-Newton steps
+    (Levenberg-Marquardt, damped by ``damping``) through
     :func:`~aflc_gym.envs.task.predict` on the nominal model (the task's own
     muscle), from the last plan shifted by one step (its new last step, and
     the first plan, from the static inverse of the model). The first is sent.
@@ -290,18 +303,22 @@ class MPC:
       is tracked without offset.
     - MT length: the observation's velocity gives the next control
       instant's; beyond it, extrapolated at that velocity.
-    - Step size: a Barzilai-Borwein step per environment after a first
-      step of ``step`` (excitation per unit of gradient).
+    - Each Gauss-Newton step is one forward pass of the horizon's physics
+      and one backward pass per planned step (the rows of each
+      environment's Jacobian).
 
-    The defaults did best for their cost on training seed 1 among horizons
-    of 2 and 3 steps, 2-4 iterations and first steps of 0.5 and 2 (each
-    iteration is a forward and a backward pass of the horizon's physics);
-    horizons up to 8 did no better in a first look on other seeds.
+    On 64 envs of training seed 1, one step damped by 1e-2 tracked closer
+    than three gradient steps (with Barzilai-Borwein step sizes: this
+    class's earlier planner) at 0, 1 and 8 mm, for half their cost at 768
+    envs; damping of 1e-5, 1e-3 and 3e-2 did worse, and two steps (damped
+    by 1e-4) better at 8 mm (5.1 against 5.5 % f_o) for the gradient
+    planner's cost. Horizons up to 8 did no better than 2 in a first look
+    with the gradient planner.
     """
 
     horizon: int = 2
-    iterations: int = 3
-    step: float = 2.0
+    iterations: int = 1
+    damping: float = 1e-2
     name = "mpc"
 
     def reset(self, n, config, episodes=None):
@@ -369,25 +386,20 @@ class MPC:
         return plan[0].numpy()
 
     def _optimise(self, plan, lengths, targets, disturbance):
-        """``plan`` (horizon, N, planned values) after the gradient steps, within its bounds."""
+        """``plan`` (horizon, N, planned values) after the Gauss-Newton steps, within its bounds."""
         fo = self._cfg.params.max_isometric_force
-        last_plan = last_grad = None
+        horizon, n, size = plan.shape
         for _ in range(self.iterations):
             plan = plan.detach().requires_grad_()
             *_, force = task.predict(self._cfg, self._model, self._muscle, self._drive, plan, lengths, self._plant)
-            loss = (((force + disturbance - targets) / fo) ** 2).sum()
-            (grad,) = torch.autograd.grad(loss, plan)
+            residual = ((force + disturbance - targets) / fo).detach().T  # (N, horizon)
+            jacobian = per_env_jacobian(force / fo, plan)
+            # Levenberg-Marquardt in its dual form, so that a step with more planned values
+            # than residuals (rate and recruitment per step) is the least change that cancels them.
+            gram = jacobian @ jacobian.transpose(1, 2) + self.damping * torch.eye(horizon)
+            step = jacobian.transpose(1, 2) @ torch.linalg.solve(gram, residual[..., None])
             with torch.no_grad():
-                if last_plan is None:
-                    step = torch.full((plan.shape[1], 1), self.step)
-                else:
-                    s, y = plan - last_plan, grad - last_grad
-                    sy = (s * y).sum(0)
-                    # Capped: where the gradient hardly changes along the last step (a flat
-                    # stretch of the force), the secant step would leave the bounds at once.
-                    step = torch.where(sy > 0, (s * s).sum(0) / sy.clamp_min(1e-12), self.step).clamp(max=100.0)
-                last_plan, last_grad = plan, grad
-                plan = (plan - step * grad).clamp(self._low, 1.0)
+                plan = (plan - step.reshape(n, horizon, size).transpose(0, 1)).clamp(self._low, 1.0)
         return plan.detach()
 
 
@@ -437,15 +449,20 @@ class StimMPC(MPC):
     fraction), scaled by the fresh muscle's activation at ``rate`` and full
     recruitment (:func:`calibrated_map`).
 
-    One step ahead and two gradient steps, for cost: a planned control step
-    (8 physics steps of drive and muscle, forward and backward) costs about
-    30 ms of eager operations on 2 cores, nearly the same for 16 envs as for
-    384, so :class:`MPC`'s horizon 2 and 3 iterations cost 2.5x more per
-    control step; on 16 envs of training seed 1 at 1 mm, over 6 s, they
-    tracked 10-15 % closer. Not tuned further."""
+    One step ahead, for cost: a planned control step (8 physics steps of
+    drive and muscle, forward and backward) costs about 30 ms of eager
+    operations on 2 cores, nearly the same for 16 envs as for 384, and an
+    episode has 3000 of them. With two planned values and one residual per
+    step, each Gauss-Newton step is the least change of the pair that
+    cancels the damped residual. On 16 envs of training seed 1 at 1 mm,
+    over their 60 s episodes: two steps damped by 1e-3 tracked 16 % closer than two
+    gradient steps (this class's earlier planner) for the same cost
+    (1e-4: the same as 1e-3), and one step 26-31 % less close, for half
+    the cost. Not tuned further."""
 
     horizon: int = 1
     iterations: int = 2
+    damping: float = 1e-3
     rate: float = StimRecruitmentPID.rate
     name = "stim-mpc"
 

@@ -139,6 +139,33 @@ def test_the_mpcs_gradient_through_the_task_physics_matches_finite_differences(c
     assert torch.allclose(grad, numeric, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.parametrize("config", [aflc_gym.envs.TaskConfig, aflc_gym.envs.StimulationConfig])
+def test_the_mpcs_per_environment_jacobian_is_the_diagonal_of_the_full_one(config):
+    """The rows the Gauss-Newton step uses, one backward pass per planned
+    step, against autograd's whole Jacobian of the batch (forces of every
+    environment in the plans of every environment), whose blocks between
+    different environments are zero."""
+    cfg = config(displacement_mm=8.0)
+    s = aflc_gym.envs.task.reset(cfg, torch.Generator().manual_seed(3), 3, "cpu", torch.float64)
+    steps, size = 2, len(cfg.drive.action_names)
+    lengths = s.mt_length[:, : steps + 1].T
+    plan = 0.2 + 0.6 * torch.rand(steps, 3, size, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+
+    def forces(actions):
+        return aflc_gym.envs.task.predict(cfg, cfg.model, s.muscle, s.drive, actions, lengths, s.plant)[-1]
+
+    x = plan.clone().requires_grad_()
+    rows = baselines.per_env_jacobian(forces(x), x)
+    full = torch.autograd.functional.jacobian(forces, plan)  # (steps, N, steps, N, size)
+    n = torch.arange(3)
+    own = full[:, n, :, n, :].reshape(3, steps, steps * size)
+    assert rows.shape == (3, steps, steps * size)
+    assert torch.equal(rows, own) and own.abs().amax() > 1.0
+    full[:, n, :, n, :] = 0.0
+    assert (full == 0).all()  # nothing between environments
+    assert (own.reshape(3, steps, steps, size)[:, 0, 1] == 0).all()  # no force before its excitation
+
+
 def test_the_oracle_mpc_predicts_the_plants_force_and_the_mpc_only_its_model():
     """On a plant other than the task's model, each MPC's state is its model
     under the excitations the env applied: the oracle's (the plant) predicts
