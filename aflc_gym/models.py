@@ -582,7 +582,9 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
     (``ra`` = r(a) < 0 <= r(b)), from ``x``, where ``done`` is false.
 
     Newton on the bracket, falling back to Illinois false position where
-    Newton leaves the bracket or stops halving it: robust from any start.
+    Newton leaves the bracket, or neither halves it nor takes a step half
+    the last one (the test of Numerical Recipes' ``rtsafe``): robust from
+    any start, and quadratic from a near one.
     Bisection as the fallback took ~45 rounds where a root sits near a
     bracket end or the residual is flat (tendon and fiber both near zero
     force); Illinois converges superlinearly there. Run it without
@@ -594,7 +596,8 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
     a, b = a.clone(), b.clone()
     rb = torch.ones_like(ra)
     moved = torch.zeros_like(ra)  # the end the last round replaced: -1 a, +1 b
-    for round_ in range(60):
+    last_step = torch.full_like(ra, torch.inf)
+    for _ in range(60):
         r, dr = residual(x)
         done = done | converged(r, a, b)
         if bool(done.all()):
@@ -612,10 +615,12 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
         secant = (a * rb - b * ra) / (rb - ra)
         inside = lambda t: (t > a) & (t < b) & torch.isfinite(t)  # noqa: E731
         # Newton can cycle inside the bracket across a knee of the residual
-        # (f_V at isometric): after the first round, where the last one did
-        # not halve the bracket, false position takes the round instead.
-        newton_ok = inside(newton) & ((b - a <= 0.5 * width) | (round_ == 0))
+        # (f_V at isometric): where the last round neither halved the bracket
+        # nor took a step twice this one's (Newton converging from one side,
+        # as it does from a good start), false position takes the round.
+        newton_ok = inside(newton) & ((b - a <= 0.5 * width) | (2.0 * (newton - x).abs() <= last_step))
         step = torch.where(newton_ok, newton, torch.where(inside(secant), secant, 0.5 * (a + b)))
+        last_step = (step - x).abs()
         x = torch.where(done, x, step)
     return x
 

@@ -736,9 +736,7 @@ def inverse_activation(
     ft = (force / m.max_isometric_force).clamp_min(0.0)
     # Newton starts on the tendon curve's linear part (exact above its toe),
     # or on a parabola through the toe's ends, and at the uncoupled model's
-    # activation: 15 rounds for 192 targets where a start at the brackets'
-    # middle took 19 (a one-sided approach, not halving the bracket, takes
-    # _increasing_root's false-position rounds).
+    # activation: 11 rounds in all for 192 targets.
     t = c.tendon_force_length
     slack, toe_end = t.x_range  # the curve's knots: linear beyond the last one
     linear = toe_end + (ft - t.norm_force_at_toe_end) / t.stiffness_at_one_norm_force
