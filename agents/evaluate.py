@@ -108,9 +108,9 @@ BASELINES = {
     },
 }
 #: Baselines run only when ``--baselines`` names them: on the default
-#: stimulation suite each MPC adds about 5 minutes on 2 cores (3000 control
+#: stimulation suite each MPC adds 4-5 minutes on 2 cores (3000 control
 #: steps, each a planned step's forward and backward passes twice and the
-#: model's own step), where the whole default evaluation takes about 5.
+#: model's own step), where the whole default evaluation takes about 4.
 OPT_IN = ("stim-mpc", "stim-oracle-mpc")
 
 
