@@ -455,10 +455,10 @@ class StimMPC(MPC):
     episode has 3000 of them. With two planned values and one residual per
     step, each Gauss-Newton step is the least change of the pair that
     cancels the damped residual. On 16 envs of training seed 1 at 1 mm,
-    over their 60 s episodes: two steps damped by 1e-3 tracked 16 % closer than two
-    gradient steps (this class's earlier planner) for the same cost
-    (1e-4: the same as 1e-3), and one step 26-31 % less close, for half
-    the cost. Not tuned further."""
+    over their 60 s episodes: two steps damped by 1e-3 tracked 16 %
+    closer than two gradient steps (this class's earlier planner) for the
+    same cost (1e-4: the same as 1e-3), and one step 26-31 % less close,
+    for half the cost. Not tuned further."""
 
     horizon: int = 1
     iterations: int = 2
