@@ -841,25 +841,47 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
     factorised matrix ``lu`` of I − beta J), from ``guess``, at ``inputs``
     (path length, its rate and the activation's :func:`_drive`). Returns y
     and None, or, where some muscles' iterations have not converged within
-    ``STAGE_ITERATIONS``, y and an (N,) mask of those muscles."""
+    ``STAGE_ITERATIONS``, y and an (N,) mask of those muscles.
+
+    The iterations run without autograd. Where a graph is recorded, y
+    carries the implicit function theorem's gradient instead, (I − beta
+    J(y)) dy = dc + beta ∂derivative/∂θ: exact for the solved stage (the
+    iterations' own derivative is not, with a matrix frozen at the step's
+    start), and one derivative's worth of graph, not one per iteration."""
     path, velocity, drive = inputs
-    y = guess
-    tol = STAGE_TOLERANCE * (guess.detach().abs() + _scale(guess))
-    last = None
-    for _ in range(STAGE_ITERATIONS):
+    with torch.no_grad():
+        y = guess
+        tol = STAGE_TOLERANCE * (guess.abs() + _scale(guess))
+        last, failed = None, None
+        for _ in range(STAGE_ITERATIONS):
+            rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
+            step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
+            y = y - step
+            ratio = step.abs() / tol
+            size = float(ratio.max())
+            # The iteration contracts by θ per step, so what it leaves is θ/(1 − θ) of this step.
+            theta = size / last if last else 1.0
+            if size <= 1.0 or (theta < 1.0 and size * theta / (1.0 - theta) <= 1.0):
+                break
+            if not math.isfinite(size):
+                failed = ~(ratio.amax(-1) <= 1.0)  # NaN is not converged
+                break
+            last = size
+        else:
+            failed = ~(ratio.amax(-1) <= 1.0)
+    if torch.is_grad_enabled() and _records(c, inputs, m):
+        with torch.no_grad():
+            jac = _evaluate(y, path, velocity, drive, m, tendon, True, outputs=False)[2]
+            here = torch.linalg.lu_factor(torch.eye(y.shape[-1], dtype=y.dtype, device=y.device) - beta * jac)
         rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
-        step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
-        y = y - step
-        ratio = step.detach().abs() / tol
-        size = float(ratio.max())
-        # The iteration contracts by θ per step, so what it leaves is θ/(1 − θ) of this step.
-        theta = size / last if last else 1.0
-        if size <= 1.0 or (theta < 1.0 and size * theta / (1.0 - theta) <= 1.0):
-            return y, None
-        if not math.isfinite(size):
-            break
-        last = size
-    return y, ~(ratio.amax(-1) <= 1.0)  # NaN is not converged
+        correction = torch.linalg.lu_solve(*here, (y - c - beta * rate)[..., None])[..., 0]
+        y = y - (correction - correction.detach())  # its value stays the solved y
+    return y, failed
+
+
+def _records(*xs) -> bool:
+    """Whether any tensor in ``xs`` (tensors, numbers and nested tuples of them) requires grad."""
+    return any(x.requires_grad if isinstance(x, torch.Tensor) else isinstance(x, tuple) and _records(*x) for x in xs)
 
 
 #: Halvings of a step whose stages do not converge, at most (to dt/64).

@@ -191,7 +191,34 @@ def test_gradients_flow_to_activation_and_tensor_parameters():
     assert torch.isfinite(act.grad).all() and act.grad.abs().sum() > 0
 
 
-@pytest.mark.slow  # 10^4 steps forward and back, ~2 minutes and ~6 GB
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_gradients_are_the_solved_steps_derivatives(tendon):
+    """d force / d parameter, float64, against central differences of the
+    simulation over 0.3 s of random length and activation. The stages carry
+    the implicit function theorem's gradient: within 5e-6 (the stages'
+    tolerance sets the differences' own error, ~1e-6); the derivative of
+    the frozen-matrix iterations was 3e-5 off. The values are those of a
+    call without gradients."""
+    rng = np.random.default_rng(0)
+    trials = [random_trial(rng, 300, 1e-3, params(tendon).reference_mt_length(), 0.004) for _ in range(2)]
+    lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float64) for x in zip(*trials))
+
+    def loss(stiffness):
+        p = vexat.VexatParams.cat_soleus(tendon, crossbridge_stiffness=stiffness)
+        return vexat.simulate(lmt, act, dt=1e-3, params=p, tendon=tendon).force.sum()
+
+    k = torch.tensor([47.9, 30.0], dtype=torch.float64, requires_grad=True)
+    value = loss(k)
+    (grad,) = torch.autograd.grad(value, k)
+    h = 1e-4
+    with torch.no_grad():
+        assert torch.equal(value, loss(k))  # the gradient leaves the values as they are
+        numeric = torch.stack([(loss(k + h * e) - loss(k - h * e)) / (2 * h) for e in torch.eye(2, dtype=k.dtype)])
+    assert (numeric.abs() > 1.0).all()
+    assert torch.allclose(grad, numeric, rtol=5e-6, atol=0.0), (grad, numeric)
+
+
+@pytest.mark.slow  # 10^4 steps forward and back, ~3 minutes and ~3 GB
 def test_gradients_stay_finite_through_ten_thousand_steps():
     rng = np.random.default_rng(0)
     trials = [random_trial(rng, 10_000, 1e-3, params("elastic").reference_mt_length(), 0.004) for _ in range(2)]
