@@ -57,7 +57,7 @@ from .curves import (
     read_curves,
 )
 from .params import JsonFile, MuscleParams, _reference_mt_length, check_fields
-from .simulation import Trajectory, _as_tensor, as_seconds
+from .simulation import Trajectory, _as_tensor, _needs_grad, as_seconds
 
 #: The fields that set a muscle's reference length.
 _LENGTH_FIELDS = ("optimal_fiber_length", "pennation_angle", "tendon_slack_length")
@@ -852,7 +852,7 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
     with torch.no_grad():
         y = guess
         tol = STAGE_TOLERANCE * (guess.abs() + _scale(guess))
-        last, failed = None, None
+        last, converged = None, False
         for _ in range(STAGE_ITERATIONS):
             rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
             step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
@@ -861,27 +861,23 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
             size = float(ratio.max())
             # The iteration contracts by θ per step, so what it leaves is θ/(1 − θ) of this step.
             theta = size / last if last else 1.0
-            if size <= 1.0 or (theta < 1.0 and size * theta / (1.0 - theta) <= 1.0):
-                break
-            if not math.isfinite(size):
-                failed = ~(ratio.amax(-1) <= 1.0)  # NaN is not converged
+            converged = size <= 1.0 or (theta < 1.0 and size * theta / (1.0 - theta) <= 1.0)
+            if converged or not math.isfinite(size):
                 break
             last = size
-        else:
-            failed = ~(ratio.amax(-1) <= 1.0)
-    if torch.is_grad_enabled() and _records(c, inputs, m):
+        failed = None if converged else ~(ratio.amax(-1) <= 1.0)  # NaN is not converged
+    if _needs_grad(c, inputs, m):
         with torch.no_grad():
-            jac = _evaluate(y, path, velocity, drive, m, tendon, True, outputs=False)[2]
-            here = torch.linalg.lu_factor(torch.eye(y.shape[-1], dtype=y.dtype, device=y.device) - beta * jac)
+            here = _factor(beta, _evaluate(y, path, velocity, drive, m, tendon, True, outputs=False)[2])
         rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
         correction = torch.linalg.lu_solve(*here, (y - c - beta * rate)[..., None])[..., 0]
         y = y - (correction - correction.detach())  # its value stays the solved y
     return y, failed
 
 
-def _records(*xs) -> bool:
-    """Whether any tensor in ``xs`` (tensors, numbers and nested tuples of them) requires grad."""
-    return any(x.requires_grad if isinstance(x, torch.Tensor) else isinstance(x, tuple) and _records(*x) for x in xs)
+def _factor(beta, jac: torch.Tensor):
+    """I − beta ``jac``, (N, S, S), factorised for ``torch.linalg.lu_solve``: a stage's Newton matrix."""
+    return torch.linalg.lu_factor(torch.eye(jac.shape[-1], dtype=jac.dtype, device=jac.device) - beta * jac)
 
 
 #: Halvings of a step whose stages do not converge, at most (to dt/64).
@@ -913,7 +909,7 @@ def _step(y, start, end, velocity, dt: float, m: _Muscle, tendon: str, halvings:
     a_mid = act_a + _GAMMA * (act_b - act_a)
     middle = (path_a + _GAMMA * (path_b - path_a), velocity, _drive(a_mid, m))
     rate, _, jac = _evaluate(y, path_a, velocity, drive_a, m, tendon, True, outputs=False)
-    lu = torch.linalg.lu_factor(torch.eye(y.shape[-1], dtype=y.dtype, device=y.device) - beta * jac.detach())
+    lu = _factor(beta, jac.detach())
     y_mid, failed_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
     c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
     y_end, failed = _stage(c, beta, y + (y_mid - y) / _GAMMA, (path_b, velocity, drive_b), lu, m, tendon)
