@@ -962,22 +962,171 @@ def _path_velocity(path: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])
 
 
+#: A window's steps × muscles, about: a window's Newton evaluates the
+#: derivative at all of its steps at once, which pays where an operation
+#: costs its overhead, not its arithmetic; and it iterates until the
+#: batch's slowest muscle has converged, so the more muscles, the fewer
+#: steps. Within WINDOW_STEPS; larger batches are stepped step by step.
+WINDOW_ELEMENTS = 256
+WINDOW_STEPS = (8, 64)
+#: A window's Newton iterations, at most; then the steps it has solved are
+#: kept and the next window starts at the first it has not.
+WINDOW_ITERATIONS = 8
+#: TR-BDF2's second stage, y_end = K (y_mid − Q y) + beta f(y_end).
+_K, _Q = 1.0 / (_GAMMA * (2.0 - _GAMMA)), (1.0 - _GAMMA) ** 2
+
+
+def windowed(n: int) -> bool:
+    """Whether a batch of ``n`` muscles is stepped a window of steps at a time (else step by step)."""
+    return n <= WINDOW_ELEMENTS
+
+
+def _recurrence(matrix: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """x_n = offset_n + matrix_n x_(n−1) over the leading axis, from x_0 = 0
+    (``matrix`` (W, ..., S, S), ``offset`` (W, ..., S)): by doubling, log2 W
+    rounds of batched products in place of W dependent ones."""
+    span = 1
+    while span < offset.shape[0]:
+        offset = torch.cat([offset[:span], offset[span:] + (matrix[span:] @ offset[:-span, ..., None])[..., 0]])
+        if 2 * span < offset.shape[0]:
+            matrix = torch.cat([matrix[:span], matrix[span:] @ matrix[:-span]])
+        span *= 2
+    return offset
+
+
+def _window_update(jac, residual, beta):
+    """Newton's update of a window's stages, (Δy_mid, Δy_end), each (W, N, S),
+    from the Jacobians (at each step's start, middle and end, each (W, N, S,
+    S)) and the residuals (of the middle and end stages). Each step's two
+    stages are eliminated (two S × S solves), which leaves Δy_end_n =
+    r_n + M_n Δy_end_(n−1): :func:`_recurrence`. Linear in the residuals,
+    so a graph through them is the implicit function theorem's."""
+    j_start, j_mid, j_end = jac
+    r_mid, r_end = residual
+    eye = torch.eye(r_mid.shape[-1], dtype=r_mid.dtype, device=r_mid.device)
+    # Δy_mid_n = u_n + P_n Δy_end_(n−1), with (I − beta J_mid) [u P] = [−r_mid, I + beta J_start].
+    mid = torch.linalg.solve(eye - beta * j_mid, torch.cat([-r_mid[..., None], eye + beta * j_start], -1))
+    u, carry = mid[..., 0], mid[..., 1:]
+    end = torch.linalg.solve(eye - beta * j_end, torch.cat([(_K * u - r_end)[..., None], _K * (carry - _Q * eye)], -1))
+    d_end = _recurrence(end[..., 1:], end[..., 0])
+    before = torch.cat([torch.zeros_like(d_end[:1]), d_end[:-1]])
+    return u + (carry @ before[..., None])[..., 0], d_end
+
+
+def _window(y, guess, end, path, act, velocity, dt: float, m: _Muscle, tendon: str) -> tuple:
+    """The TR-BDF2 steps (:func:`_step`'s equations) from the state ``y`` at
+    the sample ``end`` through the samples ``path``, ``act`` and the path's
+    ``velocity`` (each (W, N)), solved as one system by Newton's method from
+    ``guess`` (each step's end and middle stage, (W, N, S) each): each
+    iteration evaluates the derivative and its Jacobian at every stage of
+    the window in one call (:func:`_window_update`). A step's equations
+    involve the steps before it alone, so a solved step stays solved
+    whatever Newton does after it. Returns the (k, N, S) states of the
+    first k steps solved within ``WINDOW_ITERATIONS`` (k may be 0), and the
+    last iterates of the others (end and middle), for the next window to
+    go on from. Where a graph is recorded, the solved steps carry the
+    implicit function theorem's gradient (as a stage does, :func:`_stage`)."""
+    beta = 0.5 * _GAMMA * dt
+    path_a, act_a = torch.cat([end[0][None], path[:-1]]), torch.cat([end[1][None], act[:-1]])
+
+    def rows(k: int) -> tuple:
+        """The first k steps' inputs at each step's end, start and middle: the rows of one evaluation."""
+        path_mid, act_mid = path_a[:k] + _GAMMA * (path[:k] - path_a[:k]), act_a[:k] + _GAMMA * (act[:k] - act_a[:k])
+        drives = zip(_drive(act[:k], m), _drive(act_a[:k], m), _drive(act_mid, m))
+        return (
+            torch.cat([path[:k], path_a[:k], path_mid]),
+            velocity[:k].repeat(3, 1),
+            tuple(torch.cat(x) for x in drives),
+        )
+
+    def residuals(y_end, y_mid, at, with_jacobian=True):
+        """The stages' residuals (middle, end), and the Jacobians at each step's start, middle and end."""
+        y_start = torch.cat([y[None], y_end[:-1]])
+        rate, _, jac = _evaluate(torch.cat([y_end, y_start, y_mid]), *at, m, tendon, with_jacobian, outputs=False)
+        f_end, f_start, f_mid = rate.chunk(3)
+        residual = (y_mid - y_start - beta * (f_start + f_mid), y_end - _K * (y_mid - _Q * y_start) - beta * f_end)
+        if not with_jacobian:
+            return residual, None
+        j_end, j_start, j_mid = jac.chunk(3)
+        return residual, (j_start, j_mid, j_end)
+
+    w = path.shape[0]
+    with torch.no_grad():
+        at, (y_end, y_mid) = rows(w), guess
+        last = torch.full((w,), math.nan, dtype=y.dtype, device=y.device)  # no contraction rate yet
+        solved = 0
+        for _ in range(WINDOW_ITERATIONS):
+            residual, jac = residuals(y_end, y_mid, at)
+            d_mid, d_end = _window_update(jac, residual, beta)
+            y_mid, y_end = y_mid + d_mid, y_end + d_end
+            tol = STAGE_TOLERANCE * (y_end.abs() + _scale(y_end))
+            size = torch.maximum(d_mid.abs(), d_end.abs()).div(tol).flatten(1).amax(1)
+            # A stage's test (:func:`_stage`); Newton's quadratic convergence leaves far less than its step.
+            theta = size / last
+            done = (size <= 1.0) | ((theta < 1.0) & (size * theta / (1.0 - theta) <= 1.0))
+            solved = int(done.cumprod(0).sum())
+            if solved == w:
+                break
+            last = size
+    tail = (y_end[solved:], y_mid[solved:])
+    y_end, y_mid = y_end[:solved], y_mid[:solved]
+    if solved and _needs_grad(y, path, act, velocity, m):
+        at = rows(solved)
+        with torch.no_grad():
+            jac = residuals(y_end, y_mid, at)[1]
+        d_end = _window_update(jac, residuals(y_end, y_mid, at, with_jacobian=False)[0], beta)[1]
+        y_end = y_end + (d_end - d_end.detach())  # its value stays the solved one
+    return y_end, tail
+
+
+def _guess(y, trend, tail, k: int) -> tuple:
+    """A window's first iterates for k steps from the state ``y``: the
+    iterates ``tail`` left by the window before (up to its first non-finite
+    step), then the line from the last of them with the slope ``trend``
+    per step."""
+    if tail is not None:
+        finite = torch.isfinite(tail[0]).flatten(1).all(1) & torch.isfinite(tail[1]).flatten(1).all(1)
+        kept = min(int(finite.cumprod(0).sum()), k)
+        tail = tail[0][:kept], tail[1][:kept]
+    if tail is None or not len(tail[0]):
+        base, tail = y.detach(), (y.detach()[None][:0],) * 2
+    else:
+        base = tail[0][-1]
+    steps = torch.arange(1, k - len(tail[0]) + 1, dtype=y.dtype, device=y.device).view(-1, *(1,) * y.dim())
+    return torch.cat([tail[0], base + steps * trend]), torch.cat([tail[1], base + (steps - 1.0 + _GAMMA) * trend])
+
+
 def _steps(y, end, path, act, velocity, dt: float, m: _Muscle, tendon: str) -> tuple[list, tuple]:
-    """TR-BDF2 steps (:func:`_step`) from the state ``y`` at the sample
-    ``end`` (path length, activation and its drive) through the samples
-    ``path`` and ``act`` (T, N), the path's velocity over each step
-    ``velocity`` (T, N): the T states, and the last sample."""
-    states = []
-    for n in range(path.shape[0]):
-        # The end's drive is the next step's start's.
-        start, end = end, (path[n], act[n], _drive(act[n], m))
-        y = _step(y, start, end, velocity[n], dt, m, tendon)
-        states.append(y)
+    """TR-BDF2 steps from the state ``y`` at the sample ``end`` (path length,
+    activation and its drive) through the samples ``path`` and ``act`` (T,
+    N), the path's velocity over each step ``velocity`` (T, N): the T
+    states, and the last sample. Small batches (:func:`windowed`) are solved
+    a window of steps at a time (:func:`_window`, from the trend of the last
+    step), others step by step (:func:`_step`), as is a step that a window
+    leaves unsolved."""
+    states: list = []
+    n, total, tail, before = 0, path.shape[0], None, y
+    span = min(max(WINDOW_ELEMENTS // y.shape[0], WINDOW_STEPS[0]), WINDOW_STEPS[1]) if windowed(y.shape[0]) else 0
+    while n < total:
+        solved: list = []
+        if span:
+            rows = slice(n, min(n + span, total))
+            guess = _guess(y, (y - before).detach(), tail, rows.stop - n)
+            window, tail = _window(y, guess, end, path[rows], act[rows], velocity[rows], dt, m, tendon)
+            solved = list(window.unbind(0))
+        if solved:
+            states.extend(solved)
+            n += len(solved)
+        else:
+            states.append(_step(y, end, (path[n], act[n], _drive(act[n], m)), velocity[n], dt, m, tendon))
+            n, tail = n + 1, None
+        before, y = (states[-2] if len(states) > 1 else y), states[-1]
+        end = (path[n - 1], act[n - 1], _drive(act[n - 1], m))
     return states, end
 
 
 def _integrate(path, act, dt: float, params: VexatParams, tendon: str) -> torch.Tensor:
-    """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval (:func:`_step`)."""
+    """The (T, N, S) states of a checked trial (:func:`_trial`), one TR-BDF2 step per interval (:func:`_steps`)."""
     y, _ = equilibrium(path[0], act[0], params, tendon)
     m = _muscle(params, y)
     first = (path[0], act[0], _drive(act[0], m))

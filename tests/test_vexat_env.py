@@ -34,7 +34,9 @@ def test_the_task_steps_a_vexat_plant_as_vexat_simulate_does(model):
     trajectory = vexat.simulate(path, torch.cat(activation), dt=dt, params=cfg.params, tendon=vexat.NAMES[model])
     expected = trajectory.force[sub::sub]
     assert float(expected.amax()) > 0.3 * cfg.params.max_isometric_force  # it was driven
-    torch.testing.assert_close(torch.stack(forces), expected, rtol=1e-9, atol=1e-9 * cfg.params.max_isometric_force)
+    # The task solves a control step's steps as one window, simulate the trial's: each to the stages'
+    # tolerance, which leaves them ~1e-8 apart.
+    torch.testing.assert_close(torch.stack(forces), expected, rtol=1e-7, atol=1e-7 * cfg.params.max_isometric_force)
 
 
 def test_a_vexat_plants_one_millisecond_step_is_near_shorter_ones():
