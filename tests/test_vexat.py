@@ -191,14 +191,43 @@ def test_gradients_flow_to_activation_and_tensor_parameters():
     assert torch.isfinite(act.grad).all() and act.grad.abs().sum() > 0
 
 
+def _step_by_step(monkeypatch):
+    """No batch is solved a window at a time: every step by itself, as large batches are."""
+    monkeypatch.setattr(vexat, "WINDOW_ELEMENTS", 0)
+
+
 @pytest.mark.parametrize("tendon", TENDONS)
-def test_gradients_are_the_solved_steps_derivatives(tendon):
+@pytest.mark.parametrize("dtype, within", [(torch.float64, 1e-6), (torch.float32, 1e-4)])
+def test_windows_and_single_steps_solve_the_same_equations(tendon, dtype, within, monkeypatch):
+    """Four muscles on random trials of their own, 0.4 s: the forces of the
+    windows (the solve of small batches) and of single steps agree within
+    the stages' tolerance in float64 (measured 3e-7 f_o) and float32's
+    round-off (4e-5 f_o), and every step of these trials is a window's."""
+    rng = np.random.default_rng(3)
+    p = params(tendon)
+    trials = [random_trial(rng, 400, 1e-3, p.reference_mt_length(), 0.004) for _ in range(4)]
+    lmt, act = (torch.tensor(np.stack(x, 1), dtype=dtype) for x in zip(*trials))
+    with monkeypatch.context() as patch:
+        patch.setattr(vexat, "_step", None)  # a window that left a step unsolved would call it
+        windows = vexat.simulate(lmt, act, dt=1e-3, params=p, tendon=tendon).force
+    _step_by_step(monkeypatch)
+    steps = vexat.simulate(lmt, act, dt=1e-3, params=p, tendon=tendon).force
+    assert float(steps.amax()) > 0.3 * p.max_isometric_force  # it was driven
+    assert float((windows - steps).abs().max()) <= within * p.max_isometric_force
+
+
+@pytest.mark.parametrize("solve", ["windows", "steps"])
+@pytest.mark.parametrize("tendon", TENDONS)
+def test_gradients_are_the_solved_steps_derivatives(tendon, solve, monkeypatch):
     """d force / d parameter, float64, against central differences of the
-    simulation over 0.3 s of random length and activation. The stages carry
-    the implicit function theorem's gradient: within 5e-6 (the stages'
-    tolerance sets the differences' own error, ~1e-6); the derivative of
-    the frozen-matrix iterations was 3e-5 off. The values are those of a
-    call without gradients."""
+    simulation over 0.3 s of random length and activation, solved a window
+    at a time (as small batches are) or step by step (as large ones are).
+    Both carry the implicit function theorem's gradient: within 5e-6 (the
+    solves' tolerance sets the differences' own error, ~1e-6); the
+    derivative of the frozen-matrix iterations was 3e-5 off. The values are
+    those of a call without gradients."""
+    if solve == "steps":
+        _step_by_step(monkeypatch)
     rng = np.random.default_rng(0)
     trials = [random_trial(rng, 300, 1e-3, params(tendon).reference_mt_length(), 0.004) for _ in range(2)]
     lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float64) for x in zip(*trials))
