@@ -202,7 +202,8 @@ def test_windows_and_single_steps_solve_the_same_equations(tendon, dtype, within
     """Four muscles on random trials of their own, 0.4 s: the forces of the
     windows (the solve of small batches) and of single steps agree within
     the stages' tolerance in float64 (measured 3e-7 f_o) and float32's
-    round-off (4e-5 f_o), and every step of these trials is a window's."""
+    round-off (4e-5 f_o; each 1e-5 f_o RMS from the float64 solve), and
+    every step of these trials is a window's."""
     rng = np.random.default_rng(3)
     p = params(tendon)
     trials = [random_trial(rng, 400, 1e-3, p.reference_mt_length(), 0.004) for _ in range(4)]
@@ -247,8 +248,7 @@ def test_gradients_are_the_solved_steps_derivatives(tendon, solve, monkeypatch):
     assert torch.allclose(grad, numeric, rtol=5e-6, atol=0.0), (grad, numeric)
 
 
-@pytest.mark.slow  # 10^4 steps forward and back, ~3 minutes and ~3 GB
-def test_gradients_stay_finite_through_ten_thousand_steps():
+def test_gradients_stay_finite_through_ten_thousand_steps():  # forward and back: ~0.4 GB
     rng = np.random.default_rng(0)
     trials = [random_trial(rng, 10_000, 1e-3, params("elastic").reference_mt_length(), 0.004) for _ in range(2)]
     lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float32) for x in zip(*trials))
@@ -310,12 +310,11 @@ def test_power_balances_and_the_stored_energy_is_the_springs_work(tendon):
     assert (vexat.stored_energy(state, lmt, p, tendon) >= 0).all()
 
 
-@pytest.mark.slow  # 10 s at 2 ms, ~25 s per tendon
 @pytest.mark.parametrize("tendon", TENDONS)
 def test_energy_balances_over_a_ten_second_random_trial(tendon):
     # The work the path does equals the change of the springs' stored energy plus the XE spring's,
     # the dampers' and the crossbridges' work, each integrated (trapezoid) over the float32 steps:
-    # within 1e-3 f_o l_opt of a path work of ~0.4 f_o l_opt (measured: 5e-5 elastic, 1e-6 rigid).
+    # within 1e-3 f_o l_opt of a path work of ~0.4 f_o l_opt (measured: 9e-5 elastic, 2e-6 rigid).
     p, dt = params(tendon), 2e-3
     rng = np.random.default_rng(0)
     trials = [random_trial(rng, 5_001, dt, p.reference_mt_length(), 0.004) for _ in range(2)]

@@ -31,7 +31,7 @@ def test_the_fit_searches_one_quantity_after_the_other_and_flags_a_bound(monkeyp
     assert all(np.all(c["titin_bond_point"] == 0.25) for c in calls[vexat_fit.ROUNDS :])  # Q held once found
 
 
-@pytest.mark.slow  # batched VEXAT simulations: 3 of 4000 steps, 5 of 4300; about 4 minutes
+@pytest.mark.slow  # batched VEXAT simulations: 3 of 4000 steps, 5 of 4300; about 25 s
 def test_fit_vexat_reproduces_the_shipped_preset(tmp_path, capsys):
     assert vexat_fit.main(["--out", str(tmp_path)]) == 0
     preset = ", ".join(f'"{k}": {x:.4g}' for k, x in vexat.PRESETS["fitted"].items())
