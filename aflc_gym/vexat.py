@@ -834,6 +834,8 @@ STAGE_ITERATIONS = 12
 STAGE_TOLERANCE = 1e-6
 #: TR-BDF2's γ: both stages then share one matrix, I − (γ h / 2) J.
 _GAMMA = 2.0 - math.sqrt(2.0)
+#: TR-BDF2's second stage: y_end = (y_mid − Q y) / D + beta f(y_end).
+_Q, _D = (1.0 - _GAMMA) ** 2, _GAMMA * (2.0 - _GAMMA)
 
 
 def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
@@ -911,7 +913,7 @@ def _step(y, start, end, velocity, dt: float, m: _Muscle, tendon: str, halvings:
     rate, _, jac = _evaluate(y, path_a, velocity, drive_a, m, tendon, True, outputs=False)
     lu = _factor(beta, jac.detach())
     y_mid, failed_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
-    c = (y_mid - (1.0 - _GAMMA) ** 2 * y) / (_GAMMA * (2.0 - _GAMMA))
+    c = (y_mid - _Q * y) / _D
     y_end, failed = _stage(c, beta, y + (y_mid - y) / _GAMMA, (path_b, velocity, drive_b), lu, m, tendon)
     if failed_mid is not None:
         failed = failed_mid if failed is None else failed | failed_mid
@@ -972,8 +974,6 @@ WINDOW_STEPS = (8, 64)
 #: A window's Newton iterations, at most; then the steps it has solved are
 #: kept and the next window starts at the first it has not.
 WINDOW_ITERATIONS = 8
-#: TR-BDF2's second stage, y_end = K (y_mid − Q y) + beta f(y_end).
-_K, _Q = 1.0 / (_GAMMA * (2.0 - _GAMMA)), (1.0 - _GAMMA) ** 2
 
 
 def windowed(n: int) -> bool:
@@ -1007,7 +1007,7 @@ def _window_update(jac, residual, beta):
     # Δy_mid_n = u_n + P_n Δy_end_(n−1), with (I − beta J_mid) [u P] = [−r_mid, I + beta J_start].
     mid = torch.linalg.solve(eye - beta * j_mid, torch.cat([-r_mid[..., None], eye + beta * j_start], -1))
     u, carry = mid[..., 0], mid[..., 1:]
-    end = torch.linalg.solve(eye - beta * j_end, torch.cat([(_K * u - r_end)[..., None], _K * (carry - _Q * eye)], -1))
+    end = torch.linalg.solve(eye - beta * j_end, torch.cat([(u / _D - r_end)[..., None], (carry - _Q * eye) / _D], -1))
     d_end = _recurrence(end[..., 1:], end[..., 0])
     before = torch.cat([torch.zeros_like(d_end[:1]), d_end[:-1]])
     return u + (carry @ before[..., None])[..., 0], d_end
@@ -1044,7 +1044,7 @@ def _window(y, guess, end, path, act, velocity, dt: float, m: _Muscle, tendon: s
         y_start = torch.cat([y[None], y_end[:-1]])
         rate, _, jac = _evaluate(torch.cat([y_end, y_start, y_mid]), *at, m, tendon, with_jacobian, outputs=False)
         f_end, f_start, f_mid = rate.chunk(3)
-        residual = (y_mid - y_start - beta * (f_start + f_mid), y_end - _K * (y_mid - _Q * y_start) - beta * f_end)
+        residual = (y_mid - y_start - beta * (f_start + f_mid), y_end - (y_mid - _Q * y_start) / _D - beta * f_end)
         if not with_jacobian:
             return residual, None
         j_end, j_start, j_mid = jac.chunk(3)
