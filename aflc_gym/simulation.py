@@ -95,32 +95,38 @@ def _outputs(out, mt_length, m):
     return (*out[:3], *pennation_and_tendon_length(out.fiber_length, mt_length, m))
 
 
-def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool):
+def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool, per_step=None):
     """A trial's steps from ``state`` (``inputs``: MT length and activation,
     and the MT velocity for the rigid tendon, each (T, N)): the muscle state
     after its last step, and its force (N), fiber length (m) and velocity
     (m/s), each (T, N). The rigid tendon is solved at every step at once, an
     elastic tendon a window of steps at a time (:mod:`aflc_gym.solver`) or,
-    for large batches, step by step (:func:`muscle_step`). With
+    for large batches, step by step (:func:`muscle_step`). ``per_step``
+    holds coupling coefficients that change from step to step (the
+    stimulation's recruitment of fresh fibers), each with the inputs'
+    leading (T,) dimension, beside ``coeffs``'s constant ones. With
     ``differentiable``, gradients flow to the inputs, parameters and
     coefficients; the caller sets the grad mode."""
     lmt = inputs[0]
+    per_step = per_step or {}
     if model.tendon == "rigid":
         mt_length, mt_velocity, activation = _drive(inputs)
-        new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+        # Every step at once: (T, N, ...) coefficients broadcast as the inputs do.
+        new, out = _rigid_step(state, mt_length, mt_velocity, activation, dt, m, model, {**coeffs, **per_step})
         length = new.fiber_length
         before = length[-2] if length.shape[0] > 1 else state.fiber_length
         return MuscleState(length[-1], length[-1] - before), *out[:3]
     if windowed(lmt.shape[1]):
-        force, increments, lengths = windowed_trial(state, inputs, dt, m, model, coeffs, differentiable)
+        force, increments, lengths = windowed_trial(state, inputs, dt, m, model, coeffs, differentiable, per_step)
         lopt = m.optimal_fiber_length
         before = torch.cat([(state.fiber_length_step / lopt)[None], increments[:-1]])
         fiber_velocity = (3.0 * increments - before) * (m.max_fiber_velocity * (m.neg_half_inv_vmax / -dt))
         return MuscleState(lengths[-1] * lopt, increments[-1] * lopt), force, lengths * lopt, fiber_velocity
     rows: tuple[list, list, list] = ([], [], [])
-    for step_inputs in zip(*(x.unbind(0) for x in inputs)):
+    for t, step_inputs in enumerate(zip(*(x.unbind(0) for x in inputs))):
         mt_length, mt_velocity, activation = _drive(step_inputs)
-        state, out = muscle_step(state, mt_length, mt_velocity, activation, dt, m, model, coeffs)
+        step_coeffs = {**coeffs, **{k: v[t] for k, v in per_step.items()}}
+        state, out = muscle_step(state, mt_length, mt_velocity, activation, dt, m, model, step_coeffs)
         for row, y in zip(rows, out):
             row.append(y)
     return state, *(torch.stack(row) for row in rows)
@@ -557,28 +563,42 @@ def _check_stimulation(model: str, stimulation, stimulator, backend: str, coupli
 
 
 def _stimulated_trial(lmt, rate, recruitment, dt, m, model, coeffs, pulses) -> Trajectory:
-    """``simulate(stimulation=...)`` on (T, N) inputs, step by step as the
-    stimulation task runs a control step of one physics step: the drive's
-    control and pulse train (:data:`~aflc_gym.drives.DRIVES`), then the
-    muscle as :func:`solve_trial` solves it, with the step's recruitment."""
+    """``simulate(stimulation=...)`` on (T, N) inputs: the drive's control
+    and pulse train (:data:`~aflc_gym.drives.DRIVES`) step by step, as the
+    stimulation task runs a control step of one physics step, then the
+    muscle's steps as :func:`solve_trial` solves a trial, with each step's
+    recruitment (the drive does not depend on the muscle, so its steps can
+    go first and the muscle's be solved a window at a time)."""
     drive = DRIVES["stimulation"]
     action = torch.stack([rate / pulses.max_rate, recruitment], dim=-1)
     differentiable = _needs_grad(lmt, action, m, coeffs, pulses)
     with contextlib.nullcontext() if differentiable else torch.no_grad():
         state, rest_coeffs, calcium = drive.at_rest(m, lmt.shape[1], coeffs, pulses, lmt.device, lmt.dtype)
         muscle, out = at_rest(lmt[0], calcium, m, model, rest_coeffs)
-        rows = [out.force], [muscle.fiber_length], [torch.zeros_like(out.force)], [torch.zeros_like(out.force)]
+        calcium_steps, set_steps = [], []
         for t in range(1, lmt.shape[0]):
             state, step_coeffs = drive.control(state, action[t - 1], coeffs, pulses, dt)
             state, calcium = drive.steps(state, action[t - 1], dt, m, pulses, 1)
-            muscle, *outs = solve_trial(muscle, (lmt[t : t + 1], calcium), dt, m, model, step_coeffs, differentiable)
-            outs.append((calcium * step_coeffs["recruitment"]).sum(-1))
-            for row, y in zip(rows, outs):
-                row.append(y[0])
-        force, fiber_length, fiber_velocity, activation = (torch.stack(row) for row in rows)
+            calcium_steps.append(calcium[0])
+            set_steps.append([step_coeffs[k] for k in drive.sets])
+        rows = [out.force[None], muscle.fiber_length[None], torch.zeros_like(out.force)[None]]
+        activation = [torch.zeros_like(out.force)[None]]
+        if calcium_steps:
+            calcium = torch.stack(calcium_steps)
+            per_step = {k: torch.stack(v) for k, v in zip(drive.sets, zip(*set_steps))}
+            fixed = {k: v for k, v in coeffs.items() if k not in per_step}
+            _, *outs = solve_trial(muscle, (lmt[1:], calcium), dt, m, model, fixed, differentiable, per_step)
+            rows = [torch.cat([row, y]) for row, y in zip(rows, outs)]
+            activation.append((calcium * per_step["recruitment"]).sum(-1))
+        force, fiber_length, fiber_velocity = rows
         time = torch.arange(lmt.shape[0], dtype=lmt.dtype, device=lmt.device) * dt
         return Trajectory(
-            time, force, fiber_length, fiber_velocity, activation, *pennation_and_tendon_length(fiber_length, lmt, m)
+            time,
+            force,
+            fiber_length,
+            fiber_velocity,
+            torch.cat(activation),
+            *pennation_and_tendon_length(fiber_length, lmt, m),
         )
 
 

@@ -112,11 +112,17 @@ def _window_step(
     )
 
 
-def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool):
+def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool, per_step=None):
     """An elastic-tendon trial (``inputs``: MT length and activation, (T, N))
     from ``state``: the tendon force (N), and the normalised fiber length
-    increments and fiber lengths of its steps, each (T, N)."""
+    increments and fiber lengths of its steps, each (T, N). ``per_step``:
+    coefficients that change from step to step, each (T, N, ...)."""
     mt_length, activation = inputs
+    per_step = per_step or {}
+
+    def coeffs_of(rows: slice) -> dict:
+        return {**coeffs, **{k: v[rows] for k, v in per_step.items()}}
+
     steps, n = mt_length.shape
     lopt = m.optimal_fiber_length
     start, last = state.fiber_length / lopt, state.fiber_length_step / lopt
@@ -137,7 +143,15 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         with torch.no_grad():
             here = rows[: d.shape[0]]
             p = _window_step(
-                start.detach(), last.detach(), d, mt_length[at:end], activation[at:end], dt, m, model, coeffs
+                start.detach(),
+                last.detach(),
+                d,
+                mt_length[at:end],
+                activation[at:end],
+                dt,
+                m,
+                model,
+                coeffs_of(slice(at, end)),
             )
             e = p.evaluate(d)
             fixed = here < front
@@ -182,6 +196,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
             with torch.no_grad():
                 sub_m, sub_coeffs = _subset(m, coeffs, pick)
+                sub_coeffs.update({k: v[at + row, index] for k, v in per_step.items()})
                 new, out = muscle_step(
                     MuscleState(
                         (pick(start) + before) * sub_m.optimal_fiber_length, prior * sub_m.optimal_fiber_length
@@ -220,7 +235,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 dt,
                 m,
                 model,
-                coeffs,
+                coeffs_of(slice(at, at + k)),
             )
         forces.append(done_force)
         increments.append(done)

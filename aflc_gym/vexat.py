@@ -754,7 +754,7 @@ def equilibrium(
     Differentiable with respect to the inputs and tensor parameters."""
     size = _state_size(tendon)
     # In float64 whatever the inputs: the Jacobian's fibre rows are ~1e4 times
-    # its titin rows, so in float32 least squares would drop titin's direction.
+    # its titin rows, so in float32 the solve would lose titin's direction.
     dtype, path_length, activation = path_length.dtype, path_length.double(), activation.double()
     m = _muscle(params, path_length)
     drive = _drive(activation, m)
@@ -770,9 +770,7 @@ def equilibrium(
     tol = 64 * torch.finfo(y.dtype).eps * (y.detach().abs() + _scale(y))
     for _ in range(EQUILIBRIUM_ITERATIONS):
         rate, _, J = _evaluate(y, path_length, velocity, drive, m, tendon, True, outputs=False)
-        # Least squares: a slack titin segment (or a slack musculotendon) leaves
-        # its length free, and the step then leaves it where it was.
-        step = torch.linalg.lstsq(J, rate[..., None], driver="gelsd").solution[..., 0]
+        step = _newton_step(J, rate)
         y = y - step
         if bool((step.detach().abs() <= tol).all()):
             break
@@ -781,6 +779,26 @@ def equilibrium(
         raise NotConverged(bad, f"equilibrium did not converge in {EQUILIBRIUM_ITERATIONS} Newton iterations")
     y = y.to(dtype)
     return y, derivative(y, path_length.to(dtype), velocity.to(dtype), activation.to(dtype), params, tendon)[1]
+
+
+def _newton_step(J: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:
+    """J⁻¹ ``rate`` for (N, S, S) and (N, S); where J is singular, the least-squares
+    step of least norm, which leaves a free length (a slack titin segment, or a
+    slack musculotendon) where it was.
+
+    A component whose row and column of J are zero and whose rate is zero is
+    decoupled and free, so a unit pivot there gives the least-norm step (zero in
+    it) by LU, ~40x faster than the SVD of ``lstsq`` on a batch: every muscle
+    shorter than l_opt has slack titin. Other singular rows go to ``lstsq``."""
+    free = (J == 0).all(-1) & (J == 0).all(-2) & (rate == 0)
+    J = J + torch.diag_embed(free.to(J.dtype))
+    step, info = torch.linalg.solve_ex(J, rate[..., None])
+    step = step[..., 0]
+    bad = (info != 0) | ~torch.isfinite(step).all(-1)
+    if bool(bad.any()):
+        rows = bad.nonzero(as_tuple=True)
+        step = step.index_put(rows, torch.linalg.lstsq(J[rows], rate[rows][..., None], driver="gelsd").solution[..., 0])
+    return step
 
 
 def inverse_activation(force, path_length, params: VexatParams, tendon: str = "elastic") -> torch.Tensor:

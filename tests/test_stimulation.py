@@ -273,8 +273,10 @@ def _env_trial(cfg, n, steps, seed=0):
     return commands, torch.stack(forces), torch.cat([s.mt_length[:, :1].T, inner])
 
 
-def test_simulate_runs_the_stimulation_envs_pulse_train_bit_for_bit():
+def test_simulate_runs_the_stimulation_envs_pulse_train():
     # One physics step per control step: the env's control step is then one of simulate's steps.
+    # The env solves each as its own window, simulate the trial's steps in windows, each to the
+    # solver's tolerance: 1.3e-5 f_o apart (float32), where a recruitment one step off is 0.07 f_o.
     cfg = StimulationConfig(**FINE, episode_steps=400, displacement_mm=4.0, fatigue_rate=0.5)
     actions, forces, lmt = _env_trial(cfg, 3, 400)
     sim = aflc_gym.simulate(
@@ -284,8 +286,9 @@ def test_simulate_runs_the_stimulation_envs_pulse_train_bit_for_bit():
         dt=cfg.physics_dt,
         stimulator=cfg.stimulator(),
     )
-    assert torch.equal(sim.force, forces)
-    assert float(forces.max()) > 0.3 * cfg.params.max_isometric_force  # the train made force
+    fo = cfg.params.max_isometric_force
+    assert float((sim.force - forces).abs().max()) < 5e-5 * fo
+    assert float(forces.max()) > 0.3 * fo  # the train made force
 
 
 @pytest.mark.parametrize(
@@ -295,7 +298,7 @@ def test_simulate_runs_the_stimulation_envs_pulse_train_bit_for_bit():
 )
 def test_simulate_holding_the_command_matches_the_default_stimulation_env(rates, tolerance):
     # The env holds a command over 8 physics steps and updates fatigue once per
-    # control step; simulate updates it every step, and solves step by step.
+    # control step; simulate updates it every step, and solves the trial in windows.
     # Without fatigue the two differ by ~1e-5 f_o (float32); with fatigue by
     # the fitness's change within a control step: ~7e-5 f_o (voluntary) and
     # ~5e-4 f_o (evoked, the default: F × 20 ms ≈ 1e-3 of the fibers a step).
@@ -311,6 +314,35 @@ def test_simulate_holding_the_command_matches_the_default_stimulation_env(rates,
     fo = cfg.params.max_isometric_force
     error = (sim.force[:: cfg.substeps] - forces).abs().max() / fo
     assert error < tolerance, float(error)
+
+
+def test_simulate_stimulation_gradients_are_the_trials_derivatives():
+    # Through the pulse train's per-step recruitment into the windows' implicit-function
+    # gradient: d Σ force / d fatigue rate and / d recruitment against central differences.
+    t = torch.arange(161, dtype=torch.float64) * 0.0025
+    ref = aflc_gym.MuscleParams.cat_soleus().reference_mt_length()
+    lmt = torch.stack([ref + 0.003 * torch.sin(6 * t), ref - 0.002 * torch.sin(4 * t)], 1)
+    rate = torch.full_like(lmt, 40.0)
+
+    def total(fatigue, recruitment):
+        stimulator = aflc_gym.Stimulator(fatigue_rate=fatigue)
+        sim = aflc_gym.simulate("hatze", lmt, stimulation=(rate, recruitment), dt=0.0025, stimulator=stimulator)
+        return sim.force.sum()
+
+    fatigue = torch.tensor([2.0, 5.0], dtype=torch.float64, requires_grad=True)
+    recruitment = torch.full_like(lmt, 0.63).requires_grad_(True)
+    total(fatigue, recruitment).backward()
+    h = 1e-5
+    with torch.no_grad():
+        for i in range(2):
+            e = torch.zeros(2, dtype=torch.float64)
+            e[i] = h
+            fd = (total(fatigue + e, recruitment) - total(fatigue - e, recruitment)) / (2 * h)
+            assert float(fatigue.grad[i]) == pytest.approx(float(fd), rel=1e-6)
+        e = torch.zeros_like(recruitment)
+        e[50:, 0] = h  # the first muscle's recruitment from step 50 on
+        fd = (total(fatigue, recruitment + e) - total(fatigue, recruitment - e)) / (2 * h)
+        assert float(recruitment.grad[50:, 0].sum()) == pytest.approx(float(fd), rel=1e-6)
 
 
 def test_simulate_stimulation_fatigues_and_batches_heterogeneous_rates():

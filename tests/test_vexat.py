@@ -59,6 +59,21 @@ def test_the_hill_muscle_at_rest_is_vexat_at_rest(tendon):
     assert float((hill.fiber_length - out.fiber_length).abs().max()) < 1e-6 * p.optimal_fiber_length
 
 
+def test_the_equilibrium_newton_step_is_the_least_norm_step():
+    # LU, with a unit pivot where a component is decoupled and free (a slack titin segment or
+    # musculotendon), and lstsq where J is singular otherwise: lstsq's least-norm step on every row.
+    gen = torch.Generator().manual_seed(3)
+    J = torch.randn(5, 4, 4, generator=gen, dtype=torch.float64)
+    rate = torch.randn(5, 4, generator=gen, dtype=torch.float64)
+    J[1, 3, :], J[1, :, 3], rate[1, 3] = 0.0, 0.0, 0.0  # titin free
+    J[2, [0, 3], :], J[2, :, [0, 3]], rate[2, [0, 3]] = 0.0, 0.0, 0.0  # titin and fibre free
+    J[3, 1], rate[3, 1] = J[3, 2], rate[3, 2]  # singular, not decoupled: least squares
+    least_norm = torch.linalg.lstsq(J, rate[..., None], driver="gelsd").solution[..., 0]
+    step = vexat._newton_step(J, rate)
+    assert torch.allclose(step, least_norm, rtol=0.0, atol=1e-12), (step - least_norm).abs().max()
+    assert float(step[1, 3]) == 0.0 and float(step[2, 0]) == 0.0 and float(step[2, 3]) == 0.0
+
+
 @pytest.mark.parametrize("tendon", TENDONS)
 def test_rest_stays_at_rest_for_a_second(tendon):
     p = params(tendon)
