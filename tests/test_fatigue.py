@@ -37,7 +37,7 @@ def test_fit_picks_the_nearest_curve():
     assert i == 1 and rms[1] < rms[0] and rms[1] < rms[2]
 
 
-@pytest.mark.slow  # 62 muscles for 60 s, ~35 s
+@pytest.mark.slow  # 62 muscles for 60 s, ~20 s
 def test_fit_fatigue_reproduces_the_shipped_evoked_preset(tmp_path, capsys):
     assert fatigue.main(["--out", str(tmp_path)]) == 0
     evoked = drives.FATIGUE_PRESETS["evoked"]

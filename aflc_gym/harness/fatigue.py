@@ -85,30 +85,32 @@ def ding_force(rate_hz: float, seconds: float, dt: float = DING_DT, p: DingParam
     half = math.exp(-dt / (2 * p.tau_c_s))
     carry = math.exp(-every * dt / p.tau_c_s)
 
+    # Python floats, not numpy arrays of five: the same arithmetic bit for bit, ~2x faster.
     def rates(y, pulse_sum):
         cn, force, a, tau1, km = y
         bound = cn / (km + cn)
-        return np.array(
-            [
-                (pulse_sum - cn) / p.tau_c_s,
-                a * bound - force / (tau1 + p.tau2_s * bound),
-                -(a - p.a_rest_n_per_s) / p.tau_fat_s + p.alpha_a_per_s2 * force,
-                -(tau1 - p.tau1_rest_s) / p.tau_fat_s + p.alpha_tau1_per_n * force,
-                -(km - p.km_rest) / p.tau_fat_s + p.alpha_km_per_s_n * force,
-            ]
+        return (
+            (pulse_sum - cn) / p.tau_c_s,
+            a * bound - force / (tau1 + p.tau2_s * bound),
+            -(a - p.a_rest_n_per_s) / p.tau_fat_s + p.alpha_a_per_s2 * force,
+            -(tau1 - p.tau1_rest_s) / p.tau_fat_s + p.alpha_tau1_per_n * force,
+            -(km - p.km_rest) / p.tau_fat_s + p.alpha_km_per_s_n * force,
         )
 
-    y = np.array([0.0, 0.0, p.a_rest_n_per_s, p.tau1_rest_s, p.km_rest])
+    def moved(y, h, k):
+        return tuple(yi + h * ki for yi, ki in zip(y, k))
+
+    y = (0.0, 0.0, p.a_rest_n_per_s, p.tau1_rest_s, p.km_rest)
     pulse_sum = 0.0
     force = np.zeros(n + 1)
     for k in range(n):
         if k % every == 0:
             pulse_sum += 1.0 if k == 0 else 1.0 + (y[4] + p.r0_above_km - 1.0) * carry
         k1 = rates(y, pulse_sum)
-        k2 = rates(y + dt / 2 * k1, pulse_sum * half)
-        k3 = rates(y + dt / 2 * k2, pulse_sum * half)
-        k4 = rates(y + dt * k3, pulse_sum * half * half)
-        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k2 = rates(moved(y, dt / 2, k1), pulse_sum * half)
+        k3 = rates(moved(y, dt / 2, k2), pulse_sum * half)
+        k4 = rates(moved(y, dt, k3), pulse_sum * half * half)
+        y = tuple(yi + dt / 6 * (a + 2 * b + 2 * c + d) for yi, a, b, c, d in zip(y, k1, k2, k3, k4))
         pulse_sum *= half * half
         force[k + 1] = y[1]
     return force
