@@ -173,7 +173,7 @@ def main(argv=None):
     recoveries = [recovery] * len(GRID) + [voluntary["recovery_rate"]]
     print(
         f"simulating {len(rates)} muscles for {EPISODE_S:g} s at {rate:g} Hz, full recruitment, "
-        f"{dt * 1e3:g} ms steps (about half a minute on 2 cores) ..."
+        f"{dt * 1e3:g} ms steps (about 15 s on 2 cores) ..."
     )
     forces = plant_force(rates, recoveries, EPISODE_S, cfg)
     t = np.arange(forces.shape[0]) * dt
