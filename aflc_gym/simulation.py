@@ -586,8 +586,7 @@ def _stimulated_trial(lmt, rate, recruitment, dt, m, model, coeffs, pulses) -> T
         if calcium_steps:
             calcium = torch.stack(calcium_steps)
             per_step = {k: torch.stack(v) for k, v in zip(drive.sets, zip(*set_steps))}
-            fixed = {k: v for k, v in coeffs.items() if k not in per_step}
-            _, *outs = solve_trial(muscle, (lmt[1:], calcium), dt, m, model, fixed, differentiable, per_step)
+            _, *outs = solve_trial(muscle, (lmt[1:], calcium), dt, m, model, coeffs, differentiable, per_step)
             rows = [torch.cat([row, y]) for row, y in zip(rows, outs)]
             activation.append((calcium * per_step["recruitment"]).sum(-1))
         force, fiber_length, fiber_velocity = rows
