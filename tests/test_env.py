@@ -118,6 +118,12 @@ def test_bad_actions():
     single.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(1,\)"):
         single.step(np.zeros((2,), np.float32))
+    with pytest.raises(ValueError, match="NaN or inf"):  # a few values: checked in Python floats
+        single.step(np.array([np.inf], np.float32))
+    many = aflc_gym.ForceTrackingVectorEnv(32)  # more: checked by numpy
+    many.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        many.step(np.where(np.arange(32)[:, None] == 17, np.nan, 0.5).astype(np.float32))
     # Out-of-range actions are clipped to [0, 1].
     a, b = aflc_gym.ForceTrackingVectorEnv(2), aflc_gym.ForceTrackingVectorEnv(2)
     a.reset(seed=1), b.reset(seed=1)

@@ -70,6 +70,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import inspect
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -102,11 +103,12 @@ def _actions(action, shapes: tuple, size: int, device) -> torch.Tensor:
             raise ValueError("action contains NaN or inf; the environment state was left unchanged")
         return action.to(device=device, dtype=torch.float32).reshape(-1, size)
     # An array is checked and shaped in numpy: for one env, a torch
-    # operation costs more than the check.
+    # operation costs more than the check, and for a few values a numpy
+    # ufunc more than math.isfinite (~10 against ~2 µs of a ~110 µs step).
     a = np.asarray(action, dtype=np.float32)
     if a.shape not in shapes:
         raise ValueError(f"action must have shape {shapes[0]}, got {tuple(a.shape)}")
-    if not np.isfinite(a).all():
+    if not (all(map(math.isfinite, a.flat)) if a.size <= 16 else np.isfinite(a).all()):
         raise ValueError("action contains NaN or inf; the environment state was left unchanged")
     return torch.from_numpy(a.reshape(-1, size)).to(device)
 
