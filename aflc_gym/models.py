@@ -765,6 +765,13 @@ def _subset(m: MuscleTensors, coeffs: dict, pick: Callable) -> tuple[MuscleTenso
     )
 
 
+def _at_steps(coeffs: dict, per_step: dict, index) -> dict:
+    """The coupling coefficients of the steps ``index`` (a step, a slice of
+    steps, or rows and muscles): ``coeffs``'s constant ones, and those of
+    ``per_step`` ((T, N, ...), changing from step to step) indexed there."""
+    return {**coeffs, **{k: v[index] for k, v in per_step.items()}}
+
+
 def _rigid_step(state: MuscleState, mt_length, mt_velocity, activation, dt, m: MuscleTensors, model: Model, coeffs):
     """The fiber length follows from the MT length: nothing to iterate."""
     lopt = m.optimal_fiber_length

@@ -14,6 +14,7 @@ import torch
 
 from .models import (
     MuscleState,
+    _at_steps,
     _increasing_root,
     _rigid_step,
     active_force,
@@ -125,8 +126,9 @@ def solve_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable
     rows: tuple[list, list, list] = ([], [], [])
     for t, step_inputs in enumerate(zip(*(x.unbind(0) for x in inputs))):
         mt_length, mt_velocity, activation = _drive(step_inputs)
-        step_coeffs = {**coeffs, **{k: v[t] for k, v in per_step.items()}}
-        state, out = muscle_step(state, mt_length, mt_velocity, activation, dt, m, model, step_coeffs)
+        state, out = muscle_step(
+            state, mt_length, mt_velocity, activation, dt, m, model, _at_steps(coeffs, per_step, t)
+        )
         for row, y in zip(rows, out):
             row.append(y)
     return state, *(torch.stack(row) for row in rows)

@@ -37,7 +37,7 @@ import functools
 
 import torch
 
-from .models import MuscleState, _select, _Step, _subset, muscle_step
+from .models import MuscleState, _at_steps, _select, _Step, _subset, muscle_step
 
 __all__ = ["windowed", "windowed_trial"]
 
@@ -119,10 +119,6 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
     coefficients that change from step to step, each (T, N, ...)."""
     mt_length, activation = inputs
     per_step = per_step or {}
-
-    def coeffs_of(rows: slice) -> dict:
-        return {**coeffs, **{k: v[rows] for k, v in per_step.items()}}
-
     steps, n = mt_length.shape
     lopt = m.optimal_fiber_length
     start, last = state.fiber_length / lopt, state.fiber_length_step / lopt
@@ -151,7 +147,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 dt,
                 m,
                 model,
-                coeffs_of(slice(at, end)),
+                _at_steps(coeffs, per_step, slice(at, end)),
             )
             e = p.evaluate(d)
             fixed = here < front
@@ -196,7 +192,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
             with torch.no_grad():
                 sub_m, sub_coeffs = _subset(m, coeffs, pick)
-                sub_coeffs.update({k: v[at + row, index] for k, v in per_step.items()})
+                sub_coeffs = _at_steps(sub_coeffs, per_step, (at + row, index))
                 new, out = muscle_step(
                     MuscleState(
                         (pick(start) + before) * sub_m.optimal_fiber_length, prior * sub_m.optimal_fiber_length
@@ -235,7 +231,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 dt,
                 m,
                 model,
-                coeffs_of(slice(at, at + k)),
+                _at_steps(coeffs, per_step, slice(at, at + k)),
             )
         forces.append(done_force)
         increments.append(done)
