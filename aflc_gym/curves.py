@@ -499,6 +499,15 @@ class TendonForceLengthCurve(Curve):
         yctrl = dtoe_mid * (xctrl - xfoot)
         return [(1.0, 0.0, 0.0, xctrl, yctrl, dtoe_mid, c), (xctrl, yctrl, dtoe_mid, xtoe, ftoe, kiso, c)]
 
+    def approximate_inverse(self, force: torch.Tensor) -> torch.Tensor:
+        """A normalised tendon length with about this normalised force (≥ 0):
+        exact on the linear part, a parabola through the toe's ends below
+        it. A start for solvers, not a solution."""
+        slack, toe_end = self.x_range  # the curve's knots: linear beyond the last one
+        linear = toe_end + (force - self.norm_force_at_toe_end) / self.stiffness_at_one_norm_force
+        toe = slack + (toe_end - slack) * (force / self.norm_force_at_toe_end).sqrt()
+        return torch.where(force < self.norm_force_at_toe_end, toe, linear)
+
 
 # --------------------------------------------------------------------------
 # Several curves read by one lookup

@@ -577,7 +577,14 @@ def _at_rest(mt_length, activation, m: MuscleTensors, model: Model, coeffs) -> _
     )
 
 
-def _increasing_root(residual, x, a, b, ra, done, converged):
+#: Entries at least that :func:`_increasing_root` drops from the batch it
+#: iterates when it narrows it: a narrowed copy of the batch costs about
+#: one evaluation of ~1000 entries (measured: 0.4 ms against 0.33 µs an
+#: entry per evaluation, on a 2-core CPU), so fewer are not worth it.
+NARROW_MIN = 512
+
+
+def _increasing_root(residual, x, a, b, ra, done, converged, narrow=None):
     """Root of an increasing ``residual(x) -> (r, dr)`` on the bracket [a, b]
     (``ra`` = r(a) < 0 <= r(b)), from ``x``, where ``done`` is false.
 
@@ -592,16 +599,39 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
     branch's inf/NaN (0 · inf in the chain rule) poisons gradients even where
     the branch is not taken. ``converged(r, a, b)`` says which entries are
     solved.
+
+    ``narrow(mask)``, where given, is the residual of the entries of the
+    batch under ``mask`` (a bool tensor of its shape): once at most half of
+    the entries iterated are open (and at least :data:`NARROW_MIN` solved),
+    the open ones go on alone. A few entries near a flat residual take
+    three times the rounds of the rest; each entry's rounds are its own,
+    so its root is the same. ``converged`` is then elementwise in its
+    arguments.
     """
     a, b = a.clone(), b.clone()
     rb = torch.ones_like(ra)
     moved = torch.zeros_like(ra)  # the end the last round replaced: -1 a, +1 b
     last_step = torch.full_like(ra, torch.inf)
+    roots, iterated = None, None  # every entry's x, and the entries iterated, once narrowed
     for _ in range(60):
         r, dr = residual(x)
         done = done | converged(r, a, b)
-        if bool(done.all()):
+        open_ = ~done
+        count = int(open_.sum())
+        if not count:
             break
+        if narrow is not None and 2 * count <= open_.numel() and open_.numel() - count >= NARROW_MIN:
+            if roots is None:
+                roots, iterated = x.clone(), open_
+            else:
+                roots[iterated] = x
+                inner = torch.zeros_like(iterated)
+                inner[iterated] = open_
+                iterated = inner
+            residual = narrow(iterated)
+            x, a, b, ra, rb, moved, last_step, r, dr, done = (
+                t[open_] for t in (x, a, b, ra, rb, moved, last_step, r, dr, done)
+            )
         below = r < 0
         width = b - a
         a, ra = torch.where(below, x, a), torch.where(below, r, ra)
@@ -622,7 +652,10 @@ def _increasing_root(residual, x, a, b, ra, done, converged):
         step = torch.where(newton_ok, newton, torch.where(inside(secant), secant, 0.5 * (a + b)))
         last_step = (step - x).abs()
         x = torch.where(done, x, step)
-    return x
+    if roots is None:
+        return x
+    roots[iterated] = x
+    return roots
 
 
 def _implicit(p: _Step, d: Tensor, fixed: Tensor | None = None) -> tuple[Tensor, _Eval]:
@@ -652,14 +685,21 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
     with torch.no_grad():
         r_lo = p.evaluate(p.low).r
         at_slack = r_lo >= 0
+        # Newton from the slack tendon (where its stiffness is zero) took 4
+        # rounds before any entry converged; the tendon stretched as far as the
+        # fiber's force there would stretch it is a far nearer start.
+        stretched = m.curves.tendon_force_length.approximate_inverse(p.evaluate(hi).r.clamp_min(0.0))
+        along = (stretched - p.tendon0) / m.neg_fiber_over_tendon
+        start = torch.addcmul(-m.neg_sin_sq, along, along).sqrt()
         norm = _increasing_root(
             p.residual,
-            hi,
+            torch.minimum(torch.maximum(start, p.low), hi),
             p.low,
             hi,
             r_lo,
             at_slack,
             lambda r, a, b: (r.abs() <= 1e-14) | (b - a <= max(1e-13, 4 * eps) * b),
+            lambda mask: p.subset(lambda t: _select(t, mask)).residual,
         )
         norm = torch.where(at_slack, p.low, norm)
     if torch.is_grad_enabled():

@@ -759,11 +759,7 @@ def inverse_activation(
     # or on a parabola through the toe's ends, and at the uncoupled model's
     # activation: 11 rounds in all for 192 targets.
     t = c.tendon_force_length
-    slack, toe_end = t.x_range  # the curve's knots: linear beyond the last one
-    linear = toe_end + (ft - t.norm_force_at_toe_end) / t.stiffness_at_one_norm_force
-    toe = slack + (toe_end - slack) * (ft / t.norm_force_at_toe_end).sqrt()
-    guess = torch.where(ft < t.norm_force_at_toe_end, toe, linear)
-    tendon = _inverse(t.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft, guess)
+    tendon = _inverse(t.value_and_slope, torch.ones_like(ft), torch.full_like(ft, 1.5), ft, t.approximate_inverse(ft))
     along = (lmt - tendon * m.tendon_slack_length).clamp_min(0.0) / m.optimal_fiber_length
     norm = torch.sqrt(along**2 + m.sin_pennation_at_optimal**2).clamp_min(m.min_norm_fiber_length)
     cos = torch.sqrt(1.0 - (m.sin_pennation_at_optimal / norm) ** 2)

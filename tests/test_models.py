@@ -394,6 +394,32 @@ def test_batch_of_different_muscles_equals_single_calls(model):
         torch.testing.assert_close(batch.force[:, i], single.force, rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("model", ["millard", "aflc2"])
+def test_static_equilibrium_narrowed_to_the_open_entries_is_the_same(model, soleus, monkeypatch):
+    # Entries near a flat residual (no activation, a short muscle) take the
+    # most rounds: once most are solved, the root finder iterates the rest
+    # alone. Each entry's rounds are its own, so every root is the same, bit
+    # for bit, as when the whole batch iterates to the end.
+    g = torch.Generator().manual_seed(3)
+    shape = (8, 512)
+    lmt = soleus.tendon_slack_length + soleus.optimal_fiber_length * (0.3 + 1.5 * torch.rand(shape, generator=g))
+    act = torch.rand(shape, generator=g, dtype=torch.float64) ** 2
+    act[:, :64] = 0.0
+    lmt = lmt.double()
+    mdl = get_model(model)
+    m = muscle_tensors(soleus, mdl, torch.float64, "cpu")
+    coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
+    narrowed = []
+    subset = models._Step.subset
+    monkeypatch.setattr(models._Step, "subset", lambda self, pick: narrowed.append(1) or subset(self, pick))
+    with torch.no_grad():
+        fast = static_equilibrium(lmt, act, m, mdl, coeffs)
+        assert narrowed, "the batch was never narrowed"
+        monkeypatch.setattr(models, "NARROW_MIN", lmt.numel() + 1)
+        whole = static_equilibrium(lmt, act, m, mdl, coeffs)
+    assert torch.equal(fast.fiber_length, whole.fiber_length)
+
+
 @pytest.mark.parametrize("model", list(MODELS))
 def test_float32_agrees_with_float64(model, soleus, random_trials):
     lmt, act = (torch.tensor(x) for x in random_trials)
