@@ -19,11 +19,15 @@ magnitude faster than step by step (``aflc-gym speed`` measures both).
 It solves the same equations as :func:`~aflc_gym.models.muscle_step`, to a
 tighter tolerance (``TOLERANCE``). Each muscle has its own front: the first
 row of the window it has not solved. Rows before a muscle's front are
-fixed; the window moves on past the rows every muscle has solved. Where
-Newton stalls on a muscle's front row (across the knee of f_V, as it can
-step by step), that row starts again from the step before it, as
-``muscle_step``'s Newton does, and if it stalls again ``muscle_step``
-(Newton, then a bracketed solve) takes it: every step is solved.
+fixed; the window moves on past the rows every muscle has solved. With
+the rows before it fixed, a front row's residual is an increasing function
+of its own increment, so its iterates bracket its root. Where Newton stalls
+on a front row (cycling across the knee of f_V, as it can step by step),
+false position (Illinois) in that bracket takes the row; without a bracket
+yet, the row starts again from the step before it, as ``muscle_step``'s
+Newton does, and if it stalls again (or after ``TRIES`` iterations)
+``muscle_step`` (Newton, then a bracketed solve) takes it: every step is
+solved.
 
 Gradients: the window is solved without autograd, then one Newton step of
 its whole system with autograd gives the implicit-function gradient,
@@ -89,6 +93,13 @@ def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     return torch.linalg.solve_triangular(system, rho.T[:, :, None], upper=False, unitriangular=True)[:, :, 0].T
 
 
+def _false_position(
+    below: torch.Tensor, r_below: torch.Tensor, above: torch.Tensor, r_above: torch.Tensor
+) -> torch.Tensor:
+    """Where the line through (below, r_below) and (above, r_above) crosses zero."""
+    return (below * r_above - above * r_below) / (r_above - r_below)
+
+
 def _window_step(
     start: torch.Tensor, last: torch.Tensor, increments: torch.Tensor, mt_length, activation, dt, m, model, coeffs
 ) -> _Step:
@@ -133,6 +144,10 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         front = torch.zeros(n, dtype=torch.long, device=d.device)  # per muscle, in rows of the window
         best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
         stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
+        # The front row's bracket: increments with a residual below and above zero.
+        below_d, above_d = torch.full_like(best, -torch.inf), torch.full_like(best, torch.inf)
+        below_r, above_r = torch.zeros_like(best), torch.zeros_like(best)
+        kept = torch.zeros_like(best)  # the end false position kept last: -1 below, +1 above
         tries = torch.zeros(n, dtype=torch.long, device=d.device)  # iterations since the front moved
     while at < steps:
         end = at + d.shape[0]
@@ -169,19 +184,43 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
             if bool(going.any()):
                 # Newton on each muscle's front row: progress, or a stall.
                 at_front = solved.clamp(max=d.shape[0] - 1)
-                size = e.r.abs()[at_front, columns]
-                advanced = solved > front
-                best = torch.where(advanced, torch.inf, best)
-                stalled &= ~advanced
-                tries = torch.where(advanced, 0, tries + 1)
-                progress = (size > tolerance) & (size <= SLOWER * best) & (tries < TRIES)
-                again = going & ~progress & ~stalled  # from the step before, as muscle_step starts
-                alone = going & ~progress & stalled
+                front_r, front_d = e.r[at_front, columns], d[at_front, columns]
+                size = front_r.abs()
+                # A muscle whose window is solved waits for the others: its next front row,
+                # once the window moves on, starts afresh.
+                fresh = (solved > front) | ~going
+                best = torch.where(fresh, torch.inf, best)
+                stalled &= ~fresh
+                tries = torch.where(fresh, 0, tries + 1)
+                # With the rows before it fixed, the front row's residual increases with
+                # its own increment: each iteration on it narrows its bracket (not where
+                # the front has just moved: its rows before were still moving).
+                below_d = torch.where(fresh, -torch.inf, below_d)
+                above_d = torch.where(fresh, torch.inf, above_d)
+                kept = torch.where(fresh, 0.0, kept)
+                on = ~fresh & torch.isfinite(front_r)
+                low_side, high_side = on & (front_r < 0), on & (front_r >= 0)
+                below_d, below_r = torch.where(low_side, front_d, below_d), torch.where(low_side, front_r, below_r)
+                above_d, above_r = torch.where(high_side, front_d, above_d), torch.where(high_side, front_r, above_r)
+                # Illinois: an end kept twice running has its residual halved.
+                above_r = torch.where(low_side & (kept > 0), 0.5 * above_r, above_r)
+                below_r = torch.where(high_side & (kept < 0), 0.5 * below_r, below_r)
+                kept = torch.where(low_side, 1.0, torch.where(high_side, -1.0, kept))
+                # A residual already below the tolerance is progress: one more update solves it.
+                progress = ((size <= tolerance) | (size <= SLOWER * best)) & (tries < TRIES)
+                # Newton cycles across f_V's knee, from one side of the root to the other:
+                # where it does not converge, false position in the bracket takes the row.
+                false_position = going & ~progress & torch.isfinite(below_d) & torch.isfinite(above_d) & (tries < TRIES)
+                again = going & ~progress & ~false_position & ~stalled  # from the step before, as muscle_step starts
+                alone = going & ~progress & ~false_position & stalled
                 previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())
                 # The rows after it were moved by Newton's steps on it: they start again too.
-                guess = torch.where(again & (here >= at_front), previous, guess)
-                best = torch.where(progress, size, best)
-                stalled = (stalled | again) & ~progress
+                guess = torch.where((again | false_position) & (here >= at_front), previous, guess)
+                if bool(false_position.any()):
+                    secant = _false_position(below_d, below_r, above_d, above_r)
+                    guess = torch.where(false_position & (here == at_front), secant, guess)
+                best = torch.where(going & (progress | false_position), torch.minimum(size, best), best)
+                stalled = (stalled | again) & ~progress & ~false_position
             d = guess
         if bool(alone.any()):
             # Newton cycles on these muscles' front rows: muscle_step solves each alone.

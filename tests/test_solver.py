@@ -56,15 +56,15 @@ def test_windows_solve_the_same_steps_as_muscle_step(model, n, soleus, random_tr
 
 def test_windows_hold_where_newton_stalls(soleus, monkeypatch):
     """Under abrupt activations Newton cycles across the knee of f_V on some
-    front rows; those start again, and muscle_step takes the ones that stall
-    twice. Every step still agrees with muscle_step's."""
+    front rows of the window: false position in the row's bracket takes
+    them. Every step still agrees with muscle_step's."""
     lmt, act = _abrupt(soleus, 8, steps=1000)
-    alone = []
-    step = solver.muscle_step
-    monkeypatch.setattr(solver, "muscle_step", lambda *a: alone.append(a[1].shape[0]) or step(*a))
+    crossed = []
+    false_position = solver._false_position
+    monkeypatch.setattr(solver, "_false_position", lambda *a: crossed.append(1) or false_position(*a))
     window = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus)
     steps = _step_by_step(monkeypatch, "millard", lmt, act, dt=DT, params=soleus)
-    assert alone, "the trial should make Newton stall somewhere"
+    assert crossed, "the trial should make Newton cycle somewhere"
     assert (window.force - steps.force).abs().max().item() < 2e-5 * soleus.max_isometric_force
 
 
