@@ -24,10 +24,12 @@ Two evaluation paths:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import math
+import os
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, fields
@@ -100,10 +102,11 @@ def _remember(key, value):
     return value
 
 
-#: Tables kept on disk, in ``cache_dir() / "tables"``; beyond this many
-#: (a fit that varies a curve parameter stores one per value) the oldest
-#: are removed.
-_STORED_KEPT = 256
+#: Bytes of tables kept on disk, in ``cache_dir() / "tables"``; beyond this
+#: the least recently used are removed. A fit that varies a curve parameter
+#: stores one per value: a run of ``aflc-gym validate`` stores 316 (107 MB
+#: in all), all kept, so that the next run builds none.
+_STORED_BYTES = 256 * 2**20
 
 
 @functools.cache
@@ -113,14 +116,18 @@ def _version() -> str:
 
 
 def _store(path: Path, table: torch.Tensor, meta: list) -> None:
-    """Write a table to ``path``, then prune the oldest beyond ``_STORED_KEPT``.
-    A cache that cannot be written only costs the next process the build."""
+    """Write a table to ``path``, then prune the least recently used beyond
+    ``_STORED_BYTES`` (a table read is touched). A cache that cannot be
+    written only costs the next process the build."""
     try:
         with written_beside(path) as tmp:
             np.savez(tmp, table=table.numpy(), meta=np.array(meta, dtype=np.float64))
-        stored = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime)
-        for old in stored[:-_STORED_KEPT]:
-            old.unlink(missing_ok=True)
+        stored = sorted(((p, p.stat()) for p in path.parent.glob("*.npz")), key=lambda e: -e[1].st_mtime)
+        total = 0
+        for old, stat in stored:
+            total += stat.st_size
+            if total > _STORED_BYTES:
+                old.unlink(missing_ok=True)
     except OSError:
         pass
 
@@ -296,6 +303,8 @@ class Curve:
         try:
             with np.load(path) as f:
                 table, (x0, inv_h, nonnegative) = torch.from_numpy(f["table"]), f["meta"].tolist()
+            with contextlib.suppress(OSError):  # used now: pruned last
+                os.utime(path)
             return table, x0, inv_h, bool(nonnegative)
         except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # absent, or unreadable: built (again)
             pass

@@ -1,5 +1,7 @@
 """Curves against OpenSim 4.6: exact path to 1e-9, fast path to 1e-6 (float64) / 1e-5 (float32)."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -141,9 +143,17 @@ def test_an_unreadable_or_unwritable_table_cache_only_costs_a_build(tmp_path, mo
     assert torch.equal(curve._stored_table()[0], expected[0])
 
 
-def test_the_table_cache_keeps_only_the_newest(tmp_path, monkeypatch):
+def test_the_table_cache_keeps_only_the_most_recently_used(tmp_path, monkeypatch):
     monkeypatch.setenv("AFLC_GYM_CACHE", str(tmp_path))
-    monkeypatch.setattr(C, "_STORED_KEPT", 2)
-    for slope in (0.5, 0.6, 0.7):
-        C.ActiveForceLengthCurve(shallow_ascending_slope=slope)._stored_table()
-    assert len(list((tmp_path / "tables").glob("*.npz"))) == 2
+    first, second, third = (C.ActiveForceLengthCurve(shallow_ascending_slope=s) for s in (0.5, 0.6, 0.7))
+    first._stored_table()
+    (path,) = (tmp_path / "tables").glob("*.npz")
+    monkeypatch.setattr(C, "_STORED_BYTES", int(2.5 * path.stat().st_size))  # two such tables
+    old = path.stat().st_mtime - 60
+    os.utime(path, (old - 60, old - 60))
+    second._stored_table()
+    os.utime(next(p for p in path.parent.glob("*.npz") if p != path), (old, old))
+    first._stored_table()  # read from disk, the older: now the more recently used
+    third._stored_table()
+    kept = set(path.parent.glob("*.npz"))
+    assert len(kept) == 2 and path in kept
