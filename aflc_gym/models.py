@@ -691,9 +691,10 @@ def static_equilibrium(mt_length: Tensor, activation: Tensor, m: MuscleTensors, 
         stretched = m.curves.tendon_force_length.approximate_inverse(p.evaluate(hi).r.clamp_min(0.0))
         along = (stretched - p.tendon0) / m.neg_fiber_over_tendon
         start = torch.addcmul(-m.neg_sin_sq, along, along).sqrt()
+        start = torch.where(torch.isfinite(start), torch.minimum(torch.maximum(start, p.low), hi), hi)
         norm = _increasing_root(
             p.residual,
-            torch.minimum(torch.maximum(start, p.low), hi),
+            start,
             p.low,
             hi,
             r_lo,
