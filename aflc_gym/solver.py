@@ -38,6 +38,7 @@ minimum length has that length's gradient).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import torch
 
@@ -93,11 +94,54 @@ def _solve(coefficient: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     return torch.linalg.solve_triangular(system, rho.T[:, :, None], upper=False, unitriangular=True)[:, :, 0].T
 
 
-def _false_position(
-    below: torch.Tensor, r_below: torch.Tensor, above: torch.Tensor, r_above: torch.Tensor
-) -> torch.Tensor:
-    """Where the line through (below, r_below) and (above, r_above) crosses zero."""
-    return (below * r_above - above * r_below) / (r_above - r_below)
+class _Bracket(NamedTuple):
+    """Per muscle, the increments of its front row last seen with a residual
+    below and above zero, and their residuals; ``kept``: the end the last
+    narrowing kept (-1 below, +1 above), for Illinois."""
+
+    below: torch.Tensor
+    r_below: torch.Tensor
+    above: torch.Tensor
+    r_above: torch.Tensor
+    kept: torch.Tensor
+
+    @classmethod
+    def empty(cls, like: torch.Tensor) -> "_Bracket":
+        zero = torch.zeros_like(like)
+        return cls(torch.full_like(like, -torch.inf), zero, torch.full_like(like, torch.inf), zero, zero)
+
+    def reset(self, where: torch.Tensor) -> "_Bracket":
+        return _Bracket(
+            torch.where(where, -torch.inf, self.below),
+            self.r_below,
+            torch.where(where, torch.inf, self.above),
+            self.r_above,
+            torch.where(where, 0.0, self.kept),
+        )
+
+    def narrowed(self, d: torch.Tensor, r: torch.Tensor, where: torch.Tensor) -> "_Bracket":
+        """With the iterate ``d`` and its residual ``r`` where ``where`` (and ``r`` is finite);
+        an end kept twice running has its residual halved (Illinois), so that
+        false position cannot stall on it."""
+        on = where & torch.isfinite(r)
+        low, high = on & (r < 0), on & (r >= 0)
+        return _Bracket(
+            torch.where(low, d, self.below),
+            torch.where(low, r, torch.where(high & (self.kept < 0), 0.5 * self.r_below, self.r_below)),
+            torch.where(high, d, self.above),
+            torch.where(high, r, torch.where(low & (self.kept > 0), 0.5 * self.r_above, self.r_above)),
+            torch.where(low, 1.0, torch.where(high, -1.0, self.kept)),
+        )
+
+    def closed(self) -> torch.Tensor:
+        return torch.isfinite(self.below) & torch.isfinite(self.above)
+
+    def open_anywhere(self) -> bool:
+        return bool((torch.isfinite(self.below) | torch.isfinite(self.above)).any())
+
+    def false_position(self) -> torch.Tensor:
+        """Where the line through both ends crosses zero."""
+        return (self.below * self.r_above - self.above * self.r_below) / (self.r_above - self.r_below)
 
 
 def _window_step(
@@ -144,10 +188,10 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         front = torch.zeros(n, dtype=torch.long, device=d.device)  # per muscle, in rows of the window
         best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
         stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
-        # The front row's bracket: increments with a residual below and above zero.
-        below_d, above_d = torch.full_like(best, -torch.inf), torch.full_like(best, torch.inf)
-        below_r, above_r = torch.zeros_like(best), torch.zeros_like(best)
-        kept = torch.zeros_like(best)  # the end false position kept last: -1 below, +1 above
+        # Each front row's bracket, kept only from the first stall on (a smooth trial has
+        # none), and the last iterate on it, which seeds the bracket at a stall.
+        bracket, bracketing = _Bracket.empty(best), False
+        last_d, last_r, last_ok = best, best, torch.zeros_like(stalled)
         tries = torch.zeros(n, dtype=torch.long, device=d.device)  # iterations since the front moved
     while at < steps:
         end = at + d.shape[0]
@@ -192,35 +236,33 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 best = torch.where(fresh, torch.inf, best)
                 stalled &= ~fresh
                 tries = torch.where(fresh, 0, tries + 1)
-                # With the rows before it fixed, the front row's residual increases with
-                # its own increment: each iteration on it narrows its bracket (not where
-                # the front has just moved: its rows before were still moving).
-                below_d = torch.where(fresh, -torch.inf, below_d)
-                above_d = torch.where(fresh, torch.inf, above_d)
-                kept = torch.where(fresh, 0.0, kept)
-                on = ~fresh & torch.isfinite(front_r)
-                low_side, high_side = on & (front_r < 0), on & (front_r >= 0)
-                below_d, below_r = torch.where(low_side, front_d, below_d), torch.where(low_side, front_r, below_r)
-                above_d, above_r = torch.where(high_side, front_d, above_d), torch.where(high_side, front_r, above_r)
-                # Illinois: an end kept twice running has its residual halved.
-                above_r = torch.where(low_side & (kept > 0), 0.5 * above_r, above_r)
-                below_r = torch.where(high_side & (kept < 0), 0.5 * below_r, below_r)
-                kept = torch.where(low_side, 1.0, torch.where(high_side, -1.0, kept))
                 # A residual already below the tolerance is progress: one more update solves it.
                 progress = ((size <= tolerance) | (size <= SLOWER * best)) & (tries < TRIES)
-                # Newton cycles across f_V's knee, from one side of the root to the other:
-                # where it does not converge, false position in the bracket takes the row.
-                false_position = going & ~progress & torch.isfinite(below_d) & torch.isfinite(above_d) & (tries < TRIES)
-                again = going & ~progress & ~false_position & ~stalled  # from the step before, as muscle_step starts
-                alone = going & ~progress & ~false_position & stalled
+                stalling = going & ~progress
+                if not bracketing and bool(stalling.any()):
+                    # Newton cycling across f_V's knee has crossed the root: its last iterate
+                    # on the row, where it was one, is on the other side.
+                    bracket, bracketing = _Bracket.empty(best).narrowed(last_d, last_r, last_ok & ~fresh), True
+                if bracketing:
+                    # With the rows before it fixed, the front row's residual increases with its
+                    # own increment: each iteration on it narrows its bracket (not where the
+                    # front has just moved: its rows before were still moving).
+                    bracket = bracket.reset(fresh).narrowed(front_d, front_r, ~fresh)
+                    # Where Newton stalls in a closed bracket, false position takes the row.
+                    false_position = stalling & bracket.closed() & (tries < TRIES)
+                    stalling = stalling & ~false_position
+                last_d, last_r, last_ok = front_d, front_r, ~fresh
+                again = stalling & ~stalled  # from the step before, as muscle_step starts
+                alone = stalling & stalled
                 previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())
                 # The rows after it were moved by Newton's steps on it: they start again too.
-                guess = torch.where((again | false_position) & (here >= at_front), previous, guess)
-                if bool(false_position.any()):
-                    secant = _false_position(below_d, below_r, above_d, above_r)
-                    guess = torch.where(false_position & (here == at_front), secant, guess)
-                best = torch.where(going & (progress | false_position), torch.minimum(size, best), best)
-                stalled = (stalled | again) & ~progress & ~false_position
+                guess = torch.where(again & (here >= at_front), previous, guess)
+                best = torch.where(going & progress, size, best)
+                if bracketing and bool(false_position.any()):
+                    guess = torch.where(false_position & (here > at_front), previous, guess)
+                    guess = torch.where(false_position & (here == at_front), bracket.false_position(), guess)
+                    best = torch.where(false_position, torch.minimum(size, best), best)
+                stalled = (stalled | again) & ~progress
             d = guess
         if bool(alone.any()):
             # Newton cycles on these muscles' front rows: muscle_step solves each alone.
@@ -288,6 +330,7 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 for x in (force, length)
             )
             front = front - k
+            bracketing = bracketing and bracket.open_anywhere()
     return torch.cat(forces) * m.max_isometric_force, torch.cat(increments), torch.cat(lengths)
 
 

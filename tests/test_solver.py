@@ -60,8 +60,8 @@ def test_windows_hold_where_newton_stalls(soleus, monkeypatch):
     them. Every step still agrees with muscle_step's."""
     lmt, act = _abrupt(soleus, 8, steps=1000)
     crossed = []
-    false_position = solver._false_position
-    monkeypatch.setattr(solver, "_false_position", lambda *a: crossed.append(1) or false_position(*a))
+    false_position = solver._Bracket.false_position
+    monkeypatch.setattr(solver._Bracket, "false_position", lambda b: crossed.append(1) or false_position(b))
     window = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus)
     steps = _step_by_step(monkeypatch, "millard", lmt, act, dt=DT, params=soleus)
     assert crossed, "the trial should make Newton cycle somewhere"
