@@ -402,10 +402,10 @@ def test_static_equilibrium_narrowed_to_the_open_entries_is_the_same(model, sole
     # for bit, as when the whole batch iterates to the end.
     g = torch.Generator().manual_seed(3)
     shape = (8, 512)
-    lmt = soleus.tendon_slack_length + soleus.optimal_fiber_length * (0.3 + 1.5 * torch.rand(shape, generator=g))
+    length = 0.3 + 1.5 * torch.rand(shape, generator=g, dtype=torch.float64)
+    lmt = soleus.tendon_slack_length + soleus.optimal_fiber_length * length
     act = torch.rand(shape, generator=g, dtype=torch.float64) ** 2
     act[:, :64] = 0.0
-    lmt = lmt.double()
     mdl = get_model(model)
     m = muscle_tensors(soleus, mdl, torch.float64, "cpu")
     coeffs = coupling_coefficients(model, None, torch.float64, "cpu")
