@@ -982,12 +982,21 @@ def _path_velocity(path: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat([torch.zeros_like(path[:1]), (path[1:] - path[:-1]) / dt])
 
 
+#: Batches of at most this many muscles are solved a window of steps at a
+#: time (:func:`windowed`); larger ones step by step, where an operation
+#: costs its arithmetic rather than its overhead.
+WINDOWED_MUSCLES = 256
 #: A window's steps × muscles, about: a window's Newton evaluates the
 #: derivative at all of its steps at once, which pays where an operation
 #: costs its overhead, not its arithmetic; and it iterates until the
 #: batch's slowest muscle has converged, so the more muscles, the fewer
-#: steps. Within WINDOW_STEPS; larger batches are stepped step by step.
-WINDOW_ELEMENTS = 256
+#: steps. Within WINDOW_STEPS. A window's first iterations solve no step
+#: (each step waits for the steps before it), so a longer window wastes a
+#: smaller share of them: measured on 1 s of Kirsch's perturbations
+#: (float64), 16 muscles took 1.34 ms a step in windows of 16 steps, 1.09
+#: in windows of 32, 1.19 in windows of 64; 64 muscles about 2.6 ms in
+#: windows of 8 to 32.
+WINDOW_ELEMENTS = 512
 WINDOW_STEPS = (8, 64)
 #: A window's Newton iterations, at most; then the steps it has solved are
 #: kept and the next window starts at the first it has not.
@@ -996,7 +1005,7 @@ WINDOW_ITERATIONS = 8
 
 def windowed(n: int) -> bool:
     """Whether a batch of ``n`` muscles is stepped a window of steps at a time (else step by step)."""
-    return n <= WINDOW_ELEMENTS
+    return n <= WINDOWED_MUSCLES
 
 
 def _recurrence(matrix: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:

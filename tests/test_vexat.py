@@ -208,7 +208,7 @@ def test_gradients_flow_to_activation_and_tensor_parameters():
 
 def _step_by_step(monkeypatch):
     """No batch is solved a window at a time: every step by itself, as large batches are."""
-    monkeypatch.setattr(vexat, "WINDOW_ELEMENTS", 0)
+    monkeypatch.setattr(vexat, "WINDOWED_MUSCLES", 0)
 
 
 @pytest.mark.parametrize("tendon", TENDONS)
