@@ -232,6 +232,29 @@ def test_windows_and_single_steps_solve_the_same_equations(tendon, dtype, within
     assert float((windows - steps).abs().max()) <= within * p.max_isometric_force
 
 
+def test_a_windows_width_changes_its_cost_not_its_forces(monkeypatch):
+    """16 muscles on random trials of their own, 0.4 s, float64: windows of
+    32 steps (the default for 16 muscles), 8 and 64 solve every step (none
+    is left to single steps) to the same forces within 1e-8 f_o (measured
+    4e-9 and 2e-11: Newton converges past the stages' tolerance, to 2e-11
+    f_o of single steps solved to 1e-12, where single steps at the
+    tolerance are 1e-6 f_o from it)."""
+    rng = np.random.default_rng(3)
+    p = params("elastic")
+    trials = [random_trial(rng, 400, 1e-3, p.reference_mt_length(), 0.004) for _ in range(16)]
+    lmt, act = (torch.tensor(np.stack(x, 1), dtype=torch.float64) for x in zip(*trials))
+    monkeypatch.setattr(vexat, "_step", None)  # a window that left a step unsolved would call it
+    forces = {}
+    for width in (None, 8, 64):
+        with monkeypatch.context() as patch:
+            if width:
+                patch.setattr(vexat, "WINDOW_STEPS", (width, width))
+            forces[width] = vexat.simulate(lmt, act, dt=1e-3, params=p).force
+    assert float(forces[None].amax()) > 0.3 * p.max_isometric_force  # it was driven
+    for width in (8, 64):
+        assert float((forces[width] - forces[None]).abs().max()) <= 1e-8 * p.max_isometric_force
+
+
 @pytest.mark.parametrize("solve", ["windows", "steps"])
 @pytest.mark.parametrize("tendon", TENDONS)
 def test_gradients_are_the_solved_steps_derivatives(tendon, solve, monkeypatch):
