@@ -529,7 +529,7 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
     """:func:`derivative`'s derivative and outputs (None without
     ``outputs``), and with ``with_jacobian`` its Jacobian (else None), at
     the activation's :func:`_drive` for the muscles ``m``. ``d_*`` are the
-    partial derivatives of a quantity, as (N, S) rows over the state."""
+    partial derivatives of a quantity, as (S, ...) rows over the state."""
     _state_size(tendon)  # refuses an unknown tendon
     like = state
     lopt, ls, vmax, kx_max, bx_max = m.lopt, m.ls, m.vmax, m.kx_max, m.bx_max
@@ -615,44 +615,47 @@ def _evaluate(state, path_length, path_velocity, drive, m: _Muscle, tendon: str,
         return rate, out, None
 
     # The Jacobian, by the chain rule through the quantities above.
+    # Each row of partial derivatives is (S, ...), its component first: a
+    # quantity (the state's leading shape, or a batch's (N,) parameter) times
+    # a basis vector (S, 1, ...) broadcasts as it is, and over a large batch
+    # its last dimension is contiguous.
     size = state.shape[-1]
-    basis = torch.eye(size, dtype=like.dtype, device=like.device)
-    zero = torch.zeros_like(state)
-    e_v, e_x, e_t = (basis[i].expand_as(state) for i in (size - 3, size - 2, size - 1))
-    e_l = basis[0].expand_as(state) if elastic else zero
-    # Per muscle, against the rows' last dimension: a batch's (N,) parameters included.
-    col = lambda t: t[..., None] if isinstance(t, torch.Tensor) else t  # noqa: E731
+    basis = torch.eye(size, dtype=like.dtype, device=like.device).view(size, size, *(1,) * (state.dim() - 1))
+    e_v, e_x, e_t = basis[size - 3], basis[size - 2], basis[size - 1]
+    zero = 0.0  # the rigid tendon's fibre length is no state
+    e_l = basis[0] if elastic else zero
     d_titin2 = 0.5 * e_l - e_t
-    d_fl = col(dfl) * (e_l - 2.0 * e_x)
-    d_att = col(a) * d_fl
-    d_f1 = col(passive * df1 * 2.0 / w1) * e_t
-    d_f2 = col(passive * df2 * 2.0 / w2) * d_titin2
-    d_ecm = col(lam * decm) * e_l
-    d_fv = col(dfv * 2.0 / vmax) * e_v
+    d_fl = dfl * (e_l - 2.0 * e_x)
+    d_att = a * d_fl
+    d_f1 = (passive * df1 * 2.0 / w1) * e_t
+    d_f2 = (passive * df2 * 2.0 / w2) * d_titin2
+    d_ecm = (lam * decm) * e_l
+    d_fv = (dfv * 2.0 / vmax) * e_v
     if elastic:
-        d_along = col(fiber / along) * e_l
-        d_cos = col(height * height / (along * fiber * fiber)) * e_l
-        d_tendon_length = -col(lopt / ls) * d_along
+        d_along = (fiber / along) * e_l
+        d_cos = (height * height / (along * fiber * fiber)) * e_l
+        d_tendon_length = -(lopt / ls) * d_along
         curvature = read_curvature(bank, 5, tendon_length)
-        d_damping = col(m.tendon_damping * curvature) * d_tendon_length
-        d_load = d_att * col(kx_max * strain - bx_max * v_slide) - col(bx) * e_v + col(kx) * e_x + d_f2 + d_ecm
-        d_rhs = col(kt) * d_tendon_length + d_damping * col(path_velocity / ls) - d_cos * col(fiber_load)
-        d_rhs = d_rhs - col(cos) * d_load
-        d_slope = d_cos * col((bx + b_num) * 0.5) + col(cos * bx_max * 0.5) * d_att
-        d_slope = d_slope + col(lopt / ls) * (d_damping / col(cos) - col(tendon_damping / (cos * cos)) * d_cos)
-        d_fiber_rate = (d_rhs - col(fiber_rate) * d_slope) / col(slope)
+        d_damping = (m.tendon_damping * curvature) * d_tendon_length
+        d_load = d_att * (kx_max * strain - bx_max * v_slide) - bx * e_v + kx * e_x + d_f2 + d_ecm
+        d_rhs = kt * d_tendon_length + d_damping * (path_velocity / ls) - d_cos * fiber_load
+        d_rhs = d_rhs - cos * d_load
+        d_slope = d_cos * ((bx + b_num) * 0.5) + (cos * bx_max * 0.5) * d_att
+        d_slope = d_slope + (lopt / ls) * (d_damping / cos - (tendon_damping / (cos * cos)) * d_cos)
+        d_fiber_rate = (d_rhs - fiber_rate * d_slope) / slope
     else:
         d_fiber_rate = zero
     d_xe_rate = 0.5 * d_fiber_rate - e_v
-    d_xe_force = d_att * col(kx_max * strain + bx_max * xe_rate) + col(kx) * e_x + col(bx) * d_xe_rate
-    d_slide = (d_xe_force - d_att * col(fv) - col(attached) * d_fv) / col(tau)
-    d_slide = d_slide - col(2.0 * cycling / vmax) * e_v + col(gate) * (e_x + d_xe_rate)
-    d_on_actin = col(-0.5 * (1.0 - tanh_actin * tanh_actin) / radius) * e_t
-    d_long = col(0.25 * (1.0 - tanh_long * tanh_long) / radius) * e_l
-    d_bond = col(active_bond) * (d_on_actin * col(long_enough) + col(on_actin) * d_long)
-    d_titin = (d_f2 - d_f1 - col(titin_rate) * d_bond) / col(bond)
+    d_xe_force = d_att * (kx_max * strain + bx_max * xe_rate) + kx * e_x + bx * d_xe_rate
+    d_slide = (d_xe_force - d_att * fv - attached * d_fv) / tau
+    d_slide = d_slide - (2.0 * cycling / vmax) * e_v + gate * (e_x + d_xe_rate)
+    d_on_actin = (-0.5 * (1.0 - tanh_actin * tanh_actin) / radius) * e_t
+    d_long = (0.25 * (1.0 - tanh_long * tanh_long) / radius) * e_l
+    d_bond = active_bond * (d_on_actin * long_enough + on_actin * d_long)
+    d_titin = (d_f2 - d_f1 - titin_rate * d_bond) / bond
     rows = [d_fiber_rate, d_slide, d_xe_rate, d_titin] if elastic else [d_slide, d_xe_rate, d_titin]
-    return rate, out, torch.stack(rows, -2)
+    shape = (size, *state.shape[:-1])
+    return rate, out, torch.stack([row.expand(shape) for row in rows]).movedim((0, 1), (-2, -1))
 
 
 def _lengths(state, path_length, m: _Muscle, elastic: bool) -> tuple:
@@ -856,9 +859,9 @@ _GAMMA = 2.0 - math.sqrt(2.0)
 _Q, _D = (1.0 - _GAMMA) ** 2, _GAMMA * (2.0 - _GAMMA)
 
 
-def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
-    """Solve y = c + beta · derivative(y) by simplified Newton (the
-    factorised matrix ``lu`` of I − beta J), from ``guess``, at ``inputs``
+def _stage(c, beta, guess, inputs, inverse, m: _Muscle, tendon):
+    """Solve y = c + beta · derivative(y) by simplified Newton (``inverse``:
+    :func:`_factor` of I − beta J), from ``guess``, at ``inputs``
     (path length, its rate and the activation's :func:`_drive`). Returns y
     and None, or, where some muscles' iterations have not converged within
     ``STAGE_ITERATIONS``, y and an (N,) mask of those muscles.
@@ -875,7 +878,7 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
         last, converged = None, False
         for _ in range(STAGE_ITERATIONS):
             rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
-            step = torch.linalg.lu_solve(*lu, (y - c - beta * rate)[..., None])[..., 0]
+            step = _solve(inverse, y - c - beta * rate)
             y = y - step
             ratio = step.abs() / tol
             size = float(ratio.max())
@@ -890,14 +893,82 @@ def _stage(c, beta, guess, inputs, lu, m: _Muscle, tendon):
         with torch.no_grad():
             here = _factor(beta, _evaluate(y, path, velocity, drive, m, tendon, True, outputs=False)[2])
         rate = _evaluate(y, path, velocity, drive, m, tendon, False, outputs=False)[0]
-        correction = torch.linalg.lu_solve(*here, (y - c - beta * rate)[..., None])[..., 0]
+        correction = _solve(here, y - c - beta * rate)
         y = y - (correction - correction.detach())  # its value stays the solved y
     return y, failed
 
 
-def _factor(beta, jac: torch.Tensor):
-    """I − beta ``jac``, (N, S, S), factorised for ``torch.linalg.lu_solve``: a stage's Newton matrix."""
-    return torch.linalg.lu_factor(torch.eye(jac.shape[-1], dtype=jac.dtype, device=jac.device) - beta * jac)
+def _factor(beta, jac: torch.Tensor) -> torch.Tensor:
+    """(I − beta ``jac``)⁻¹ of ``jac`` (N, S, S), a stage's Newton matrix
+    inverted, as (S, S, N) entries (:func:`_solve` applies it): the
+    Jacobian's own layout (:func:`_evaluate`), so that a solve is a product
+    and a sum over contiguous rows. At 65 536 muscles an LU solve of the
+    batch's 4 × 4 systems took 3.7 ms, this product 0.3 ms."""
+    size = jac.shape[-1]
+    eye = torch.eye(size, dtype=jac.dtype, device=jac.device).view(size, size, 1)
+    system = eye - beta * jac.movedim((-2, -1), (0, 1))
+    if size == 4:
+        return _inverse4(system)
+    # The rigid tendon's 3 × 3 system, bordered by a unit row and column.
+    bordered = torch.nn.functional.pad(system, (0, 0, 0, 1, 0, 1))
+    bordered[3, 3] = 1.0
+    return _inverse4(bordered)[:size, :size]
+
+
+#: 4 × 4 inverses by 2 × 2 minors: s_k of rows 0 and 1 and c_k of rows 2 and
+#: 3 over the column pairs (01, 02, 03, 12, 13, 23), minors 0-5 and 6-11,
+#: each m = e_a e_b − e_c e_d of the row-major entries e; the determinant
+#: Σ ± s_k c_(5−k), its signs; and entry (i, j) of the adjugate (row-major)
+#: as three signed products of an entry and a minor (the cofactors,
+#: Laplace-expanded).
+_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+_MINORS = tuple(zip(*((4 * r + i, 4 * r + 4 + j, 4 * r + 4 + i, 4 * r + j) for r in (0, 2) for i, j in _PAIRS)))
+_DETERMINANT = (1, -1, 1, 1, -1, 1)
+_ADJUGATE = (
+    ((5, 11, 1), (6, 10, -1), (7, 9, 1)),
+    ((1, 11, -1), (2, 10, 1), (3, 9, -1)),
+    ((13, 5, 1), (14, 4, -1), (15, 3, 1)),
+    ((9, 5, -1), (10, 4, 1), (11, 3, -1)),
+    ((4, 11, -1), (6, 8, 1), (7, 7, -1)),
+    ((0, 11, 1), (2, 8, -1), (3, 7, 1)),
+    ((12, 5, -1), (14, 2, 1), (15, 1, -1)),
+    ((8, 5, 1), (10, 2, -1), (11, 1, 1)),
+    ((4, 10, 1), (5, 8, -1), (7, 6, 1)),
+    ((0, 10, -1), (1, 8, 1), (3, 6, -1)),
+    ((12, 4, 1), (13, 2, -1), (15, 0, 1)),
+    ((8, 4, -1), (9, 2, 1), (11, 0, -1)),
+    ((4, 9, -1), (5, 7, 1), (6, 6, -1)),
+    ((0, 9, 1), (1, 7, -1), (2, 6, 1)),
+    ((12, 3, -1), (13, 1, 1), (14, 0, -1)),
+    ((8, 3, 1), (9, 1, -1), (10, 0, 1)),
+)
+
+
+@functools.lru_cache(maxsize=8)
+def _inverse_tables(device: torch.device, dtype: torch.dtype) -> tuple:
+    """:func:`_inverse4`'s tables as index and sign tensors."""
+    index = lambda values: torch.tensor(values, dtype=torch.long, device=device)  # noqa: E731
+    sign = lambda values: torch.tensor(values, dtype=dtype, device=device)[:, None]  # noqa: E731
+    entry, minor, adjugate_sign = zip(*(term for terms in _ADJUGATE for term in terms))
+    return index(_MINORS).flatten(), sign(_DETERMINANT), index(entry), index(minor), sign(adjugate_sign)
+
+
+def _inverse4(system: torch.Tensor) -> torch.Tensor:
+    """The inverse of each 4 × 4 matrix of ``system`` (4, 4, N), entry by
+    entry (:data:`_ADJUGATE`): a dozen tensor operations whatever N, where
+    one per entry would take ~150, each its own overhead over small batches."""
+    factors, determinant_sign, entry, minor, adjugate_sign = _inverse_tables(system.device, system.dtype)
+    entries = system.reshape(16, -1)
+    f = entries.index_select(0, factors).view(4, 12, -1)
+    minors = f[0] * f[1] - f[2] * f[3]
+    determinant = (minors[:6] * minors[6:].flip(0) * determinant_sign).sum(0)
+    terms = entries.index_select(0, entry) * minors.index_select(0, minor) * adjugate_sign
+    return (terms.view(16, 3, -1).sum(1) / determinant).view(system.shape)
+
+
+def _solve(inverse: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """``inverse`` (:func:`_factor`, (S, S, N)) times ``r`` (N, S): a stage's Newton step."""
+    return (inverse * r.T).sum(1).T
 
 
 #: Halvings of a step whose stages do not converge, at most (to dt/64).
@@ -929,10 +1000,10 @@ def _step(y, start, end, velocity, dt: float, m: _Muscle, tendon: str, halvings:
     a_mid = act_a + _GAMMA * (act_b - act_a)
     middle = (path_a + _GAMMA * (path_b - path_a), velocity, _drive(a_mid, m))
     rate, _, jac = _evaluate(y, path_a, velocity, drive_a, m, tendon, True, outputs=False)
-    lu = _factor(beta, jac.detach())
-    y_mid, failed_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, lu, m, tendon)
+    inverse = _factor(beta, jac.detach())
+    y_mid, failed_mid = _stage(y + beta * rate, beta, y + _GAMMA * dt * rate, middle, inverse, m, tendon)
     c = (y_mid - _Q * y) / _D
-    y_end, failed = _stage(c, beta, y + (y_mid - y) / _GAMMA, (path_b, velocity, drive_b), lu, m, tendon)
+    y_end, failed = _stage(c, beta, y + (y_mid - y) / _GAMMA, (path_b, velocity, drive_b), inverse, m, tendon)
     if failed_mid is not None:
         failed = failed_mid if failed is None else failed | failed_mid
     if failed is None:
@@ -1010,15 +1081,20 @@ def windowed(n: int) -> bool:
 
 def _recurrence(matrix: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     """x_n = offset_n + matrix_n x_(n−1) over the leading axis, from x_0 = 0
-    (``matrix`` (W, ..., S, S), ``offset`` (W, ..., S)): by doubling, log2 W
-    rounds of batched products in place of W dependent ones."""
-    span = 1
-    while span < offset.shape[0]:
-        offset = torch.cat([offset[:span], offset[span:] + (matrix[span:] @ offset[:-span, ..., None])[..., 0]])
-        if 2 * span < offset.shape[0]:
-            matrix = torch.cat([matrix[:span], matrix[span:] @ matrix[:-span]])
-        span *= 2
-    return offset
+    (``matrix`` (W, N, S, S), ``offset`` (W, N, S)): per muscle a unit lower
+    block-bidiagonal system of W·S unknowns, solved by one batched
+    triangular solve. A dozen tensor operations, where doubling took log2 W
+    rounds of about 22 (a window's cost is its operations' overhead: with
+    one muscle and 64 steps, 110 µs against 380)."""
+    w, n, s = offset.shape
+    system = offset.new_zeros(n, w, s, w, s)
+    after = torch.arange(1, w, device=offset.device)
+    # Advanced indices split by a slice put their dimension first: the blocks (W − 1, N, S, S).
+    system[:, after, :, after - 1, :] = -matrix[1:]
+    x = torch.linalg.solve_triangular(
+        system.view(n, w * s, w * s), offset.transpose(0, 1).reshape(n, w * s, 1), upper=False, unitriangular=True
+    )
+    return x.view(n, w, s).transpose(0, 1)
 
 
 def _window_update(jac, residual, beta):
@@ -1081,12 +1157,12 @@ def _window(y, guess, end, path, act, velocity, dt: float, m: _Muscle, tendon: s
     with torch.no_grad():
         at, (y_end, y_mid) = rows(w), guess
         last = torch.full((w,), math.nan, dtype=y.dtype, device=y.device)  # no contraction rate yet
-        solved = 0
+        solved, scale = 0, _scale(y)
         for _ in range(WINDOW_ITERATIONS):
             residual, jac = residuals(y_end, y_mid, at)
             d_mid, d_end = _window_update(jac, residual, beta)
             y_mid, y_end = y_mid + d_mid, y_end + d_end
-            tol = STAGE_TOLERANCE * (y_end.abs() + _scale(y_end))
+            tol = STAGE_TOLERANCE * (y_end.abs() + scale)
             size = torch.maximum(d_mid.abs(), d_end.abs()).div(tol).flatten(1).amax(1)
             # A stage's test (:func:`_stage`); Newton's quadratic convergence leaves far less than its step.
             theta = size / last

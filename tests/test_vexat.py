@@ -85,6 +85,19 @@ def test_rest_stays_at_rest_for_a_second(tendon):
     assert drift < 1e-4, float(drift)
 
 
+@pytest.mark.parametrize("size", [3, 4])
+def test_a_stage_matrix_inverse_is_linalgs(size):
+    """The single steps' Newton matrix, inverted entry by entry (its
+    adjugate over its determinant, ``vexat._factor``), is torch.linalg's
+    inverse of I − beta J within 1e-10 of its largest entry, for random J."""
+    gen = torch.Generator().manual_seed(1)
+    J = 3.0 * torch.randn(256, size, size, generator=gen, dtype=torch.float64)
+    inverse = vexat._factor(0.5, J).permute(2, 0, 1)
+    expected = torch.linalg.inv(torch.eye(size, dtype=torch.float64) - 0.5 * J)
+    error = (inverse - expected).abs().amax((1, 2)) / expected.abs().amax((1, 2))
+    assert float(error.max()) <= 1e-10
+
+
 @pytest.mark.parametrize("tendon", TENDONS)
 @pytest.mark.parametrize("batched", [False, True])
 def test_jacobian_is_the_derivatives_by_finite_differences(tendon, batched):
