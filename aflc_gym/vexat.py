@@ -903,7 +903,9 @@ def _factor(beta, jac: torch.Tensor) -> torch.Tensor:
     inverted, as (S, S, N) entries (:func:`_solve` applies it): the
     Jacobian's own layout (:func:`_evaluate`), so that a solve is a product
     and a sum over contiguous rows. At 65 536 muscles an LU solve of the
-    batch's 4 × 4 systems took 3.7 ms, this product 0.3 ms."""
+    batch's 4 × 4 systems took 3.7 ms, this product 0.3 ms; the inverse,
+    once per step against four or more solves, costs about twice the LU
+    factorisation (on one thread 11 ms against 6)."""
     size = jac.shape[-1]
     eye = torch.eye(size, dtype=jac.dtype, device=jac.device).view(size, size, 1)
     system = eye - beta * jac.movedim((-2, -1), (0, 1))
