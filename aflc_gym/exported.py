@@ -15,6 +15,7 @@ kernel returns).
 Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 ``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
 function and its non-tensor arguments (functions by qualified name), the
+folders the code is read from (this package's, the function's file), the
 tensors' shapes, strides, dtypes and devices, the torch version and the
 CPU's vector ISA; beside each package, the hashes of the source files that
 its export ran (this package's and the caller's, not torch's or the standard
@@ -266,6 +267,14 @@ _LIBRARIES = tuple(
 )
 
 
+def _origin(fn: Callable) -> str:
+    """Where the traced code is read from: this package's folder and ``fn``'s
+    file. Another checkout or installation of the same names is other code:
+    its package's manifest hashes its own files, which have not changed."""
+    code = getattr(getattr(fn, "func", fn), "__code__", None)
+    return f"{_PACKAGE}; {code.co_filename if code else ''}"
+
+
 def _traced_source(filename: str) -> bool:
     return filename.startswith(_PACKAGE) or (not filename.startswith(_LIBRARIES) and os.path.isfile(filename))
 
@@ -399,7 +408,9 @@ class Exported:
         # the export: its uuid() (Inductor's own cache key of it) keys the package.
         passes = [v.uuid() for v in self.options.values() if callable(getattr(v, "uuid", None))]
         key = hashlib.sha256(
-            "\n".join([_environment(), _describe(fn), text, repr(layouts), _describe(self.options), *passes]).encode()
+            "\n".join(
+                [_environment(), _origin(fn), _describe(fn), text, repr(layouts), _describe(self.options), *passes]
+            ).encode()
         )
         path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
         if not _current(path):

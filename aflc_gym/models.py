@@ -904,37 +904,50 @@ def muscle_step(
 
 
 def activation_step(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors) -> Tensor:
-    """OpenSim 4.6 Millard activation dynamics over one step of ``dt`` s.
-
-    ``excitation`` is its mean over the step. u and a are clamped to
-    [a_min, 1]; τ = τ_act (0.5 + 1.5 a) while u > a, τ_deact / (0.5 + 1.5 a)
-    otherwise; da/dt = (u − a)/τ. Solved exactly for τ frozen at the
-    midpoint activation (one predictor with τ at the start): stable at any
-    dt, within 0.002 of OpenSim's activation on step excitations at 1 kHz.
-    """
+    """OpenSim 4.6 Millard activation dynamics over one step of ``dt`` s,
+    ``excitation`` its mean over the step (:func:`activation_steps`)."""
     return activation_steps(activation, excitation, dt, m, 1)[0]
 
 
-def activation_steps(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors, steps: int) -> Tensor:
-    """``steps`` steps of :func:`activation_step` with ``excitation`` held
-    over them: the activation at the end of each, (steps, N).
+#: Newton iterations of :func:`activation_steps`' rising branch: from its
+#: start, 3 reach ~5e-11 of the exact activation over a whole 10 ms control
+#: step (2: ~1e-5).
+ACTIVATION_NEWTON_ITERATIONS = 3
 
-    The activation relaxes towards u and does not cross it, so every step's
-    τ takes the branch of the first: with b = a + 1/3, dt/τ = c b^p, where
-    c and p = ∓1 are set once; each step is then a dozen operations.
+
+def activation_steps(activation: Tensor, excitation: Tensor, dt: float, m: MuscleTensors, steps: int) -> Tensor:
+    """OpenSim 4.6 Millard activation dynamics, ``excitation`` u held for
+    ``steps`` steps of ``dt`` s: the activation at the end of each, (steps, N).
+
+    u and a are clamped to [a_min, 1]; da/dt = (u − a)/τ, τ = τ_act (0.5 +
+    1.5 a) while u > a, τ_deact / (0.5 + 1.5 a) otherwise. a relaxes
+    towards u and does not cross it, so each branch holds over the whole
+    interval and is solved exactly at every step's end at once (a few
+    operations on (steps, N), not a dozen per step). With s = u + 1/3 and
+    the gap g = u − a(0):
+
+    - falling (g ≤ 0): da/dt = −(1.5/τ_deact)(a − u)(a + 1/3) is logistic,
+      a(t) = u − s g E / (s − g + g E), E = exp(−1.5 s t / τ_deact);
+    - rising: separating the variables, s ln(d/g) − (d − g) = −t / (1.5 τ_act)
+      for d = u − a(t), solved for y = ln(d/g) by Newton (its residual is
+      concave and increasing in y), started from τ frozen at the midpoint of
+      the exponential estimate (:data:`ACTIVATION_NEWTON_ITERATIONS`).
+
+    Both branches are finite for every input, so gradients through the
+    selection are too.
     """
     u = torch.maximum(excitation.clamp(max=1.0), m.minimum_activation)
     a = torch.maximum(activation.clamp(max=1.0), m.minimum_activation)
-    rising = u > a
-    # 0.5 + 1.5 a = 1.5 b: τ_act 1.5 b while rising, τ_deact / (1.5 b) while falling.
-    c = torch.where(rising, -dt / (1.5 * m.activation_time_constant), -1.5 * dt / m.deactivation_time_constant)
-    p = torch.where(rising, -1.0, 1.0)
-    half_u = 0.5 * u + 1.0 / 3.0  # the midpoint's b is half_u + a / 2 + (a − u) e / 2
-    out = []
-    for _ in range(steps):
-        diff = a - u
-        e = torch.exp(c * torch.pow(a + 1.0 / 3.0, p))
-        mid = torch.addcmul(torch.add(half_u, a, alpha=0.5), diff, e, value=0.5)
-        a = torch.addcmul(u, diff, torch.exp(c * torch.pow(mid, p)))
-        out.append(a)
-    return torch.stack(out)
+    s = u + 1.0 / 3.0
+    gap = u - a
+    t = torch.arange(1, steps + 1, dtype=u.dtype, device=u.device)[:, None] * dt  # s, each step's end
+    ge = gap * torch.exp(t * (s * (-1.5 / m.deactivation_time_constant)))
+    falling = u - s * ge / (a + 1.0 / 3.0 + ge)  # s − g = a(0) + 1/3
+    elapsed = t / (1.5 * m.activation_time_constant)
+    y = -elapsed / (s - gap * torch.exp(elapsed / (-2.0 * s)))
+    rest = gap + elapsed
+    for _ in range(ACTIVATION_NEWTON_ITERATIONS):
+        d = gap * torch.exp(y)
+        y = torch.addcdiv(y, torch.addcmul(rest - d, s, y), s - d, value=-1.0)
+    rising = u - gap * torch.exp(y)
+    return torch.where(gap > 0, rising, falling)

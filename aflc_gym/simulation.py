@@ -608,9 +608,9 @@ def activation_of(excitation: torch.Tensor, dt: float, m) -> torch.Tensor:
     by OpenSim 4.6's Millard activation dynamics (:func:`~aflc_gym.models.activation_step`,
     time constants from the muscle tensors ``m``), from steady state at the first sample."""
     acts = [torch.maximum(excitation[0].clamp(max=1.0), m.minimum_activation) * torch.ones_like(excitation[0])]
-    for t in range(1, excitation.shape[0]):
-        # OpenSim interpolates the excitation linearly between samples.
-        acts.append(activation_step(acts[-1], 0.5 * (excitation[t - 1] + excitation[t]), dt, m))
+    # OpenSim interpolates the excitation linearly between samples.
+    for mean in (0.5 * (excitation[1:] + excitation[:-1])).unbind(0):
+        acts.append(activation_step(acts[-1], mean, dt, m))
     return torch.stack(acts)
 
 

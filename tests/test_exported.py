@@ -265,6 +265,26 @@ def test_an_edit_of_the_traced_source_compiles_anew_in_place_and_others_keep_it(
     assert compiles == [1] and packages(cache) == [package]
 
 
+def test_another_checkouts_package_of_the_same_names_is_not_loaded(cache, monkeypatch):
+    """Two folders with a module of the same name and function (two clones,
+    or an installed and an editable copy): each compiles its own package,
+    though the other's manifest lists files that have not changed."""
+    results = []
+    for k, factor in enumerate((2.0, 3.0)):
+        code = cache / f"checkout{k}"
+        code.mkdir()
+        (code / "traced.py").write_text(TRACED)
+        (code / "helper.py").write_text(f"def scale(x):\n    return {factor} * x\n")
+        (code / "unused.py").write_text("X = 1\n")
+        for name in ("traced", "helper", "unused"):
+            monkeypatch.delitem(sys.modules, name, raising=False)
+        monkeypatch.syspath_prepend(str(code))
+        import traced
+
+        results.append(Exported(traced.step)(torch.tensor([1.0, 2.0])).tolist())
+    assert results == [[3.0, 5.0], [4.0, 7.0]] and len(packages(cache)) == 2
+
+
 def test_refuses_gradients(cache):
     spring, s, drive, dt = args()
     with pytest.raises(ValueError, match="does not differentiate"):

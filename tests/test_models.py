@@ -37,6 +37,43 @@ def test_activation_dynamics_match_opensim(soleus):
     assert rms < 0.002
 
 
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-9), (torch.float32, 2e-6)])
+def test_held_excitation_activation_is_the_odes_solution(soleus, dtype, tol):
+    """Every step of a held excitation, rising and falling, from a_min to 1
+    and back, against scipy's Radau on the same ODE at 1e-12."""
+    integrate = pytest.importorskip("scipy.integrate")
+    m = muscle_tensors(soleus, get_model("millard"), dtype, "cpu")
+    t_act, t_deact, a_min = (
+        float(x) for x in (m.activation_time_constant, m.deactivation_time_constant, m.minimum_activation)
+    )
+    rng = np.random.default_rng(3)
+    starts = np.concatenate([[a_min, 1.0, 0.3], rng.uniform(a_min, 1.0, 13)])
+    held = np.concatenate([[1.0, a_min, 0.3], rng.uniform(a_min, 1.0, 13)])
+    steps, dt = 20, 1e-3
+    ours = models.activation_steps(torch.tensor(starts, dtype=dtype), torch.tensor(held, dtype=dtype), dt, m, steps)
+    for i, (a0, u) in enumerate(zip(starts, held)):
+
+        def rate(_, a, u=u):
+            tau = t_act * (0.5 + 1.5 * a) if u > a0 else t_deact / (0.5 + 1.5 * a)
+            return (u - a) / tau
+
+        ref = integrate.solve_ivp(
+            rate, (0, steps * dt), [a0], method="Radau", rtol=1e-12, atol=1e-14, t_eval=np.arange(1, steps + 1) * dt
+        ).y[0]
+        np.testing.assert_allclose(ours[:, i].numpy(), ref, atol=tol, rtol=0, err_msg=f"a0 {a0:.3f}, u {u:.3f}")
+
+
+def test_activation_gradients_match_finite_differences_and_are_finite_where_u_is_a(soleus):
+    m = muscle_tensors(soleus, get_model("millard"), torch.float64, "cpu")
+    a = torch.tensor([0.05, 0.9, 0.4], dtype=torch.float64, requires_grad=True)
+    u = torch.tensor([0.8, 0.2, 0.7], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, u: models.activation_steps(a, u, 1e-3, m, 10), (a, u))
+    # u = a is the ODE's kink (τ switches there): one branch's gradient, finite
+    held = torch.full((2,), 0.4, dtype=torch.float64, requires_grad=True)
+    models.activation_steps(held, held.detach().clone().requires_grad_(), 1e-3, m, 10).sum().backward()
+    assert torch.isfinite(held.grad).all()
+
+
 def _worst_imbalance(name, lmt, act, params, dt):
     """Largest fiber-tendon force imbalance (units of f_o) over the steps of a
     trial, at the fiber length and velocity each step accepts."""
