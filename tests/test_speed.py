@@ -180,6 +180,25 @@ def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode
             env_speed.main([flag, str(env_speed.EPISODE_STEPS + 1)])
 
 
+@pytest.mark.slow  # a fresh process steps two single envs through a whole episode
+def test_the_baselines_timing_process_takes_a_whole_episode_of_one_env():
+    """``env-speed --baseline``'s child, on this tree, at the largest --steps-one it accepts."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tree = str(Path(env_speed.__file__).resolve().parents[2])
+    config = {"sizes": [2], "steps": 2, "steps_one": env_speed.EPISODE_STEPS}
+    run = subprocess.run(
+        [sys.executable, "-c", env_speed._BASELINE_CHILD, tree, json.dumps(config)], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    rates = json.loads(run.stdout.strip().splitlines()[-1])
+    assert {"ready, s", "single env, gym.make", "native vector env, numpy, num_envs=2"} <= set(rates)
+    assert all(v > 0 for v in rates.values())
+
+
 @pytest.mark.slow  # times peers, or compiles
 def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside_ours(tmp_path, capsys):
     import argparse

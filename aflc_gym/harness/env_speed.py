@@ -102,6 +102,7 @@ def timed(key, env, n, steps):
     env.step(action)
     if key == "single env, gym.make":
         rates["ready, s"] = time.perf_counter() - start
+    env.reset(seed=0)  # the timed steps, up to a whole episode, after the untimed first
     t = time.perf_counter()
     for _ in range(steps):
         env.step(action)
