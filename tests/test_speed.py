@@ -180,6 +180,25 @@ def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode
             env_speed.main([flag, str(env_speed.EPISODE_STEPS + 1)])
 
 
+def test_a_baseline_and_this_tree_take_turns_going_first(monkeypatch):
+    import subprocess
+
+    order = []
+    run = subprocess.run
+
+    def recorded(argv, **kwargs):
+        if argv[1:2] == ["-c"]:
+            order.append(argv[3])
+        return run(argv, **kwargs)
+
+    monkeypatch.setattr(subprocess, "run", recorded)
+    child = "import sys; print('{\"rate\": %d}' % len(sys.argv[1]))"
+    ours, base = speed.against_baseline("HEAD", child, {}, 4, "test")
+    trees = sorted(set(order), key=order.index)
+    assert len(trees) == 2 and order == [trees[0], trees[1], trees[1], trees[0]] * 2
+    assert ours["rate"] > 0 and base["rate"] > 0
+
+
 @pytest.mark.slow  # a fresh process steps two single envs through a whole episode
 def test_the_baselines_timing_process_takes_a_whole_episode_of_one_env():
     """``env-speed --baseline``'s child, on this tree, at the largest --steps-one it accepts."""

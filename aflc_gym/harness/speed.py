@@ -356,7 +356,8 @@ def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str
     """Run the Python source ``child`` (argv: a source tree, then ``config``
     as JSON; its last stdout line a JSON object of rates) for this source
     tree and for git commit ``ref`` (checked out into a temporary worktree):
-    ``repeats`` rounds, each one fresh process per tree, one after the other.
+    ``repeats`` rounds, each one fresh process per tree, one after the other,
+    which goes first swapped from round to round.
     Returns the medians of every rate, ``(ours, baseline)``."""
     root = Path(__file__).resolve().parents[1]
     if subprocess.run(
@@ -367,8 +368,10 @@ def against_baseline(ref: str, child: str, config: dict, repeats: int, prog: str
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "--quiet", tmp, ref], check=True)
         try:
             rates: dict = {"ours": [], "baseline": []}
-            for _ in tqdm(range(repeats), desc=f"this tree and {ref}, alternating", unit="round"):
-                for side, tree in (("ours", root), ("baseline", Path(tmp))):
+            sides = (("ours", root), ("baseline", Path(tmp)))
+            for k in tqdm(range(repeats), desc=f"this tree and {ref}, alternating", unit="round"):
+                # Each tree goes first in every other round: a machine that drifts favours neither.
+                for side, tree in sides if k % 2 == 0 else sides[::-1]:
                     run = subprocess.run(
                         [sys.executable, "-c", child, str(tree), json.dumps(config)], capture_output=True, text=True
                     )
