@@ -920,30 +920,33 @@ def _factor(beta, jac: torch.Tensor) -> torch.Tensor:
 #: 4 × 4 inverses by 2 × 2 minors: s_k of rows 0 and 1 and c_k of rows 2 and
 #: 3 over the column pairs (01, 02, 03, 12, 13, 23), minors 0-5 and 6-11,
 #: each m = e_a e_b − e_c e_d of the row-major entries e; the determinant
-#: Σ ± s_k c_(5−k), its signs; and entry (i, j) of the adjugate (row-major)
-#: as three signed products of an entry and a minor (the cofactors,
-#: Laplace-expanded).
+#: Σ ± s_k c_(5−k), its signs (:func:`_adjugate_terms` gives the adjugate).
 _PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 _MINORS = tuple(zip(*((4 * r + i, 4 * r + 4 + j, 4 * r + 4 + i, 4 * r + j) for r in (0, 2) for i, j in _PAIRS)))
 _DETERMINANT = (1, -1, 1, 1, -1, 1)
-_ADJUGATE = (
-    ((5, 11, 1), (6, 10, -1), (7, 9, 1)),
-    ((1, 11, -1), (2, 10, 1), (3, 9, -1)),
-    ((13, 5, 1), (14, 4, -1), (15, 3, 1)),
-    ((9, 5, -1), (10, 4, 1), (11, 3, -1)),
-    ((4, 11, -1), (6, 8, 1), (7, 7, -1)),
-    ((0, 11, 1), (2, 8, -1), (3, 7, 1)),
-    ((12, 5, -1), (14, 2, 1), (15, 1, -1)),
-    ((8, 5, 1), (10, 2, -1), (11, 1, 1)),
-    ((4, 10, 1), (5, 8, -1), (7, 6, 1)),
-    ((0, 10, -1), (1, 8, 1), (3, 6, -1)),
-    ((12, 4, 1), (13, 2, -1), (15, 0, 1)),
-    ((8, 4, -1), (9, 2, 1), (11, 0, -1)),
-    ((4, 9, -1), (5, 7, 1), (6, 6, -1)),
-    ((0, 9, 1), (1, 7, -1), (2, 6, 1)),
-    ((12, 3, -1), (13, 1, 1), (14, 0, -1)),
-    ((8, 3, 1), (9, 1, -1), (10, 0, 1)),
-)
+
+
+def _adjugate_terms() -> tuple:
+    """Entry (r, c) of the adjugate (row-major) as three (entry, minor, sign)
+    products: the cofactor of (c, r), its 3 × 3 determinant Laplace-expanded
+    along the other row of c's pair, times the 2 × 2 minors (:data:`_MINORS`)
+    of the remaining pair of rows."""
+    terms = []
+    for r in range(4):
+        for c in range(4):
+            rows, cols = [x for x in range(4) if x != c], [x for x in range(4) if x != r]
+            row, minors = c ^ 1, 6 if c < 2 else 0
+            terms.append(
+                tuple(
+                    (
+                        4 * row + q,
+                        minors + _PAIRS.index(tuple(x for x in cols if x != q)),
+                        (-1) ** (c + r + rows.index(row) + cols.index(q)),
+                    )
+                    for q in cols
+                )
+            )
+    return tuple(terms)
 
 
 @functools.lru_cache(maxsize=8)
@@ -951,13 +954,13 @@ def _inverse_tables(device: torch.device, dtype: torch.dtype) -> tuple:
     """:func:`_inverse4`'s tables as index and sign tensors."""
     index = lambda values: torch.tensor(values, dtype=torch.long, device=device)  # noqa: E731
     sign = lambda values: torch.tensor(values, dtype=dtype, device=device)[:, None]  # noqa: E731
-    entry, minor, adjugate_sign = zip(*(term for terms in _ADJUGATE for term in terms))
+    entry, minor, adjugate_sign = zip(*(term for terms in _adjugate_terms() for term in terms))
     return index(_MINORS).flatten(), sign(_DETERMINANT), index(entry), index(minor), sign(adjugate_sign)
 
 
 def _inverse4(system: torch.Tensor) -> torch.Tensor:
     """The inverse of each 4 × 4 matrix of ``system`` (4, 4, N), entry by
-    entry (:data:`_ADJUGATE`): a dozen tensor operations whatever N, where
+    entry (:func:`_adjugate_terms`): a dozen tensor operations whatever N, where
     one per entry would take ~150, each its own overhead over small batches."""
     factors, determinant_sign, entry, minor, adjugate_sign = _inverse_tables(system.device, system.dtype)
     entries = system.reshape(16, -1)
