@@ -15,14 +15,17 @@ kernel returns).
 Packages are kept on disk, in ``$AFLC_GYM_CACHE`` (default
 ``~/.cache/aflc_gym``), keyed by everything that shapes the code: the
 function and its non-tensor arguments (functions by qualified name), the
-folders the code is read from (this package's, the function's file), the
-tensors' shapes, strides, dtypes and devices, the torch version and the
-CPU's vector ISA; beside each package, the hashes of the source files that
-its export ran (this package's and the caller's, not torch's or the standard
-library's). A later process loads the package while those files are
-unchanged, and compiles it again, in its place, once one changed: an edit
-elsewhere (the CLI, the docs) keeps it. Processes that need it at once take
-turns (one compiles, the others wait and load it). A package not loaded for
+function's file where it is not this package's (a script's), the tensors'
+shapes, strides, dtypes and devices, the torch version and the CPU's vector
+ISA. Beside each package are the hashes of the source files that its export
+ran (this package's and the caller's, not torch's or the standard library's;
+this package's named relative to it, so that every checkout or installation
+of the same source shares its packages). A later process loads the package
+whose files are unchanged, and compiles another once one changed: an edit
+elsewhere (the CLI, the docs) keeps it, and an edit reverted (a branch
+switched back) loads the package of before. Processes that need it at once
+take turns (one compiles, the others wait and load it). Of one key's
+packages the ``VARIANTS`` last loaded are kept, and a package not loaded for
 ``KEEP_DAYS`` days is removed when another is compiled.
 """
 
@@ -253,7 +256,11 @@ def _environment() -> str:
 
 #: Days a package is kept on disk after it was last loaded.
 KEEP_DAYS = 30
+#: Packages kept per key, each of other traced source: two checkouts, a branch and another.
+VARIANTS = 4
 _PACKAGE = str(Path(__file__).parent)
+#: How a manifest names this package's files, wherever the package is.
+_IN_PACKAGE = "aflc_gym:"
 #: Installed libraries (torch among them, wherever it is) and the standard library: not the traced code.
 _LIBRARIES = tuple(
     sorted(
@@ -267,16 +274,21 @@ _LIBRARIES = tuple(
 )
 
 
+def _in_package(filename: str) -> bool:
+    return filename.startswith(_PACKAGE + os.sep)
+
+
 def _origin(fn: Callable) -> str:
-    """Where the traced code is read from: this package's folder and ``fn``'s
-    file. Another checkout or installation of the same names is other code:
-    its package's manifest hashes its own files, which have not changed."""
+    """``fn``'s file where it is not this package's: a function of the same
+    name in another script or checkout is other code, and so are the
+    helpers beside it, which its manifest names by their own paths."""
     code = getattr(getattr(fn, "func", fn), "__code__", None)
-    return f"{_PACKAGE}; {code.co_filename if code else ''}"
+    filename = code.co_filename if code else ""
+    return "" if _in_package(filename) else filename
 
 
 def _traced_source(filename: str) -> bool:
-    return filename.startswith(_PACKAGE) or (not filename.startswith(_LIBRARIES) and os.path.isfile(filename))
+    return _in_package(filename) or (not filename.startswith(_LIBRARIES) and os.path.isfile(filename))
 
 
 @contextlib.contextmanager
@@ -298,27 +310,52 @@ def _sources_run(files: set):
         files.update(f for f in seen if _traced_source(f))
 
 
-def _hashes(files) -> dict:
-    return {f: hashlib.sha256(Path(f).read_bytes()).hexdigest() if os.path.isfile(f) else None for f in sorted(files)}
+def _digest(filename: str) -> str | None:
+    return hashlib.sha256(Path(filename).read_bytes()).hexdigest() if os.path.isfile(filename) else None
 
 
-def _current(path: Path) -> bool:
-    """Whether the package at ``path`` exists and its manifest's source files are unchanged."""
-    try:
-        traced = json.loads(path.with_suffix(".json").read_text())["traced"]
-    except (OSError, ValueError, KeyError):
-        return False
-    return path.exists() and _hashes(traced) == traced
+def _manifest(files) -> dict:
+    """A manifest's ``traced``: each file's name (this package's relative to it) and hash."""
+    return {(_IN_PACKAGE + os.path.relpath(f, _PACKAGE) if _in_package(f) else f): _digest(f) for f in sorted(files)}
 
 
-def _prune(folder: Path) -> None:
-    """Remove the packages (and manifests) of ``folder`` not loaded for ``KEEP_DAYS`` days."""
+def _file(name: str) -> str:
+    return os.path.join(_PACKAGE, name.removeprefix(_IN_PACKAGE)) if name.startswith(_IN_PACKAGE) else name
+
+
+def _current(folder: Path) -> Path | None:
+    """The package in ``folder`` (one key's) whose manifest's source files are as they are here."""
+    for manifest in folder.glob("*.json"):
+        try:
+            traced = json.loads(manifest.read_text())["traced"]
+        except (OSError, ValueError, KeyError):
+            continue
+        package = manifest.with_suffix(".pt2")
+        if package.exists() and all(_digest(_file(name)) == digest for name, digest in traced.items()):
+            return package
+    return None
+
+
+def _prune(root: Path) -> None:
+    """Remove the packages (and manifests) under ``root`` not loaded for ``KEEP_DAYS`` days,
+    and in each key's folder all but the ``VARIANTS`` last loaded."""
     old = time.time() - KEEP_DAYS * 86400
-    for package in folder.glob("*.pt2"):
-        with contextlib.suppress(OSError):
-            if package.stat().st_mtime < old:
-                package.with_suffix(".json").unlink(missing_ok=True)
-                package.unlink()
+    for folder in (root, *(p for p in root.iterdir() if p.is_dir())):
+        loaded = []
+        for package in folder.glob("*.pt2"):
+            with contextlib.suppress(OSError):
+                loaded.append((package.stat().st_mtime, package))
+        loaded.sort(reverse=True)
+        # The root holds the packages of before key folders: pruned by age only.
+        keep = len(loaded) if folder == root else VARIANTS
+        for k, (mtime, package) in enumerate(loaded):
+            if k >= keep or mtime < old:
+                with contextlib.suppress(OSError):
+                    package.with_suffix(".json").unlink(missing_ok=True)
+                    package.unlink()
+        if folder != root:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
 
 
 #: Argument sets an :class:`Exported` remembers: a few envs' configs, or a
@@ -412,11 +449,12 @@ class Exported:
                 [_environment(), _origin(fn), _describe(fn), text, repr(layouts), _describe(self.options), *passes]
             ).encode()
         )
-        path = cache_dir() / "aoti" / f"{key.hexdigest()[:32]}.pt2"
-        if not _current(path):
+        folder = cache_dir() / "aoti" / key.hexdigest()[:32]
+        path = _current(folder)
+        if path is None:
             with _alone(key.hexdigest()):
-                if not _current(path):  # not made by a process this one waited for
-                    self._compile(Module(), tensors, path)
+                # One made by a process this one waited for, or a new one.
+                path = _current(folder) or self._compile(Module(), tensors, folder)
         with contextlib.suppress(OSError):  # a cache this process may not write is still read
             os.utime(path)  # loaded now: kept KEEP_DAYS more
         # Every size and stride given, so none is dynamic (None would be).
@@ -441,8 +479,8 @@ class Exported:
         )
         return _entry(skeleton, text, guards, run, outputs, _Outputs(sources, copied), take)
 
-    def _compile(self, module: torch.nn.Module, tensors, path: Path) -> None:
-        """``module`` exported for ``tensors``, compiled and packaged at ``path``."""
+    def _compile(self, module: torch.nn.Module, tensors, folder: Path) -> Path:
+        """``module`` exported for ``tensors``, compiled and packaged in ``folder``: the package's path."""
         # A compile takes minutes and prints nothing of its own: at a
         # level Python's default handler shows, so that a first step
         # that seems to hang says why (silenced through logging).
@@ -452,7 +490,7 @@ class Exported:
             "(an env's step or a muscle's window: 1-14 min in this project's runs on 2-core CPUs); "
             "kept in %s for later processes",
             name,
-            path.parent,
+            folder.parent,
         )
         start = time.perf_counter()
         with warnings.catch_warnings():
@@ -461,6 +499,8 @@ class Exported:
             traced: set = set()
             with torch.no_grad(), _sources_run(traced):
                 program = torch.export.export(module, tuple(tensors), strict=False)
+            manifest = json.dumps({"traced": _manifest(traced)}, indent=1)
+            path = folder / f"{hashlib.sha256(manifest.encode()).hexdigest()[:16]}.pt2"
             with written_beside(path) as tmp:
                 with _stack_buffers():
                     # Intermediate buffers on the C++ stack: allocating them
@@ -476,6 +516,7 @@ class Exported:
                 torch._inductor.aoti_load_package(tmp)
             # The package is in place before its manifest: a manifest found is a package's.
             with written_beside(path.with_suffix(".json")) as tmp:
-                Path(tmp).write_text(json.dumps({"traced": _hashes(traced)}, indent=1))
-        _prune(path.parent)
+                Path(tmp).write_text(manifest)
+        _prune(folder.parent)
         _log.info("aflc-gym: compiled %s in %.0f s", name, time.perf_counter() - start)
+        return path

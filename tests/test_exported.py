@@ -43,7 +43,7 @@ def args(dtype=torch.float32, stiffness=4.0):
 
 
 def packages(tmp_path):
-    return sorted((tmp_path / "aoti").glob("*.pt2"))
+    return sorted((tmp_path / "aoti").rglob("*.pt2"))
 
 
 def check(fn, call_args):
@@ -108,7 +108,7 @@ def test_a_package_that_does_not_load_is_not_kept(cache, monkeypatch):
     monkeypatch.setattr(torch._inductor, "aoti_load_package", fails)
     with pytest.raises(RuntimeError, match="empty input"):
         Exported(advance)(*args())
-    assert not list((cache / "aoti").iterdir())
+    assert not [p for p in (cache / "aoti").rglob("*") if p.is_file()]
     monkeypatch.setattr(torch._inductor, "aoti_load_package", load)
     check(Exported(advance), args())
     assert len(packages(cache)) == 1
@@ -233,9 +233,19 @@ def step(x: torch.Tensor):
 """
 
 
-def test_an_edit_of_the_traced_source_compiles_anew_in_place_and_others_keep_it(cache, monkeypatch):
-    """The package's manifest lists the source files its export ran: those changed, it is compiled again,
-    in its place; another file changed (one the export did not run), it is loaded."""
+def _count_compiles(monkeypatch) -> list:
+    compiles: list = []
+    compile_ = torch._inductor.aoti_compile_and_package
+    monkeypatch.setattr(
+        torch._inductor, "aoti_compile_and_package", lambda *a, **k: compiles.append(1) or compile_(*a, **k)
+    )
+    return compiles
+
+
+def test_an_edit_of_the_traced_source_compiles_anew_and_its_revert_loads_the_first(cache, monkeypatch):
+    """The package's manifest lists the source files its export ran: one of those changed, another
+    package is compiled beside the first, which the change reverted loads again; another file changed
+    (one the export did not run), it is loaded."""
     code = cache / "code"
     code.mkdir()
     (code / "traced.py").write_text(TRACED)
@@ -248,27 +258,55 @@ def test_an_edit_of_the_traced_source_compiles_anew_in_place_and_others_keep_it(
     assert Exported(traced.step)(x).tolist() == [3.0, 5.0]
     [package] = packages(cache)
     listed = json.loads(package.with_suffix(".json").read_text())["traced"]
-    assert {str(code / "traced.py"), str(code / "helper.py"), exported.__file__} <= set(listed)
+    # This package's files by their names in it, other code's by its path.
+    assert {str(code / "traced.py"), str(code / "helper.py"), "aflc_gym:exported.py"} <= set(listed)
     assert not any(
         name.startswith(str(Path(torch.__file__).parent)) or name == str(code / "unused.py") for name in listed
     )
-    compiles = []
-    compile_ = torch._inductor.aoti_compile_and_package
-    monkeypatch.setattr(
-        torch._inductor, "aoti_compile_and_package", lambda *a, **k: compiles.append(1) or compile_(*a, **k)
-    )
+    compiles = _count_compiles(monkeypatch)
     (code / "unused.py").write_text("X = 2\n")
     Exported(traced.step)(x)
     assert not compiles
     (code / "helper.py").write_text("def scale(x):\n    return 2.0 * x  # edited\n")
     Exported(traced.step)(x)
-    assert compiles == [1] and packages(cache) == [package]
+    assert compiles == [1] and len(packages(cache)) == 2 and package in packages(cache)
+    (code / "helper.py").write_text("def scale(x):\n    return 2.0 * x\n")
+    Exported(traced.step)(x)
+    assert compiles == [1]
+
+
+def test_a_copy_of_this_package_loads_its_packages_and_an_edited_copy_compiles_its_own(cache, monkeypatch):
+    """This package in two folders (two clones, a wheel and an editable checkout): the same source loads
+    the package the other compiled; edited, it compiles its own, and the first still loads its own."""
+    x = torch.tensor([1.0, 2.0])
+    copies = [cache / "clone0" / "aflc_gym", cache / "clone1" / "aflc_gym"]
+    for copy in copies:
+        copy.mkdir(parents=True)
+        (copy / "traced.py").write_text(TRACED)
+        (copy / "helper.py").write_text("def scale(x):\n    return 2.0 * x\n")
+        (copy / "unused.py").write_text("X = 1\n")
+
+    def run(copy):
+        monkeypatch.setattr(exported, "_PACKAGE", str(copy))  # the folder this package is read from
+        for name in ("traced", "helper", "unused"):
+            monkeypatch.delitem(sys.modules, name, raising=False)
+        monkeypatch.syspath_prepend(str(copy))
+        import traced
+
+        return Exported(traced.step)(x).tolist()
+
+    compiles = _count_compiles(monkeypatch)
+    assert run(copies[0]) == [3.0, 5.0] and compiles == [1]
+    assert run(copies[1]) == [3.0, 5.0] and compiles == [1]
+    (copies[1] / "helper.py").write_text("def scale(x):\n    return 3.0 * x\n")
+    assert run(copies[1]) == [4.0, 7.0] and compiles == [1, 1]
+    assert run(copies[0]) == [3.0, 5.0] and compiles == [1, 1] and len(packages(cache)) == 2
 
 
 def test_another_checkouts_package_of_the_same_names_is_not_loaded(cache, monkeypatch):
-    """Two folders with a module of the same name and function (two clones,
-    or an installed and an editable copy): each compiles its own package,
-    though the other's manifest lists files that have not changed."""
+    """Two folders with a script of the same name and function, outside this
+    package: each compiles its own package, though the other's manifest lists
+    files that have not changed."""
     results = []
     for k, factor in enumerate((2.0, 3.0)):
         code = cache / f"checkout{k}"
