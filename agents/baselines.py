@@ -128,8 +128,15 @@ class PID:
         """MT length, m."""
         return self._lref + obs[:, self._at["mt_length"]] * LENGTH_SCALE
 
+    def restart(self, done):
+        """The episodes where ``done`` ((N,) bool) start again: their integral and last error are cleared."""
+        self._integral = np.where(done, 0.0, self._integral)
+        if self._last is not None:
+            self._last = np.where(done, np.nan, self._last)
+
     def _feedback(self, error, base):
-        derivative = np.zeros_like(error) if self._last is None else (error - self._last) / self.dt
+        # A NaN last error: the episode has just started again (restart), so no derivative yet.
+        derivative = np.zeros_like(error) if self._last is None else np.nan_to_num((error - self._last) / self.dt)
         self._last = error
         u = base + self.kp * error + self.ki * self._integral + self.kd * derivative
         # Integrate only while the output is not saturated against the error.

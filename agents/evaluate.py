@@ -125,7 +125,11 @@ class Learned:
         self.env = args.get("env", "force")
         self.frame_stack = args.get("frame_stack", 1)
         stacked = f"-stack{self.frame_stack}" if self.frame_stack > 1 else ""
-        self.name = (args["algo"] if self.env == "force" else f"stim-{args['algo']}") + stacked
+        # A policy that corrects a baseline (train.Residual) runs it beside itself.
+        self.base = train.RESIDUAL_BASES[args["residual"]]() if args.get("residual") else None
+        self.scale = args.get("residual_scale")
+        name = ("residual-" if self.base else "") + args["algo"] + stacked
+        self.name = name if self.env == "force" else f"stim-{name}"
         self.model = train.ALGOS[args["algo"]].cls.load(path / "model.zip", device="cpu")
         norm = (path / "vecnormalize.pkl").read_bytes()
         self.norm = pickle.loads(norm)
@@ -135,17 +139,22 @@ class Learned:
         return f"Learned({self.name}, sha256 {self._digest})"
 
     def reset(self, n, config, episodes=None):
-        self.frames = np.zeros((n, self.frame_stack * config.observation_size), np.float32)
+        seen = config.observation_size + (len(config.drive.action_names) if self.base else 0)
+        self.frames = np.zeros((n, self.frame_stack * seen), np.float32)
         # A recurrent policy's LSTM state, from zeros at the episodes' start (the others ignore it).
         self.memory, self.starts = None, np.ones(n, bool)
+        if self.base:
+            self.base.reset(n, config, episodes)
 
     def __call__(self, obs):
-        self.frames = np.concatenate([self.frames[:, obs.shape[1] :], obs], 1)
+        base = self.base(obs) if self.base else None
+        seen = obs if base is None else np.concatenate([obs, base], 1)
+        self.frames = np.concatenate([self.frames[:, seen.shape[1] :], seen], 1)
         action, self.memory = self.model.predict(
             self.norm.normalize_obs(self.frames), state=self.memory, episode_start=self.starts, deterministic=True
         )
         self.starts = np.zeros_like(self.starts)
-        return action
+        return action if base is None else train.corrected(base, action, self.scale)
 
 
 def kept(folder: Path, resume: bool, key: dict, compute) -> dict:

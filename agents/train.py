@@ -4,13 +4,17 @@
     python agents/train.py --env stimulation --out runs/stim   # PPO on StimulationTracking-v0
     python agents/train.py --algo sac --out runs/sac
     python agents/train.py --env stimulation --algo recurrent-ppo --out runs/stim-lstm   # an LSTM policy (sb3-contrib)
+    python agents/train.py --env stimulation --residual stim-recruitment-pid --out runs/stim-residual  # corrects a PID
     python agents/train.py --out runs/ppo --resume   # continue an interrupted run
 
 Every hyperparameter is a field of ``Args`` and a flag of the same name
 (``--help`` lists them with their defaults). Observations are normalised by
 a running ``VecNormalize`` over a ``VecMonitor`` (episode return and length
 in the logs); with ``--frame_stack K`` the policy sees the last K observations
-(SB3's ``VecFrameStack``, under the normaliser). Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
+(SB3's ``VecFrameStack``, under the normaliser). With ``--residual NAME`` the
+policy corrects a feedback baseline of ``agents/baselines.py`` (``Residual``):
+it sees the baseline's action after the observation, and its own action, in
+[-1, 1], moves the baseline's by at most ``--residual_scale``. Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
 model (weights, optimiser, step count), the normaliser and, for SAC, the
 replay buffer are written atomically (temporary file, then rename) under
 ``--out``; the checkpoint before it is kept in ``OUT/previous``.
@@ -22,6 +26,7 @@ logs. Logs: TensorBoard and ``progress.csv`` under ``OUT/logs``.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -34,7 +39,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
+from gymnasium import spaces
 from tqdm import tqdm
 
 import aflc_gym
@@ -43,7 +50,9 @@ from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
-from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecFrameStack, VecMonitor, VecNormalize
+
+import baselines
 
 
 def arg(default, help: str):  # noqa: A002 - argparse's word
@@ -85,6 +94,12 @@ class Args:
     clip_range: float = arg(0.2, "PPO: clip range")
     ent_coef: float = arg(0.0, "PPO: entropy coefficient")
     lstm_hidden_size: int = arg(64, "recurrent-ppo: LSTM units (its policy and value networks each have one)")
+    residual: str = arg(
+        "",
+        "a feedback baseline the policy corrects (one of RESIDUAL_BASES: pid, feedforward-pi, stim-pid, "
+        "stim-recruitment-pid, stim-feedforward-pi), with its tuned gains; empty: the policy acts alone",
+    )
+    residual_scale: float = arg(0.25, "with --residual: the largest correction of each action, of its range [0, 1]")
     # SAC
     buffer_size: int = arg(300_000, "SAC: replay buffer size, transitions")
     sac_batch_size: int = arg(1024, "SAC: minibatch size")
@@ -195,6 +210,14 @@ def parse(argv=None) -> Args:
             problems.append(
                 f"--{name} must be in {'(' if lo_open else '['}{lo}, {hi}{']' if math.isfinite(hi) else ')'}, got {v}"
             )
+    if args.residual:
+        task_of = "stimulation" if args.residual.startswith("stim-") else "force"
+        if args.residual not in RESIDUAL_BASES:
+            problems.append(f"--residual must be one of {', '.join(RESIDUAL_BASES)} or empty, got {args.residual!r}")
+        elif task_of != args.env:
+            problems.append(f"--residual {args.residual} controls the {task_of} task, not --env {args.env}")
+    if not (math.isfinite(args.residual_scale) and 0 < args.residual_scale <= 1):
+        problems.append(f"--residual_scale must be in (0, 1], got {args.residual_scale}")
     if not args.net_arch or min(args.net_arch) < 1:
         problems.append(f"--net_arch needs positive layer sizes, got {' '.join(map(str, args.net_arch))}")
     if args.env not in VECTOR_ENVS:
@@ -229,9 +252,73 @@ def task_kwargs(args: Args) -> dict:
     }
 
 
+#: The feedback baselines a policy may correct (``--residual``), by name: each restarts per episode.
+RESIDUAL_BASES = {
+    c.name: c
+    for c in (
+        baselines.PID,
+        baselines.FeedforwardPI,
+        baselines.StimPID,
+        baselines.StimRecruitmentPID,
+        baselines.StimFeedforwardPI,
+    )
+}
+
+
+def corrected(base: np.ndarray, correction: np.ndarray, scale: float) -> np.ndarray:
+    """The action sent: the baseline's, moved by the policy's ``correction``
+    (clipped to [-1, 1]) times ``scale``, within the task's [0, 1]."""
+    return np.clip(base + scale * np.clip(correction, -1.0, 1.0), 0.0, 1.0).astype(np.float32)
+
+
+class Residual(VecEnvWrapper):
+    """A policy that corrects a feedback baseline (``base``, a :class:`baselines.PID`):
+    it observes the task's observation with the baseline's action after it,
+    and acts in [-1, 1] (:func:`corrected`). A correction of zero sends the
+    baseline's own action, so training starts from the baseline's control."""
+
+    def __init__(self, venv, base, scale: float, config):
+        self.base, self.scale, self.config = base, scale, config
+        inner, k = venv.observation_space, venv.action_space.shape[0]
+        seen = spaces.Box(
+            np.concatenate([inner.low, np.zeros(k)]).astype(np.float32),
+            np.concatenate([inner.high, np.ones(k)]).astype(np.float32),
+        )
+        super().__init__(venv, seen, spaces.Box(-1.0, 1.0, (k,), np.float32))
+
+    def _seen(self, obs):
+        self._base = self.base(obs)
+        return np.concatenate([obs, self._base], 1)
+
+    def reset(self):
+        obs = self.venv.reset()
+        self.base.reset(self.num_envs, self.config)
+        return self._seen(obs)
+
+    def step_async(self, actions):
+        self.venv.step_async(corrected(self._base, actions, self.scale))
+
+    def step_wait(self):
+        obs, reward, done, infos = self.venv.step_wait()
+        ended = np.flatnonzero(done)
+        if len(ended):
+            # The value bootstraps from an ended episode's last observation, which
+            # the policy sees with the baseline's action there: that of a copy,
+            # so that the baseline's own state runs on to the next episode's.
+            last = obs.copy()
+            last[ended] = [infos[i]["terminal_observation"] for i in ended]
+            at_end = copy.deepcopy(self.base)(last)
+            for i in ended:
+                infos[i]["terminal_observation"] = np.concatenate([last[i], at_end[i]])
+            self.base.restart(done)
+        return self._seen(obs), reward, done, infos
+
+
 def make_env(args: Args, training: bool = True):
     venv = aflc_gym.make_sb3_vec_env(args.num_envs, task=args.env, device=args.env_device, **task_kwargs(args))
     venv.seed(args.seed)
+    if args.residual:
+        venv = Residual(venv, RESIDUAL_BASES[args.residual](), args.residual_scale, venv.env.config)
     venv = VecMonitor(venv)
     if args.frame_stack > 1:
         venv = VecFrameStack(venv, args.frame_stack)

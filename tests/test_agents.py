@@ -319,6 +319,55 @@ def test_a_frame_stacked_policy_is_evaluated_on_the_frames_sb3_trained_it_on(tmp
         stacked = stacker.step(np.full((2, 2), 0.3 + 0.1 * step, np.float32))[0]
 
 
+def test_a_residual_policy_sees_its_baseline_and_correcting_nothing_is_that_baseline(tmp_path, monkeypatch):
+    """--residual: the policy observes the baseline's action after the task's
+    observation; a correction of zero sends that action, through episode ends
+    (where the baseline starts again), in training and in evaluation."""
+    cfg = aflc_gym.envs.StimulationConfig(episode_steps=4, backend="eager")
+    size = cfg.observation_size
+    venv = train.Residual(
+        aflc_gym.make_sb3_vec_env(2, task="stimulation", episode_steps=4, backend="eager"),
+        baselines.StimRecruitmentPID(),
+        0.25,
+        cfg,
+    )
+    pid = baselines.StimRecruitmentPID()
+    pid.reset(2, cfg)
+    seen = venv.reset()
+    assert seen.shape == (2, size + 2) and venv.action_space.low.tolist() == [-1.0, -1.0]
+    for step in range(6):  # across an episode's end
+        np.testing.assert_array_equal(seen[:, size:], pid(seen[:, :size]))
+        seen, _, done, infos = venv.step(np.zeros((2, 2), np.float32))
+        if done.any():
+            assert done.all() and step == 3
+            last = np.stack([info["terminal_observation"] for info in infos])
+            np.testing.assert_array_equal(last[:, size:], pid(last[:, :size]))
+            pid.reset(2, cfg)  # the next episode's baseline starts afresh
+
+    run = tmp_path / "run"
+    train.main(
+        TINY
+        + ["--env", "stimulation", "--residual", "stim-recruitment-pid", "--total_timesteps", "256", "--out", str(run)]
+    )
+    learned = evaluate.Learned(run)
+    assert learned.name == "stim-residual-ppo"
+    monkeypatch.setattr(
+        learned.model, "predict", lambda obs, state=None, **kw: (np.zeros((len(obs), 2), np.float32), state)
+    )
+    rows = evaluate.evaluate_stimulation(
+        [learned, baselines.StimRecruitmentPID()],
+        seeds=(7,),
+        episodes=2,
+        out=tmp_path,
+        displacements=(0.0,),
+        backend="eager",
+        episode_steps=40,
+    )
+    rmse = {(c, p): r for _, c, _, _, p, r, _ in rows}
+    for period in ("episode", "first half", "second half"):
+        assert abs(rmse[("stim-residual-ppo", period)] - rmse[("stim-recruitment-pid", period)]) < 1e-3
+
+
 @pytest.mark.slow  # trains
 def test_a_recurrent_policy_trains_resumes_and_is_evaluated_with_its_memory(tmp_path):
     run = tmp_path / "run"
@@ -448,6 +497,9 @@ def test_resume_refuses_conflicting_flags_and_new_runs_refuse_an_old_folder(tmp_
         ("--model", "hill"),
         ("--physics_backend", "jax"),
         ("--algo", "dqn"),
+        ("--residual", "stim-mpc"),
+        ("--residual", "stim-pid"),  # a stimulation baseline, on the force task
+        ("--residual_scale", "0"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, flag, value, capsys):
