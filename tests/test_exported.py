@@ -223,6 +223,26 @@ def test_what_shapes_the_code_compiles_anew(cache, monkeypatch):
     assert len(packages(cache)) == 5 and old not in packages(cache) and not old.with_suffix(".json").exists()
 
 
+def test_a_keys_last_loaded_packages_are_kept_and_the_others_removed(tmp_path):
+    """Of one key's packages (each of other traced source) the VARIANTS last loaded stay; in the root,
+    where packages were kept before key folders, only age removes one."""
+    root, now = tmp_path / "aoti", time.time()
+    key = root / "k"
+    key.mkdir(parents=True)
+    for k in range(exported.VARIANTS + 2):
+        for suffix in (".pt2", ".json"):
+            (key / f"v{k}{suffix}").write_text("")
+        os.utime(key / f"v{k}.pt2", (now - k, now - k))  # v0 loaded last
+    for name, age in (("flat", 0), ("stale", exported.KEEP_DAYS + 1)):
+        (root / f"{name}.pt2").write_text("")
+        os.utime(root / f"{name}.pt2", (now - age * 86400, now - age * 86400))
+    exported._prune(root)
+    assert sorted(p.name for p in key.iterdir()) == sorted(
+        f"v{k}{suffix}" for k in range(exported.VARIANTS) for suffix in (".pt2", ".json")
+    )
+    assert [p.name for p in root.glob("*.pt2")] == ["flat.pt2"]
+
+
 TRACED = """
 import torch
 import unused  # noqa: F401 - imported, not run by the export
