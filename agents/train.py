@@ -45,6 +45,7 @@ from gymnasium import spaces
 from tqdm import tqdm
 
 import aflc_gym
+from aflc_gym.drives import DRIVES
 from aflc_gym.envs.force_tracking import VECTOR_ENVS
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
@@ -99,7 +100,11 @@ class Args:
         "a feedback baseline the policy corrects (one of RESIDUAL_BASES: pid, feedforward-pi, stim-pid, "
         "stim-recruitment-pid, stim-feedforward-pi), with its tuned gains; empty: the policy acts alone",
     )
-    residual_scale: float = arg(0.25, "with --residual: the largest correction of each action, of its range [0, 1]")
+    residual_scale: tuple = arg(
+        (0.25,),
+        "with --residual: the largest correction of each action, of its range [0, 1]: one value for every action, "
+        "or one per action (stimulation: rate, recruitment); 0 sends the baseline's",
+    )
     # SAC
     buffer_size: int = arg(300_000, "SAC: replay buffer size, transitions")
     sac_batch_size: int = arg(1024, "SAC: minibatch size")
@@ -128,7 +133,7 @@ def _parser() -> argparse.ArgumentParser:
             ap.add_argument(
                 f"--{f.name}",
                 nargs="+",
-                type=float if f.name.endswith("_mm") else int,
+                type=float if f.name.endswith(("_mm", "_scale")) else int,
                 default=argparse.SUPPRESS,
                 help=help_,
             )
@@ -216,8 +221,13 @@ def parse(argv=None) -> Args:
             problems.append(f"--residual must be one of {', '.join(RESIDUAL_BASES)} or empty, got {args.residual!r}")
         elif task_of != args.env:
             problems.append(f"--residual {args.residual} controls the {task_of} task, not --env {args.env}")
-    if not (math.isfinite(args.residual_scale) and 0 < args.residual_scale <= 1):
-        problems.append(f"--residual_scale must be in (0, 1], got {args.residual_scale}")
+    actions = len(DRIVES[VECTOR_ENVS[args.env].config_class.drive_name].action_names) if args.env in VECTOR_ENVS else 1
+    scale = args.residual_scale
+    if len(scale) not in {1, actions} or not all(math.isfinite(v) and 0 <= v <= 1 for v in scale) or not any(scale):
+        problems.append(
+            f"--residual_scale needs {'1 or ' if actions > 1 else ''}{actions} value{'s' if actions > 1 else ''} "
+            f"in [0, 1], not all 0, got {' '.join(map(str, scale))}"
+        )
     if not args.net_arch or min(args.net_arch) < 1:
         problems.append(f"--net_arch needs positive layer sizes, got {' '.join(map(str, args.net_arch))}")
     if args.env not in VECTOR_ENVS:
@@ -265,10 +275,10 @@ RESIDUAL_BASES = {
 }
 
 
-def corrected(base: np.ndarray, correction: np.ndarray, scale: float) -> np.ndarray:
+def corrected(base: np.ndarray, correction: np.ndarray, scale) -> np.ndarray:
     """The action sent: the baseline's, moved by the policy's ``correction``
-    (clipped to [-1, 1]) times ``scale``, within the task's [0, 1]."""
-    return np.clip(base + scale * np.clip(correction, -1.0, 1.0), 0.0, 1.0).astype(np.float32)
+    (clipped to [-1, 1]) times ``scale`` (one per action, or one for all), within the task's [0, 1]."""
+    return np.clip(base + np.asarray(scale) * np.clip(correction, -1.0, 1.0), 0.0, 1.0).astype(np.float32)
 
 
 class Residual(VecEnvWrapper):
@@ -277,7 +287,7 @@ class Residual(VecEnvWrapper):
     and acts in [-1, 1] (:func:`corrected`). A correction of zero sends the
     baseline's own action, so training starts from the baseline's control."""
 
-    def __init__(self, venv, base, scale: float, config):
+    def __init__(self, venv, base, scale, config):
         self.base, self.scale, self.config = base, scale, config
         inner, k = venv.observation_space, venv.action_space.shape[0]
         seen = spaces.Box(

@@ -328,7 +328,7 @@ def test_a_residual_policy_sees_its_baseline_and_correcting_nothing_is_that_base
     venv = train.Residual(
         aflc_gym.make_sb3_vec_env(2, task="stimulation", episode_steps=4, backend="eager"),
         baselines.StimRecruitmentPID(),
-        0.25,
+        (0.0, 0.25),
         cfg,
     )
     pid = baselines.StimRecruitmentPID()
@@ -337,6 +337,8 @@ def test_a_residual_policy_sees_its_baseline_and_correcting_nothing_is_that_base
     assert seen.shape == (2, size + 2) and venv.action_space.low.tolist() == [-1.0, -1.0]
     for step in range(6):  # across an episode's end
         np.testing.assert_array_equal(seen[:, size:], pid(seen[:, :size]))
+        sent = train.corrected(seen[:, size:], np.ones((2, 2), np.float32), (0.0, 0.25))
+        assert np.array_equal(sent[:, 0], seen[:, size]) and np.all(sent[:, 1] >= seen[:, size + 1])  # rate as is
         seen, _, done, infos = venv.step(np.zeros((2, 2), np.float32))
         if done.any():
             assert done.all() and step == 3
@@ -500,12 +502,13 @@ def test_resume_refuses_conflicting_flags_and_new_runs_refuse_an_old_folder(tmp_
         ("--residual", "stim-mpc"),
         ("--residual", "stim-pid"),  # a stimulation baseline, on the force task
         ("--residual_scale", "0"),
+        ("--residual_scale", "0.1 0.2"),  # the force task has one action
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, flag, value, capsys):
     out = tmp_path / "run"
     with pytest.raises(SystemExit):
-        train.main(["--out", str(out), flag, value])
+        train.main(["--out", str(out), flag, *value.split()])
     assert flag in capsys.readouterr().err
     assert not out.exists()
 
