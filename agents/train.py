@@ -4,7 +4,8 @@
     python agents/train.py --env stimulation --out runs/stim   # PPO on StimulationTracking-v0
     python agents/train.py --algo sac --out runs/sac
     python agents/train.py --env stimulation --algo recurrent-ppo --out runs/stim-lstm   # an LSTM policy (sb3-contrib)
-    python agents/train.py --env stimulation --residual stim-recruitment-pid --out runs/stim-residual  # corrects a PID
+    python agents/train.py --env stimulation --residual stim-recruitment-pid --residual_scale 0 0.25 \
+        --out runs/stim-residual   # corrects the PID's recruitment, at its rate
     python agents/train.py --out runs/ppo --resume   # continue an interrupted run
 
 Every hyperparameter is a field of ``Args`` and a flag of the same name
@@ -14,8 +15,9 @@ in the logs); with ``--frame_stack K`` the policy sees the last K observations
 (SB3's ``VecFrameStack``, under the normaliser). With ``--residual NAME`` the
 policy corrects a feedback baseline of ``agents/baselines.py`` (``Residual``):
 it sees the baseline's action after the observation, and its own action, in
-[-1, 1], moves the baseline's by at most ``--residual_scale``. Every ``checkpoint_every`` steps, on Ctrl-C and at the end, the
-model (weights, optimiser, step count), the normaliser and, for SAC, the
+[-1, 1], moves the baseline's by at most ``--residual_scale`` (per action; 0
+keeps the baseline's). Every ``checkpoint_every`` steps, on Ctrl-C and at the
+end, the model (weights, optimiser, step count), the normaliser and, for SAC, the
 replay buffer are written atomically (temporary file, then rename) under
 ``--out``; the checkpoint before it is kept in ``OUT/previous``.
 ``--resume`` continues the run in ``--out`` with the arguments recorded in
