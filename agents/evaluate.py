@@ -64,7 +64,7 @@ import train
 
 CHECKPOINTS = [
     Path(__file__).resolve().parent / "checkpoints" / name
-    for name in ("ppo", "sac", "stim-ppo", "stim-ppo-stack4", "stim-recurrent-ppo")
+    for name in ("ppo", "sac", "stim-ppo", "stim-ppo-stack4", "stim-recurrent-ppo", "stim-residual-ppo")
 ]
 SEEDS = (101, 102)
 DISPLACEMENTS = (0.0, 1.0, 8.0)

@@ -660,6 +660,7 @@ def test_every_shipped_checkpoint_loads_and_acts_on_its_task():
         "stim-ppo",
         "stim-ppo-stack4",
         "stim-recurrent-ppo",
+        "stim-residual-ppo",
     ]
 
 
