@@ -315,8 +315,8 @@ class Residual(VecEnvWrapper):
         ended = np.flatnonzero(done)
         if len(ended):
             # The value bootstraps from an ended episode's last observation, which
-            # the policy sees with the baseline's action there: that of a copy,
-            # so that the baseline's own state runs on to the next episode's.
+            # the policy sees with the baseline's action there: a copy's, so that
+            # the baseline itself steps once per step (_seen calls it below).
             last = obs.copy()
             last[ended] = [infos[i]["terminal_observation"] for i in ended]
             at_end = copy.deepcopy(self.base)(last)
