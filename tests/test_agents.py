@@ -269,20 +269,21 @@ def test_evaluate_on_a_tiny_suite(tmp_path):
     assert "| pid |" in evaluate.table(rows)
 
 
+def tiny_stimulation_suite(controllers, out):
+    """The stimulation suite's rows on one seed, two episodes of 40 steps, the MT length held still."""
+    return evaluate.evaluate_stimulation(
+        controllers, seeds=(7,), episodes=2, out=out, displacements=(0.0,), backend="eager", episode_steps=40
+    )
+
+
 @pytest.mark.slow  # trains or evaluates
 def test_stimulation_training_and_evaluation_on_a_tiny_suite(tmp_path):
     run = tmp_path / "run"
     train.main(TINY + ["--env", "stimulation", "--total_timesteps", "256", "--out", str(run)])
     learned = evaluate.Learned(run)
     assert learned.env == "stimulation" and learned.name == "stim-ppo"
-    rows = evaluate.evaluate_stimulation(
-        [learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0), baselines.StimOracleMPC()],
-        seeds=(7,),
-        episodes=2,
-        out=tmp_path,
-        displacements=(0.0,),
-        backend="eager",
-        episode_steps=40,
+    rows = tiny_stimulation_suite(
+        [learned, baselines.StimPID(), baselines.StimConstant(0.0, 0.0), baselines.StimOracleMPC()], tmp_path
     )
     periods = [(c, period) for _, c, _, _, period, *_ in rows]
     assert periods == [
@@ -356,15 +357,7 @@ def test_a_residual_policy_sees_its_baseline_and_correcting_nothing_is_that_base
     monkeypatch.setattr(
         learned.model, "predict", lambda obs, state=None, **kw: (np.zeros((len(obs), 2), np.float32), state)
     )
-    rows = evaluate.evaluate_stimulation(
-        [learned, baselines.StimRecruitmentPID()],
-        seeds=(7,),
-        episodes=2,
-        out=tmp_path,
-        displacements=(0.0,),
-        backend="eager",
-        episode_steps=40,
-    )
+    rows = tiny_stimulation_suite([learned, baselines.StimRecruitmentPID()], tmp_path)
     rmse = {(c, p): r for _, c, _, _, p, r, _ in rows}
     for period in ("episode", "first half", "second half"):
         assert abs(rmse[("stim-residual-ppo", period)] - rmse[("stim-recruitment-pid", period)]) < 1e-3
