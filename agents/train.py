@@ -58,6 +58,19 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecFrameStack, VecMo
 import baselines
 
 
+#: The feedback baselines a policy may correct (``--residual``), by name: each restarts per episode.
+RESIDUAL_BASES = {
+    c.name: c
+    for c in (
+        baselines.PID,
+        baselines.FeedforwardPI,
+        baselines.StimPID,
+        baselines.StimRecruitmentPID,
+        baselines.StimFeedforwardPI,
+    )
+}
+
+
 def arg(default, help: str):  # noqa: A002 - argparse's word
     return field(default=default, metadata={"help": help})
 
@@ -99,8 +112,8 @@ class Args:
     lstm_hidden_size: int = arg(64, "recurrent-ppo: LSTM units (its policy and value networks each have one)")
     residual: str = arg(
         "",
-        "a feedback baseline the policy corrects (one of RESIDUAL_BASES: pid, feedforward-pi, stim-pid, "
-        "stim-recruitment-pid, stim-feedforward-pi), with its tuned gains; empty: the policy acts alone",
+        f"a feedback baseline the policy corrects ({', '.join(RESIDUAL_BASES)}), with its tuned gains; "
+        "empty: the policy acts alone",
     )
     residual_scale: tuple = arg(
         (0.25,),
@@ -262,19 +275,6 @@ def task_kwargs(args: Args) -> dict:
         "backend": args.physics_backend,
         **({"model": args.model} if args.model else {}),
     }
-
-
-#: The feedback baselines a policy may correct (``--residual``), by name: each restarts per episode.
-RESIDUAL_BASES = {
-    c.name: c
-    for c in (
-        baselines.PID,
-        baselines.FeedforwardPI,
-        baselines.StimPID,
-        baselines.StimRecruitmentPID,
-        baselines.StimFeedforwardPI,
-    )
-}
 
 
 def corrected(base: np.ndarray, correction: np.ndarray, scale) -> np.ndarray:
