@@ -348,8 +348,13 @@ def _prune(root: Path) -> None:
         loaded.sort(reverse=True)
         # The root holds the packages of before key folders: pruned by age only.
         keep = len(loaded) if folder == root else VARIANTS
-        for k, (mtime, package) in enumerate(loaded):
-            if k >= keep or mtime < old:
+        ranked = 0
+        for mtime, package in loaded:
+            # A temporary file (written_beside's) is another process's package being
+            # written: not one of the key's, and removed only by age (a crash's leftover).
+            temporary = package.name.startswith(".")
+            ranked += not temporary
+            if mtime < old or (ranked > keep and not temporary):
                 with contextlib.suppress(OSError):
                     package.with_suffix(".json").unlink(missing_ok=True)
                     package.unlink()

@@ -233,12 +233,18 @@ def test_a_keys_last_loaded_packages_are_kept_and_the_others_removed(tmp_path):
         for suffix in (".pt2", ".json"):
             (key / f"v{k}{suffix}").write_text("")
         os.utime(key / f"v{k}.pt2", (now - k, now - k))  # v0 loaded last
+    # Other processes' packages being written (written_beside's temporary names), one
+    # begun before every package was loaded, and a crash's leftover.
+    for name, age in ((".writing", 0), (".begun", 10), (".left", 86400 * (exported.KEEP_DAYS + 1))):
+        (key / f"{name}.pt2").write_text("")
+        os.utime(key / f"{name}.pt2", (now - age, now - age))
     for name, age in (("flat", 0), ("stale", exported.KEEP_DAYS + 1)):
         (root / f"{name}.pt2").write_text("")
         os.utime(root / f"{name}.pt2", (now - age * 86400, now - age * 86400))
     exported._prune(root)
     assert sorted(p.name for p in key.iterdir()) == sorted(
-        f"v{k}{suffix}" for k in range(exported.VARIANTS) for suffix in (".pt2", ".json")
+        [f"v{k}{suffix}" for k in range(exported.VARIANTS) for suffix in (".pt2", ".json")]
+        + [".writing.pt2", ".begun.pt2"]
     )
     assert [p.name for p in root.glob("*.pt2")] == ["flat.pt2"]
 
