@@ -16,8 +16,15 @@ dozen per step. Where each operation costs its overhead and not its
 arithmetic (small batches on a CPU), a trial runs about an order of
 magnitude faster than step by step (``aflc-gym speed`` measures both).
 
-It solves the same equations as :func:`~aflc_gym.models.muscle_step`, to a
-tighter tolerance (``TOLERANCE``). Each muscle has its own front: the first
+It solves the same equations as :func:`~aflc_gym.models.muscle_step`, to
+its tolerance or a tighter one (``TOLERANCE``, ``STEP``). Each window is
+first solved by Newton on its whole system, every row free
+(:func:`_plain_newton`): a smooth window, and a control step of the force
+task's env even under random excitation, converge so in two to four
+iterations of a few dozen operations each. Where that stalls (an
+iteration leaves both the worst unsolved residual and the number of
+unsolved rows no smaller), fronts solve the window from where it stopped.
+Each muscle has its own front: the first
 row of the window it has not solved. Rows before a muscle's front are
 fixed; the window moves on past the rows every muscle has solved. With
 the rows before it fixed, a front row's residual is an increasing function
@@ -53,16 +60,21 @@ WINDOW_ELEMENTS = 2048
 #: grows with the square of its steps.
 WINDOW_STEPS = (16, 64)
 #: A row is solved once its residual (units of f_o) is below this, per
-#: dtype; one more Newton update then leaves ~10 × its square (the steps of
-#: :func:`~aflc_gym.models.muscle_step` stop at 1e-3 before their last
-#: update). In float64 a trial is smooth in its parameters to ~1e-14, as a
+#: dtype, and its Newton update below ``STEP``; it then takes that update.
+#: In float32, muscle_step's NEWTON_TOLERANCE: Newton's error after the
+#: update is ~C δ² with C ≈ 500-700 / l_opt here (f_V's curvature times
+#: BDF2's 3 / (2 dt v_max)), ~5e-8 l_opt at δ = 1e-5, float32's resolution
+#: of a fiber length near l_opt (from 1e-4 and 1e-6, a random-excitation
+#: trial's forces moved by under 1e-7 f_o RMS against float64's, ~3e-6 f_o
+#: away, and the force env's control steps took a third of an iteration
+#: fewer). In float64 a trial is smooth in its parameters to ~1e-14, as a
 #: fit's finite differences need: at the float32 tolerance a fit's cost
 #: wandered at ~1e-8 and took 3x the iterations.
-TOLERANCE = {torch.float32: 1e-4, torch.float64: 1e-8}
-#: ... and once that update moves its fiber length by at most this (units of
-#: l_opt): where the residual hardly depends on it (undamped, inactive),
-#: a small residual is not yet a small error.
-STEP = {torch.float32: 1e-6, torch.float64: 1e-10}
+TOLERANCE = {torch.float32: 1e-3, torch.float64: 1e-8}
+#: ... the update's bound (units of l_opt): where the residual hardly
+#: depends on the fiber length (undamped, inactive), a small residual is
+#: not yet a small error.
+STEP = {torch.float32: 1e-5, torch.float64: 1e-10}
 #: Newton stalls on a front row where an iteration leaves its residual
 #: above SLOWER times the least it had, or after TRIES iterations on it.
 SLOWER = 0.5
@@ -167,6 +179,62 @@ def _window_step(
     )
 
 
+def _plain_newton(start, last, d, mt_length, activation, dt, m, model, coeffs, tolerance, step):
+    """Newton on the window's whole system from the increments ``d`` (W, N),
+    every row free: the increments it reached and, where it solved every
+    row, their tendon forces and normalised fiber lengths (each (W, N)),
+    else None: where an iteration leaves both the worst unsolved residual
+    and the number of unsolved rows no smaller (a stall, a NaN, a long
+    window far from its solution), or after TRIES iterations. A smooth
+    window is solved in a few iterations of a few dozen operations each,
+    without the fronts and brackets that :func:`windowed_trial` keeps."""
+    best = fewest = float("inf")
+    for _ in range(TRIES):
+        p = _window_step(start, last, d, mt_length, activation, dt, m, model, coeffs)
+        e = p.evaluate(d)
+        delta = _solve(e.through_velocity / e.dr, -e.r / e.dr)
+        moved = torch.cumsum(delta, 0)
+        updated = p.ln + d + moved
+        good = (e.r.abs() <= tolerance) & (delta.abs() <= step) & (updated >= m.min_norm_fiber_length) & (d > p.low)
+        # One synchronisation per iteration; worst is negative where every row is solved.
+        worst, unsolved = torch.stack([torch.where(good, -1.0, e.r.abs()).amax(), (~good).sum().to(e.r.dtype)]).tolist()
+        if worst < 0.0:
+            return d + delta, (torch.addcmul(e.tendon_force, e.tendon_slope, moved).clamp_min(0.0), updated)
+        if not (worst <= tolerance or worst < best or unsolved < fewest):
+            break
+        best, fewest = min(best, worst), min(fewest, unsolved)
+        d = torch.maximum(d + delta, p.low)
+    return d, None
+
+
+def _front_state(d: torch.Tensor, width: int):
+    """The state of :func:`windowed_trial`'s fronts at a window's start, for its
+    increments ``d`` (W, N): the window's row and muscle indices; the tendon force and
+    fiber length of the rows solved; each muscle's front (its first row not solved),
+    the least residual its front row had, whether it stalled there; each front
+    row's bracket (kept only from the first stall on: a smooth trial has none),
+    whether any is kept, and the last iterate on it (increment, residual and whether
+    there was one), which seeds the bracket at a stall; the iterations since the front moved."""
+    n = d.shape[1]
+    best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
+    stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
+    return (
+        torch.arange(width, device=d.device)[:, None],
+        torch.arange(n, device=d.device),
+        torch.zeros_like(d),
+        torch.zeros_like(d),
+        torch.zeros(n, dtype=torch.long, device=d.device),
+        best,
+        stalled,
+        _Bracket.empty(best),
+        False,
+        best,
+        best,
+        torch.zeros_like(stalled),
+        torch.zeros(n, dtype=torch.long, device=d.device),
+    )
+
+
 def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentiable: bool, per_step=None):
     """An elastic-tendon trial (``inputs``: MT length and activation, (T, N))
     from ``state``: the tendon force (N), and the normalised fiber length
@@ -179,124 +247,139 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
     start, last = state.fiber_length / lopt, state.fiber_length_step / lopt
     width = min(steps, max(WINDOW_STEPS[0], min(WINDOW_STEPS[1], WINDOW_ELEMENTS // n)))
     tolerance, step = TOLERANCE[mt_length.dtype], STEP[mt_length.dtype]
-    rows = torch.arange(width, device=mt_length.device)[:, None]
-    columns = torch.arange(n, device=mt_length.device)
     forces, increments, lengths, at = [], [], [], 0
     with torch.no_grad():
         d = last.detach().expand(width, n).clone()
-        force, length = torch.zeros_like(d), torch.zeros_like(d)  # of the rows solved
-        front = torch.zeros(n, dtype=torch.long, device=d.device)  # per muscle, in rows of the window
-        best = torch.full((n,), torch.inf, dtype=d.dtype, device=d.device)
-        stalled = torch.zeros(n, dtype=torch.bool, device=d.device)
-        # Each front row's bracket, kept only from the first stall on (a smooth trial has
-        # none), and the last iterate on it, which seeds the bracket at a stall.
-        bracket, bracketing = _Bracket.empty(best), False
-        last_d, last_r, last_ok = best, best, torch.zeros_like(stalled)
-        tries = torch.zeros(n, dtype=torch.long, device=d.device)  # iterations since the front moved
-    while at < steps:
+    formed = True  # a window has just formed
+    fronts = False  # their state is made where a window first needs it, dropped where a window is solved
+    while True:
         end = at + d.shape[0]
-        with torch.no_grad():
-            here = rows[: d.shape[0]]
-            p = _window_step(
-                start.detach(),
-                last.detach(),
-                d,
-                mt_length[at:end],
-                activation[at:end],
-                dt,
-                m,
-                model,
-                _at_steps(coeffs, per_step, slice(at, end)),
-            )
-            e = p.evaluate(d)
-            fixed = here < front
-            # One Newton update of every row not fixed before: the last of the rows
-            # solved now, which squares their residuals, and the next of the others.
-            delta = _solve(torch.where(fixed, 0.0, e.through_velocity / e.dr), torch.where(fixed, 0.0, -e.r / e.dr))
-            moved = torch.cumsum(delta, 0)  # each row's fiber length moves by every update up to it
-            updated = p.ln + d + moved
-            # Solved: a small residual and update, the fiber above its minimum length after it (NaN is not).
-            good = (e.r.abs() <= tolerance) & (delta.abs() <= step) & (updated >= m.min_norm_fiber_length) & (d > p.low)
-            open_ = ~good & ~fixed
-            solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])
-            newly = (here < solved) & ~fixed
-            going = solved < d.shape[0]
-            guess = torch.where(fixed, d, torch.where(newly, d + delta, torch.maximum(d + delta, p.low)))
-            force = torch.where(newly, torch.addcmul(e.tendon_force, e.tendon_slope, moved).clamp_min(0.0), force)
-            length = torch.where(newly, updated, length)
-            alone = going
-            if bool(going.any()):
-                # Newton on each muscle's front row: progress, or a stall.
-                at_front = solved.clamp(max=d.shape[0] - 1)
-                front_r, front_d = e.r[at_front, columns], d[at_front, columns]
-                size = front_r.abs()
-                # A muscle whose window is solved waits for the others: its next front row,
-                # once the window moves on, starts afresh.
-                fresh = (solved > front) | ~going
-                best = torch.where(fresh, torch.inf, best)
-                stalled &= ~fresh
-                tries = torch.where(fresh, 0, tries + 1)
-                # A residual already below the tolerance is progress: one more update solves it.
-                progress = ((size <= tolerance) | (size <= SLOWER * best)) & (tries < TRIES)
-                stalling = going & ~progress
-                if not bracketing and bool(stalling.any()):
-                    # Newton cycling across f_V's knee has crossed the root: its last iterate
-                    # on the row, where it was one, is on the other side.
-                    bracket, bracketing = _Bracket.empty(best).narrowed(last_d, last_r, last_ok & ~fresh), True
-                if bracketing:
-                    # With the rows before it fixed, the front row's residual increases with its
-                    # own increment: each iteration on it narrows its bracket (not where the
-                    # front has just moved: its rows before were still moving).
-                    bracket = bracket.reset(fresh).narrowed(front_d, front_r, ~fresh)
-                    # Where Newton stalls in a closed bracket, false position takes the row.
-                    false_position = stalling & bracket.closed() & (tries < TRIES)
-                    stalling = stalling & ~false_position
-                last_d, last_r, last_ok = front_d, front_r, ~fresh
-                again = stalling & ~stalled  # from the step before, as muscle_step starts
-                alone = stalling & stalled
-                previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())
-                # The rows after it were moved by Newton's steps on it: they start again too.
-                guess = torch.where(again & (here >= at_front), previous, guess)
-                best = torch.where(going & progress, size, best)
-                if bracketing and bool(false_position.any()):
-                    guess = torch.where(false_position & (here > at_front), previous, guess)
-                    guess = torch.where(false_position & (here == at_front), bracket.false_position(), guess)
-                    best = torch.where(false_position, torch.minimum(size, best), best)
-                stalled = (stalled | again) & ~progress
-            d = guess
-        if bool(alone.any()):
-            # Newton cycles on these muscles' front rows: muscle_step solves each alone.
-            index = alone.nonzero()[:, 0]
-            row = solved[index]
-            pick = lambda t: _select(t, alone)  # noqa: E731
-            before = torch.cumsum(torch.cat([torch.zeros_like(d[:1]), d]), 0)[row, index]
-            prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
+        window = (mt_length[at:end], activation[at:end], dt, m, model, _at_steps(coeffs, per_step, slice(at, end)))
+        plain = None
+        if formed:
+            # Each window is first tried as a smooth one, all rows at once; where that
+            # stalls, the fronts go on from where it stopped.
+            formed = False
             with torch.no_grad():
-                sub_m, sub_coeffs = _subset(m, coeffs, pick)
-                sub_coeffs = _at_steps(sub_coeffs, per_step, (at + row, index))
-                new, out = muscle_step(
-                    MuscleState(
-                        (pick(start) + before) * sub_m.optimal_fiber_length, prior * sub_m.optimal_fiber_length
-                    ),
-                    mt_length[at + row, index],
-                    None,
-                    activation[at + row, index],
-                    dt,
-                    sub_m,
-                    model,
-                    sub_coeffs,
+                d, plain = _plain_newton(start.detach(), last.detach(), d, *window, tolerance, step)
+        if plain is not None:
+            force, length = plain
+            k = d.shape[0]
+        else:
+            if not fronts:
+                (
+                    rows,
+                    columns,
+                    force,
+                    length,
+                    front,
+                    best,
+                    stalled,
+                    bracket,
+                    bracketing,
+                    last_d,
+                    last_r,
+                    last_ok,
+                    tries,
+                ) = _front_state(d, width)
+                fronts = True
+            with torch.no_grad():
+                here = rows[: d.shape[0]]
+                p = _window_step(start.detach(), last.detach(), d, *window)
+                e = p.evaluate(d)
+                fixed = here < front
+                # One Newton update of every row not fixed before: the last of the rows
+                # solved now, which squares their residuals, and the next of the others.
+                delta = _solve(torch.where(fixed, 0.0, e.through_velocity / e.dr), torch.where(fixed, 0.0, -e.r / e.dr))
+                moved = torch.cumsum(delta, 0)  # each row's fiber length moves by every update up to it
+                updated = p.ln + d + moved
+                # Solved: a small residual and update, the fiber above its minimum length after it (NaN is not).
+                good = (
+                    (e.r.abs() <= tolerance)
+                    & (delta.abs() <= step)
+                    & (updated >= m.min_norm_fiber_length)
+                    & (d > p.low)
                 )
-                d[row, index] = new.fiber_length_step / sub_m.optimal_fiber_length
-                force[row, index] = out.force / sub_m.max_isometric_force
-                length[row, index] = new.fiber_length / sub_m.optimal_fiber_length
-                solved[index] += 1
-                stalled[index] = False
-                best[index] = torch.inf
-                tries[index] = 0
-        front = solved
-        k = int(front.min())
-        if not k:
-            continue
+                open_ = ~good & ~fixed
+                solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])
+                newly = (here < solved) & ~fixed
+                going = solved < d.shape[0]
+                guess = torch.where(fixed, d, torch.where(newly, d + delta, torch.maximum(d + delta, p.low)))
+                force = torch.where(newly, torch.addcmul(e.tendon_force, e.tendon_slope, moved).clamp_min(0.0), force)
+                length = torch.where(newly, updated, length)
+                alone = going
+                if bool(going.any()):
+                    # Newton on each muscle's front row: progress, or a stall.
+                    at_front = solved.clamp(max=d.shape[0] - 1)
+                    front_r, front_d = e.r[at_front, columns], d[at_front, columns]
+                    size = front_r.abs()
+                    # A muscle whose window is solved waits for the others: its next front row,
+                    # once the window moves on, starts afresh.
+                    fresh = (solved > front) | ~going
+                    best = torch.where(fresh, torch.inf, best)
+                    stalled &= ~fresh
+                    tries = torch.where(fresh, 0, tries + 1)
+                    # A residual already below the tolerance is progress: one more update solves it.
+                    progress = ((size <= tolerance) | (size <= SLOWER * best)) & (tries < TRIES)
+                    stalling = going & ~progress
+                    if not bracketing and bool(stalling.any()):
+                        # Newton cycling across f_V's knee has crossed the root: its last iterate
+                        # on the row, where it was one, is on the other side.
+                        bracket, bracketing = _Bracket.empty(best).narrowed(last_d, last_r, last_ok & ~fresh), True
+                    if bracketing:
+                        # With the rows before it fixed, the front row's residual increases with its
+                        # own increment: each iteration on it narrows its bracket (not where the
+                        # front has just moved: its rows before were still moving).
+                        bracket = bracket.reset(fresh).narrowed(front_d, front_r, ~fresh)
+                        # Where Newton stalls in a closed bracket, false position takes the row.
+                        false_position = stalling & bracket.closed() & (tries < TRIES)
+                        stalling = stalling & ~false_position
+                    last_d, last_r, last_ok = front_d, front_r, ~fresh
+                    again = stalling & ~stalled  # from the step before, as muscle_step starts
+                    alone = stalling & stalled
+                    previous = torch.where(at_front > 0, guess[(at_front - 1).clamp(min=0), columns], last.detach())
+                    # The rows after it were moved by Newton's steps on it: they start again too.
+                    guess = torch.where(again & (here >= at_front), previous, guess)
+                    best = torch.where(going & progress, size, best)
+                    if bracketing and bool(false_position.any()):
+                        guess = torch.where(false_position & (here > at_front), previous, guess)
+                        guess = torch.where(false_position & (here == at_front), bracket.false_position(), guess)
+                        best = torch.where(false_position, torch.minimum(size, best), best)
+                    stalled = (stalled | again) & ~progress
+                d = guess
+            if bool(alone.any()):
+                # Newton cycles on these muscles' front rows: muscle_step solves each alone.
+                index = alone.nonzero()[:, 0]
+                row = solved[index]
+                pick = lambda t: _select(t, alone)  # noqa: E731
+                before = torch.cumsum(torch.cat([torch.zeros_like(d[:1]), d]), 0)[row, index]
+                prior = torch.where(row > 0, d[(row - 1).clamp(min=0), index], pick(last))
+                with torch.no_grad():
+                    sub_m, sub_coeffs = _subset(m, coeffs, pick)
+                    sub_coeffs = _at_steps(sub_coeffs, per_step, (at + row, index))
+                    new, out = muscle_step(
+                        MuscleState(
+                            (pick(start) + before) * sub_m.optimal_fiber_length, prior * sub_m.optimal_fiber_length
+                        ),
+                        mt_length[at + row, index],
+                        None,
+                        activation[at + row, index],
+                        dt,
+                        sub_m,
+                        model,
+                        sub_coeffs,
+                    )
+                    d[row, index] = new.fiber_length_step / sub_m.optimal_fiber_length
+                    force[row, index] = out.force / sub_m.max_isometric_force
+                    length[row, index] = new.fiber_length / sub_m.optimal_fiber_length
+                    solved[index] += 1
+                    stalled[index] = False
+                    best[index] = torch.inf
+                    tries[index] = 0
+            front = solved
+            k = int(front.min())
+            if not k:
+                continue
         # The fiber lengths as the window formed them, on which its rows kept
         # the minimum length (a sum over the whole trial would round apart).
         done, done_force, done_length = d[:k], force[:k], length[:k]
@@ -318,19 +401,18 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
         increments.append(done)
         lengths.append(done_length)
         start, last, at = done_length[-1], done[-1], at + k
+        if at == steps:
+            break
         with torch.no_grad():
-            room = min(width, steps - at) - (d.shape[0] - k)
-            d = (
-                torch.cat([d[k:], d[-1:].expand(max(room, 0), n)])
-                if d.shape[0] > k
-                else last.detach().expand(room, n).clone()
-            )
-            force, length = (
-                torch.cat([x[k:], torch.zeros_like(d[: max(room, 0)])]) if x.shape[0] > k else torch.zeros_like(d)
-                for x in (force, length)
-            )
-            front = front - k
-            bracketing = bracketing and bracket.open_anywhere()
+            if k == d.shape[0]:
+                d, fronts = last.detach().expand(min(width, steps - at), n).clone(), False
+            else:
+                room = min(width, steps - at) - (d.shape[0] - k)
+                d = torch.cat([d[k:], d[-1:].expand(max(room, 0), n)])
+                force, length = (torch.cat([x[k:], torch.zeros_like(d[: max(room, 0)])]) for x in (force, length))
+                front = front - k
+                bracketing = bracketing and bracket.open_anywhere()
+        formed = True
     return torch.cat(forces) * m.max_isometric_force, torch.cat(increments), torch.cat(lengths)
 
 

@@ -54,6 +54,37 @@ def test_windows_solve_the_same_steps_as_muscle_step(model, n, soleus, random_tr
         assert (a - b).abs().max().item() < 2e-5 * scale, field
 
 
+def test_a_window_is_first_solved_whole_and_where_that_stalls_by_fronts(soleus, random_trials, monkeypatch):
+    """Every window is first tried by Newton on its whole system: most of a
+    smooth trial's windows are solved so. Abrupt activations make it stall
+    on most windows, which the fronts then solve from where it stopped.
+    Either way each step is solved: the same trials solved by fronts alone
+    agree to the tolerance."""
+    outcomes, plain = [], solver._plain_newton
+
+    def counted(*args):
+        d, solved = plain(*args)
+        outcomes.append(solved is not None)
+        return d, solved
+
+    monkeypatch.setattr(solver, "_plain_newton", counted)
+    trials = {
+        "smooth": tuple(torch.tensor(x) for x in random_trials),
+        "abrupt": _abrupt(soleus, 1, steps=1000, seed=1),
+    }
+    whole = {}
+    for name, (lmt, act) in trials.items():
+        outcomes.clear()
+        whole[name] = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus).force
+        assert 0 < sum(outcomes) < len(outcomes)
+        if name == "smooth":
+            assert sum(outcomes) > len(outcomes) / 2
+    monkeypatch.setattr(solver, "_plain_newton", lambda start, last, d, *rest: (d, None))
+    for name, (lmt, act) in trials.items():
+        fronts = aflc_gym.simulate("millard", lmt, act, dt=DT, params=soleus).force
+        assert (whole[name] - fronts).abs().max().item() < 1e-6 * soleus.max_isometric_force, name
+
+
 def test_windows_hold_where_newton_stalls(soleus, monkeypatch):
     """Under abrupt activations Newton cycles across the knee of f_V on some
     front rows of the window: false position in the row's bracket takes
