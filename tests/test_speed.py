@@ -166,13 +166,14 @@ def test_env_speed_times_every_env_in_rounds_and_a_single_env_within_its_episode
         return env
 
     jobs = {
-        ("single", 1): (lambda n: counted(gym.make("aflc_gym/ForceTracking-v0"), "single"), False),
-        ("vector", 3): (lambda n: counted(ForceTrackingVectorEnv(n), "vector"), True),
+        ("single", 1): (lambda n: counted(gym.make("aflc_gym/ForceTracking-v0"), "single"), False, False),
+        ("random", 1): (lambda n: counted(gym.make("aflc_gym/ForceTracking-v0"), "random"), False, True),
+        ("vector", 3): (lambda n: counted(ForceTrackingVectorEnv(n), "vector"), True, False),
     }
     # A first timing and two rounds, of a whole episode each for the single
     # env: it is reset before each (it refuses a step past its episode).
     rates, first = env_speed._rates(jobs, 4, 2, steps_one=env_speed.EPISODE_STEPS)
-    assert steps == {"single": 3 * env_speed.EPISODE_STEPS, "vector": 3 * 4}
+    assert steps == {"single": 3 * env_speed.EPISODE_STEPS, "random": 3 * env_speed.EPISODE_STEPS, "vector": 3 * 4}
     assert set(rates) == set(first) == set(jobs)
     assert all(v > 0 for v in (*rates.values(), *first.values()))
     for flag in ("--steps", "--steps-one"):
@@ -214,7 +215,8 @@ def test_the_baselines_timing_process_takes_a_whole_episode_of_one_env():
     )
     assert run.returncode == 0, run.stderr[-2000:]
     rates = json.loads(run.stdout.strip().splitlines()[-1])
-    assert {"ready, s", "single env, gym.make", "native vector env, numpy, num_envs=2"} <= set(rates)
+    single = {"single env, gym.make", "single env, gym.make, random actions"}
+    assert {"ready, s", "native vector env, numpy, num_envs=2"} | single <= set(rates)
     assert all(v > 0 for v in rates.values())
 
 
@@ -229,6 +231,7 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     peer = {
         "env_id": env_speed.MYOSUITE_ENV,
         "rate": 2000.0,
+        "rate_random": 2500.0,
         "muscles": 6,
         "substeps": 10,
         "timestep_s": 0.002,
@@ -242,13 +245,15 @@ def test_myosuite_peer_runs_in_the_interpreter_it_is_given_and_is_printed_beside
     kept = {}
     env_speed._myosuite_peer(
         args,
-        {("single env, gym.make, compiled step", 1): 3000.0},
+        {("single env, gym.make, compiled step", 1): 3000.0, ("single env, gym.make, random actions", 1): 500.0},
         lambda section, text: (print(text), kept.setdefault(section, []).append(text)),
     )
     out = capsys.readouterr().out
     assert "\n".join(kept["peer"]) in out
     assert "2e+03 env-steps/s" in out and "6 MuJoCo muscle actuators" in out
-    assert "single env, gym.make, compiled step: 1.5x MyoSuite's env-steps/s" in out
+    assert "single env, gym.make, compiled step: 1.5x MyoSuite's env-steps/s (the same kind of actions)" in out
+    assert "random actions: 2.5e+03 env-steps/s" in out
+    assert "single env, gym.make, random actions: 0.2x MyoSuite's env-steps/s (the same kind of actions)" in out
     argv = (tmp_path / "argv").read_text().split()
     assert argv[0].endswith("myosuite_rate.py") and argv[1:] == [env_speed.MYOSUITE_ENV, "7", "2"]
     fake.write_text("#!/bin/sh\necho 'No module named myosuite' >&2\nexit 1\n")

@@ -10,7 +10,9 @@ for ``StimulationTracking-v0`` (8 muscle steps of 2.5 ms, with pulses,
 calcium per motor-unit bin and fatigue, per 20 ms control step) the single
 env and the native vector env, eager and compiled; and the force task with
 VEXAT as its plant (``model="vexat"``: one TR-BDF2 step per muscle step),
-the single env and the native vector env, eager. A compiled
+the single env and the native vector env, eager. The action is a
+constant 0.4, and in the rows marked ``random actions`` drawn anew every
+step, as a policy exploring sends them. A compiled
 step pays its compilation in the first timing, reported apart.
 
 A timing of one env (``num_envs=1``, and the MyoSuite peer) is
@@ -63,7 +65,10 @@ def _rates(jobs, steps, repeats, steps_one=None):
     """Env-steps per second (median of ``repeats`` timings of ``steps`` control
     steps, ``steps_one`` for one env if given) and seconds of the first such
     timing (compilation, for a compiled step), each keyed like ``jobs``:
-    ``{(name, num_envs): (make, torch_actions)}``.
+    ``{(name, num_envs): (make, torch_actions, random_actions)}``. The
+    action is a constant 0.4, or with ``random_actions`` drawn uniformly
+    in [0, 1] anew every step (drawn before the timing, the same in every
+    timing), as a policy exploring sends them.
 
     Every env is made first, then timed by :func:`aflc_gym.harness.speed.rounds`.
     Each is reset, untimed, before every timing: a single env must not step
@@ -71,12 +76,16 @@ def _rates(jobs, steps, repeats, steps_one=None):
     """
     runs, resets = {}, {}
     count = {n: steps_one if n == 1 and steps_one else steps for _, n in jobs}
-    for (name, n), (make, torch_actions) in jobs.items():
+    for (name, n), (make, torch_actions, random_actions) in jobs.items():
         env = make(n)
         resets[(name, n)] = (lambda env=env: env.reset(seed=0)) if not hasattr(env, "step_async") else env.reset
         shape = (n, env.action_space.shape[-1]) if hasattr(env, "num_envs") else env.action_space.shape
-        action = torch.full(shape, 0.4) if torch_actions else np.full(shape, 0.4, np.float32)
-        runs[(name, n)] = partial(_steps, env, action, count[n])
+        actions = (
+            np.random.default_rng(0).uniform(0.0, 1.0, (count[n], *shape)).astype(np.float32)
+            if random_actions
+            else np.full((count[n], *shape), 0.4, np.float32)
+        )
+        runs[(name, n)] = partial(_steps, env, torch.from_numpy(actions) if torch_actions else actions)
     first, seconds = rounds(runs, repeats, "env speed", before=resets)
     return {(name, n): n * count[n] / seconds[(name, n)] for name, n in jobs}, first
 
@@ -95,19 +104,21 @@ import aflc_gym
 assert aflc_gym.__file__.startswith(tree), aflc_gym.__file__
 from aflc_gym.envs import ForceTrackingVectorEnv, StimulationTrackingVectorEnv
 rates = {}
-def timed(key, env, n, steps):
+def timed(key, env, n, steps, random=False):
     env.reset(seed=0)
     shape = (n, env.action_space.shape[-1]) if n > 1 else env.action_space.shape
-    action = np.full(shape, 0.4, np.float32)
-    env.step(action)
+    actions = (np.random.default_rng(0).uniform(0.0, 1.0, (steps, *shape)) if random
+               else np.full((steps, *shape), 0.4)).astype(np.float32)
+    env.step(actions[0])
     if key == "single env, gym.make":
         rates["ready, s"] = time.perf_counter() - start
     env.reset(seed=0)  # the timed steps, up to a whole episode, after the untimed first
     t = time.perf_counter()
-    for _ in range(steps):
+    for action in actions:
         env.step(action)
     rates[key] = n * steps / (time.perf_counter() - t)
 timed("single env, gym.make", gym.make("aflc_gym/ForceTracking-v0"), 1, config["steps_one"])
+timed("single env, gym.make, random actions", gym.make("aflc_gym/ForceTracking-v0"), 1, config["steps_one"], True)
 timed("stimulation: single env, gym.make", gym.make("aflc_gym/StimulationTracking-v0"), 1, config["steps_one"])
 for n in config["sizes"]:
     timed(f"native vector env, numpy, num_envs={n}", ForceTrackingVectorEnv(n), n, config["steps"])
@@ -130,7 +141,8 @@ def _against_baseline(args, say) -> None:
     for key in ours:
         say("baseline", f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
     if args.myosuite_python:
-        _myosuite_peer(args, {("single env, gym.make", 1): ours["single env, gym.make"]}, say)
+        single = ("single env, gym.make", "single env, gym.make, random actions")
+        _myosuite_peer(args, {(name, 1): ours[name] for name in single if name in ours}, say)
 
 
 def _reset_seconds(env, repeats: int) -> float:
@@ -144,8 +156,8 @@ def _reset_seconds(env, repeats: int) -> float:
     return float(np.median(seconds))
 
 
-def _steps(env, action, steps: int) -> None:
-    for _ in range(steps):
+def _steps(env, actions) -> None:
+    for action in actions:
         env.step(action)
 
 
@@ -212,30 +224,40 @@ def main(argv=None):
         write_run(args.out, "aflc-gym env-speed", argv, report)
         return
 
+    force = lambda **kw: lambda n: gym.make("aflc_gym/ForceTracking-v0", **kw)  # noqa: E731
+    stimulation = lambda **kw: lambda n: gym.make("aflc_gym/StimulationTracking-v0", **kw)  # noqa: E731
+    # Each: how it is made, whether its actions are torch tensors, whether they are random.
     variants = {
-        "single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0"), False),
-        "single env, gym.make, compiled step": (
-            lambda n: gym.make("aflc_gym/ForceTracking-v0", backend="compile"),
+        "single env, gym.make": (force(), False, False),
+        "single env, gym.make, random actions": (force(), False, True),
+        "single env, gym.make, compiled step": (force(backend="compile"), False, False),
+        "single env, gym.make, compiled step, random actions": (force(backend="compile"), False, True),
+        "native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n), False, False),
+        "native vector env, numpy, random actions": (lambda n: ForceTrackingVectorEnv(n), False, True),
+        "native vector env, torch": (lambda n: ForceTrackingVectorEnv(n, output="torch"), True, False),
+        "native vector env, numpy, compiled step": (
+            lambda n: ForceTrackingVectorEnv(n, backend="compile"),
+            False,
             False,
         ),
-        "native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n), False),
-        "native vector env, torch": (lambda n: ForceTrackingVectorEnv(n, output="torch"), True),
-        "native vector env, numpy, compiled step": (lambda n: ForceTrackingVectorEnv(n, backend="compile"), False),
-        "SyncVectorEnv of ForceTrackingEnv": (lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n), False),
-        "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False),
-        "stimulation: single env, gym.make": (lambda n: gym.make("aflc_gym/StimulationTracking-v0"), False),
-        "stimulation: single env, gym.make, compiled step": (
-            lambda n: gym.make("aflc_gym/StimulationTracking-v0", backend="compile"),
+        "SyncVectorEnv of ForceTrackingEnv": (
+            lambda n: gym.vector.SyncVectorEnv([ForceTrackingEnv] * n),
+            False,
             False,
         ),
-        "stimulation: native vector env, numpy": (lambda n: StimulationTrackingVectorEnv(n), False),
+        "SB3 adapter (make_sb3_vec_env)": (lambda n: make_sb3_vec_env(n), False, False),
+        "stimulation: single env, gym.make": (stimulation(), False, False),
+        "stimulation: single env, gym.make, random actions": (stimulation(), False, True),
+        "stimulation: single env, gym.make, compiled step": (stimulation(backend="compile"), False, False),
+        "stimulation: native vector env, numpy": (lambda n: StimulationTrackingVectorEnv(n), False, False),
         "stimulation: native vector env, numpy, compiled step": (
             lambda n: StimulationTrackingVectorEnv(n, backend="compile"),
             False,
+            False,
         ),
         # The force task with VEXAT as its plant (eager only): one TR-BDF2 step per physics step.
-        "vexat: single env, gym.make": (lambda n: gym.make("aflc_gym/ForceTracking-v0", model="vexat"), False),
-        "vexat: native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n, model="vexat"), False),
+        "vexat: single env, gym.make": (force(model="vexat"), False, False),
+        "vexat: native vector env, numpy": (lambda n: ForceTrackingVectorEnv(n, model="vexat"), False, False),
     }
     jobs = {
         (name, n): variants[name]
@@ -354,9 +376,16 @@ def _myosuite_peer(args, rates, say):
         f"fiber length every sub-step), no skeleton, {ours.substeps} sub-steps of {ours.physics_dt * 1e3:g} ms, float32, "
         f"observation and reward in torch.",
     )
-    for name in ("single env, gym.make", "single env, gym.make, compiled step"):
+    say("peer", f"MyoSuite under random actions: {peer['rate_random']:.3g} env-steps/s.")
+    for name in (
+        "single env, gym.make",
+        "single env, gym.make, compiled step",
+        "single env, gym.make, random actions",
+        "single env, gym.make, compiled step, random actions",
+    ):
         if (name, 1) in rates:
-            say("peer", f"{name}: {rates[(name, 1)] / peer['rate']:.2g}x MyoSuite's env-steps/s")
+            theirs = peer["rate_random" if name.endswith("random actions") else "rate"]
+            say("peer", f"{name}: {rates[(name, 1)] / theirs:.2g}x MyoSuite's env-steps/s (the same kind of actions)")
 
 
 if __name__ == "__main__":
