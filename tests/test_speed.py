@@ -323,6 +323,7 @@ def test_baseline_runs_this_tree_beside_a_commit(capsys, tmp_path):
         "| millard",
         "| ready, s",
         "| single env, gym.make",
+        "| single env, gym.make, random actions",
         "| stimulation: single env, gym.make",
         "| native vector env, numpy, num_envs=2",
         "| stimulation: native vector env, numpy, num_envs=2",
