@@ -179,6 +179,19 @@ def _window_step(
     )
 
 
+def _update(p: _Step, e, d, coefficient, rho, tolerance, step):
+    """One Newton update of a window's rows at increments ``d``, from its
+    system's ``coefficient`` w and ``rho`` ρ (:func:`_solve`): the update δ, how far each
+    row's fiber length moves (by every update up to it), its fiber length
+    after, and whether the row is solved: a small residual and update, the
+    fiber above its minimum length after it (NaN is not)."""
+    delta = _solve(coefficient, rho)
+    moved = torch.cumsum(delta, 0)
+    updated = p.ln + d + moved
+    good = (e.r.abs() <= tolerance) & (delta.abs() <= step) & (updated >= p.m.min_norm_fiber_length) & (d > p.low)
+    return delta, moved, updated, good
+
+
 def _plain_newton(start, last, d, mt_length, activation, dt, m, model, coeffs, tolerance, step):
     """Newton on the window's whole system from the increments ``d`` (W, N),
     every row free: the increments it reached and, where it solved every
@@ -192,10 +205,7 @@ def _plain_newton(start, last, d, mt_length, activation, dt, m, model, coeffs, t
     for _ in range(TRIES):
         p = _window_step(start, last, d, mt_length, activation, dt, m, model, coeffs)
         e = p.evaluate(d)
-        delta = _solve(e.through_velocity / e.dr, -e.r / e.dr)
-        moved = torch.cumsum(delta, 0)
-        updated = p.ln + d + moved
-        good = (e.r.abs() <= tolerance) & (delta.abs() <= step) & (updated >= m.min_norm_fiber_length) & (d > p.low)
+        delta, moved, updated, good = _update(p, e, d, e.through_velocity / e.dr, -e.r / e.dr, tolerance, step)
         # One synchronisation per iteration; worst is negative where every row is solved.
         worst, unsolved = torch.stack([torch.where(good, -1.0, e.r.abs()).amax(), (~good).sum().to(e.r.dtype)]).tolist()
         if worst < 0.0:
@@ -290,15 +300,14 @@ def windowed_trial(state: MuscleState, inputs, dt, m, model, coeffs, differentia
                 fixed = here < front
                 # One Newton update of every row not fixed before: the last of the rows
                 # solved now, which squares their residuals, and the next of the others.
-                delta = _solve(torch.where(fixed, 0.0, e.through_velocity / e.dr), torch.where(fixed, 0.0, -e.r / e.dr))
-                moved = torch.cumsum(delta, 0)  # each row's fiber length moves by every update up to it
-                updated = p.ln + d + moved
-                # Solved: a small residual and update, the fiber above its minimum length after it (NaN is not).
-                good = (
-                    (e.r.abs() <= tolerance)
-                    & (delta.abs() <= step)
-                    & (updated >= m.min_norm_fiber_length)
-                    & (d > p.low)
+                delta, moved, updated, good = _update(
+                    p,
+                    e,
+                    d,
+                    torch.where(fixed, 0.0, e.through_velocity / e.dr),
+                    torch.where(fixed, 0.0, -e.r / e.dr),
+                    tolerance,
+                    step,
                 )
                 open_ = ~good & ~fixed
                 solved = torch.where(open_.any(0), open_.to(torch.int8).argmax(0), d.shape[0])

@@ -142,7 +142,7 @@ def _against_baseline(args, say) -> None:
         say("baseline", f"| {key} | {ours[key]:.3g} | {base[key]:.3g} | {ours[key] / base[key]:.2f}x |")
     if args.myosuite_python:
         single = ("single env, gym.make", "single env, gym.make, random actions")
-        _myosuite_peer(args, {(name, 1): ours[name] for name in single if name in ours}, say)
+        _myosuite_peer(args, {(name, 1): ours[name] for name in single}, say)
 
 
 def _reset_seconds(env, repeats: int) -> float:
